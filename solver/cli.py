@@ -1,0 +1,153 @@
+"""``python -m solver``: build, inspect, verify and roll out tables (SPEC §5).
+
+Exit status: 0 success, 1 failure (a table that is not sound, a build that failed),
+2 bad usage or a bad config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from solver.backup import evaluations
+from solver.config import ConfigError, load_config
+from solver.progress import StageProgress
+from solver.rollout import MODES as PATH_MODES
+from solver.rollout import rollout
+from solver.table import TableError, build_table, open_table
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args))
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except TableError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except ValueError as exc:  # bad start, goal or mode for a path
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m solver", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(required=True, metavar="COMMAND")
+
+    build = sub.add_parser("build", help="solve configs into HDF5 tables")
+    build.add_argument("configs", nargs="*", type=Path, metavar="CONFIG",
+                       help="TOML configs (default: every tables/*.toml)")  # fmt: skip
+    build.add_argument("--out", type=Path, metavar="DIR",
+                       help="directory for NAME.h5 (default: beside each config)")  # fmt: skip
+    build.set_defaults(run=_build)
+
+    info = sub.add_parser("info", help="print a table's metadata")
+    info.add_argument("file", type=Path)
+    info.add_argument("--json", action="store_true", help="the metadata as JSON (SPEC §5)")
+    info.set_defaults(run=_info)
+
+    verify = sub.add_parser("verify", help="check a table file, checksums included")
+    verify.add_argument("file", type=Path)
+    verify.set_defaults(run=_verify)
+
+    path = sub.add_parser("path", help="roll out the path from a start")
+    path.add_argument("file", type=Path)
+    path.add_argument("--start", nargs=4, type=float, required=True,
+                      metavar=("X", "Y", "PSI", "PHI"))  # fmt: skip
+    path.add_argument("--mode", choices=PATH_MODES, default="closed_loop")
+    path.add_argument("--goal", nargs=2, type=float, metavar=("GX", "GY"),
+                      help="the goal (only for relative tables; a workspace table's is fixed)")  # fmt: skip
+    path.add_argument("--json", action="store_true", help="print the Path as JSON")
+    path.set_defaults(run=_path)
+
+    figure = sub.add_parser("figure", help="render the paper's Fig. 1-3 from the paper table")
+    figure.add_argument("file", type=Path, nargs="?", default=Path("tables/paper.h5"))
+    figure.add_argument("--out", type=Path, default=Path("docs/paper_fig3.png"))
+    figure.set_defaults(run=_figure)
+    return parser
+
+
+def _build(args: argparse.Namespace) -> int:
+    configs = args.configs or sorted(Path("tables").glob("*.toml"))
+    if not configs:
+        raise ConfigError("no configs given and no tables/*.toml found")
+    loaded = [load_config(c) for c in configs]  # validate all before building any
+    for path, cfg in zip(configs, loaded, strict=True):
+        out = (args.out or path.parent) / f"{cfg.name}.h5"
+        per_stage = evaluations(cfg) // cfg.stages
+        started = time.perf_counter()
+        table = build_table(cfg, out, StageProgress(cfg.name, per_stage))
+        wall = time.perf_counter() - started
+        meta = table.metadata()
+        states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
+        print(
+            f"{cfg.name}: {states:,} states x {controls:,} controls x {cfg.stages} stages "
+            f"in {meta['build_seconds']:.2f} s "
+            f"({meta['evaluations'] / meta['build_seconds']:.3g} evaluations/s; "
+            f"{wall:.2f} s with I/O), {meta['size_bytes'] / 1e6:.1f} MB -> {out}"
+        )
+    return EXIT_OK
+
+
+def _info(args: argparse.Namespace) -> int:
+    meta = open_table(args.file).metadata()
+    if args.json:
+        print(json.dumps(meta, indent=2))
+        return EXIT_OK
+    for key, value in meta.items():
+        print(f"{key:18} {value}")
+    return EXIT_OK
+
+
+def _verify(args: argparse.Namespace) -> int:
+    open_table(args.file, verify=True)
+    print(f"{args.file}: ok")
+    return EXIT_OK
+
+
+def _path(args: argparse.Namespace) -> int:
+    table = open_table(args.file)
+    if args.goal is not None and tuple(args.goal) != table.cfg.goal:
+        raise ValueError(
+            f"--goal: table {table.cfg.name!r} is a {table.cfg.kind} table with its goal fixed "
+            f"at {table.cfg.goal}"
+        )
+    path = rollout(table, tuple(args.start), args.mode)
+    if args.json:
+        print(json.dumps(_finite(path.to_dict(table.cfg.name))))
+        return EXIT_OK
+    print(
+        f"{path.mode} from {path.start}: end ({path.x[-1]:.4f}, {path.y[-1]:.4f}), "
+        f"terminal error {path.terminal_error * 1e3:.3f} mm, cost {path.cost:.4f}, "
+        f"energy {path.energy:.2f}, reached {path.reached}, feasible {path.feasible}"
+    )
+    return EXIT_OK
+
+
+def _figure(args: argparse.Namespace) -> int:
+    from solver.figure import render_paper_figure
+
+    for line in render_paper_figure(open_table(args.file), args.out):
+        print(line)
+    return EXIT_OK
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no inf/nan: they become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value

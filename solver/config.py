@@ -1,0 +1,321 @@
+"""Table configuration: a frozen, validated description of the robot, the task and the grids.
+
+Built from TOML (``tomllib``) and passed explicitly; every error names the offending key.
+The quantities are those of the paper's section IV (SPEC §2): sphere radius rho, horizon T,
+N stages, gear ratios of eq. 13, the state and control bounds, and the quantization.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+MODES = ("paper", "exact")
+KINDS = ("workspace",)
+LOOKUPS = ("nearest", "linear")
+STATE_AXES = ("x", "y", "psi", "phi")
+CONTROL_AXES = ("theta_dot", "phi_dot")
+
+# Bounds are given under these keys, units in the name (SPEC §7).
+STATE_BOUND_KEYS = ("x_m", "y_m", "psi_rad", "phi_rad")
+CONTROL_BOUND_KEYS = ("theta_dot_rad_s", "phi_dot_rad_s")
+
+# A grid may overshoot a bound by rounding (the paper writes pi/2 as 1.57).
+_GRID_SLACK = 1e-9
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot describe a table; the message names the key."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A uniform grid ``lo, lo + step, ..., hi`` of ``n`` points."""
+
+    lo: float
+    hi: float
+    n: int
+
+    @property
+    def step(self) -> float:
+        return (self.hi - self.lo) / (self.n - 1) if self.n > 1 else 0.0
+
+    def values(self) -> list[float]:
+        return [self.lo + i * self.step for i in range(self.n)] if self.n > 1 else [self.lo]
+
+
+@dataclass(frozen=True)
+class Bounds:
+    lo: float
+    hi: float
+
+    @property
+    def width(self) -> float:
+        return self.hi - self.lo
+
+    def contains(self, value: float) -> bool:
+        return self.lo <= value <= self.hi
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a table is built from. ``name`` is the config file's stem (SPEC §5)."""
+
+    name: str
+    kind: str
+    mode: str
+    radius_m: float
+    gear_shaft: float
+    gear_pendulum: float
+    horizon_s: float
+    stages: int
+    goal: tuple[float, float]
+    goal_tolerance_m: float
+    state_bounds: tuple[Bounds, Bounds, Bounds, Bounds]
+    control_bounds: tuple[Bounds, Bounds]
+    state_grid: tuple[Axis, Axis, Axis, Axis]
+    control_grid: tuple[Axis, Axis]
+    lookup: str
+    terminal_penalty: float
+    rollout_refine: int
+    source_toml: str
+
+    @property
+    def dt_s(self) -> float:
+        return self.horizon_s / self.stages
+
+    @property
+    def phi_dot_weight(self) -> float:
+        """Weight of phi_dot^2 against theta_dot^2 in J (eq. 14-15): (gear_pendulum/gear_shaft)^2."""
+        return (self.gear_pendulum / self.gear_shaft) ** 2
+
+    @property
+    def state_shape(self) -> tuple[int, int, int, int]:
+        nx, ny, npsi, nphi = (a.n for a in self.state_grid)
+        return nx, ny, npsi, nphi
+
+    @property
+    def control_shape(self) -> tuple[int, int]:
+        return self.control_grid[0].n, self.control_grid[1].n
+
+    def check_state(self, state: tuple[float, float, float, float]) -> None:
+        """Raise ``ValueError`` naming the first state component outside its bound."""
+        for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if not bounds.contains(value):
+                raise ValueError(
+                    f"{name}={value:g} is outside the admissible range "
+                    f"[{bounds.lo:g}, {bounds.hi:g}]"
+                )
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+_SCHEMA: dict[str, set[str]] = {
+    "": {"kind", "mode", "robot", "task", "bounds", "grid", "solver"},
+    "robot": {"radius_m", "gear_shaft", "gear_pendulum"},
+    "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
+    "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS),
+    "grid": set(STATE_AXES + CONTROL_AXES),
+    "solver": {"lookup", "terminal_penalty", "rollout_refine"},
+}
+_REQUIRED_TABLES = ("robot", "task", "bounds", "grid")
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config; the table's name is the file's stem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from exc
+    try:
+        return parse_config(text, name=path.stem)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def parse_config(text: str, name: str) -> Config:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"invalid TOML: {exc}") from exc
+    _check_keys(raw)
+
+    kind = _choice(raw, "kind", KINDS, default="workspace")
+    mode = _choice(raw, "mode", MODES, default="exact")
+    robot, task, bounds, grid = (raw[t] for t in _REQUIRED_TABLES)
+    solver = raw.get("solver", {})
+
+    radius_m = _positive(robot, "robot.radius_m")
+    gear_shaft = _positive(robot, "robot.gear_shaft")
+    gear_pendulum = _positive(robot, "robot.gear_pendulum")
+    horizon_s = _positive(task, "task.horizon_s")
+    stages = _integer(task, "task.stages", minimum=1)
+    goal = _pair(task, "task.goal")
+    goal_tolerance_m = _positive(task, "task.goal_tolerance_m", default=1e-3)
+
+    state_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in STATE_BOUND_KEYS)
+    control_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in CONTROL_BOUND_KEYS)
+    state_grid = tuple(
+        _axis(grid, f"grid.{a}", b, min_points=2)
+        for a, b in zip(STATE_AXES, state_bounds, strict=True)
+    )
+    control_grid = tuple(
+        _axis(grid, f"grid.{a}", b, min_points=1)
+        for a, b in zip(CONTROL_AXES, control_bounds, strict=True)
+    )
+    for label, value, b in (("x", goal[0], state_bounds[0]), ("y", goal[1], state_bounds[1])):
+        if not b.contains(value):
+            raise ConfigError(
+                f"task.goal: {label}={value:g} is outside bounds [{b.lo:g}, {b.hi:g}]"
+            )
+    if mode == "exact" and stages < 2:
+        raise ConfigError("task.stages: exact mode needs at least 2 stages")
+
+    lookup = _choice(solver, "lookup", LOOKUPS, default="linear", label="solver.lookup")
+    if mode == "exact" and lookup != "linear":
+        raise ConfigError(
+            "solver.lookup: exact mode interpolates linearly; 'nearest' is paper mode"
+        )
+    terminal_penalty = _positive(solver, "solver.terminal_penalty", default=1000.0)
+    if mode == "exact" and "terminal_penalty" in solver:
+        raise ConfigError("solver.terminal_penalty: only paper mode uses a terminal penalty")
+    rollout_refine = _integer(solver, "solver.rollout_refine", minimum=1, default=1)
+
+    return Config(
+        name=name,
+        kind=kind,
+        mode=mode,
+        radius_m=radius_m,
+        gear_shaft=gear_shaft,
+        gear_pendulum=gear_pendulum,
+        horizon_s=horizon_s,
+        stages=stages,
+        goal=goal,
+        goal_tolerance_m=goal_tolerance_m,
+        state_bounds=state_bounds,  # type: ignore[arg-type]
+        control_bounds=control_bounds,  # type: ignore[arg-type]
+        state_grid=state_grid,  # type: ignore[arg-type]
+        control_grid=control_grid,  # type: ignore[arg-type]
+        lookup=lookup,
+        terminal_penalty=terminal_penalty,
+        rollout_refine=rollout_refine,
+        source_toml=text,
+    )
+
+
+def _check_keys(raw: dict[str, Any]) -> None:
+    for key in raw:
+        if key not in _SCHEMA[""]:
+            raise ConfigError(f"unknown key {key!r} (allowed: {', '.join(sorted(_SCHEMA['']))})")
+    for table in _REQUIRED_TABLES:
+        if table not in raw:
+            raise ConfigError(f"missing table [{table}]")
+    for table, allowed in _SCHEMA.items():
+        if not table or table not in raw:
+            continue
+        if not isinstance(raw[table], dict):
+            raise ConfigError(f"{table}: must be a table, got {type(raw[table]).__name__}")
+        for key in raw[table]:
+            if key not in allowed:
+                raise ConfigError(
+                    f"unknown key {table}.{key} (allowed: {', '.join(sorted(allowed))})"
+                )
+
+
+def _leaf(label: str) -> str:
+    return label.rsplit(".", 1)[-1]
+
+
+def _number(table: dict[str, Any], label: str, default: float | None = None) -> float:
+    key = _leaf(label)
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"{label}: missing")
+        return default
+    return _as_number(table[key], label)
+
+
+def _as_number(value: Any, label: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{label}: must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"{label}: must be finite, got {value!r}")
+    return float(value)
+
+
+def _positive(table: dict[str, Any], label: str, default: float | None = None) -> float:
+    value = _number(table, label, default)
+    if value <= 0:
+        raise ConfigError(f"{label}: must be > 0, got {value:g}")
+    return value
+
+
+def _integer(table: dict[str, Any], label: str, minimum: int, default: int | None = None) -> int:
+    key = _leaf(label)
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"{label}: missing")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{label}: must be an integer, got {value!r}")
+    if value < minimum:
+        raise ConfigError(f"{label}: must be >= {minimum}, got {value}")
+    return value
+
+
+def _pair(table: dict[str, Any], label: str) -> tuple[float, float]:
+    key = _leaf(label)
+    value = table.get(key)
+    if value is None:
+        raise ConfigError(f"{label}: missing")
+    if not isinstance(value, list) or len(value) != 2:
+        raise ConfigError(f"{label}: must be a list of two numbers, got {value!r}")
+    return _as_number(value[0], f"{label}[0]"), _as_number(value[1], f"{label}[1]")
+
+
+def _bounds(table: dict[str, Any], label: str) -> Bounds:
+    lo, hi = _pair(table, label)
+    if lo >= hi:
+        raise ConfigError(f"{label}: lo={lo:g} must be < hi={hi:g}")
+    return Bounds(lo, hi)
+
+
+def _axis(table: dict[str, Any], label: str, bounds: Bounds, min_points: int) -> Axis:
+    key = _leaf(label)
+    value = table.get(key)
+    if value is None:
+        raise ConfigError(f"{label}: missing")
+    if not isinstance(value, list) or len(value) != 3:
+        raise ConfigError(f"{label}: must be [lo, hi, n], got {value!r}")
+    lo = _as_number(value[0], f"{label}[0] (lo)")
+    hi = _as_number(value[1], f"{label}[1] (hi)")
+    n = value[2]
+    if isinstance(n, bool) or not isinstance(n, int):
+        raise ConfigError(f"{label}[2] (n): must be an integer, got {n!r}")
+    if n < min_points:
+        raise ConfigError(f"{label}: the grid needs at least {min_points} points, got n={n}")
+    if lo > hi or (n > 1 and lo == hi):
+        raise ConfigError(f"{label}: lo={lo:g} must be < hi={hi:g}")
+    if lo < bounds.lo - _GRID_SLACK or hi > bounds.hi + _GRID_SLACK:
+        raise ConfigError(
+            f"{label}: grid [{lo:g}, {hi:g}] leaves the bounds [{bounds.lo:g}, {bounds.hi:g}]"
+        )
+    return Axis(lo, hi, n)
+
+
+def _choice(
+    table: dict[str, Any], key: str, allowed: tuple[str, ...], default: str, label: str = ""
+) -> str:
+    label = label or key
+    value = table.get(key, default)
+    if value not in allowed:
+        raise ConfigError(f"{label}: must be one of {', '.join(allowed)}, got {value!r}")
+    return str(value)

@@ -1,0 +1,62 @@
+"""The paper's Fig. 1-3, redrawn from the paper table: the grid ("approximated") path, the
+open-loop ("exact") path from (0, 0, 0), and both overlaid. Needs the ``plot`` extra."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from solver.rollout import rollout
+from solver.table import Table
+
+PAPER_START = (0.0, 0.0, 0.0, 0.0)
+PAPER_GRID_END = (0.9919, 1.0012)
+PAPER_OPEN_LOOP_END = (0.9158, 0.9220)
+
+
+def render_paper_figure(table: Table, out: Path) -> list[str]:
+    """Write the figure to ``out`` (PNG) and return the lines comparing the end points."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ValueError("the figure needs matplotlib: pip install 'sphere-dp[plot]'") from exc
+
+    grid = rollout(table, PAPER_START, "grid")
+    open_loop = rollout(table, PAPER_START, "open_loop")
+    closed_loop = rollout(table, PAPER_START, "closed_loop")
+    (x_lo, x_hi), (y_lo, y_hi) = ((b.lo, b.hi) for b in table.cfg.state_bounds[:2])
+    goal = table.cfg.goal
+
+    fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.6), constrained_layout=True)
+    panels = (
+        ("Fig. 1: grid (approximated) path", [(grid, "tab:blue", "grid")]),
+        ("Fig. 2: open-loop (exact) path", [(open_loop, "tab:red", "open loop")]),
+        ("Fig. 3: comparison (+ closed loop)", [(grid, "tab:blue", "grid"),
+                                                (open_loop, "tab:red", "open loop"),
+                                                (closed_loop, "tab:green", "closed loop")]),
+    )  # fmt: skip
+    for ax, (title, paths) in zip(axes, panels, strict=True):
+        for path, colour, label in paths:
+            ax.plot(path.x, path.y, "o-", color=colour, ms=3.5, lw=1.4,
+                    label=f"{label}: ends ({path.x[-1]:.4f}, {path.y[-1]:.4f})")  # fmt: skip
+        ax.plot(*goal, marker="*", color="k", ms=12, ls="none", label="goal")
+        ax.add_patch(plt.Rectangle((x_lo, y_lo), x_hi - x_lo, y_hi - y_lo, fill=False, ls="--"))
+        ax.set(title=title, xlabel="x [m]", ylabel="y [m]", aspect="equal")
+        ax.set_xlim(x_lo - 0.1, x_hi + 0.35)
+        ax.set_ylim(y_lo - 0.1, y_hi + 0.35)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"table {table.cfg.name!r} ({table.cfg.mode} mode), start (0, 0, 0)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return [
+        f"grid path ends at      ({grid.x[-1]:.4f}, {grid.y[-1]:.4f}); "
+        f"paper: ({PAPER_GRID_END[0]}, {PAPER_GRID_END[1]})",
+        f"open-loop path ends at ({open_loop.x[-1]:.4f}, {open_loop.y[-1]:.4f}); "
+        f"paper: ({PAPER_OPEN_LOOP_END[0]}, {PAPER_OPEN_LOOP_END[1]})",
+        f"closed-loop path ends at ({closed_loop.x[-1]:.4f}, {closed_loop.y[-1]:.4f}), "
+        f"terminal error {closed_loop.terminal_error * 1e3:.2f} mm",
+        f"figure written to {out}",
+    ]

@@ -1,0 +1,94 @@
+"""Uniform state grids and the lookups of a stage's arrays at an arbitrary state.
+
+Arrays of one stage are laid out ``[psi, phi, x, y]`` (the x-y plane innermost and contiguous,
+since the model does not depend on x and y). Lookups are multilinear over the 16 surrounding
+nodes or, in the paper's nearest-node variant, snapped to the nearest node. The cost-to-go is
+interpolated from feasible nodes only (SPEC §3.2): weights of nodes whose feasibility value
+V > 0 are dropped and the rest renormalised, so an unreachable neighbour never leaks a penalty.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from solver.config import Config
+
+
+class Grid(NamedTuple):
+    """Uniform state axes, origin and step per axis, in numba-friendly form."""
+
+    x0: float
+    hx: float
+    nx: int
+    y0: float
+    hy: float
+    ny: int
+    psi0: float
+    hpsi: float
+    npsi: int
+    phi0: float
+    hphi: float
+    nphi: int
+
+
+def grid_of(cfg: Config) -> Grid:
+    x, y, psi, phi = cfg.state_grid
+    return Grid(
+        x.lo, x.step, x.n, y.lo, y.step, y.n, psi.lo, psi.step, psi.n, phi.lo, phi.step, phi.n
+    )
+
+
+def node_values(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The node coordinates of each state axis, as float64 arrays."""
+    x, y, psi, phi = (np.array(a.values(), dtype=np.float64) for a in cfg.state_grid)
+    return x, y, psi, phi
+
+
+@numba.njit(cache=True, inline="always")
+def locate(value, origin, step, n, nearest):  # type: ignore[no-untyped-def]
+    """Cell index i0 in [0, n-2] and weight w in [0, 1] of ``value`` (clamped to the grid).
+
+    The value lies at ``(1 - w)*node[i0] + w*node[i0 + 1]``; ``nearest`` rounds w to 0 or 1.
+    """
+    t = (value - origin) / step
+    t = min(max(t, 0.0), n - 1.0)
+    i0 = min(int(math.floor(t)), n - 2)
+    w = t - i0
+    if nearest:
+        w = 1.0 if w >= 0.5 else 0.0
+    return i0, w
+
+
+@numba.njit(cache=True)
+def lookup(value_v, cost, g, x, y, psi, phi, nearest):  # type: ignore[no-untyped-def]
+    """(V, cost-to-go) of one stage at a state: V multilinear, cost from feasible nodes only.
+
+    Returns cost = inf where no node with positive weight is feasible.
+    """
+    ip, wp = locate(psi, g.psi0, g.hpsi, g.npsi, nearest)
+    iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, nearest)
+    ix, wx = locate(x, g.x0, g.hx, g.nx, nearest)
+    iy, wy = locate(y, g.y0, g.hy, g.ny, nearest)
+    v_sum = 0.0
+    num = 0.0
+    den = 0.0
+    for a in range(2):
+        fa = wp if a else 1.0 - wp
+        for b in range(2):
+            fb = fa * (wq if b else 1.0 - wq)
+            for c in range(2):
+                fc = fb * (wx if c else 1.0 - wx)
+                for d in range(2):
+                    w = fc * (wy if d else 1.0 - wy)
+                    if w == 0.0:
+                        continue
+                    v = value_v[ip + a, iq + b, ix + c, iy + d]
+                    v_sum += w * v
+                    if v <= 0.0:
+                        num += w * cost[ip + a, iq + b, ix + c, iy + d]
+                        den += w
+    return v_sum, (num / den if den > 0.0 else math.inf)

@@ -1,0 +1,44 @@
+"""A one-line progress bar for builds on stderr: stage k/N, evaluation rate, ETA."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+
+class StageProgress:
+    """Callable ``(done, total)`` for ``solver.backup.solve``; silent for builds under a moment.
+
+    On a terminal the bar redraws in place; elsewhere (logs, CI) each update is one line.
+    """
+
+    def __init__(
+        self, label: str, evaluations_per_stage: int, stream: TextIO = sys.stderr,
+        delay_s: float = 0.5, width: int = 24,
+    ) -> None:  # fmt: skip
+        self.label = label
+        self.evaluations_per_stage = evaluations_per_stage
+        self.stream = stream
+        self.delay_s = delay_s
+        self.width = width
+        self.started = time.perf_counter()
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        elapsed = time.perf_counter() - self.started
+        if elapsed < self.delay_s and not self.shown:
+            return
+        self.shown = True
+        rate = done * self.evaluations_per_stage / elapsed
+        eta = elapsed / done * (total - done)
+        filled = round(self.width * done / total)
+        bar = "#" * filled + "." * (self.width - filled)
+        line = (
+            f"{self.label}: stage {done}/{total} [{bar}] {rate:.3g} evaluations/s, ETA {eta:.1f} s"
+        )
+        if self.stream.isatty():
+            self.stream.write("\r" + line + ("\n" if done == total else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()

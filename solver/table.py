@@ -1,0 +1,306 @@
+"""Table files (SPEC §4): one HDF5 file per table, memory-mapped by its readers.
+
+Datasets, each float32, native-endian, contiguous, uncompressed, allocated early, of shape
+``(N, npsi, nphi, nx, ny)`` (stage, then the x-y plane innermost):
+
+- ``cost_to_go``  J_k at each node (inf where the goal cannot be reached in time);
+- ``feasibility`` V_k, the level-set value (<= 0: the goal is reachable from the node);
+- ``theta_dot``, ``phi_dot``: the optimal control (the least-violating one where V_k > 0).
+
+Root attributes hold the provenance: ``schema_version``, ``solver_version``, ``config_toml``
+(the full config text), ``built_at`` (UTC), ``build_seconds`` (the backup's wall time),
+``evaluations``; each dataset carries the ``sha256`` of its bytes.
+
+Files are written atomically: built in a temporary file in the same directory, fsynced, then
+renamed over the final name. Readers open with h5py only to validate and find each dataset's
+offset, close it, and ``numpy.memmap`` the bytes read-only: no HDF5 handle outlives the open.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from solver import __version__
+from solver.backup import TABLE_DTYPE, StageArrays, evaluations, solve, table_shape
+from solver.config import Config, ConfigError, parse_config
+from solver.grid import Grid, grid_of
+from solver.model import Problem, problem_of
+
+SCHEMA_VERSION = 1
+DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
+_HASH_BLOCK = 1 << 24
+
+
+class TableError(Exception):
+    """A table file that cannot be served; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Table:
+    """A solved table: its config, its per-stage arrays and the file's provenance."""
+
+    cfg: Config
+    arrays: StageArrays
+    attrs: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @cached_property
+    def grid(self) -> Grid:
+        return grid_of(self.cfg)
+
+    @cached_property
+    def problem(self) -> Problem:
+        return problem_of(self.cfg)
+
+    @cached_property
+    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The control grid refined ``rollout_refine`` times, for re-optimised controls."""
+        axes = []
+        for axis in self.cfg.control_grid:
+            n = (axis.n - 1) * self.cfg.rollout_refine + 1
+            axes.append(np.linspace(axis.lo, axis.hi, n))
+        return axes[0], axes[1]
+
+    def metadata(self) -> dict[str, Any]:
+        """The table's description (SPEC §5: ``info --json`` and ``GET /v1/tables/{name}``)."""
+        cfg = self.cfg
+        state_names = ("x_m", "y_m", "psi_rad", "phi_rad")
+        control_names = ("theta_dot_rad_s", "phi_dot_rad_s")
+        return {
+            "name": cfg.name,
+            "kind": cfg.kind,
+            "mode": cfg.mode,
+            "model": {
+                "radius_m": cfg.radius_m,
+                "gear_shaft": cfg.gear_shaft,
+                "gear_pendulum": cfg.gear_pendulum,
+                "phi_dot_weight": cfg.phi_dot_weight,
+            },
+            "T": cfg.horizon_s,
+            "N": cfg.stages,
+            "dt_s": cfg.dt_s,
+            "goal": {"x": cfg.goal[0], "y": cfg.goal[1]},
+            "goal_tolerance_m": cfg.goal_tolerance_m,
+            "state_bounds": {
+                n: [b.lo, b.hi] for n, b in zip(state_names, cfg.state_bounds, strict=True)
+            },
+            "control_bounds": {
+                n: [b.lo, b.hi] for n, b in zip(control_names, cfg.control_bounds, strict=True)
+            },
+            "state_grid": {
+                n: {"lo": a.lo, "hi": a.hi, "n": a.n}
+                for n, a in zip(("x", "y", "psi", "phi"), cfg.state_grid, strict=True)
+            },
+            "control_grid": {
+                n: {"lo": a.lo, "hi": a.hi, "n": a.n}
+                for n, a in zip(("theta_dot", "phi_dot"), cfg.control_grid, strict=True)
+            },
+            "state_shape": list(cfg.state_shape),
+            "control_shape": list(cfg.control_shape),
+            "lookup": cfg.lookup,
+            "terminal_penalty": cfg.terminal_penalty if cfg.mode == "paper" else None,
+            "rollout_refine": cfg.rollout_refine,
+            "schema_version": self.attrs.get("schema_version", SCHEMA_VERSION),
+            "solver_version": self.attrs.get("solver_version", __version__),
+            "built_at": self.attrs.get("built_at"),
+            "build_seconds": self.attrs.get("build_seconds"),
+            "evaluations": self.attrs.get("evaluations", evaluations(cfg)),
+            "size_bytes": self.path.stat().st_size if self.path else None,
+            "checksums": self.attrs.get("checksums", {}),
+        }
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def build_table(
+    cfg: Config, path: str | Path, progress: Callable[[int, int], None] | None = None
+) -> Table:
+    """Solve ``cfg`` straight into a new table file at ``path``, atomically (module docstring).
+
+    The arrays are computed in place in the file's memory-mapped datasets, so a build holds
+    one copy of the table. On any failure the temporary file is removed and ``path`` is left
+    as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        _create_datasets(tmp, cfg)
+        arrays = _map_datasets(tmp, mode="r+")
+        build_seconds = solve(cfg, arrays, progress)
+        for array in _arrays_of(arrays).values():
+            array.flush()
+        checksums = {name: _sha256(a) for name, a in _arrays_of(arrays).items()}
+        del arrays
+        with h5py.File(tmp, "r+") as f:
+            f.attrs["built_at"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+            f.attrs["build_seconds"] = build_seconds
+            for name, digest in checksums.items():
+                f[name].attrs["sha256"] = digest
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return open_table(path)
+
+
+def _create_datasets(tmp: Path, cfg: Config) -> None:
+    shape = table_shape(cfg)
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+    dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+    with h5py.File(tmp, "w", libver="latest") as f:
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["solver_version"] = __version__
+        f.attrs["config_toml"] = cfg.source_toml
+        f.attrs["name"] = cfg.name
+        f.attrs["evaluations"] = evaluations(cfg)
+        for name in DATASETS:
+            f.create_dataset(name, shape=shape, dtype=TABLE_DTYPE, dcpl=dcpl)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _arrays_of(arrays: StageArrays) -> dict[str, np.ndarray]:
+    return {name: getattr(arrays, name) for name in DATASETS}
+
+
+def _sha256(array: np.ndarray) -> str:
+    flat = array.reshape(-1).view(np.uint8)
+    digest = hashlib.sha256()
+    for start in range(0, flat.size, _HASH_BLOCK):
+        digest.update(flat[start : start + _HASH_BLOCK])
+    return digest.hexdigest()
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def open_table(path: str | Path, verify: bool = False) -> Table:
+    """Validate a table file and memory-map its datasets read-only.
+
+    Checks the schema version, the config, every dataset's presence, dtype, shape, layout and
+    extent within the file; ``verify=True`` also recomputes every checksum. Raises
+    ``TableError`` naming the file and the problem.
+    """
+    path = Path(path)
+    try:
+        cfg, attrs, offsets = _inspect(path)
+        arrays = _map_datasets(path, mode="r", cfg=cfg, offsets=offsets)
+    except TableError:
+        raise
+    except (OSError, ValueError, KeyError) as exc:
+        raise TableError(f"{path}: {exc}") from exc
+    table = Table(cfg, arrays, attrs, path)
+    if verify:
+        for name, array in _arrays_of(arrays).items():
+            expected = attrs["checksums"].get(name)
+            if _sha256(array) != expected:
+                raise TableError(f"{path}: dataset {name!r} does not match its sha256 checksum")
+    return table
+
+
+def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
+    def fail(problem: str) -> TableError:
+        return TableError(f"{path}: {problem}")
+
+    if not path.is_file():
+        raise fail("no such file")
+    try:
+        f = h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        raise fail(f"not a readable HDF5 file ({exc})") from exc
+    with f:
+        version = f.attrs.get("schema_version")
+        if version is None:
+            raise fail("no schema_version attribute: not a sphere-dp table")
+        if int(version) != SCHEMA_VERSION:
+            raise fail(
+                f"schema version {int(version)} is not supported (expected {SCHEMA_VERSION})"
+            )
+        try:
+            cfg = parse_config(_text(f.attrs.get("config_toml", "")), name=path.stem)
+        except ConfigError as exc:
+            raise fail(f"embedded config is invalid: {exc}") from exc
+        shape = table_shape(cfg)
+        size = path.stat().st_size
+        offsets: dict[str, int] = {}
+        checksums: dict[str, str] = {}
+        for name in DATASETS:
+            if name not in f:
+                raise fail(f"dataset {name!r} is missing")
+            ds = f[name]
+            if ds.shape != shape:
+                raise fail(f"dataset {name!r} has shape {ds.shape}, expected {shape}")
+            if ds.dtype != np.dtype(TABLE_DTYPE):
+                raise fail(f"dataset {name!r} has dtype {ds.dtype}, expected native float32")
+            if ds.chunks is not None or ds.compression is not None:
+                raise fail(f"dataset {name!r} is chunked or compressed: it cannot be memory-mapped")
+            offset = ds.id.get_offset()
+            if offset is None:
+                raise fail(f"dataset {name!r} has no storage allocated")
+            if offset + ds.nbytes > size:
+                raise fail(f"dataset {name!r} extends past the end of the file (truncated?)")
+            offsets[name] = int(offset)
+            checksums[name] = _text(ds.attrs.get("sha256", ""))
+        attrs = {
+            "schema_version": int(version),
+            "solver_version": _text(f.attrs.get("solver_version", "")),
+            "built_at": _text(f.attrs.get("built_at", "")) or None,
+            "build_seconds": _float_or_none(f.attrs.get("build_seconds")),
+            "evaluations": int(f.attrs.get("evaluations", evaluations(cfg))),
+            "checksums": checksums,
+        }
+    return cfg, attrs, offsets
+
+
+def _map_datasets(
+    path: Path, mode: str, cfg: Config | None = None, offsets: dict[str, int] | None = None
+) -> StageArrays:
+    if offsets is None or cfg is None:
+        with h5py.File(path, "r", locking=False) as f:
+            offsets = {name: int(f[name].id.get_offset()) for name in DATASETS}
+            shape = f[DATASETS[0]].shape
+    else:
+        shape = table_shape(cfg)
+    maps = {
+        name: np.memmap(path, dtype=TABLE_DTYPE, mode=mode, offset=offsets[name], shape=shape)
+        for name in DATASETS
+    }
+    return StageArrays(**maps)
+
+
+def _text(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _float_or_none(value: Any) -> float | None:
+    if value is None:
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
