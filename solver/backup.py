@@ -82,25 +82,46 @@ ProgressCallback = Callable[[int, int], None]
 def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = None) -> float:
     """Fill ``out`` by backward recursion; return the wall time of the backup in seconds.
 
+    The kernels are compiled (or loaded from numba's cache) first, outside the timing.
     ``progress(done, total)`` is called after each stage.
     """
+    compile_kernels(cfg)
     g, p = grid_of(cfg), problem_of(cfg)
     td, pd = control_values(cfg)
-    out = StageArrays(*(np.asarray(a) for a in (out.cost_to_go, out.feasibility,
-                                                 out.theta_dot, out.phi_dot)))  # fmt: skip
+    out = StageArrays(
+        *(np.asarray(a) for a in (out.cost_to_go, out.feasibility, out.theta_dot, out.phi_dot))
+    )
     n = cfg.stages
     nearest = cfg.lookup == "nearest"
     start = time.perf_counter()
     if cfg.mode == "exact":
-        _last_stage_nodes(g, p, out.feasibility[n - 1], out.cost_to_go[n - 1],
-                          out.theta_dot[n - 1], out.phi_dot[n - 1])  # fmt: skip
+        _last_stage_nodes(
+            g,
+            p,
+            out.feasibility[n - 1],
+            out.cost_to_go[n - 1],
+            out.theta_dot[n - 1],
+            out.phi_dot[n - 1],
+        )
         first_interpolated = n - 3
         if progress:
             progress(1, n)
         blank = np.zeros((1, 1, 1, 1), TABLE_DTYPE)
-        _backup_stage(blank, blank, blank, g, p, td, pd, False, True,
-                      out.feasibility[n - 2], out.cost_to_go[n - 2],
-                      out.theta_dot[n - 2], out.phi_dot[n - 2])  # fmt: skip
+        backup_stage(
+            blank,
+            blank,
+            blank,
+            g,
+            p,
+            td,
+            pd,
+            False,
+            True,
+            out.feasibility[n - 2],
+            out.cost_to_go[n - 2],
+            out.theta_dot[n - 2],
+            out.phi_dot[n - 2],
+        )
         if progress:
             progress(2, n)
     else:
@@ -112,10 +133,36 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
             v_next, cost_next = out.feasibility[k + 1], out.cost_to_go[k + 1]
         feasible_next = (v_next <= 0).astype(TABLE_DTYPE)
         masked_cost_next = np.where(v_next <= 0, cost_next, 0).astype(TABLE_DTYPE)
-        _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td, pd, nearest, False,
-                      out.feasibility[k], out.cost_to_go[k], out.theta_dot[k], out.phi_dot[k])  # fmt: skip
+        backup_stage(
+            v_next,
+            feasible_next,
+            masked_cost_next,
+            g,
+            p,
+            td,
+            pd,
+            nearest,
+            False,
+            out.feasibility[k],
+            out.cost_to_go[k],
+            out.theta_dot[k],
+            out.phi_dot[k],
+        )
         if progress:
             progress(n - k, n)
+    return time.perf_counter() - start
+
+
+def compile_kernels(cfg: Config) -> float:
+    """Compile the kernels for ``cfg``'s argument types by a call on a 2x2x2x2 grid (from
+    numba's on-disk cache when it is current); return the seconds it took."""
+    start = time.perf_counter()
+    tiny = np.zeros((2, 2, 2, 2), TABLE_DTYPE)
+    g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2), problem_of(cfg)
+    td, pd = control_values(cfg)
+    _last_stage_nodes(g, p, tiny, tiny, tiny, tiny)
+    for analytic_next in (False, True):
+        _backup_stage(tiny, tiny, tiny, g, p, td, pd, False, analytic_next, tiny, tiny, tiny, tiny)
     return time.perf_counter() - start
 
 
@@ -124,12 +171,47 @@ def _terminal_arrays(cfg: Config, g: Grid, p: Problem) -> tuple[np.ndarray, np.n
     x = g.x0 + g.hx * np.arange(g.nx)
     y = g.y0 + g.hy * np.arange(g.ny)
     plane = p.terminal_penalty * ((x[:, None] - p.goal_x_m) ** 2 + (y[None, :] - p.goal_y_m) ** 2)
-    cost = np.broadcast_to(plane, (g.npsi, g.nphi, g.nx, g.ny)).astype(TABLE_DTYPE)
+    cost = np.ascontiguousarray(
+        np.broadcast_to(plane, (g.npsi, g.nphi, g.nx, g.ny)), dtype=TABLE_DTYPE
+    )
     return np.full_like(cost, -1.0), cost
 
 
+def backup_stage(
+    v_next: np.ndarray,
+    feasible_next: np.ndarray,
+    masked_cost_next: np.ndarray,
+    g: Grid,
+    p: Problem,
+    td_values: np.ndarray,
+    pd_values: np.ndarray,
+    nearest: bool,
+    analytic_next: bool,
+    out_v: np.ndarray,
+    out_cost: np.ndarray,
+    out_td: np.ndarray,
+    out_pd: np.ndarray,
+) -> None:
+    """One stage of the backward recursion (``_backup_stage``), after checking the arrays:
+    float32, C-contiguous, stage-shaped ``(npsi, nphi, nx, ny)`` (controls float64)."""
+    shape = (g.npsi, g.nphi, g.nx, g.ny)
+    named = {"v_next": v_next, "feasible_next": feasible_next,
+             "masked_cost_next": masked_cost_next, "out_v": out_v, "out_cost": out_cost,
+             "out_td": out_td, "out_pd": out_pd}  # fmt: skip
+    for name, array in named.items():
+        if array.dtype != TABLE_DTYPE or not array.flags.c_contiguous:
+            raise TypeError(f"{name} must be a C-contiguous float32 array")
+        if (name.startswith("out") or not analytic_next) and array.shape != shape:
+            raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+    for name, array in {"td_values": td_values, "pd_values": pd_values}.items():
+        if array.dtype != np.float64 or array.ndim != 1:
+            raise TypeError(f"{name} must be a 1-D float64 array")
+    _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_values,
+                  bool(nearest), bool(analytic_next), out_v, out_cost, out_td, out_pd)  # fmt: skip
+
+
 @numba.njit(cache=True, parallel=True)
-def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):  # type: ignore[no-untyped-def]
+def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):
     """Exact stage N-1 at every node (``solver.model.last_stage``)."""
     for ip in numba.prange(g.npsi):
         psi = g.psi0 + ip * g.hpsi
@@ -147,8 +229,21 @@ def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):  # type: ignore[no
 
 
 @numba.njit(cache=True, parallel=True)
-def _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_values,
-                  nearest, analytic_next, out_v, out_cost, out_td, out_pd):  # type: ignore[no-untyped-def]  # fmt: skip
+def _backup_stage(
+    v_next,
+    feasible_next,
+    masked_cost_next,
+    g,
+    p,
+    td_values,
+    pd_values,
+    nearest,
+    analytic_next,
+    out_v,
+    out_cost,
+    out_td,
+    out_pd,
+):
     """Body of one stage of the backward recursion (module docstring), all nodes in parallel.
 
     ``analytic_next``: the next stage is the exact last stage, evaluated in closed form at the
@@ -193,23 +288,9 @@ def _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_v
                 if not analytic_next:
                     jp, wp = locate(psi1, g.psi0, g.hpsi, g.npsi, nearest)
                     jq, wq = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
-                    w00 = (1.0 - wp) * (1.0 - wq)
-                    w01 = (1.0 - wp) * wq
-                    w10 = wp * (1.0 - wq)
-                    w11 = wp * wq
-                    for i in range(nx):
-                        for j in range(ny):
-                            blend_v[i, j] = (w00 * v_next[jp, jq, i, j] + w01 * v_next[jp, jq + 1, i, j]
-                                             + w10 * v_next[jp + 1, jq, i, j]
-                                             + w11 * v_next[jp + 1, jq + 1, i, j])  # fmt: skip
-                            blend_f[i, j] = (w00 * feasible_next[jp, jq, i, j]
-                                             + w01 * feasible_next[jp, jq + 1, i, j]
-                                             + w10 * feasible_next[jp + 1, jq, i, j]
-                                             + w11 * feasible_next[jp + 1, jq + 1, i, j])  # fmt: skip
-                            blend_c[i, j] = (w00 * masked_cost_next[jp, jq, i, j]
-                                             + w01 * masked_cost_next[jp, jq + 1, i, j]
-                                             + w10 * masked_cost_next[jp + 1, jq, i, j]
-                                             + w11 * masked_cost_next[jp + 1, jq + 1, i, j])  # fmt: skip
+                    _blend_planes(v_next, jp, jq, wp, wq, blend_v)
+                    _blend_planes(feasible_next, jp, jq, wp, wq, blend_f)
+                    _blend_planes(masked_cost_next, jp, jq, wp, wq, blend_c)
                 for i in range(nx):
                     i0 = ix0[i]
                     a = wx[i]
@@ -222,16 +303,9 @@ def _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_v
                         else:
                             j0 = iy0[j]
                             b = wy[j]
-                            c00 = (1.0 - a) * (1.0 - b)
-                            c01 = (1.0 - a) * b
-                            c10 = a * (1.0 - b)
-                            c11 = a * b
-                            v_tail = (c00 * blend_v[i0, j0] + c01 * blend_v[i0, j0 + 1]
-                                      + c10 * blend_v[i0 + 1, j0] + c11 * blend_v[i0 + 1, j0 + 1])  # fmt: skip
-                            den = (c00 * blend_f[i0, j0] + c01 * blend_f[i0, j0 + 1]
-                                   + c10 * blend_f[i0 + 1, j0] + c11 * blend_f[i0 + 1, j0 + 1])  # fmt: skip
-                            num = (c00 * blend_c[i0, j0] + c01 * blend_c[i0, j0 + 1]
-                                   + c10 * blend_c[i0 + 1, j0] + c11 * blend_c[i0 + 1, j0 + 1])  # fmt: skip
+                            v_tail = _bilinear(blend_v, i0, j0, a, b)
+                            den = _bilinear(blend_f, i0, j0, a, b)
+                            num = _bilinear(blend_c, i0, j0, a, b)
                             cost_next = num / den if den > 0.0 else math.inf
                         v = max(v_bound, v_tail)
                         if v < best_v[i, j]:
@@ -255,3 +329,28 @@ def _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_v
                     out_cost[ip, iq, i, j] = math.inf
                     out_td[ip, iq, i, j] = least_td[i, j]
                     out_pd[ip, iq, i, j] = least_pd[i, j]
+
+
+@numba.njit(cache=True, inline="always")
+def _blend_planes(next_stage, jp, jq, wp, wq, out):
+    """out[x, y] = next_stage at (psi', phi') between nodes jp..jp+1, jq..jq+1, bilinearly."""
+    w00 = (1.0 - wp) * (1.0 - wq)
+    w01 = (1.0 - wp) * wq
+    w10 = wp * (1.0 - wq)
+    w11 = wp * wq
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = (
+                w00 * next_stage[jp, jq, i, j]
+                + w01 * next_stage[jp, jq + 1, i, j]
+                + w10 * next_stage[jp + 1, jq, i, j]
+                + w11 * next_stage[jp + 1, jq + 1, i, j]
+            )
+
+
+@numba.njit(cache=True, inline="always")
+def _bilinear(plane, i0, j0, a, b):
+    """plane at fractional position (i0 + a, j0 + b)."""
+    return (1.0 - a) * ((1.0 - b) * plane[i0, j0] + b * plane[i0, j0 + 1]) + a * (
+        (1.0 - b) * plane[i0 + 1, j0] + b * plane[i0 + 1, j0 + 1]
+    )

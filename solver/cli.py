@@ -45,10 +45,19 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(required=True, metavar="COMMAND")
 
     build = sub.add_parser("build", help="solve configs into HDF5 tables")
-    build.add_argument("configs", nargs="*", type=Path, metavar="CONFIG",
-                       help="TOML configs (default: every tables/*.toml)")  # fmt: skip
-    build.add_argument("--out", type=Path, metavar="DIR",
-                       help="directory for NAME.h5 (default: beside each config)")  # fmt: skip
+    build.add_argument(
+        "configs",
+        nargs="*",
+        type=Path,
+        metavar="CONFIG",
+        help="TOML configs (default: every tables/*.toml)",
+    )
+    build.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help="directory for NAME.h5 (default: beside each config)",
+    )
     build.set_defaults(run=_build)
 
     info = sub.add_parser("info", help="print a table's metadata")
@@ -62,11 +71,17 @@ def _parser() -> argparse.ArgumentParser:
 
     path = sub.add_parser("path", help="roll out the path from a start")
     path.add_argument("file", type=Path)
-    path.add_argument("--start", nargs=4, type=float, required=True,
-                      metavar=("X", "Y", "PSI", "PHI"))  # fmt: skip
+    path.add_argument(
+        "--start", nargs=4, type=float, required=True, metavar=("X", "Y", "PSI", "PHI")
+    )
     path.add_argument("--mode", choices=PATH_MODES, default="closed_loop")
-    path.add_argument("--goal", nargs=2, type=float, metavar=("GX", "GY"),
-                      help="the goal (only for relative tables; a workspace table's is fixed)")  # fmt: skip
+    path.add_argument(
+        "--goal",
+        nargs=2,
+        type=float,
+        metavar=("GX", "GY"),
+        help="the goal (only for relative tables; a workspace table's is fixed)",
+    )
     path.add_argument("--json", action="store_true", help="print the Path as JSON")
     path.set_defaults(run=_path)
 

@@ -89,7 +89,7 @@ class Config:
 
     @property
     def phi_dot_weight(self) -> float:
-        """Weight of phi_dot^2 against theta_dot^2 in J (eq. 14-15): (gear_pendulum/gear_shaft)^2."""
+        """Weight of phi_dot^2 in J (eq. 14-15): (gear_pendulum / gear_shaft)^2."""
         return (self.gear_pendulum / self.gear_shaft) ** 2
 
     @property

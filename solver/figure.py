@@ -33,14 +33,26 @@ def render_paper_figure(table: Table, out: Path) -> list[str]:
     panels = (
         ("Fig. 1: grid (approximated) path", [(grid, "tab:blue", "grid")]),
         ("Fig. 2: open-loop (exact) path", [(open_loop, "tab:red", "open loop")]),
-        ("Fig. 3: comparison (+ closed loop)", [(grid, "tab:blue", "grid"),
-                                                (open_loop, "tab:red", "open loop"),
-                                                (closed_loop, "tab:green", "closed loop")]),
-    )  # fmt: skip
+        (
+            "Fig. 3: comparison (+ closed loop)",
+            [
+                (grid, "tab:blue", "grid"),
+                (open_loop, "tab:red", "open loop"),
+                (closed_loop, "tab:green", "closed loop"),
+            ],
+        ),
+    )
     for ax, (title, paths) in zip(axes, panels, strict=True):
         for path, colour, label in paths:
-            ax.plot(path.x, path.y, "o-", color=colour, ms=3.5, lw=1.4,
-                    label=f"{label}: ends ({path.x[-1]:.4f}, {path.y[-1]:.4f})")  # fmt: skip
+            ax.plot(
+                path.x,
+                path.y,
+                "o-",
+                color=colour,
+                ms=3.5,
+                lw=1.4,
+                label=f"{label}: ends ({path.x[-1]:.4f}, {path.y[-1]:.4f})",
+            )
         ax.plot(*goal, marker="*", color="k", ms=12, ls="none", label="goal")
         ax.add_patch(plt.Rectangle((x_lo, y_lo), x_hi - x_lo, y_hi - y_lo, fill=False, ls="--"))
         ax.set(title=title, xlabel="x [m]", ylabel="y [m]", aspect="equal")

@@ -49,7 +49,7 @@ def node_values(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
 
 
 @numba.njit(cache=True, inline="always")
-def locate(value, origin, step, n, nearest):  # type: ignore[no-untyped-def]
+def locate(value, origin, step, n, nearest):
     """Cell index i0 in [0, n-2] and weight w in [0, 1] of ``value`` (clamped to the grid).
 
     The value lies at ``(1 - w)*node[i0] + w*node[i0 + 1]``; ``nearest`` rounds w to 0 or 1.
@@ -64,7 +64,7 @@ def locate(value, origin, step, n, nearest):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def lookup(value_v, cost, g, x, y, psi, phi, nearest):  # type: ignore[no-untyped-def]
+def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     """(V, cost-to-go) of one stage at a state: V multilinear, cost from feasible nodes only.
 
     Returns cost = inf where no node with positive weight is feasible.

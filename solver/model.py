@@ -51,14 +51,29 @@ class Problem(NamedTuple):
 def problem_of(cfg: Config) -> Problem:
     (x, y, psi, phi), (td, pd) = cfg.state_bounds, cfg.control_bounds
     return Problem(
-        cfg.dt_s, cfg.radius_m, cfg.phi_dot_weight, cfg.goal[0], cfg.goal[1],
-        x.lo, x.hi, y.lo, y.hi, psi.lo, psi.hi, phi.lo, phi.hi,
-        td.lo, td.hi, pd.lo, pd.hi, cfg.terminal_penalty,
-    )  # fmt: skip
+        cfg.dt_s,
+        cfg.radius_m,
+        cfg.phi_dot_weight,
+        cfg.goal[0],
+        cfg.goal[1],
+        x.lo,
+        x.hi,
+        y.lo,
+        y.hi,
+        psi.lo,
+        psi.hi,
+        phi.lo,
+        phi.hi,
+        td.lo,
+        td.hi,
+        pd.lo,
+        pd.hi,
+        cfg.terminal_penalty,
+    )
 
 
 @numba.njit(cache=True, inline="always")
-def step(x, y, psi, phi, theta_dot, phi_dot, p):  # type: ignore[no-untyped-def]
+def step(x, y, psi, phi, theta_dot, phi_dot, p):
     """One forward-Euler stage of eq. 10-11: the next state."""
     rdt = p.radius_m * p.dt_s
     c_phi = math.cos(phi)
@@ -72,29 +87,29 @@ def step(x, y, psi, phi, theta_dot, phi_dot, p):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def stage_cost(theta_dot, phi_dot, p):  # type: ignore[no-untyped-def]
+def stage_cost(theta_dot, phi_dot, p):
     """Eq. 19, one term: dt*(theta_dot^2 + w*phi_dot^2)."""
     return p.dt_s * (theta_dot * theta_dot + p.phi_dot_weight * phi_dot * phi_dot)
 
 
 @numba.njit(cache=True, inline="always")
-def violation(value, lo, hi):  # type: ignore[no-untyped-def]
+def violation(value, lo, hi):
     """Signed distance outside [lo, hi] in units of its width: <= 0 inside, > 0 outside."""
     return max(lo - value, value - hi) / (hi - lo)
 
 
 @numba.njit(cache=True, inline="always")
-def angle_violation(psi, phi, p):  # type: ignore[no-untyped-def]
+def angle_violation(psi, phi, p):
     return max(violation(psi, p.psi_lo, p.psi_hi), violation(phi, p.phi_lo, p.phi_hi))
 
 
 @numba.njit(cache=True, inline="always")
-def position_violation(x, y, p):  # type: ignore[no-untyped-def]
+def position_violation(x, y, p):
     return max(violation(x, p.x_lo, p.x_hi), violation(y, p.y_lo, p.y_hi))
 
 
 @numba.njit(cache=True, inline="always")
-def control_violation(theta_dot, phi_dot, p):  # type: ignore[no-untyped-def]
+def control_violation(theta_dot, phi_dot, p):
     return max(
         violation(theta_dot, p.theta_dot_lo, p.theta_dot_hi),
         violation(phi_dot, p.phi_dot_lo, p.phi_dot_hi),
@@ -102,7 +117,7 @@ def control_violation(theta_dot, phi_dot, p):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def exact_last_control(x, y, psi, phi, p):  # type: ignore[no-untyped-def]
+def exact_last_control(x, y, psi, phi, p):
     """The control that lands the last stage exactly on the goal (SPEC §3.1).
 
     The displacement is linear in the control, ``[dx, dy] = rho*dt*M(psi, phi)*u`` with
@@ -120,7 +135,7 @@ def exact_last_control(x, y, psi, phi, p):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def last_stage(x, y, psi, phi, p):  # type: ignore[no-untyped-def]
+def last_stage(x, y, psi, phi, p):
     """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value (SPEC §3.2).
 
     V is the largest normalised violation of the control bounds and of the landing angles'
@@ -133,7 +148,7 @@ def last_stage(x, y, psi, phi, p):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def terminal_penalty(x, y, p):  # type: ignore[no-untyped-def]
+def terminal_penalty(x, y, p):
     """Paper mode's terminal cost: weight * squared distance to the goal."""
     dx = x - p.goal_x_m
     dy = y - p.goal_y_m

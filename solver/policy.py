@@ -44,8 +44,9 @@ class Control:
 
 
 @numba.njit(cache=True)
-def reoptimise(k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p,
-               td_values, pd_values):  # type: ignore[no-untyped-def]  # fmt: skip
+def reoptimise(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V)."""
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -70,8 +71,9 @@ def reoptimise(k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cos
             elif exact and k == n_stages - 2:
                 _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
             else:
-                v_tail, cost_next = lookup(arrays_v[k + 1], arrays_cost[k + 1], g,
-                                           x1, y1, psi1, phi1, nearest)  # fmt: skip
+                v_tail, cost_next = lookup(
+                    arrays_v[k + 1], arrays_cost[k + 1], g, x1, y1, psi1, phi1, nearest
+                )
             v = max(v_bound, v_tail)
             if v < best_v:
                 best_v = v
@@ -89,7 +91,7 @@ def reoptimise(k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cos
 
 
 @numba.njit(cache=True)
-def nearest_node(g, x, y, psi, phi):  # type: ignore[no-untyped-def]
+def nearest_node(g, x, y, psi, phi):
     """Indices (psi, phi, x, y) of the node nearest to the state."""
     ip, wp = locate(psi, g.psi0, g.hpsi, g.npsi, True)
     iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, True)
@@ -115,9 +117,20 @@ def control_at(
     x, y, psi, phi = state
     if method == "reoptimised":
         td, pd, cost, v = reoptimise(
-            stage, x, y, psi, phi, cfg.stages, cfg.mode == "exact", cfg.lookup == "nearest",
-            arrays.feasibility, arrays.cost_to_go, g, table.problem, *table.candidates,
-        )  # fmt: skip
+            stage,
+            x,
+            y,
+            psi,
+            phi,
+            cfg.stages,
+            cfg.mode == "exact",
+            cfg.lookup == "nearest",
+            arrays.feasibility,
+            arrays.cost_to_go,
+            g,
+            table.problem,
+            *table.candidates,
+        )
     elif method == "nearest":
         node = (stage, *nearest_node(g, x, y, psi, phi))
         td, pd = arrays.theta_dot[node], arrays.phi_dot[node]

@@ -14,9 +14,13 @@ class StageProgress:
     """
 
     def __init__(
-        self, label: str, evaluations_per_stage: int, stream: TextIO = sys.stderr,
-        delay_s: float = 0.5, width: int = 24,
-    ) -> None:  # fmt: skip
+        self,
+        label: str,
+        evaluations_per_stage: int,
+        stream: TextIO = sys.stderr,
+        delay_s: float = 0.5,
+        width: int = 24,
+    ) -> None:
         self.label = label
         self.evaluations_per_stage = evaluations_per_stage
         self.stream = stream

@@ -73,9 +73,17 @@ def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[fl
     state = start
     for k in range(cfg.stages):
         td, pd, _, v = reoptimise(
-            k, *state, cfg.stages, cfg.mode == "exact", cfg.lookup == "nearest",
-            table.arrays.feasibility, table.arrays.cost_to_go, table.grid, p, *table.candidates,
-        )  # fmt: skip
+            k,
+            *state,
+            cfg.stages,
+            cfg.mode == "exact",
+            cfg.lookup == "nearest",
+            table.arrays.feasibility,
+            table.arrays.cost_to_go,
+            table.grid,
+            p,
+            *table.candidates,
+        )
         feasible = feasible and v <= 0.0
         controls.append((float(td), float(pd)))
         state = tuple(float(s) for s in step(*state, td, pd, p))  # type: ignore[assignment]
@@ -120,7 +128,9 @@ def _path(
     omega_shaft = [cfg.gear_shaft * td for td in theta_dot]
     omega_pendulum = [cfg.gear_pendulum * pd for pd in phi_dot]
     cost = sum(float(stage_cost(td, pd, p)) for td, pd in controls)
-    energy = sum(cfg.dt_s * (w1 * w1 + w2 * w2) for w1, w2 in zip(omega_shaft, omega_pendulum))
+    energy = sum(
+        cfg.dt_s * (w1 * w1 + w2 * w2) for w1, w2 in zip(omega_shaft, omega_pendulum, strict=True)
+    )
     end_x, end_y = states[-1][0], states[-1][1]
     error = math.hypot(end_x - cfg.goal[0], end_y - cfg.goal[1])
     return Path(

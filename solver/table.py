@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import h5py
 import numpy as np
@@ -140,10 +140,11 @@ def build_table(
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        _create_datasets(tmp, cfg)
-        arrays = _map_datasets(tmp, mode="r+")
+        offsets = _create_datasets(tmp, cfg)
+        arrays = _map_datasets(tmp, "r+", table_shape(cfg), offsets)
         build_seconds = solve(cfg, arrays, progress)
         for array in _arrays_of(arrays).values():
+            assert isinstance(array, np.memmap)
             array.flush()
         checksums = {name: _sha256(a) for name, a in _arrays_of(arrays).items()}
         del arrays
@@ -163,7 +164,8 @@ def build_table(
     return open_table(path)
 
 
-def _create_datasets(tmp: Path, cfg: Config) -> None:
+def _create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
+    """Create the file with its datasets allocated (uninitialised); return their offsets."""
     shape = table_shape(cfg)
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
     dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
@@ -174,8 +176,11 @@ def _create_datasets(tmp: Path, cfg: Config) -> None:
         f.attrs["config_toml"] = cfg.source_toml
         f.attrs["name"] = cfg.name
         f.attrs["evaluations"] = evaluations(cfg)
-        for name in DATASETS:
-            f.create_dataset(name, shape=shape, dtype=TABLE_DTYPE, dcpl=dcpl)
+        datasets = {
+            name: f.create_dataset(name, shape=shape, dtype=TABLE_DTYPE, dcpl=dcpl)
+            for name in DATASETS
+        }
+        return {name: int(ds.id.get_offset()) for name, ds in datasets.items()}
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -194,7 +199,7 @@ def _sha256(array: np.ndarray) -> str:
     flat = array.reshape(-1).view(np.uint8)
     digest = hashlib.sha256()
     for start in range(0, flat.size, _HASH_BLOCK):
-        digest.update(flat[start : start + _HASH_BLOCK])
+        digest.update(flat[start : start + _HASH_BLOCK].data)
     return digest.hexdigest()
 
 
@@ -211,7 +216,7 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
     path = Path(path)
     try:
         cfg, attrs, offsets = _inspect(path)
-        arrays = _map_datasets(path, mode="r", cfg=cfg, offsets=offsets)
+        arrays = _map_datasets(path, "r", table_shape(cfg), offsets)
     except TableError:
         raise
     except (OSError, ValueError, KeyError) as exc:
@@ -280,14 +285,8 @@ def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
 
 
 def _map_datasets(
-    path: Path, mode: str, cfg: Config | None = None, offsets: dict[str, int] | None = None
+    path: Path, mode: Literal["r", "r+"], shape: tuple[int, ...], offsets: dict[str, int]
 ) -> StageArrays:
-    if offsets is None or cfg is None:
-        with h5py.File(path, "r", locking=False) as f:
-            offsets = {name: int(f[name].id.get_offset()) for name in DATASETS}
-            shape = f[DATASETS[0]].shape
-    else:
-        shape = table_shape(cfg)
     maps = {
         name: np.memmap(path, dtype=TABLE_DTYPE, mode=mode, offset=offsets[name], shape=shape)
         for name in DATASETS
