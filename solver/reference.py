@@ -1,0 +1,137 @@
+"""A plain vectorised-NumPy backup: the independent reference for ``solver.backup``.
+
+It writes the recursion of ``solver.backup`` (paper eq. 3-4, 10-11, 19; SPEC §3) again from
+the equations, over all nodes and controls of a stage at once, with none of the kernel's
+structure (no plane blending, no numba, no shared dynamics code), so that tests can compare
+the two on tiny grids and benchmarks can measure the kernel against it. Not used by builds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solver.config import Config
+
+Arrays = dict[str, np.ndarray]
+
+
+def reference_solve(cfg: Config) -> Arrays:
+    """All stages, arrays shaped (N, npsi, nphi, nx, ny) like ``solver.backup.StageArrays``,
+    and ``q`` (N, npsi, nphi, nx, ny, ntd*npd): the cost of each grid control (td-major),
+    inf where it is infeasible (stage N-1 of exact mode: all inf, its control is continuous)."""
+    x, y, psi, phi = (np.array(a.values()) for a in cfg.state_grid)
+    td, pd = (np.array(a.values()) for a in cfg.control_grid)
+    # nodes as (psi, phi, x, y) grids, controls flattened on a trailing axis (td-major)
+    PSI, PHI, X, Y = np.meshgrid(psi, phi, x, y, indexing="ij")
+    TD, PD = (a.reshape(-1) for a in np.meshgrid(td, pd, indexing="ij"))
+    n, shape = cfg.stages, PSI.shape
+    out = {k: np.empty((n, *shape)) for k in ("cost_to_go", "feasibility", "theta_dot", "phi_dot")}
+    out["q"] = np.full((n, *shape, TD.size), np.inf)
+
+    if cfg.mode == "exact":
+        td_last, pd_last, cost_last, v_last = reference_last_stage(cfg, X, Y, PSI, PHI)
+        out["feasibility"][n - 1] = v_last
+        out["cost_to_go"][n - 1] = np.where(v_last <= 0, cost_last, np.inf)
+        out["theta_dot"][n - 1], out["phi_dot"][n - 1] = td_last, pd_last
+        stages = range(n - 2, -1, -1)
+    else:
+        stages = range(n - 1, -1, -1)
+
+    for k in stages:
+        nxt = tuple(a[..., None] for a in (X, Y, PSI, PHI))
+        x1, y1, psi1, phi1 = reference_step(cfg, *nxt, TD, PD)
+        v_bound = np.maximum.reduce(
+            [_violation(v, b) for v, b in zip((x1, y1, psi1, phi1), cfg.state_bounds, strict=True)]
+        )
+        if cfg.mode == "exact" and k == n - 2:
+            _, _, cost_next, v_next = reference_last_stage(cfg, x1, y1, psi1, phi1)
+        elif k == n - 1:  # paper mode: grid-sampled terminal penalty, no terminal constraint
+            penalty = cfg.terminal_penalty * ((X - cfg.goal[0]) ** 2 + (Y - cfg.goal[1]) ** 2)
+            v_next, cost_next = _interpolate(cfg, -np.ones(shape), penalty, x1, y1, psi1, phi1)
+        else:
+            v_next, cost_next = _interpolate(
+                cfg, out["feasibility"][k + 1], out["cost_to_go"][k + 1], x1, y1, psi1, phi1
+            )
+        v = np.maximum(v_bound, v_next)
+        total = cfg.dt_s * (TD**2 + cfg.phi_dot_weight * PD**2) + cost_next
+        total = np.where(v <= 0, total, np.inf)
+        out["q"][k] = total
+        best = np.argmin(total, axis=-1)
+        least = np.argmin(v, axis=-1)
+        v_min = np.min(v, axis=-1)
+        choice = np.where(v_min <= 0, best, least)
+        out["feasibility"][k] = v_min
+        out["cost_to_go"][k] = np.where(v_min <= 0, np.min(total, axis=-1), np.inf)
+        out["theta_dot"][k], out["phi_dot"][k] = TD[choice], PD[choice]
+    return out
+
+
+def reference_step(cfg: Config, x, y, psi, phi, td, pd):  # type: ignore[no-untyped-def]
+    """Eq. 10-11 in NumPy."""
+    rdt = cfg.radius_m * cfg.dt_s
+    return (
+        x + rdt * (-td * np.cos(phi) * np.sin(psi) + pd * np.cos(psi)),
+        y + rdt * (td * np.cos(phi) * np.cos(psi) + pd * np.sin(psi)),
+        psi - cfg.dt_s * td * np.sin(phi),
+        phi + cfg.dt_s * pd,
+    )
+
+
+def reference_last_stage(cfg: Config, x, y, psi, phi):  # type: ignore[no-untyped-def]
+    """The exact last control by solving the 2x2 system numerically; (td, pd, cost, V)."""
+    rdt = cfg.radius_m * cfg.dt_s
+    m = np.stack(
+        [
+            np.stack([-np.cos(phi) * np.sin(psi), np.cos(psi)], axis=-1),
+            np.stack([np.cos(phi) * np.cos(psi), np.sin(psi)], axis=-1),
+        ],
+        axis=-2,
+    )
+    rhs = np.stack([cfg.goal[0] - x, cfg.goal[1] - y], axis=-1)[..., None] / rdt
+    u = np.linalg.solve(m, rhs)[..., 0]
+    td, pd = u[..., 0], u[..., 1]
+    _, _, psi1, phi1 = reference_step(cfg, x, y, psi, phi, td, pd)
+    v = np.maximum.reduce(
+        [
+            _violation(td, cfg.control_bounds[0]),
+            _violation(pd, cfg.control_bounds[1]),
+            _violation(psi1, cfg.state_bounds[2]),
+            _violation(phi1, cfg.state_bounds[3]),
+        ]
+    )
+    return td, pd, cfg.dt_s * (td**2 + cfg.phi_dot_weight * pd**2), v
+
+
+def _violation(value: np.ndarray, bounds) -> np.ndarray:  # type: ignore[no-untyped-def]
+    return np.maximum(bounds.lo - value, value - bounds.hi) / (bounds.hi - bounds.lo)
+
+
+def _interpolate(cfg: Config, v_grid, cost_grid, x, y, psi, phi):  # type: ignore[no-untyped-def]
+    """V multilinearly, cost from the feasible corners only (weights renormalised)."""
+    nearest = cfg.lookup == "nearest"
+    corners = []
+    for value, axis in zip((psi, phi, x, y), (2, 3, 0, 1), strict=True):
+        a = cfg.state_grid[axis]
+        t = np.clip((value - a.lo) / a.step, 0, a.n - 1)
+        i0 = np.minimum(np.floor(t).astype(int), a.n - 2)
+        w = t - i0
+        if nearest:
+            w = (w >= 0.5).astype(float)
+        corners.append((i0, w))
+    v_sum = np.zeros(x.shape)
+    num = np.zeros(x.shape)
+    den = np.zeros(x.shape)
+    for bits in np.ndindex(2, 2, 2, 2):
+        weight = np.ones(x.shape)
+        index = []
+        for bit, (i0, w) in zip(bits, corners, strict=True):
+            weight = weight * (w if bit else 1 - w)
+            index.append(i0 + bit)
+        v_c = v_grid[tuple(index)]
+        feasible = v_c <= 0
+        v_sum += weight * v_c
+        num += np.where(feasible, weight * np.where(feasible, cost_grid[tuple(index)], 0), 0)
+        den += np.where(feasible, weight, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cost = np.where(den > 0, num / den, np.inf)
+    return v_sum, cost

@@ -1,0 +1,76 @@
+"""Shared fixtures: small configs written as TOML text, and tables built from them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from solver.config import Config, parse_config
+from solver.table import Table, build_table
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TEMPLATE = """
+kind = "workspace"
+mode = "{mode}"
+
+[robot]
+radius_m = 0.2
+gear_shaft = 8.0
+gear_pendulum = 16.0
+
+[task]
+horizon_s = {horizon_s}
+stages = {stages}
+goal = [{gx}, {gy}]
+
+[bounds]
+x_m = [0.0, 1.0]
+y_m = [0.0, 1.0]
+psi_rad = [-1.5707963267948966, 1.5707963267948966]
+phi_rad = [-0.5235987755982988, 0.5235987755982988]
+theta_dot_rad_s = [0.0, 1.5707963267948966]
+phi_dot_rad_s = [-0.7853981633974483, 0.7853981633974483]
+
+[grid]
+x = [0.0, 1.0, {nx}]
+y = [0.0, 1.0, {ny}]
+psi = [-1.5707963267948966, 1.5707963267948966, {npsi}]
+phi = [-0.5235987755982988, 0.5235987755982988, {nphi}]
+theta_dot = [0.0, 1.5707963267948966, {ntd}]
+phi_dot = [-0.7853981633974483, 0.7853981633974483, {npd}]
+
+[solver]
+{solver}
+"""
+
+
+def config_text(
+    mode: str = "exact", *, stages: int = 4, horizon_s: float = 4.0, gx: float = 1.0,
+    gy: float = 1.0, nx: int = 6, ny: int = 7, npsi: int = 5, nphi: int = 4, ntd: int = 5,
+    npd: int = 4, solver: str = "",
+) -> str:  # fmt: skip
+    return TEMPLATE.format(**locals())
+
+
+def small_config(name: str = "small", **kwargs: object) -> Config:
+    return parse_config(config_text(**kwargs), name=name)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="session")
+def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
+    """A coarse exact-mode table of the paper's task, T = 10 s, N = 10, built to a real file."""
+    cfg = small_config(
+        "small_exact",
+        stages=10,
+        horizon_s=10.0,
+        nx=21,
+        ny=21,
+        npsi=15,
+        nphi=9,
+        ntd=12,
+        npd=11,
+        solver="rollout_refine = 2",
+    )
+    return build_table(cfg, tmp_path_factory.mktemp("tables") / "small_exact.h5")

@@ -1,0 +1,63 @@
+"""The numba backup kernel against the plain-NumPy reference on tiny grids, in both modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solver.backup import StageArrays, solve
+from solver.reference import reference_solve
+from tests.conftest import small_config
+
+CASES = {
+    "exact": dict(mode="exact", horizon_s=8.0),
+    "paper-nearest": dict(mode="paper", solver='lookup = "nearest"\nterminal_penalty = 50.0'),
+    "paper-linear": dict(mode="paper", solver='lookup = "linear"\nterminal_penalty = 50.0'),
+    "exact-long": dict(mode="exact", stages=6, horizon_s=8.0, gx=0.6, gy=0.8, nphi=5, npd=5),
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_kernel_equals_reference(case: str) -> None:
+    cfg = small_config(**CASES[case])  # type: ignore[arg-type]
+    fast = StageArrays.allocate(cfg)
+    solve(cfg, fast)
+    ref = reference_solve(cfg)
+
+    v_fast, v_ref = fast.feasibility.astype(float), ref["feasibility"]
+    assert np.allclose(v_fast, v_ref, rtol=1e-5, atol=1e-6)
+    # the verdict agrees wherever V is not within float tolerance of the boundary
+    clear = np.abs(v_ref) > 1e-5
+    assert np.array_equal((v_fast <= 0)[clear], (v_ref <= 0)[clear])
+    feasible = (v_ref <= 0) & clear
+    if cfg.mode == "exact":  # a non-trivial mix of reachable and unreachable nodes
+        assert feasible.sum() >= 50 and (v_ref > 0).sum() >= 50
+    assert np.allclose(fast.cost_to_go[feasible], ref["cost_to_go"][feasible], rtol=1e-5)
+    assert np.all(np.isinf(fast.cost_to_go[(v_ref > 0) & clear]))
+    # the kernel's control costs what the reference's best control costs (ties may differ)
+    td, pd = (np.array(a.values()) for a in cfg.control_grid)
+    i_td = np.abs(fast.theta_dot[..., None] - td).argmin(-1)
+    i_pd = np.abs(fast.phi_dot[..., None] - pd).argmin(-1)
+    q_chosen = np.take_along_axis(ref["q"], (i_td * pd.size + i_pd)[..., None], -1)[..., 0]
+    grid_stages = slice(0, cfg.stages - 1) if cfg.mode == "exact" else slice(None)
+    mask = feasible[grid_stages]
+    q_best = ref["q"][grid_stages].min(-1)
+    assert np.allclose(q_chosen[grid_stages][mask], q_best[mask], rtol=1e-5)
+
+
+def test_exact_mode_last_stage_control_reaches_goal_from_every_feasible_node() -> None:
+    cfg = small_config(mode="exact", horizon_s=8.0)
+    out = StageArrays.allocate(cfg)
+    solve(cfg, out)
+    n = cfg.stages
+    x, y, psi, phi = (np.array(a.values()) for a in cfg.state_grid)
+    psi, phi, x, y = np.meshgrid(psi, phi, x, y, indexing="ij")
+    td, pd = out.theta_dot[n - 1].astype(float), out.phi_dot[n - 1].astype(float)
+    rdt = cfg.radius_m * cfg.dt_s
+    x1 = x + rdt * (-td * np.cos(phi) * np.sin(psi) + pd * np.cos(psi))
+    y1 = y + rdt * (td * np.cos(phi) * np.cos(psi) + pd * np.sin(psi))
+    feasible = out.feasibility[n - 1] <= 0
+    assert 0 < feasible.sum() < feasible.size
+    assert np.allclose(x1[feasible], 1.0, atol=1e-5) and np.allclose(y1[feasible], 1.0, atol=1e-5)
+    assert np.all(td[feasible] >= -1e-6) and np.all(td[feasible] <= np.pi / 2 + 1e-6)
+    assert np.all(np.abs(pd[feasible]) <= np.pi / 4 + 1e-6)

@@ -1,0 +1,61 @@
+"""The model against analytic cases (eq. 10-11, 13-15, 19)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solver.model import exact_last_control, last_stage, problem_of, stage_cost, step
+from tests.conftest import small_config
+
+CFG = small_config(stages=10, horizon_s=10.0)
+P = problem_of(CFG)
+
+
+def test_rolling_straight_ahead_moves_rho_theta_dt_along_heading() -> None:
+    # phi = 0, phi_dot = 0: the sphere rolls along (-sin psi, cos psi) by rho*theta_dot*dt
+    psi = 0.3
+    x1, y1, psi1, phi1 = step(0.1, 0.2, psi, 0.0, 1.2, 0.0, P)
+    assert (x1, y1) == pytest.approx(
+        (0.1 - 0.2 * 1.2 * math.sin(psi), 0.2 + 0.2 * 1.2 * math.cos(psi))
+    )
+    assert (psi1, phi1) == (psi, 0.0)
+
+
+def test_tilted_pendulum_turns_the_heading() -> None:
+    x1, y1, psi1, phi1 = step(0.0, 0.0, 0.0, 0.4, 0.5, 0.25, P)
+    assert psi1 == pytest.approx(-0.5 * math.sin(0.4))
+    assert phi1 == pytest.approx(0.65)
+    assert x1 == pytest.approx(0.2 * 0.25)  # phi_dot moves sideways, cos(psi) = 1
+    assert y1 == pytest.approx(0.2 * 0.5 * math.cos(0.4))
+
+
+def test_stage_cost_and_energy_follow_the_gears() -> None:
+    td, pd = 0.7, -0.3
+    cost = stage_cost(td, pd, P)
+    assert cost == pytest.approx(1.0 * (td**2 + 4 * pd**2))
+    energy = 1.0 * ((8 * td) ** 2 + (16 * pd) ** 2)  # eq. 12-14
+    assert energy == pytest.approx(64 * cost)
+
+
+def test_exact_last_control_lands_on_the_goal() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        x, y = rng.uniform(0, 1, 2)
+        psi, phi = rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5)
+        td, pd = exact_last_control(x, y, psi, phi, P)
+        x1, y1, _, _ = step(x, y, psi, phi, td, pd, P)
+        assert (x1, y1) == pytest.approx(CFG.goal, abs=1e-12)
+
+
+def test_last_stage_feasibility_sign() -> None:
+    # from 0.1 m straight behind the goal at psi = 0: roll forward slowly, admissible
+    td, pd, cost, v = last_stage(1.0, 0.9, 0.0, 0.0, P)
+    assert (td, pd) == pytest.approx((0.5, 0.0)) and cost == pytest.approx(0.25) and v < 0
+    # from beyond the goal the shaft would have to turn backwards: theta_dot < 0, infeasible
+    td, _, _, v = last_stage(1.0, 0.95, math.pi, 0.0, P)
+    assert td > 0 or v > 0
+    _, _, _, v = last_stage(1.0, 0.0, 0.0, 0.0, P)  # 1 m in one second: theta_dot = 5 > pi/2
+    assert v == pytest.approx((5.0 - math.pi / 2) / (math.pi / 2))
