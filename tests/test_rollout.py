@@ -1,0 +1,147 @@
+"""Rollouts and policies: each step obeys the model, the closed loop lands on the goal, and the
+re-optimised control at a node agrees with what the backup stored there."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solver.backup import StageArrays, solve
+from solver.optimum import optimum
+from solver.policy import control_at
+from solver.reference import reference_step
+from solver.rollout import rollout
+from solver.table import Table
+from tests.conftest import small_config
+
+START = (0.0, 0.0, 0.0, 0.0)
+
+
+def _nearest_node(table: Table, state: tuple[float, ...]) -> tuple[float, ...]:
+    return tuple(
+        min(axis.values(), key=lambda node: abs(node - value))
+        for axis, value in zip(table.cfg.state_grid, state, strict=True)
+    )
+
+
+@pytest.mark.parametrize("mode", ["closed_loop", "open_loop", "grid"])
+def test_every_rollout_obeys_the_model(small_exact_table: Table, mode: str) -> None:
+    path = rollout(small_exact_table, (0.1, 0.05, 0.2, -0.1), mode)
+    cfg = small_exact_table.cfg
+    assert len(path.x) == cfg.stages + 1 and len(path.theta_dot) == cfg.stages
+    states = list(zip(path.x, path.y, path.psi, path.phi, strict=True))
+    for k in range(cfg.stages):
+        here = _nearest_node(small_exact_table, states[k]) if mode == "grid" else states[k]
+        expected = reference_step(cfg, *here, path.theta_dot[k], path.phi_dot[k])
+        assert states[k + 1] == pytest.approx(expected, abs=1e-12)
+    assert path.t == pytest.approx([k * cfg.dt_s for k in range(cfg.stages + 1)])
+    assert path.omega_shaft == pytest.approx([8 * u for u in path.theta_dot])
+    assert path.omega_pendulum == pytest.approx([16 * u for u in path.phi_dot])
+    assert path.cost == pytest.approx(
+        sum(cfg.dt_s * (a**2 + 4 * b**2) for a, b in zip(path.theta_dot, path.phi_dot, strict=True))
+    )
+    assert path.energy == pytest.approx(64 * path.cost)
+    assert path.terminal_error == pytest.approx(math.hypot(path.x[-1] - 1, path.y[-1] - 1))
+
+
+def test_closed_loop_lands_on_the_goal_near_the_optimum(small_exact_table: Table) -> None:
+    path = rollout(small_exact_table, START)
+    assert path.reached and path.feasible
+    assert path.terminal_error < 1e-9
+    cfg = small_exact_table.cfg
+    for k in range(cfg.stages):
+        assert cfg.control_bounds[0].lo <= path.theta_dot[k] <= cfg.control_bounds[0].hi
+        assert cfg.control_bounds[1].lo <= path.phi_dot[k] <= cfg.control_bounds[1].hi
+        cfg.check_state((path.x[k + 1], path.y[k + 1], path.psi[k + 1], path.phi[k + 1]))
+    best = optimum(cfg, START, guesses=4)
+    assert best.feasible
+    assert best.cost <= path.cost <= 1.03 * best.cost  # coarse table: within 3 %
+
+
+def test_grid_and_open_loop_share_controls(small_exact_table: Table) -> None:
+    grid = rollout(small_exact_table, (0.02, 0.01, 0.0, 0.0), "grid")
+    open_loop = rollout(small_exact_table, (0.02, 0.01, 0.0, 0.0), "open_loop")
+    assert grid.theta_dot == open_loop.theta_dot and grid.phi_dot == open_loop.phi_dot
+    assert (grid.x[0], grid.y[0]) == (0.0, 0.0)  # the grid path starts at the nearest node
+    assert (open_loop.x[0], open_loop.y[0]) == (0.02, 0.01)
+
+
+def test_unreachable_start_is_reported_with_admissible_controls(small_exact_table: Table) -> None:
+    path = rollout(small_exact_table, (0.0, 0.0, 1.5, 0.5))  # facing away, 1.4 m to go
+    cfg = small_exact_table.cfg
+    assert not path.feasible and not path.reached
+    assert all(cfg.control_bounds[0].lo <= u <= cfg.control_bounds[0].hi for u in path.theta_dot)
+    control = control_at(small_exact_table, (0.0, 0.0, 1.5, 0.5), 0, "reoptimised")
+    assert not control.feasible and math.isinf(control.cost_to_go)
+
+
+def test_bad_inputs_are_refused(small_exact_table: Table) -> None:
+    with pytest.raises(ValueError, match="x=1.5 is outside"):
+        rollout(small_exact_table, (1.5, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="mode='fast'"):
+        rollout(small_exact_table, START, "fast")
+    with pytest.raises(ValueError, match=r"stage=10 is out of range \[0, 9\]"):
+        control_at(small_exact_table, START, 10, "nearest")
+    with pytest.raises(ValueError, match="method='best'"):
+        control_at(small_exact_table, START, 0, "best")
+    with pytest.raises(ValueError, match="phi must be a finite number"):
+        control_at(small_exact_table, (0.0, 0.0, 0.0, math.inf), 0, "nearest")
+
+
+@pytest.mark.parametrize("mode", ["exact", "paper"])
+def test_reoptimised_control_at_a_node_matches_the_backup(mode: str) -> None:
+    solver = "" if mode == "exact" else 'lookup = "linear"\nterminal_penalty = 50.0'
+    cfg = small_config(mode=mode, stages=5, horizon_s=8.0, solver=solver)
+    arrays = StageArrays.allocate(cfg)
+    solve(cfg, arrays)
+    table = Table(cfg, arrays)
+    # paper mode's last stage re-optimises against the true terminal penalty, not its samples
+    stages = cfg.stages if mode == "exact" else cfg.stages - 1
+    rng = np.random.default_rng(0)
+    feasible = np.argwhere(arrays.feasibility[:stages] <= 0)
+    anywhere = np.argwhere(arrays.feasibility[:stages] < np.inf)
+    picks = [*rng.choice(feasible, 150), *rng.choice(anywhere, 150)]
+    for index in map(tuple, picks):
+        k, ip, iq, ix, iy = (int(i) for i in index)
+        node = tuple(cfg.state_grid[a].values()[i] for a, i in ((0, ix), (1, iy), (2, ip), (3, iq)))
+        control = control_at(table, node, k, "reoptimised")
+        assert control.feasible == bool(arrays.feasibility[index] <= 0)
+        if control.feasible:
+            assert control.cost_to_go == pytest.approx(float(arrays.cost_to_go[index]), rel=1e-5)
+        stored = control_at(table, node, k, "nearest")
+        assert (stored.theta_dot, stored.phi_dot) == (
+            float(arrays.theta_dot[index]),
+            float(arrays.phi_dot[index]),
+        )
+
+
+def test_interpolated_control_at_a_node_is_the_stored_one(small_exact_table: Table) -> None:
+    cfg = small_exact_table.cfg
+    node = (cfg.state_grid[0].values()[3], cfg.state_grid[1].values()[2], 0.0, 0.0)
+    interpolated = control_at(small_exact_table, node, 0, "interpolated")
+    nearest = control_at(small_exact_table, node, 0, "nearest")
+    assert interpolated.feasible and nearest.feasible
+    assert interpolated.theta_dot == pytest.approx(nearest.theta_dot, abs=1e-6)
+    assert interpolated.cost_to_go == pytest.approx(nearest.cost_to_go, rel=1e-6)
+
+
+def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
+    """A few seeded random starts: the closed loop reaches whatever the optimiser reaches."""
+    cfg = small_exact_table.cfg
+    rng = np.random.default_rng(7)
+    reached = 0
+    for _ in range(6):
+        start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
+        start = (start[0] * 0.5, start[1] * 0.5, start[2] * 0.5, start[3])  # mostly reachable
+        path = rollout(small_exact_table, start)
+        warm = np.column_stack([path.theta_dot, path.phi_dot])
+        best = optimum(cfg, start, guesses=4, warm_starts=[warm] if path.reached else [])
+        if path.reached:
+            assert best.feasible and best.cost <= path.cost * (1 + 1e-9)
+            assert path.cost <= 1.10 * best.cost
+            reached += 1
+        elif best.feasible:  # a miss on a coarse table is allowed only near the boundary
+            assert path.terminal_error < 0.05
+    assert reached >= 3

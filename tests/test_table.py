@@ -1,0 +1,136 @@
+"""Table files: round trip, memory mapping, atomic writes, and every refusal of the reader."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from solver import backup, table
+from solver.backup import StageArrays, solve
+from solver.table import DATASETS, SCHEMA_VERSION, TableError, build_table, open_table
+from tests.conftest import small_config
+
+CFG = small_config("tiny", mode="exact", horizon_s=8.0)
+
+
+@pytest.fixture()
+def built(tmp_path: Path) -> Path:
+    build_table(CFG, tmp_path / "tiny.h5")
+    return tmp_path / "tiny.h5"
+
+
+def test_round_trip_equals_an_in_memory_solve(built: Path) -> None:
+    loaded = open_table(built, verify=True)
+    expected = StageArrays.allocate(CFG)
+    solve(CFG, expected)
+    for name in DATASETS:
+        mapped = getattr(loaded.arrays, name)
+        assert isinstance(mapped, np.memmap) and not mapped.flags.writeable
+        assert np.array_equal(mapped, getattr(expected, name))
+    meta = loaded.metadata()
+    assert meta["name"] == "tiny" and meta["kind"] == "workspace" and meta["mode"] == "exact"
+    assert meta["state_shape"] == [6, 7, 5, 4] and meta["control_shape"] == [5, 4]
+    assert meta["N"] == 4 and meta["T"] == 8.0 and meta["schema_version"] == SCHEMA_VERSION
+    assert meta["size_bytes"] == built.stat().st_size
+    assert meta["build_seconds"] > 0 and meta["built_at"].endswith("+00:00")
+    assert set(meta["checksums"]) == set(DATASETS)
+    assert loaded.cfg.source_toml == CFG.source_toml
+    with h5py.File(built) as f:  # SPEC §4: contiguous, uncompressed, allocated
+        for name in DATASETS:
+            assert f[name].chunks is None and f[name].compression is None
+            assert f[name].id.get_offset() is not None
+
+
+def _expect_refusal(path: Path, message: str, verify: bool = False) -> None:
+    with pytest.raises(TableError) as err:
+        open_table(path, verify=verify)
+    assert str(path) in str(err.value) and message in str(err.value)
+
+
+def test_wrong_schema_version_is_refused(built: Path) -> None:
+    with h5py.File(built, "r+") as f:
+        f.attrs["schema_version"] = SCHEMA_VERSION + 1
+    _expect_refusal(built, f"schema version {SCHEMA_VERSION + 1} is not supported")
+
+
+def test_missing_dataset_is_refused(built: Path) -> None:
+    with h5py.File(built, "r+") as f:
+        del f["phi_dot"]
+    _expect_refusal(built, "dataset 'phi_dot' is missing")
+
+
+def test_flipped_byte_fails_the_checksum(built: Path) -> None:
+    with h5py.File(built) as f:
+        offset = f["cost_to_go"].id.get_offset()
+    with open(built, "r+b") as fh:
+        fh.seek(offset + 17)
+        byte = fh.read(1)
+        fh.seek(offset + 17)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    open_table(built)  # structure is sound: served without verify ...
+    _expect_refusal(built, "dataset 'cost_to_go' does not match its sha256", verify=True)
+
+
+def test_truncated_file_is_refused(built: Path) -> None:
+    with open(built, "r+b") as fh:
+        fh.truncate(built.stat().st_size // 2)
+    with pytest.raises(TableError, match=str(built)):
+        open_table(built)
+
+
+def test_chunked_dataset_is_refused(built: Path) -> None:
+    with h5py.File(built, "r+") as f:
+        data = f["feasibility"][...]
+        del f["feasibility"]
+        f.create_dataset("feasibility", data=data, chunks=True, compression="gzip")
+    _expect_refusal(built, "dataset 'feasibility' is chunked or compressed")
+
+
+def test_wrong_shape_and_dtype_are_refused(built: Path, tmp_path: Path) -> None:
+    other = tmp_path / "other.h5"
+    shutil.copy(built, other)
+    with h5py.File(built, "r+") as f:
+        del f["theta_dot"]
+        f.create_dataset("theta_dot", shape=(1, 2, 3), dtype=np.float32)
+    _expect_refusal(built, "dataset 'theta_dot' has shape (1, 2, 3)")
+    with h5py.File(other, "r+") as f:
+        shape = f["theta_dot"].shape
+        del f["theta_dot"]
+        f.create_dataset("theta_dot", shape=shape, dtype=np.float64)
+    _expect_refusal(other, "dataset 'theta_dot' has dtype float64")
+
+
+def test_not_a_table(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not an hdf5 file at all" * 10)
+    _expect_refusal(junk, "not a readable HDF5 file")
+    _expect_refusal(tmp_path / "absent.h5", "no such file")
+    plain = tmp_path / "plain.h5"
+    with h5py.File(plain, "w") as f:
+        f["x"] = np.zeros(3)
+    _expect_refusal(plain, "no schema_version attribute")
+
+
+def test_embedded_config_is_validated(built: Path) -> None:
+    with h5py.File(built, "r+") as f:
+        f.attrs["config_toml"] = CFG.source_toml.replace("stages = 4", "stages = 0")
+    _expect_refusal(built, "embedded config is invalid: task.stages")
+
+
+def test_failed_build_leaves_the_old_table_and_no_temporary(built: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    before = built.read_bytes()
+
+    def explode(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise RuntimeError("killed midway")
+
+    monkeypatch.setattr(table, "solve", explode)
+    with pytest.raises(RuntimeError, match="killed midway"):
+        build_table(CFG, built)
+    assert built.read_bytes() == before
+    assert sorted(os.listdir(built.parent)) == ["tiny.h5"]
+    assert backup.solve is not explode  # only the table module's reference was replaced
