@@ -2,10 +2,12 @@
 
 - ``closed_loop``: feedback; at every stage the control is re-chosen at the true state
   (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (SPEC §3.3);
+  ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0);
 - ``open_loop``: the paper's "exact" trajectory: the grid path's control sequence applied to
   the model from the true start;
 - ``grid``: the paper's "approximated" trajectory: from the node nearest to the current point,
   apply the control stored there; the path lists the start node and then each ``f(node, u)``.
+  For ``grid`` and ``open_loop``, ``feasible`` is the verdict stored at the start node.
 
 Every step goes through ``solver.model.step`` (eq. 10-11); the cost is eq. 19 and the energy
 ``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13.
@@ -69,7 +71,7 @@ def rollout(table: Table, start: State, mode: str = "closed_loop") -> Path:
 def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[float, float]], bool]:
     cfg, p = table.cfg, table.problem
     states, controls = [start], []
-    feasible = True
+    feasible = False
     state = start
     for k in range(cfg.stages):
         td, pd, _, v = reoptimise(
@@ -84,7 +86,8 @@ def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[fl
             p,
             *table.candidates,
         )
-        feasible = feasible and v <= 0.0
+        if k == 0:  # the table's verdict at the true start
+            feasible = bool(v <= 0.0)
         controls.append((float(td), float(pd)))
         state = tuple(float(s) for s in step(*state, td, pd, p))  # type: ignore[assignment]
         states.append(state)
