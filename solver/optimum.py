@@ -38,9 +38,9 @@ def _trajectory(
     sens = np.zeros((n + 1, 4, 2 * n))
     states[0] = start
     for k in range(n):
-        _, _, psi, phi = states[k]
+        x, y, psi, phi = states[k]
         td, pd = u[k]
-        states[k + 1] = reference_step(cfg, *states[k], td, pd)
+        states[k + 1] = reference_step(cfg, x, y, psi, phi, td, pd)
         cf, sf, cp, sp = np.cos(phi), np.sin(phi), np.cos(psi), np.sin(psi)
         d_state = np.array(
             [

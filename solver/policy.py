@@ -4,7 +4,8 @@
 - ``interpolated``: the stored controls interpolated multilinearly from the feasible
   neighbouring nodes (the nearest node's control where none is feasible);
 - ``reoptimised``: the control re-chosen at the true state by the backup's own rule (eq. 3-4
-  with level-set feasibility), over the table's control grid refined ``rollout_refine`` times;
+  with level-set feasibility), over the table's control grid and then a patch around the
+  winner at ``1/rollout_refine`` of the grid step;
   in ``exact`` mode the last stage is solved in closed form and the stage before it evaluates
   that closed form at the true next state. This is what the closed-loop rollout applies.
 
@@ -44,10 +45,32 @@ class Control:
 
 
 @numba.njit(cache=True)
+def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p):
+    """(v, total cost) of control (td, pd) at the true state at stage k (eq. 3, SPEC §3.2)."""
+    x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
+    v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
+    if k == n_stages - 1:  # paper mode: terminal penalty, no terminal constraint
+        v_tail = -1.0
+        cost_next = terminal_penalty(x1, y1, p)
+    elif exact and k == n_stages - 2:
+        _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
+    else:
+        v_tail, cost_next = lookup(
+            arrays_v[k + 1], arrays_cost[k + 1], g, x1, y1, psi1, phi1, nearest
+        )
+    return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
+
+
+@numba.njit(cache=True)
 def reoptimise(
-    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
-):
-    """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V)."""
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
+    pd_values, refine,
+):  # fmt: skip
+    """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
+
+    Searches the table's control grid, then, with ``refine > 1``, a patch around the winner
+    spanning one grid step either way at ``1/refine`` of the grid step.
+    """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
         if v > 0.0:  # the closed form is out of bounds: apply the nearest admissible control
@@ -57,34 +80,35 @@ def reoptimise(
         return td, pd, cost, v
     best_cost = math.inf
     best_v = math.inf
-    best_td = 0.0
-    best_pd = 0.0
-    least_td = 0.0
-    least_pd = 0.0
+    best_td = best_pd = least_td = least_pd = 0.0
     for td in td_values:
         for pd in pd_values:
-            x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
-            v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
-            if k == n_stages - 1:  # paper mode: terminal penalty, no terminal constraint
-                v_tail = -1.0
-                cost_next = terminal_penalty(x1, y1, p)
-            elif exact and k == n_stages - 2:
-                _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
-            else:
-                v_tail, cost_next = lookup(
-                    arrays_v[k + 1], arrays_cost[k + 1], g, x1, y1, psi1, phi1, nearest
-                )
-            v = max(v_bound, v_tail)
+            v, total = _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest,
+                                 arrays_v, arrays_cost, g, p)  # fmt: skip
             if v < best_v:
-                best_v = v
-                least_td = td
-                least_pd = pd
-            if v <= 0.0:
-                total = stage_cost(td, pd, p) + cost_next
-                if total < best_cost:
-                    best_cost = total
-                    best_td = td
-                    best_pd = pd
+                best_v, least_td, least_pd = v, td, pd
+            if v <= 0.0 and total < best_cost:
+                best_cost, best_td, best_pd = total, td, pd
+    if refine > 1:
+        td_lo, td_hi = td_values[0], td_values[-1]
+        pd_lo, pd_hi = pd_values[0], pd_values[-1]
+        h_td = (td_hi - td_lo) / max(td_values.size - 1, 1) / refine
+        h_pd = (pd_hi - pd_lo) / max(pd_values.size - 1, 1) / refine
+        td0, pd0 = (best_td, best_pd) if best_v <= 0.0 else (least_td, least_pd)
+        for i in range(-refine + 1, refine):
+            td = td0 + i * h_td
+            if td < td_lo or td > td_hi:
+                continue
+            for j in range(-refine + 1, refine):
+                pd = pd0 + j * h_pd
+                if pd < pd_lo or pd > pd_hi or (i == 0 and j == 0):
+                    continue
+                v, total = _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest,
+                                     arrays_v, arrays_cost, g, p)  # fmt: skip
+                if v < best_v:
+                    best_v, least_td, least_pd = v, td, pd
+                if v <= 0.0 and total < best_cost:
+                    best_cost, best_td, best_pd = total, td, pd
     if best_v <= 0.0:
         return best_td, best_pd, best_cost, best_v
     return least_td, least_pd, math.inf, best_v
@@ -98,6 +122,18 @@ def nearest_node(g, x, y, psi, phi):
     ix, wx = locate(x, g.x0, g.hx, g.nx, True)
     iy, wy = locate(y, g.y0, g.hy, g.ny, True)
     return ip + int(wp), iq + int(wq), ix + int(wx), iy + int(wy)
+
+
+def reoptimised(
+    table: Table, stage: int, state: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
+    cfg = table.cfg
+    return reoptimise(
+        stage, *state, cfg.stages, cfg.mode == "exact", cfg.lookup == "nearest",
+        table.arrays.feasibility, table.arrays.cost_to_go, table.grid, table.problem,
+        *table.controls, cfg.rollout_refine,
+    )  # fmt: skip
 
 
 def control_at(
@@ -116,21 +152,7 @@ def control_at(
         raise ValueError(f"method={method!r} must be one of {', '.join(METHODS)}")
     x, y, psi, phi = state
     if method == "reoptimised":
-        td, pd, cost, v = reoptimise(
-            stage,
-            x,
-            y,
-            psi,
-            phi,
-            cfg.stages,
-            cfg.mode == "exact",
-            cfg.lookup == "nearest",
-            arrays.feasibility,
-            arrays.cost_to_go,
-            g,
-            table.problem,
-            *table.candidates,
-        )
+        td, pd, cost, v = reoptimised(table, stage, state)
     elif method == "nearest":
         node = (stage, *nearest_node(g, x, y, psi, phi))
         td, pd = arrays.theta_dot[node], arrays.phi_dot[node]

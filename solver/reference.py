@@ -8,9 +8,11 @@ the two on tiny grids and benchmarks can measure the kernel against it. Not used
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from solver.config import Config
+from solver.config import Bounds, Config
 
 Arrays = dict[str, np.ndarray]
 
@@ -38,8 +40,9 @@ def reference_solve(cfg: Config) -> Arrays:
         stages = range(n - 1, -1, -1)
 
     for k in stages:
-        nxt = tuple(a[..., None] for a in (X, Y, PSI, PHI))
-        x1, y1, psi1, phi1 = reference_step(cfg, *nxt, TD, PD)
+        x1, y1, psi1, phi1 = reference_step(
+            cfg, X[..., None], Y[..., None], PSI[..., None], PHI[..., None], TD, PD
+        )
         v_bound = np.maximum.reduce(
             [_violation(v, b) for v, b in zip((x1, y1, psi1, phi1), cfg.state_bounds, strict=True)]
         )
@@ -66,7 +69,7 @@ def reference_solve(cfg: Config) -> Arrays:
     return out
 
 
-def reference_step(cfg: Config, x, y, psi, phi, td, pd):  # type: ignore[no-untyped-def]
+def reference_step(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd: Any) -> Any:
     """Eq. 10-11 in NumPy."""
     rdt = cfg.radius_m * cfg.dt_s
     return (
@@ -77,7 +80,7 @@ def reference_step(cfg: Config, x, y, psi, phi, td, pd):  # type: ignore[no-unty
     )
 
 
-def reference_last_stage(cfg: Config, x, y, psi, phi):  # type: ignore[no-untyped-def]
+def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any:
     """The exact last control by solving the 2x2 system numerically; (td, pd, cost, V)."""
     rdt = cfg.radius_m * cfg.dt_s
     m = np.stack(
@@ -102,11 +105,13 @@ def reference_last_stage(cfg: Config, x, y, psi, phi):  # type: ignore[no-untype
     return td, pd, cfg.dt_s * (td**2 + cfg.phi_dot_weight * pd**2), v
 
 
-def _violation(value: np.ndarray, bounds) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _violation(value: np.ndarray, bounds: Bounds) -> np.ndarray:
     return np.maximum(bounds.lo - value, value - bounds.hi) / (bounds.hi - bounds.lo)
 
 
-def _interpolate(cfg: Config, v_grid, cost_grid, x, y, psi, phi):  # type: ignore[no-untyped-def]
+def _interpolate(
+    cfg: Config, v_grid: Any, cost_grid: Any, x: Any, y: Any, psi: Any, phi: Any
+) -> Any:
     """V multilinearly, cost from the feasible corners only (weights renormalised)."""
     nearest = cfg.lookup == "nearest"
     corners = []

@@ -21,7 +21,7 @@ from typing import Any
 
 from solver.grid import node_values
 from solver.model import stage_cost, step
-from solver.policy import nearest_node, reoptimise
+from solver.policy import nearest_node, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
@@ -74,18 +74,7 @@ def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[fl
     feasible = False
     state = start
     for k in range(cfg.stages):
-        td, pd, _, v = reoptimise(
-            k,
-            *state,
-            cfg.stages,
-            cfg.mode == "exact",
-            cfg.lookup == "nearest",
-            table.arrays.feasibility,
-            table.arrays.cost_to_go,
-            table.grid,
-            p,
-            *table.candidates,
-        )
+        td, pd, _, v = reoptimised(table, k, state)
         if k == 0:  # the table's verdict at the true start
             feasible = bool(v <= 0.0)
         controls.append((float(td), float(pd)))

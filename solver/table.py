@@ -33,7 +33,14 @@ import h5py
 import numpy as np
 
 from solver import __version__
-from solver.backup import TABLE_DTYPE, StageArrays, evaluations, solve, table_shape
+from solver.backup import (
+    TABLE_DTYPE,
+    StageArrays,
+    control_values,
+    evaluations,
+    solve,
+    table_shape,
+)
 from solver.config import Config, ConfigError, parse_config
 from solver.grid import Grid, grid_of
 from solver.model import Problem, problem_of
@@ -65,13 +72,9 @@ class Table:
         return problem_of(self.cfg)
 
     @cached_property
-    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
-        """The control grid refined ``rollout_refine`` times, for re-optimised controls."""
-        axes = []
-        for axis in self.cfg.control_grid:
-            n = (axis.n - 1) * self.cfg.rollout_refine + 1
-            axes.append(np.linspace(axis.lo, axis.hi, n))
-        return axes[0], axes[1]
+    def controls(self) -> tuple[np.ndarray, np.ndarray]:
+        """The control grid's values (theta_dot, phi_dot)."""
+        return control_values(self.cfg)
 
     def metadata(self) -> dict[str, Any]:
         """The table's description (SPEC §5: ``info --json`` and ``GET /v1/tables/{name}``)."""
@@ -291,6 +294,8 @@ def _map_datasets(
         name: np.memmap(path, dtype=TABLE_DTYPE, mode=mode, offset=offsets[name], shape=shape)
         for name in DATASETS
     }
+    if mode == "r":  # plain ndarray views of the mapping: memmap's own indexing is slow
+        return StageArrays(**{name: m.view(np.ndarray) for name, m in maps.items()})
     return StageArrays(**maps)
 
 

@@ -63,8 +63,8 @@ def test_path_json_is_a_path(workdir: Path) -> None:
     path = json.loads(result.stdout)
     assert path["table"] == "a" and path["mode"] == "closed_loop"
     assert len(path["x"]) == 5 and len(path["theta_dot"]) == 4
-    assert set(path) >= {"t", "y", "psi", "phi", "phi_dot", "omega_shaft", "omega_pendulum",
-                         "cost", "energy", "terminal_error", "reached", "feasible", "goal", "start"}  # fmt: skip
+    fields = "t y psi phi phi_dot omega_shaft omega_pendulum cost energy terminal_error reached"
+    assert set(path) >= {*fields.split(), "feasible", "goal", "start"}
     grid = run("path", "tables/b.h5", "--start", "0", "0", "0", "0", "--mode", "grid", cwd=workdir)
     assert grid.returncode == 0 and grid.stdout.startswith("grid from")
 

@@ -30,7 +30,7 @@ def test_round_trip_equals_an_in_memory_solve(built: Path) -> None:
     solve(CFG, expected)
     for name in DATASETS:
         mapped = getattr(loaded.arrays, name)
-        assert isinstance(mapped, np.memmap) and not mapped.flags.writeable
+        assert not mapped.flags.writeable and not mapped.flags.owndata  # a read-only mapping
         assert np.array_equal(mapped, getattr(expected, name))
     meta = loaded.metadata()
     assert meta["name"] == "tiny" and meta["kind"] == "workspace" and meta["mode"] == "exact"

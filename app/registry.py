@@ -1,0 +1,58 @@
+"""The tables served: every valid ``*.h5`` in the tables directory, memory-mapped at start.
+
+Each file is validated by ``solver.table.open_table`` (schema version, embedded config,
+dataset presence, dtype, shape, contiguous layout, extent within the file) and mapped
+read-only with numpy after its h5py handle is closed. A file that fails is skipped with a log
+line naming it and the reason; checksums are left to ``python -m solver verify`` so that start
+does not read every byte.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from solver.policy import control_at
+from solver.table import Table, TableError, open_table
+
+log = logging.getLogger("app.registry")
+
+
+@dataclass
+class Registry:
+    directory: Path
+    tables: dict[str, Table] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, directory: Path) -> Registry:
+        registry = cls(directory)
+        if not directory.is_dir():
+            log.error("tables directory %s does not exist: serving no tables", directory)
+            return registry
+        for path in sorted(directory.glob("*.h5")):
+            try:
+                table = open_table(path)
+                _warm_up(table)
+            except TableError as exc:
+                registry.skipped[path.name] = str(exc)
+                log.error("skipping table %s: %s", path, exc)
+                continue
+            registry.tables[table.cfg.name] = table
+            log.info("serving table %r from %s (built %s)", table.cfg.name, path,
+                     table.attrs.get("built_at"))  # fmt: skip
+        if not registry.tables:
+            log.error("no valid table in %s", directory)
+        return registry
+
+    @property
+    def ready(self) -> bool:
+        return bool(self.tables)
+
+
+def _warm_up(table: Table) -> None:
+    """One re-optimised control, so numba's compiled code is loaded before the first request."""
+    cfg = table.cfg
+    state = tuple((b.lo + b.hi) / 2 for b in cfg.state_bounds)
+    control_at(table, state, 0, "reoptimised")  # type: ignore[arg-type]

@@ -1,0 +1,21 @@
+"""Service settings from the environment, prefix ``SPHERE_DP_`` (pydantic-settings)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SPHERE_DP_", frozen=True)
+
+    tables_dir: Path = Field(Path("tables"), description="directory of NAME.h5 tables to serve")
+    max_batch: int = Field(1000, ge=1, description="most states in one batch-controls request")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    workers: int = Field(1, ge=1)
