@@ -40,8 +40,12 @@ class Registry:
                 log.error("skipping table %s: %s", path, exc)
                 continue
             registry.tables[table.cfg.name] = table
-            log.info("serving table %r from %s (built %s)", table.cfg.name, path,
-                     table.attrs.get("built_at"))  # fmt: skip
+            log.info(
+                "serving table %r from %s (built %s)",
+                table.cfg.name,
+                path,
+                table.attrs.get("built_at"),
+            )
         if not registry.tables:
             log.error("no valid table in %s", directory)
         return registry

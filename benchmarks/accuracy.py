@@ -57,17 +57,22 @@ def main() -> None:
     args = parser.parse_args()
     table = open_table(args.table)
     cfg = table.cfg
-    print(f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
-          f"refine {cfg.rollout_refine}")  # fmt: skip
+    print(
+        f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
+        f"refine {cfg.rollout_refine}"
+    )
 
     paper = _evaluate((args.table, (0.0, 0.0, 0.0, 0.0)))
     gap = paper["cost"] / paper["optimum_cost"] - 1
-    print(f"paper start (0, 0, 0, 0): terminal error {paper['error_m'] * 1e3:.4f} mm, "
-          f"cost {paper['cost']:.4f} vs optimum {paper['optimum_cost']:.4f} (gap {gap:+.2%})")  # fmt: skip
+    print(
+        f"paper start (0, 0, 0, 0): terminal error {paper['error_m'] * 1e3:.4f} mm, "
+        f"cost {paper['cost']:.4f} vs optimum {paper['optimum_cost']:.4f} (gap {gap:+.2%})"
+    )
 
     rng = np.random.default_rng(args.seed)
-    starts = [tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
-              for _ in range(args.starts)]  # fmt: skip
+    starts = [
+        tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds) for _ in range(args.starts)
+    ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(_evaluate, [(args.table, s) for s in starts], chunksize=4))
@@ -81,13 +86,18 @@ def main() -> None:
     false_neg = sum(not r["verdict"] and bool(r["optimum_feasible"]) for r in rows)
     print(f"{len(rows)} random starts (seed {args.seed}), {seconds:.0f} s:")
     print(f"  optimiser reaches          {len(feasible)}")
-    print(f"  closed loop within 1 mm    {len(reached)} of those ({len(reached) / max(len(feasible), 1):.1%})")  # fmt: skip
+    share = len(reached) / max(len(feasible), 1)
+    print(f"  closed loop within 1 mm    {len(reached)} of those ({share:.1%})")
     if gaps.size:
-        print(f"  cost gap median / p90 / max {np.median(gaps):.2%} / "
-              f"{np.percentile(gaps, 90):.2%} / {gaps.max():.2%}")  # fmt: skip
-    print(f"  verdict agrees             {agree}/{len(rows)} ({agree / len(rows):.1%}); "
-          f"table feasible but optimiser not: {false_pos}, optimiser feasible but table not: "
-          f"{false_neg}")  # fmt: skip
+        print(
+            f"  cost gap median / p90 / max {np.median(gaps):.2%} / "
+            f"{np.percentile(gaps, 90):.2%} / {gaps.max():.2%}"
+        )
+    print(
+        f"  verdict agrees             {agree}/{len(rows)} ({agree / len(rows):.1%}); "
+        f"table feasible but optimiser not: {false_pos}, optimiser feasible but table not: "
+        f"{false_neg}"
+    )
 
 
 if __name__ == "__main__":

@@ -195,9 +195,15 @@ def backup_stage(
     """One stage of the backward recursion (``_backup_stage``), after checking the arrays:
     float32, C-contiguous, stage-shaped ``(npsi, nphi, nx, ny)`` (controls float64)."""
     shape = (g.npsi, g.nphi, g.nx, g.ny)
-    named = {"v_next": v_next, "feasible_next": feasible_next,
-             "masked_cost_next": masked_cost_next, "out_v": out_v, "out_cost": out_cost,
-             "out_td": out_td, "out_pd": out_pd}  # fmt: skip
+    named = {
+        "v_next": v_next,
+        "feasible_next": feasible_next,
+        "masked_cost_next": masked_cost_next,
+        "out_v": out_v,
+        "out_cost": out_cost,
+        "out_td": out_td,
+        "out_pd": out_pd,
+    }
     for name, array in named.items():
         if array.dtype != TABLE_DTYPE or not array.flags.c_contiguous:
             raise TypeError(f"{name} must be a C-contiguous float32 array")
@@ -206,8 +212,21 @@ def backup_stage(
     for name, array in {"td_values": td_values, "pd_values": pd_values}.items():
         if array.dtype != np.float64 or array.ndim != 1:
             raise TypeError(f"{name} must be a 1-D float64 array")
-    _backup_stage(v_next, feasible_next, masked_cost_next, g, p, td_values, pd_values,
-                  bool(nearest), bool(analytic_next), out_v, out_cost, out_td, out_pd)  # fmt: skip
+    _backup_stage(
+        v_next,
+        feasible_next,
+        masked_cost_next,
+        g,
+        p,
+        td_values,
+        pd_values,
+        bool(nearest),
+        bool(analytic_next),
+        out_v,
+        out_cost,
+        out_td,
+        out_pd,
+    )
 
 
 @numba.njit(cache=True, parallel=True)

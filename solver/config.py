@@ -31,6 +31,14 @@ class ConfigError(ValueError):
     """A configuration that cannot describe a table; the message names the key."""
 
 
+class InputError(ValueError):
+    """A bad request to a table (state, stage, method, mode); ``field`` names the culprit."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
 @dataclass(frozen=True)
 class Axis:
     """A uniform grid ``lo, lo + step, ..., hi`` of ``n`` points."""
@@ -102,14 +110,15 @@ class Config:
         return self.control_grid[0].n, self.control_grid[1].n
 
     def check_state(self, state: tuple[float, float, float, float]) -> None:
-        """Raise ``ValueError`` naming the first state component outside its bound."""
+        """Raise ``InputError`` naming the first state component outside its bound."""
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
             if not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
+                raise InputError(name, f"{name} must be a finite number, got {value!r}")
             if not bounds.contains(value):
-                raise ValueError(
+                raise InputError(
+                    name,
                     f"{name}={value:g} is outside the admissible range "
-                    f"[{bounds.lo:g}, {bounds.hi:g}]"
+                    f"[{bounds.lo:g}, {bounds.hi:g}]",
                 )
 
 

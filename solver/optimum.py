@@ -50,8 +50,9 @@ def _trajectory(
                 [0, 0, 0, 1],
             ]
         )
-        d_control = np.array([[-rdt * cf * sp, rdt * cp], [rdt * cf * cp, rdt * sp],
-                              [-dt_s * sf, 0], [0, dt_s]])  # fmt: skip
+        d_control = np.array(
+            [[-rdt * cf * sp, rdt * cp], [rdt * cf * cp, rdt * sp], [-dt_s * sf, 0], [0, dt_s]]
+        )
         sens[k + 1] = d_state @ sens[k]
         sens[k + 1][:, 2 * k : 2 * k + 2] += d_control
     return states, sens
@@ -124,10 +125,14 @@ def optimum(
     best: Optimum | None = None
     for z0 in initial:
         result = minimize(
-            objective, np.clip(z0, [b[0] for b in bounds], [b[1] for b in bounds]),
-            jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
+            objective,
+            np.clip(z0, [b[0] for b in bounds], [b[1] for b in bounds]),
+            jac=gradient,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=constraints,
             options={"maxiter": 300, "ftol": 1e-12},
-        )  # fmt: skip
+        )
         z = result.x
         violation = max(np.abs(terminal(z)).max(), max(0.0, -inside(z).min()))
         if violation <= FEASIBILITY_TOLERANCE and (best is None or objective(z) < best.cost):

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numba
 
+from solver.config import InputError
 from solver.grid import locate, lookup
 from solver.model import (
     angle_violation,
@@ -63,9 +64,22 @@ def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arr
 
 @numba.njit(cache=True)
 def reoptimise(
-    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
-    pd_values, refine,
-):  # fmt: skip
+    k,
+    x,
+    y,
+    psi,
+    phi,
+    n_stages,
+    exact,
+    nearest,
+    arrays_v,
+    arrays_cost,
+    g,
+    p,
+    td_values,
+    pd_values,
+    refine,
+):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
     Searches the table's control grid, then, with ``refine > 1``, a patch around the winner
@@ -83,8 +97,9 @@ def reoptimise(
     best_td = best_pd = least_td = least_pd = 0.0
     for td in td_values:
         for pd in pd_values:
-            v, total = _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest,
-                                 arrays_v, arrays_cost, g, p)  # fmt: skip
+            v, total = _evaluate(
+                k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
+            )
             if v < best_v:
                 best_v, least_td, least_pd = v, td, pd
             if v <= 0.0 and total < best_cost:
@@ -103,8 +118,9 @@ def reoptimise(
                 pd = pd0 + j * h_pd
                 if pd < pd_lo or pd > pd_hi or (i == 0 and j == 0):
                     continue
-                v, total = _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest,
-                                     arrays_v, arrays_cost, g, p)  # fmt: skip
+                v, total = _evaluate(
+                    k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
+                )
                 if v < best_v:
                     best_v, least_td, least_pd = v, td, pd
                 if v <= 0.0 and total < best_cost:
@@ -130,10 +146,18 @@ def reoptimised(
     """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
     cfg = table.cfg
     return reoptimise(
-        stage, *state, cfg.stages, cfg.mode == "exact", cfg.lookup == "nearest",
-        table.arrays.feasibility, table.arrays.cost_to_go, table.grid, table.problem,
-        *table.controls, cfg.rollout_refine,
-    )  # fmt: skip
+        stage,
+        *state,
+        cfg.stages,
+        cfg.mode == "exact",
+        cfg.lookup == "nearest",
+        table.arrays.feasibility,
+        table.arrays.cost_to_go,
+        table.grid,
+        table.problem,
+        *table.controls,
+        cfg.rollout_refine,
+    )
 
 
 def control_at(
@@ -141,15 +165,15 @@ def control_at(
 ) -> Control:
     """The control for ``state`` at ``stage`` by ``method`` (module docstring).
 
-    Raises ``ValueError`` naming the field for a state outside the admissible region, a
+    Raises ``InputError`` naming the field for a state outside the admissible region, a
     non-finite component, a stage out of range or an unknown method.
     """
     cfg, arrays, g = table.cfg, table.arrays, table.grid
     cfg.check_state(state)
     if not 0 <= stage <= cfg.stages - 1:
-        raise ValueError(f"stage={stage} is out of range [0, {cfg.stages - 1}]")
+        raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
     if method not in METHODS:
-        raise ValueError(f"method={method!r} must be one of {', '.join(METHODS)}")
+        raise InputError("method", f"method={method!r} must be one of {', '.join(METHODS)}")
     x, y, psi, phi = state
     if method == "reoptimised":
         td, pd, cost, v = reoptimised(table, stage, state)

@@ -19,6 +19,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from solver.config import InputError
 from solver.grid import node_values
 from solver.model import stage_cost, step
 from solver.policy import nearest_node, reoptimised
@@ -55,7 +56,7 @@ State = tuple[float, float, float, float]
 
 
 def rollout(table: Table, start: State, mode: str = "closed_loop") -> Path:
-    """The path from ``start`` (at stage 0) in ``mode``; ``ValueError`` on bad input."""
+    """The path from ``start`` (at stage 0) in ``mode``; ``InputError`` on bad input."""
     table.cfg.check_state(start)
     if mode == "closed_loop":
         states, controls, feasible = _closed_loop(table, start)
@@ -64,7 +65,7 @@ def rollout(table: Table, start: State, mode: str = "closed_loop") -> Path:
         if mode == "open_loop":
             states = _apply(table, start, controls)
     else:
-        raise ValueError(f"mode={mode!r} must be one of {', '.join(MODES)}")
+        raise InputError("mode", f"mode={mode!r} must be one of {', '.join(MODES)}")
     return _path(table, mode, start, states, controls, feasible)
 
 

@@ -47,10 +47,20 @@ phi_dot = [-0.7853981633974483, 0.7853981633974483, {npd}]
 
 
 def config_text(
-    mode: str = "exact", *, stages: int = 4, horizon_s: float = 4.0, gx: float = 1.0,
-    gy: float = 1.0, nx: int = 6, ny: int = 7, npsi: int = 5, nphi: int = 4, ntd: int = 5,
-    npd: int = 4, solver: str = "",
-) -> str:  # fmt: skip
+    mode: str = "exact",
+    *,
+    stages: int = 4,
+    horizon_s: float = 4.0,
+    gx: float = 1.0,
+    gy: float = 1.0,
+    nx: int = 6,
+    ny: int = 7,
+    npsi: int = 5,
+    nphi: int = 4,
+    ntd: int = 5,
+    npd: int = 4,
+    solver: str = "",
+) -> str:
     return TEMPLATE.format(**locals())
 
 

@@ -1,0 +1,351 @@
+"""The HTTP service (SPEC §5): memory-maps the tables at start and serves controls and paths.
+
+``uvicorn app.main:app`` serves every valid table in ``SPHERE_DP_TABLES_DIR``. The rollouts
+and lookups are the solver's own (``solver.policy``, ``solver.rollout``); nothing here builds
+tables. Errors are JSON: 404 for an unknown table, 413 for a batch or body over its limit,
+422 naming the field and the bound for any bad input. A state inside the admissible region
+that cannot reach the goal in time is a 200 with ``feasible: false``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app import schemas
+from app.registry import Registry
+from app.settings import Settings
+from solver.config import STATE_AXES, InputError
+from solver.policy import control_at
+from solver.rollout import rollout
+from solver.table import Table
+
+log = logging.getLogger("app")
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+
+
+def _json(content: Any, status_code: int = 200) -> Response:
+    """JSON without the encoder's round trip through pydantic: the bodies are plain data."""
+    body = json.dumps(content, separators=(",", ":"), allow_nan=False).encode()
+    return Response(body, status_code=status_code, media_type="application/json")
+
+
+def _error(status_code: int, loc: list[Any], msg: str, kind: str = "value_error") -> Response:
+    return _json({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code)
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+class Metrics:
+    """Prometheus counters for this worker; an ASGI middleware that times every request."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "sphere_dp_requests_total",
+            "HTTP requests",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self.latency = Histogram(
+            "sphere_dp_request_seconds",
+            "request latency",
+            ["route"],
+            registry=self.registry,
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.25, 1.0),
+        )
+        self.tables = Gauge("sphere_dp_tables_served", "tables served", registry=self.registry)
+
+
+class Guard:
+    """ASGI middleware: refuses bodies over the size limit (413) and records metrics."""
+
+    def __init__(self, app: Any, max_body_bytes: int, metrics: Metrics) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+        limit = self.max_body_bytes
+
+        async def send_recording(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        for key, value in scope["headers"]:
+            if key == b"content-length" and (not value.isdigit() or int(value) > limit):
+                await _too_large(limit)(scope, receive, send_recording)
+                self._record(scope, 413, started)
+                return
+        received = 0
+
+        async def receive_limited() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise _BodyTooLarge
+            return message
+
+        try:
+            await self.app(scope, receive_limited, send_recording)
+        except _BodyTooLarge:
+            await _too_large(limit)(scope, receive, send_recording)
+        self._record(scope, status, started)
+
+    def _record(self, scope: Scope, status: int, started: float) -> None:
+        route = scope.get("route")
+        label = getattr(route, "path", "unmatched")
+        self.metrics.requests.labels(scope["method"], label, str(status)).inc()
+        self.metrics.latency.labels(label).observe(time.perf_counter() - started)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+def _too_large(limit: int) -> Response:
+    return _error(413, ["body"], f"request body exceeds the limit of {limit} bytes", "too_large")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        registry = Registry.load(settings.tables_dir)
+        app.state.registry = registry
+        app.state.metadata = {name: t.metadata() for name, t in registry.tables.items()}
+        metrics.tables.set(len(registry.tables))
+        yield
+
+    app = FastAPI(
+        title="sphere-dp",
+        version="0.1.0",
+        description=__doc__,
+        lifespan=lifespan,
+        debug=False,
+    )
+    app.state.registry = Registry(settings.tables_dir)
+    app.state.metadata = {}
+    app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes, metrics=metrics)
+
+    def table_or_404(name: str) -> Table | Response:
+        registry: Registry = app.state.registry
+        table = registry.tables.get(name)
+        if table is None:
+            served = ", ".join(sorted(registry.tables)) or "none"
+            return _error(
+                404, ["path", "name"], f"unknown table {name!r} (served: {served})", "not_found"
+            )
+        return table
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> Response:
+        detail = [
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": e.get("msg", "invalid"),
+                "type": e.get("type", "value_error"),
+            }
+            for e in exc.errors()
+        ]
+        return _json({"detail": detail}, 422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        return _error(exc.status_code, ["path"], str(exc.detail), "http_error")
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> Response:  # pragma: no cover
+        log.exception("unexpected error on %s", request.url.path)
+        return _error(500, [], "internal error", "internal")
+
+    @app.get("/healthz", tags=["operations"])
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["operations"], responses={503: {"model": schemas.Problem}})
+    async def readyz() -> Response:
+        """Ready once at least one table is mapped and validated (503 before, or with none)."""
+        registry: Registry = app.state.registry
+        body = {
+            "ready": registry.ready,
+            "tables": {
+                n: {"built_at": t.attrs.get("built_at"), "path": str(t.path)}
+                for n, t in registry.tables.items()
+            },
+            "skipped": registry.skipped,
+        }
+        return _json(body, 200 if registry.ready else 503)
+
+    @app.get("/metrics", tags=["operations"], response_class=Response)
+    async def prometheus() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/v1/tables", response_model=schemas.TableList, tags=["tables"])
+    async def list_tables() -> Response:
+        return _json({"tables": list(app.state.metadata.values())})
+
+    @app.get("/v1/tables/{name}", tags=["tables"], responses={404: {"model": schemas.Problem}})
+    async def table_metadata(name: str) -> Response:
+        found = table_or_404(name)
+        if isinstance(found, Response):
+            return found
+        return _json(app.state.metadata[name])
+
+    @app.get(
+        "/v1/tables/{name}/control",
+        response_model=schemas.Control,
+        tags=["controls"],
+        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+    )
+    async def control(
+        name: str,
+        x: Annotated[float, Query(allow_inf_nan=False, description="[m]")],
+        y: Annotated[float, Query(allow_inf_nan=False, description="[m]")],
+        psi: Annotated[float, Query(allow_inf_nan=False, description="[rad]")],
+        phi: Annotated[float, Query(allow_inf_nan=False, description="[rad]")] = 0.0,
+        stage: int = 0,
+        method: schemas.Method = "reoptimised",
+    ) -> Response:
+        """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
+        found = table_or_404(name)
+        if isinstance(found, Response):
+            return found
+        try:
+            c = control_at(found, (x, y, psi, phi), stage, method)
+        except InputError as exc:
+            return _error(422, ["query", exc.field], str(exc))
+        cfg = found.cfg
+        return _json(
+            {
+                "table": name,
+                "stage": stage,
+                "state": {"x": x, "y": y, "psi": psi, "phi": phi},
+                "theta_dot": c.theta_dot,
+                "phi_dot": c.phi_dot,
+                "omega_shaft": cfg.gear_shaft * c.theta_dot,
+                "omega_pendulum": cfg.gear_pendulum * c.phi_dot,
+                "cost_to_go": _finite_or_none(c.cost_to_go),
+                "feasible": c.feasible,
+                "method": method,
+            }
+        )
+
+    @app.post(
+        "/v1/tables/{name}/controls",
+        response_model=schemas.Controls,
+        tags=["controls"],
+        description=f"Controls for a batch of states, columnar; at most {settings.max_batch} "
+        "states (``SPHERE_DP_MAX_BATCH``), 413 beyond.",
+        responses={
+            404: {"model": schemas.Problem},
+            413: {"model": schemas.Problem},
+            422: {"model": schemas.Problem},
+        },
+    )
+    async def controls(name: str, request: schemas.ControlsRequest) -> Response:
+        found = table_or_404(name)
+        if isinstance(found, Response):
+            return found
+        if len(request.states) > settings.max_batch:
+            return _error(
+                413,
+                ["body", "states"],
+                f"{len(request.states)} states exceed the batch limit of {settings.max_batch}",
+                "too_large",
+            )
+        columns: dict[str, list[Any]] = {
+            k: [] for k in ("theta_dot", "phi_dot", "cost_to_go", "feasible")
+        }
+        for i, row in enumerate(request.states):
+            try:
+                c = control_at(found, tuple(row), request.stage, request.method)  # type: ignore[arg-type]
+            except InputError as exc:
+                if exc.field in STATE_AXES:
+                    loc = ["body", "states", i, STATE_AXES.index(exc.field)]
+                    return _error(422, loc, f"states[{i}]: {exc}")
+                return _error(422, ["body", exc.field], str(exc))
+            columns["theta_dot"].append(c.theta_dot)
+            columns["phi_dot"].append(c.phi_dot)
+            columns["cost_to_go"].append(_finite_or_none(c.cost_to_go))
+            columns["feasible"].append(c.feasible)
+        cfg = found.cfg
+        return _json(
+            {
+                "table": name,
+                "stage": request.stage,
+                "method": request.method,
+                "theta_dot": columns["theta_dot"],
+                "phi_dot": columns["phi_dot"],
+                "omega_shaft": [cfg.gear_shaft * u for u in columns["theta_dot"]],
+                "omega_pendulum": [cfg.gear_pendulum * u for u in columns["phi_dot"]],
+                "cost_to_go": columns["cost_to_go"],
+                "feasible": columns["feasible"],
+            }
+        )
+
+    @app.post(
+        "/v1/tables/{name}/path",
+        response_model=schemas.Path,
+        tags=["paths"],
+        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+    )
+    async def path(name: str, request: schemas.PathRequest) -> Response:
+        """The full path from ``start`` at stage 0 (N controls, N+1 states)."""
+        found = table_or_404(name)
+        if isinstance(found, Response):
+            return found
+        cfg = found.cfg
+        if request.goal is not None and (request.goal.x, request.goal.y) != cfg.goal:
+            return _error(
+                422,
+                ["body", "goal"],
+                f"table {name!r} is a {cfg.kind} table: its goal is fixed at "
+                f"({cfg.goal[0]:g}, {cfg.goal[1]:g}); omit goal",
+            )
+        s = request.start
+        try:
+            result = rollout(found, (s.x, s.y, s.psi, s.phi), request.mode)
+        except InputError as exc:
+            return _error(422, ["body", "start", exc.field], str(exc))
+        return _json(result.to_dict(name))
+
+    return app
+
+
+app = create_app()

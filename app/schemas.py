@@ -1,0 +1,107 @@
+"""Request and response bodies of the HTTP contract (SPEC §5). Units are SI: m, rad, s, rad/s.
+
+Numbers must be finite: JSON's ``NaN`` and ``Infinity`` literals are refused with a 422.
+A cost-to-go of ``null`` means the goal cannot be reached in time from that state.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Method = Literal["nearest", "interpolated", "reoptimised"]
+PathMode = Literal["closed_loop", "open_loop", "grid"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class State(_Strict):
+    x: Finite = Field(description="contact point x [m]")
+    y: Finite = Field(description="contact point y [m]")
+    psi: Finite = Field(description="holonomy (heading) angle [rad]")
+    phi: Finite = Field(0.0, description="pendulum side angle [rad]")
+
+
+class Goal(_Strict):
+    x: Finite
+    y: Finite
+
+
+class Control(BaseModel):
+    """The optimal control for one state at one stage."""
+
+    table: str
+    stage: int
+    state: State
+    theta_dot: float = Field(description="shell rate [rad/s]")
+    phi_dot: float = Field(description="pendulum rate [rad/s]")
+    omega_shaft: float = Field(description="shaft motor speed [rad/s] (eq. 13)")
+    omega_pendulum: float = Field(description="pendulum motor speed [rad/s] (eq. 13)")
+    cost_to_go: float | None = Field(description="J from this state; null if unreachable")
+    feasible: bool = Field(description="the goal can be reached in the remaining time")
+    method: Method
+
+
+class ControlsRequest(_Strict):
+    states: list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
+        description="states as [x, y, psi, phi] rows", min_length=1
+    )
+    stage: int = 0
+    method: Method = "reoptimised"
+
+
+class Controls(BaseModel):
+    """Columnar controls, one entry per requested state."""
+
+    table: str
+    stage: int
+    method: Method
+    theta_dot: list[float]
+    phi_dot: list[float]
+    omega_shaft: list[float]
+    omega_pendulum: list[float]
+    cost_to_go: list[float | None]
+    feasible: list[bool]
+
+
+class PathRequest(_Strict):
+    start: State
+    mode: PathMode = "closed_loop"
+    goal: Goal | None = Field(None, description="only for relative tables")
+
+
+class Path(BaseModel):
+    """A rolled-out path: N+1 states, N controls (SPEC §5)."""
+
+    table: str
+    mode: PathMode
+    start: State
+    goal: Goal
+    t: list[float]
+    x: list[float]
+    y: list[float]
+    psi: list[float]
+    phi: list[float]
+    theta_dot: list[float]
+    phi_dot: list[float]
+    omega_shaft: list[float]
+    omega_pendulum: list[float]
+    cost: float = Field(description="J = sum dt*(theta_dot^2 + w*phi_dot^2) (eq. 19)")
+    energy: float = Field(description="sum dt*(omega_shaft^2 + omega_pendulum^2)")
+    terminal_error: float = Field(description="distance from the last position to the goal [m]")
+    reached: bool
+    feasible: bool
+
+
+class TableList(BaseModel):
+    tables: list[dict[str, Any]]
+
+
+class Problem(BaseModel):
+    """Error body: what is wrong, naming the field."""
+
+    detail: Any
