@@ -58,6 +58,11 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="directory for NAME.h5 (default: beside each config)",
     )
+    build.add_argument(
+        "--if-missing",
+        action="store_true",
+        help="skip a table whose file is sound and was built from the same config text",
+    )
     build.set_defaults(run=_build)
 
     info = sub.add_parser("info", help="print a table's metadata")
@@ -99,6 +104,9 @@ def _build(args: argparse.Namespace) -> int:
     loaded = [load_config(c) for c in configs]  # validate all before building any
     for path, cfg in zip(configs, loaded, strict=True):
         out = (args.out or path.parent) / f"{cfg.name}.h5"
+        if args.if_missing and _is_current(out, cfg.source_toml):
+            print(f"{cfg.name}: {out} is current, not rebuilt")
+            continue
         per_stage = evaluations(cfg) // cfg.stages
         started = time.perf_counter()
         table = build_table(cfg, out, StageProgress(cfg.name, per_stage))
@@ -112,6 +120,13 @@ def _build(args: argparse.Namespace) -> int:
             f"{wall:.2f} s with I/O), {meta['size_bytes'] / 1e6:.1f} MB -> {out}"
         )
     return EXIT_OK
+
+
+def _is_current(file: Path, config_text: str) -> bool:
+    try:
+        return open_table(file).cfg.source_toml == config_text
+    except TableError:
+        return False
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -1,0 +1,275 @@
+"""Every endpoint and error path of the service, through FastAPI's TestClient."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from solver.policy import control_at
+from solver.rollout import rollout
+from solver.table import Table, build_table, open_table
+from tests.conftest import small_config
+
+MAX_BATCH = 8
+
+
+@pytest.fixture(scope="module")
+def tables_dir(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> Path:
+    directory = tmp_path_factory.mktemp("served")
+    assert small_exact_table.path is not None
+    (directory / "small_exact.h5").write_bytes(small_exact_table.path.read_bytes())
+    paper = small_config("coarse_paper", mode="paper", solver='lookup = "nearest"')
+    build_table(paper, directory / "coarse_paper.h5")
+    (directory / "broken.h5").write_bytes(b"this is not HDF5")
+    return directory
+
+
+@pytest.fixture(scope="module")
+def client(tables_dir: Path) -> Iterator[TestClient]:
+    settings = Settings(tables_dir=tables_dir, max_batch=MAX_BATCH, max_body_bytes=4096)
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def table(tables_dir: Path) -> Table:
+    return open_table(tables_dir / "small_exact.h5")
+
+
+def _detail(response) -> dict:  # type: ignore[no-untyped-def]
+    body = response.json()
+    assert isinstance(body["detail"], list) and body["detail"]
+    return body["detail"][0]
+
+
+def test_operations(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["ready"] is True
+    assert set(ready.json()["tables"]) == {"small_exact", "coarse_paper"}
+    assert "not a readable HDF5 file" in ready.json()["skipped"]["broken.h5"]
+    client.get("/v1/tables")
+    metrics = client.get("/metrics")
+    assert metrics.status_code == 200
+    assert 'sphere_dp_requests_total{method="GET",route="/v1/tables",status="200"}' in metrics.text
+    assert "sphere_dp_tables_served 2.0" in metrics.text
+    assert client.get("/docs").status_code == 200
+    schema = client.get("/openapi.json").json()
+    assert "/v1/tables/{name}/path" in schema["paths"]
+
+
+def test_list_and_metadata(client: TestClient) -> None:
+    listed = client.get("/v1/tables").json()["tables"]
+    assert sorted(t["name"] for t in listed) == ["coarse_paper", "small_exact"]
+    meta = client.get("/v1/tables/small_exact").json()
+    assert meta["kind"] == "workspace" and meta["mode"] == "exact" and meta["N"] == 10
+    assert meta["T"] == 10.0 and meta["goal"] == {"x": 1.0, "y": 1.0}
+    assert meta["state_shape"] == [21, 21, 15, 9] and meta["control_shape"] == [12, 11]
+    assert meta["build_seconds"] > 0 and meta["size_bytes"] > 0 and meta["model"]["radius_m"] == 0.2
+
+
+@pytest.mark.parametrize(
+    ("method", "url"),
+    [
+        ("GET", "/v1/tables/nope"),
+        ("GET", "/v1/tables/nope/control?x=0&y=0&psi=0&phi=0"),
+        ("POST", "/v1/tables/nope/controls"),
+        ("POST", "/v1/tables/nope/path"),
+    ],
+)
+def test_unknown_table_is_404(client: TestClient, method: str, url: str) -> None:
+    body = (
+        {"states": [[0, 0, 0, 0]]}
+        if url.endswith("controls")
+        else {"start": {"x": 0, "y": 0, "psi": 0}}
+    )
+    response = client.request(method, url, json=body if method == "POST" else None)
+    assert response.status_code == 404
+    assert "unknown table 'nope'" in _detail(response)["msg"]
+    assert "small_exact" in _detail(response)["msg"]
+
+
+@pytest.mark.parametrize("method", ["nearest", "interpolated", "reoptimised"])
+def test_control_is_the_solvers(client: TestClient, table: Table, method: str) -> None:
+    state = (0.2, 0.1, 0.3, 0.05)
+    response = client.get(
+        "/v1/tables/small_exact/control",
+        params={"x": 0.2, "y": 0.1, "psi": 0.3, "phi": 0.05, "stage": 2, "method": method},
+    )
+    assert response.status_code == 200
+    body = response.json()
+    expected = control_at(table, state, 2, method)
+    assert body["theta_dot"] == pytest.approx(expected.theta_dot)
+    assert body["phi_dot"] == pytest.approx(expected.phi_dot)
+    assert body["omega_shaft"] == pytest.approx(8 * expected.theta_dot)
+    assert body["omega_pendulum"] == pytest.approx(16 * expected.phi_dot)
+    assert body["cost_to_go"] == pytest.approx(expected.cost_to_go)
+    assert body["feasible"] is True and body["method"] == method and body["stage"] == 2
+    assert body["state"] == {"x": 0.2, "y": 0.1, "psi": 0.3, "phi": 0.05}
+    assert body["table"] == "small_exact"
+
+
+def test_default_method_is_reoptimised(client: TestClient) -> None:
+    body = client.get("/v1/tables/small_exact/control?x=0&y=0&psi=0").json()
+    assert body["method"] == "reoptimised" and body["stage"] == 0 and body["state"]["phi"] == 0.0
+
+
+def test_unreachable_state_is_200_infeasible(client: TestClient) -> None:
+    response = client.get("/v1/tables/small_exact/control?x=0&y=0&psi=1.5&phi=0.5")
+    assert response.status_code == 200
+    body = response.json()
+    assert body["feasible"] is False and body["cost_to_go"] is None
+    assert 0 <= body["theta_dot"] <= math.pi / 2 and abs(body["phi_dot"]) <= math.pi / 4
+
+
+@pytest.mark.parametrize(
+    ("query", "field", "message"),
+    [
+        ("x=1.5&y=0&psi=0", "x", "x=1.5 is outside the admissible range [0, 1]"),
+        ("x=0&y=-0.1&psi=0", "y", "y=-0.1 is outside the admissible range [0, 1]"),
+        ("x=0&y=0&psi=0&phi=0.6", "phi", "phi=0.6 is outside the admissible range [-0.523599"),
+        ("x=0&y=0&psi=0&stage=10", "stage", "stage=10 is out of range [0, 9]"),
+        ("x=0&y=0&psi=0&stage=-1", "stage", "stage=-1 is out of range [0, 9]"),
+        ("x=nan&y=0&psi=0", "x", "finite"),
+        ("x=0&y=inf&psi=0", "y", "finite"),
+        ("x=0&y=0&psi=-Infinity", "psi", "finite"),
+        ("x=abc&y=0&psi=0", "x", "valid number"),
+        ("y=0&psi=0", "x", "Field required"),
+        ("x=0&y=0&psi=0&stage=1.5", "stage", "valid integer"),
+        ("x=0&y=0&psi=0&method=best", "method", "'nearest', 'interpolated' or 'reoptimised'"),
+    ],
+)
+def test_control_bad_input_is_422(client: TestClient, query: str, field: str, message: str) -> None:
+    response = client.get(f"/v1/tables/small_exact/control?{query}")
+    assert response.status_code == 422
+    detail = _detail(response)
+    assert detail["loc"] == ["query", field] and message in detail["msg"]
+
+
+def test_batch_controls_are_columnar(client: TestClient, table: Table) -> None:
+    states = [[0.0, 0.0, 0.0, 0.0], [0.5, 0.2, -0.3, 0.1], [0.0, 0.0, 1.5, 0.5]]
+    response = client.post("/v1/tables/small_exact/controls", json={"states": states, "stage": 1})
+    assert response.status_code == 200
+    body = response.json()
+    for key in ("theta_dot", "phi_dot", "omega_shaft", "omega_pendulum", "cost_to_go", "feasible"):
+        assert len(body[key]) == 3
+    for i, state in enumerate(states):
+        single = control_at(table, tuple(state), 1, "reoptimised")  # type: ignore[arg-type]
+        assert body["theta_dot"][i] == pytest.approx(single.theta_dot)
+        assert body["feasible"][i] == single.feasible
+    assert body["feasible"][2] is False and body["cost_to_go"][2] is None
+    assert body["method"] == "reoptimised"
+
+
+def test_batch_limits_and_errors(client: TestClient) -> None:
+    url = "/v1/tables/small_exact/controls"
+    too_many = client.post(url, json={"states": [[0, 0, 0, 0]] * (MAX_BATCH + 1)})
+    assert too_many.status_code == 413 and f"batch limit of {MAX_BATCH}" in _detail(too_many)["msg"]
+    outside = client.post(url, json={"states": [[0, 0, 0, 0], [0, 2, 0, 0]]})
+    assert outside.status_code == 422
+    assert _detail(outside)["loc"] == ["body", "states", 1, 1]
+    assert "states[1]: y=2 is outside" in _detail(outside)["msg"]
+    short = client.post(url, json={"states": [[0, 0, 0]]})
+    assert short.status_code == 422 and _detail(short)["loc"][:3] == ["body", "states", 0]
+    nan = client.post(
+        url, content=b'{"states": [[NaN, 0, 0, 0]]}', headers={"content-type": "application/json"}
+    )
+    assert nan.status_code == 422 and _detail(nan)["loc"] == ["body", "states", 0, 0]
+    stage = client.post(url, json={"states": [[0, 0, 0, 0]], "stage": 99})
+    assert stage.status_code == 422 and _detail(stage)["loc"] == ["body", "stage"]
+    empty = client.post(url, json={"states": []})
+    assert empty.status_code == 422
+    big = client.post(
+        url,
+        content=b'{"states": [' + b"[0, 0, 0, 0]," * 500 + b"[0,0,0,0]]}",
+        headers={"content-type": "application/json"},
+    )
+    assert big.status_code == 413 and "4096 bytes" in _detail(big)["msg"]
+
+
+@pytest.mark.parametrize("mode", ["closed_loop", "open_loop", "grid"])
+def test_path_is_the_solvers_rollout(client: TestClient, table: Table, mode: str) -> None:
+    start = {"x": 0.1, "y": 0.05, "psi": 0.2, "phi": 0.0}
+    response = client.post("/v1/tables/small_exact/path", json={"start": start, "mode": mode})
+    assert response.status_code == 200
+    body = response.json()
+    expected = rollout(table, (0.1, 0.05, 0.2, 0.0), mode).to_dict("small_exact")
+    assert body == json.loads(json.dumps(expected))  # floats survive JSON exactly
+    assert len(body["t"]) == 11 and len(body["theta_dot"]) == 10
+
+
+def test_default_path_is_closed_loop_and_reaches(client: TestClient) -> None:
+    body = client.post(
+        "/v1/tables/small_exact/path", json={"start": {"x": 0, "y": 0, "psi": 0}}
+    ).json()
+    assert (
+        body["mode"] == "closed_loop" and body["reached"] is True and body["terminal_error"] < 1e-9
+    )
+    assert body["energy"] == pytest.approx(64 * body["cost"])
+
+
+@pytest.mark.parametrize(
+    ("body", "loc", "message"),
+    [
+        ({"start": {"x": 3, "y": 0, "psi": 0}}, ["body", "start", "x"], "x=3 is outside"),
+        ({"start": {"x": 0, "y": 0}}, ["body", "start", "psi"], "Field required"),
+        ({"start": {"x": 0, "y": 0, "psi": 0}, "mode": "fast"}, ["body", "mode"], "closed_loop"),
+        (
+            {"start": {"x": 0, "y": 0, "psi": 0}, "goal": {"x": 0.5, "y": 0.5}},
+            ["body", "goal"],
+            "goal is fixed at (1, 1)",
+        ),
+        ({"start": {"x": 0, "y": 0, "psi": 0, "theta": 1}}, ["body", "start", "theta"], "Extra"),
+        ({"start": {"x": "zero", "y": 0, "psi": 0}}, ["body", "start", "x"], "valid number"),
+    ],
+)
+def test_path_bad_input_is_422(client: TestClient, body: dict, loc: list, message: str) -> None:  # type: ignore[type-arg]
+    response = client.post("/v1/tables/small_exact/path", json=body)
+    assert response.status_code == 422
+    assert _detail(response)["loc"] == loc and message in _detail(response)["msg"]
+
+
+def test_path_non_finite_literals_are_422(client: TestClient) -> None:
+    for literal in (b"NaN", b"Infinity", b"-Infinity"):
+        response = client.post(
+            "/v1/tables/small_exact/path",
+            content=b'{"start": {"x": ' + literal + b', "y": 0, "psi": 0}}',
+            headers={"content-type": "application/json"},
+        )
+        assert response.status_code == 422 and _detail(response)["loc"] == ["body", "start", "x"]
+
+
+def test_malformed_json_is_422(client: TestClient) -> None:
+    response = client.post(
+        "/v1/tables/small_exact/path",
+        content=b"{not json",
+        headers={"content-type": "application/json"},
+    )
+    assert response.status_code == 422 and response.json()["detail"]
+
+
+def test_matching_goal_is_accepted(client: TestClient) -> None:
+    body = {"start": {"x": 0, "y": 0, "psi": 0}, "goal": {"x": 1.0, "y": 1.0}}
+    assert client.post("/v1/tables/small_exact/path", json=body).status_code == 200
+
+
+def test_unknown_route_and_method_are_json(client: TestClient) -> None:
+    missing = client.get("/v2/nothing")
+    assert missing.status_code == 404 and missing.json()["detail"]
+    wrong = client.delete("/v1/tables")
+    assert wrong.status_code == 405 and wrong.json()["detail"]
+
+
+def test_empty_directory_is_not_ready(tmp_path: Path) -> None:
+    with TestClient(create_app(Settings(tables_dir=tmp_path))) as client:
+        ready = client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["ready"] is False
+        assert client.get("/v1/tables").json() == {"tables": []}
+        assert client.get("/healthz").status_code == 200

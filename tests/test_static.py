@@ -1,0 +1,27 @@
+"""ruff (lint and format) and mypy over the code, as part of the test run (SPEC §7)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+PATHS = ["app", "solver", "tests", "benchmarks"]
+
+
+def _run(*command: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("args", [["check", *PATHS], ["format", "--check", *PATHS]])
+def test_ruff(args: list[str]) -> None:
+    result = _run(sys.executable, "-m", "ruff", *args)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_mypy() -> None:
+    result = _run(sys.executable, "-m", "mypy")
+    assert result.returncode == 0, result.stdout + result.stderr
