@@ -36,6 +36,7 @@ def _evaluate(args: tuple[str, tuple[float, ...]]) -> dict[str, float]:
         "error_m": path.terminal_error,
         "cost": path.cost,
         "verdict": path.feasible,
+        "start": start,
     }
 
 
@@ -54,6 +55,7 @@ def main() -> None:
     parser.add_argument("--starts", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--worst", type=int, default=0, help="list the N largest cost gaps")
     args = parser.parse_args()
     table = open_table(args.table)
     cfg = table.cfg
@@ -93,6 +95,17 @@ def main() -> None:
             f"  cost gap median / p90 / max {np.median(gaps):.2%} / "
             f"{np.percentile(gaps, 90):.2%} / {gaps.max():.2%}"
         )
+    for r in sorted(reached, key=lambda r: r["optimum_cost"] / r["cost"])[: args.worst]:
+        print(
+            f"    start {tuple(round(v, 3) for v in r['start'])}: cost {r['cost']:.3f}, "
+            f"optimum {r['optimum_cost']:.3f} ({r['cost'] / r['optimum_cost'] - 1:+.1%})"
+        )
+    for r in rows:
+        if bool(r["verdict"]) != bool(r["optimum_feasible"]) and args.worst:
+            print(
+                f"    verdict {r['verdict']} vs optimiser {r['optimum_feasible']} at "
+                f"{tuple(round(v, 3) for v in r['start'])}, error {r['error_m']:.4f} m"
+            )
     print(
         f"  verdict agrees             {agree}/{len(rows)} ({agree / len(rows):.1%}); "
         f"table feasible but optimiser not: {false_pos}, optimiser feasible but table not: "

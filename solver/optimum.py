@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from solver.config import Config
-from solver.reference import reference_step
 
 FEASIBILITY_TOLERANCE = 1e-7
 
@@ -31,30 +31,43 @@ class Optimum:
 def _trajectory(
     cfg: Config, start: Sequence[float], u: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """States (N+1, 4) under controls u (N, 2), by the NumPy reference of eq. 10-11, and their
-    sensitivities d state_k / d u, shape (N+1, 4, 2N), by forward propagation."""
-    n, rdt, dt_s = cfg.stages, cfg.radius_m * cfg.dt_s, cfg.dt_s
+    """States (N+1, 4) under controls u (N, 2) and their sensitivities d state_k / d u,
+    shape (N+1, 4, 2N), by forward propagation of eq. 10-11 written out again here."""
+    return _propagate(
+        np.asarray(start, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64),
+        cfg.radius_m * cfg.dt_s, cfg.dt_s,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _propagate(start, u, rdt, dt_s):
+    n = u.shape[0]
     states = np.empty((n + 1, 4))
     sens = np.zeros((n + 1, 4, 2 * n))
     states[0] = start
     for k in range(n):
         x, y, psi, phi = states[k]
-        td, pd = u[k]
-        states[k + 1] = reference_step(cfg, x, y, psi, phi, td, pd)
+        td, pd = u[k, 0], u[k, 1]
         cf, sf, cp, sp = np.cos(phi), np.sin(phi), np.cos(psi), np.sin(psi)
-        d_state = np.array(
-            [
-                [1, 0, rdt * (-td * cf * cp - pd * sp), rdt * td * sf * sp],
-                [0, 1, rdt * (-td * cf * sp + pd * cp), -rdt * td * sf * cp],
-                [0, 0, 1, -dt_s * td * cf],
-                [0, 0, 0, 1],
-            ]
-        )
-        d_control = np.array(
-            [[-rdt * cf * sp, rdt * cp], [rdt * cf * cp, rdt * sp], [-dt_s * sf, 0], [0, dt_s]]
-        )
-        sens[k + 1] = d_state @ sens[k]
-        sens[k + 1][:, 2 * k : 2 * k + 2] += d_control
+        states[k + 1, 0] = x + rdt * (-td * cf * sp + pd * cp)
+        states[k + 1, 1] = y + rdt * (td * cf * cp + pd * sp)
+        states[k + 1, 2] = psi - dt_s * td * sf
+        states[k + 1, 3] = phi + dt_s * pd
+        # d f / d (x, y, psi, phi) applied to the sensitivities so far
+        d_x_psi, d_x_phi = rdt * (-td * cf * cp - pd * sp), rdt * td * sf * sp
+        d_y_psi, d_y_phi = rdt * (-td * cf * sp + pd * cp), -rdt * td * sf * cp
+        d_psi_phi = -dt_s * td * cf
+        for j in range(2 * k):
+            s_psi, s_phi = sens[k, 2, j], sens[k, 3, j]
+            sens[k + 1, 0, j] = sens[k, 0, j] + d_x_psi * s_psi + d_x_phi * s_phi
+            sens[k + 1, 1, j] = sens[k, 1, j] + d_y_psi * s_psi + d_y_phi * s_phi
+            sens[k + 1, 2, j] = s_psi + d_psi_phi * s_phi
+            sens[k + 1, 3, j] = s_phi
+        # d f / d (theta_dot, phi_dot) of this stage
+        sens[k + 1, 0, 2 * k], sens[k + 1, 0, 2 * k + 1] = -rdt * cf * sp, rdt * cp
+        sens[k + 1, 1, 2 * k], sens[k + 1, 1, 2 * k + 1] = rdt * cf * cp, rdt * sp
+        sens[k + 1, 2, 2 * k] = -dt_s * sf
+        sens[k + 1, 3, 2 * k + 1] = dt_s
     return states, sens
 
 
@@ -123,20 +136,23 @@ def optimum(
     ]
 
     best: Optimum | None = None
-    for z0 in initial:
-        result = minimize(
-            objective,
-            np.clip(z0, [b[0] for b in bounds], [b[1] for b in bounds]),
-            jac=gradient,
-            method="SLSQP",
-            bounds=bounds,
-            constraints=constraints,
-            options={"maxiter": 300, "ftol": 1e-12},
-        )
-        z = result.x
+
+    def keep(z: np.ndarray) -> None:
+        nonlocal best
         violation = max(np.abs(terminal(z)).max(), max(0.0, -inside(z).min()))
         if violation <= FEASIBILITY_TOLERANCE and (best is None or objective(z) < best.cost):
             best = Optimum(True, objective(z), z.reshape(n, 2), len(initial))
+
+    lower, upper = [b[0] for b in bounds], [b[1] for b in bounds]
+    for index, z0 in enumerate(initial):
+        z0 = np.clip(z0, lower, upper)
+        if index < len(warm_starts):  # a feasible warm start is a solution in its own right
+            keep(z0)
+        result = minimize(
+            objective, z0, jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
+            options={"maxiter": 300, "ftol": 1e-12},
+        )  # fmt: skip
+        keep(result.x)
     if best is None:
         return Optimum(False, float("inf"), np.zeros((n, 2)), len(initial))
     return best

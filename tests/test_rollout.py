@@ -128,10 +128,11 @@ def test_interpolated_control_at_a_node_is_the_stored_one(small_exact_table: Tab
 
 
 def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
-    """A few seeded random starts: the closed loop reaches whatever the optimiser reaches."""
+    """Seeded random starts: whatever the closed loop reaches, the optimiser reaches no dearer,
+    and on this coarse 21x21x15x9 table the median gap stays under 10 %."""
     cfg = small_exact_table.cfg
     rng = np.random.default_rng(7)
-    reached = 0
+    gaps = []
     for _ in range(6):
         start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
         start = (start[0] * 0.5, start[1] * 0.5, start[2] * 0.5, start[3])  # mostly reachable
@@ -139,8 +140,7 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
         warm = np.column_stack([path.theta_dot, path.phi_dot])
         best = optimum(cfg, start, guesses=4, warm_starts=[warm] if path.reached else [])
         if path.reached:  # then the start is feasible, and the optimum is no dearer
-            assert best.feasible and best.cost <= path.cost * (1 + 1e-9)
-            reached += 1
-        if path.feasible:  # a coarse 21x21x15x9 table: within 30 % (the benchmark measures
-            assert path.reached and path.cost <= 1.30 * best.cost  # the default table)
-    assert reached >= 4
+            assert path.feasible and best.feasible and best.cost <= path.cost * (1 + 1e-9)
+            gaps.append(path.cost / best.cost - 1)
+    assert len(gaps) >= 4
+    assert float(np.median(gaps)) < 0.10

@@ -1,0 +1,113 @@
+"""Backup kernel throughput and the cost of a build (SPEC §6, first row).
+
+    python benchmarks/build.py [--config tables/default.toml] [--repeats 3]
+
+Prints, in one run:
+- evaluations/s of the numba kernel on the config (median of repeats; one evaluation per
+  state, per control, per stage);
+- evaluations/s of the plain vectorised-NumPy backup (``solver.reference``) on a grid small
+  enough to finish in seconds, and the ratio of the two;
+- JIT compile time with an empty numba cache, and the load time from a warm cache;
+- wall time, peak resident memory and file size of ``python -m solver build`` of the config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from solver.backup import StageArrays, evaluations, solve
+from solver.config import load_config, parse_config
+from solver.reference import reference_solve
+
+SMALL_GRID = {"x": 11, "y": 11, "psi": 9, "phi": 7}
+
+
+def _small_config(text: str) -> str:
+    lines = []
+    for line in text.splitlines():
+        key = line.split("=")[0].strip()
+        if key in SMALL_GRID and line.strip().startswith(key) and "[" in line:
+            lo_hi = line.split("[", 1)[1].rsplit(",", 1)[0]
+            line = f"{key} = [{lo_hi}, {SMALL_GRID[key]}]"
+        lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+def _compile_seconds(cache_dir: str) -> float:
+    code = (
+        "import time; from solver.config import load_config; from solver.backup import "
+        "compile_kernels; print(compile_kernels(load_config('tables/default.toml')))"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    out.check_returncode()
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--config", default="tables/default.toml")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    cfg = load_config(args.config)
+    n_eval = evaluations(cfg)
+    print(
+        f"config {args.config}: states {cfg.state_shape}, controls {cfg.control_shape}, "
+        f"N = {cfg.stages}, {n_eval:.3g} evaluations per build; {os.cpu_count()} CPUs"
+    )
+
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _compile_seconds(cache)
+        warm = _compile_seconds(cache)
+    print(f"JIT compile: {cold:.2f} s with an empty cache, {warm:.3f} s from numba's cache")
+
+    arrays = StageArrays.allocate(cfg)
+    seconds = [solve(cfg, arrays) for _ in range(args.repeats)]
+    kernel_rate = n_eval / statistics.median(seconds)
+    print(
+        f"kernel: median {statistics.median(seconds):.3f} s per backup "
+        f"({', '.join(f'{s:.3f}' for s in seconds)}), {kernel_rate:.3g} evaluations/s"
+    )
+
+    small = parse_config(_small_config(cfg.source_toml), name="small")
+    started = time.perf_counter()
+    reference_solve(small)
+    numpy_seconds = time.perf_counter() - started
+    numpy_rate = evaluations(small) / numpy_seconds
+    small_arrays = StageArrays.allocate(small)
+    small_kernel = evaluations(small) / min(solve(small, small_arrays) for _ in range(3))
+    print(
+        f"NumPy reference on {small.state_shape} states: {numpy_seconds:.2f} s, "
+        f"{numpy_rate:.3g} evaluations/s (kernel on that grid: {small_kernel:.3g}/s)"
+    )
+    print(f"ratio kernel (default grid) / NumPy: {kernel_rate / numpy_rate:.0f}x")
+
+    with tempfile.TemporaryDirectory() as out:
+        code = (
+            "import resource, sys; from solver.cli import main; "
+            f"main(['build', {args.config!r}, '--out', {out!r}]); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        )
+        started = time.perf_counter()
+        result = subprocess.run(
+            [sys.executable, "-c", code], check=True, capture_output=True, text=True
+        )
+        wall = time.perf_counter() - started
+        peak_mb = int(result.stdout.strip().splitlines()[-1]) / 1024
+        size_mb = sum(p.stat().st_size for p in Path(out).glob("*.h5")) / 1e6
+    print(
+        f"build: {wall:.2f} s wall (process start, compile-cache load, backup, checksums, "
+        f"fsync), peak RSS {peak_mb:.0f} MB, file {size_mb:.1f} MB "
+        f"(limit 1.5 x size + 200 = {1.5 * size_mb + 200:.0f} MB)"
+    )
+
+
+if __name__ == "__main__":
+    main()
