@@ -16,6 +16,7 @@ import numba
 import numpy as np
 
 from solver.config import Config
+from solver.model import BOUND_TOLERANCE
 
 FEASIBILITY_TOLERANCE = 1e-7
 
@@ -83,8 +84,9 @@ def optimum(
 
     n = cfg.stages
     (td_b, pd_b) = cfg.control_bounds
-    lo = np.array([b.lo for b in cfg.state_bounds])
-    hi = np.array([b.hi for b in cfg.state_bounds])
+    # the model's bounds hold to BOUND_TOLERANCE of their width (solver.model.violation)
+    lo = np.array([b.lo - BOUND_TOLERANCE * b.width for b in cfg.state_bounds])
+    hi = np.array([b.hi + BOUND_TOLERANCE * b.width for b in cfg.state_bounds])
     goal = np.array(cfg.goal)
     w = cfg.phi_dot_weight
 

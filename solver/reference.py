@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from solver.config import Bounds, Config
+from solver.model import BOUND_TOLERANCE
 
 Arrays = dict[str, np.ndarray]
 
@@ -106,7 +107,7 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
 
 
 def _violation(value: np.ndarray, bounds: Bounds) -> np.ndarray:
-    return np.maximum(bounds.lo - value, value - bounds.hi) / (bounds.hi - bounds.lo)
+    return np.maximum(bounds.lo - value, value - bounds.hi) / bounds.width - BOUND_TOLERANCE
 
 
 def _interpolate(
