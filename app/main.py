@@ -15,9 +15,9 @@ import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import FastAPI, Query, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from prometheus_client import (
@@ -31,6 +31,7 @@ from prometheus_client import (
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import schemas
+from app.query import PARAMETERS, QueryError, parse_control_query
 from app.registry import Registry
 from app.settings import Settings
 from solver.config import STATE_AXES, InputError
@@ -232,24 +233,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response_model=schemas.Control,
         tags=["controls"],
         responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+        openapi_extra={"parameters": PARAMETERS},
     )
-    async def control(
-        name: str,
-        x: Annotated[float, Query(allow_inf_nan=False, description="[m]")],
-        y: Annotated[float, Query(allow_inf_nan=False, description="[m]")],
-        psi: Annotated[float, Query(allow_inf_nan=False, description="[rad]")],
-        phi: Annotated[float, Query(allow_inf_nan=False, description="[rad]")] = 0.0,
-        stage: int = 0,
-        method: schemas.Method = "reoptimised",
-    ) -> Response:
+    async def control(name: str, request: Request) -> Response:
         """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
         found = table_or_404(name)
         if isinstance(found, Response):
             return found
         try:
-            c = control_at(found, (x, y, psi, phi), stage, method)
+            query = parse_control_query(request.query_params)
+            c = control_at(found, query.state, query.stage, query.method)
+        except QueryError as exc:
+            return _error(422, ["query", exc.field], str(exc), exc.kind)
         except InputError as exc:
             return _error(422, ["query", exc.field], str(exc))
+        x, y, psi, phi = query.state
+        stage, method = query.stage, query.method
         cfg = found.cfg
         return _json(
             {

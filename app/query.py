@@ -1,0 +1,95 @@
+"""The query string of ``GET .../control``, parsed by hand.
+
+This is the hot endpoint: FastAPI's per-parameter validation costs more than the re-optimised
+control itself (measured by ``benchmarks/service.py``), so the six parameters are parsed here
+with the same rules and error shape as the rest of the API (422 naming the field), and
+declared to OpenAPI by ``PARAMETERS``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from solver.policy import METHODS
+
+_FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", False))
+
+
+@dataclass(frozen=True)
+class ControlQuery:
+    state: tuple[float, float, float, float]
+    stage: int
+    method: str
+
+
+class QueryError(ValueError):
+    def __init__(self, field: str, message: str, kind: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.kind = kind
+
+
+def parse_control_query(query: Mapping[str, str]) -> ControlQuery:
+    """The state, stage and method of a control request; ``QueryError`` names the field."""
+    values = []
+    for name, _, required in _FLOATS:
+        text = query.get(name)
+        if text is None:
+            if required:
+                raise QueryError(name, "Field required", "missing")
+            values.append(0.0)
+            continue
+        try:
+            value = float(text)
+        except ValueError:
+            raise QueryError(
+                name, f"Input should be a valid number, got {text!r}", "float_parsing"
+            ) from None
+        if not math.isfinite(value):
+            raise QueryError(
+                name, f"Input should be a finite number, got {text!r}", "finite_number"
+            )
+        values.append(value)
+    stage_text = query.get("stage", "0")
+    try:
+        stage = int(stage_text)
+    except ValueError:
+        raise QueryError(
+            "stage", f"Input should be a valid integer, got {stage_text!r}", "int_parsing"
+        ) from None
+    method = query.get("method", "reoptimised")
+    if method not in METHODS:
+        raise QueryError(
+            "method", "Input should be 'nearest', 'interpolated' or 'reoptimised'", "literal_error"
+        )
+    return ControlQuery((values[0], values[1], values[2], values[3]), stage, method)
+
+
+PARAMETERS: list[dict[str, Any]] = [
+    *(
+        {
+            "name": name,
+            "in": "query",
+            "required": required,
+            "description": f"{name} {unit}, a finite number",
+            "schema": {"type": "number", **({} if required else {"default": 0.0})},
+        }
+        for name, unit, required in _FLOATS
+    ),
+    {
+        "name": "stage",
+        "in": "query",
+        "required": False,
+        "description": "stages already spent, 0 <= stage <= N-1",
+        "schema": {"type": "integer", "default": 0},
+    },
+    {
+        "name": "method",
+        "in": "query",
+        "required": False,
+        "schema": {"type": "string", "enum": list(METHODS), "default": "reoptimised"},
+    },
+]

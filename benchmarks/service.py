@@ -1,0 +1,189 @@
+"""The service under load, over loopback (SPEC §6 rows 4-6).
+
+    python benchmarks/service.py [--tables tables] [--seconds 10] [--big]
+
+Starts a real uvicorn process (one worker) on a free loopback port and drives it with wrk
+(Debian's ``wrk``). Prints, in one run:
+- requests/s and p50/p99 latency of ``GET .../control`` (default method ``reoptimised``)
+  against ``GET /healthz`` served by the same process and settings, alternated three times,
+  with the median ratio;
+- p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
+- the worker's resident memory after start and its time from process start to ready;
+- with ``--big``: the same memory and start figures for a table of >= 1 GB, built here into a
+  temporary directory (not committed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+CONTROL = "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05"
+PATH_BODY = {"start": {"x": 0.0, "y": 0.0, "psi": 0.0, "phi": 0.0}}
+BIG_GRID = {"x": 61, "y": 61, "psi": 61, "phi": 29}  # 6.6e6 states x 10 stages x 16 B
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+class Server:
+    def __init__(self, tables: Path) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(tables)}
+        started = time.perf_counter()
+        self.process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "app.main:app",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+                "--no-access-log",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        while True:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if self.process.poll() is not None or time.perf_counter() - started > 120:
+                raise RuntimeError("the server did not become ready")
+            time.sleep(0.02)
+        self.ready_s = time.perf_counter() - started
+        self.rss_mb = _rss_mb(self.process.pid)
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(timeout=10)
+
+
+def wrk(url: str, seconds: int, connections: int, script: str | None = None) -> dict[str, float]:
+    command = ["wrk", "-t1", f"-c{connections}", f"-d{seconds}s", "--latency", url]
+    if script:
+        command[1:1] = ["-s", script]
+    out = subprocess.run(command, capture_output=True, text=True, check=True).stdout
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+
+    def percentile(p: str) -> float:
+        value, unit = re.search(rf"\s{p}%\s+([\d.]+)(us|ms|s)", out).groups()  # type: ignore[union-attr]
+        return float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
+
+    return {
+        "rate": rate,
+        "p50_ms": percentile("50"),
+        "p99_ms": percentile("99"),
+        "errors": int(errors.group(1)) if errors else 0,
+    }
+
+
+def _big_tables(directory: Path) -> Path:
+    text = Path("tables/default.toml").read_text()
+    for axis, n in BIG_GRID.items():
+        text = re.sub(rf"^{axis} = \[(.*), \d+\]$", rf"{axis} = [\1, {n}]", text, flags=re.M)
+    (directory / "big.toml").write_text(text)
+    subprocess.run(
+        [sys.executable, "-m", "solver", "build", str(directory / "big.toml")],
+        check=True,
+        stderr=subprocess.DEVNULL,
+    )
+    (directory / "big.toml").unlink()
+    return directory
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--tables", type=Path, default=Path("tables"))
+    parser.add_argument("--seconds", type=int, default=10)
+    parser.add_argument("--connections", type=int, default=8)
+    parser.add_argument("--big", action="store_true", help="also a >= 1 GB table")
+    args = parser.parse_args()
+
+    server = Server(args.tables)
+    print(
+        f"worker with {args.tables}: ready {server.ready_s:.2f} s after start, "
+        f"RSS {server.rss_mb:.0f} MB"
+    )
+    try:
+        trivial, control = [], []
+        for _ in range(3):
+            trivial.append(wrk(server.url + "/healthz", args.seconds, args.connections))
+            control.append(wrk(server.url + CONTROL, args.seconds, args.connections))
+        for name, runs in (("GET /healthz (trivial)", trivial), ("GET .../control", control)):
+            print(
+                f"{name:24} {statistics.median(r['rate'] for r in runs):8.0f} req/s, "
+                f"p50 {statistics.median(r['p50_ms'] for r in runs):.2f} ms, "
+                f"p99 {statistics.median(r['p99_ms'] for r in runs):.2f} ms, "
+                f"errors {sum(r['errors'] for r in runs)} ({args.connections} connections)"
+            )
+        ratios = [c["rate"] / t["rate"] for c, t in zip(control, trivial, strict=True)]
+        print(
+            f"control / trivial rate: median {statistics.median(ratios):.1%} "
+            f"({', '.join(f'{r:.1%}' for r in ratios)})"
+        )
+        with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as lua:
+            lua.write(
+                'wrk.method = "POST"\nwrk.headers["Content-Type"] = "application/json"\n'
+                f"wrk.body = '{json.dumps(PATH_BODY)}'\n"
+            )
+        path = wrk(server.url + "/v1/tables/default/path", args.seconds, 1, lua.name)
+        os.unlink(lua.name)
+        print(
+            f"POST .../path closed loop: p50 {path['p50_ms']:.2f} ms, p99 {path['p99_ms']:.2f} "
+            f"ms, {path['rate']:.0f} req/s (1 connection, latency seen by the client)"
+        )
+        print(f"worker RSS after the load: {_rss_mb(server.process.pid):.0f} MB")
+    finally:
+        server.stop()
+
+    if args.big:
+        with tempfile.TemporaryDirectory() as tmp:
+            directory = _big_tables(Path(tmp))
+            size_gb = sum(p.stat().st_size for p in directory.glob("*.h5")) / 1e9
+            big = Server(directory)
+            try:
+                httpx.get(
+                    big.url + "/v1/tables/big/control?x=0.3&y=0.2&psi=0&phi=0"
+                ).raise_for_status()
+                after = _rss_mb(big.process.pid)
+            finally:
+                big.stop()
+            print(
+                f"worker with a {size_gb:.2f} GB table: ready {big.ready_s:.2f} s after start, "
+                f"RSS {big.rss_mb:.0f} MB at ready, {after:.0f} MB after a control request"
+            )
+
+
+if __name__ == "__main__":
+    main()
