@@ -93,8 +93,9 @@ class Path(BaseModel):
     cost: float = Field(description="J = sum dt*(theta_dot^2 + w*phi_dot^2) (eq. 19)")
     energy: float = Field(description="sum dt*(omega_shaft^2 + omega_pendulum^2)")
     terminal_error: float = Field(description="distance from the last position to the goal [m]")
-    reached: bool
-    feasible: bool
+    reached: bool = Field(description="terminal_error is within the table's goal tolerance")
+    feasible: bool = Field(description="the goal can be reached from the start in time")
+    admissible: bool = Field(description="every state and control is inside its bounds")
 
 
 class TableList(BaseModel):

@@ -32,7 +32,7 @@ def _evaluate(args: tuple[str, tuple[float, ...]]) -> dict[str, float]:
     return {
         "optimum_feasible": best.feasible,
         "optimum_cost": best.cost,
-        "reached": path.terminal_error <= 1e-3,
+        "reached": path.terminal_error <= 1e-3 and path.admissible,
         "error_m": path.terminal_error,
         "cost": path.cost,
         "verdict": path.feasible,
@@ -89,7 +89,7 @@ def main() -> None:
     print(f"{len(rows)} random starts (seed {args.seed}), {seconds:.0f} s:")
     print(f"  optimiser reaches          {len(feasible)}")
     share = len(reached) / max(len(feasible), 1)
-    print(f"  closed loop within 1 mm    {len(reached)} of those ({share:.1%})")
+    print(f"  closed loop within 1 mm, in bounds {len(reached)} of those ({share:.1%})")
     if gaps.size:
         print(
             f"  cost gap median / p90 / max {np.median(gaps):.2%} / "

@@ -2,7 +2,9 @@
 
 - ``closed_loop``: feedback; at every stage the control is re-chosen at the true state
   (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (SPEC §3.3);
-  ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0);
+  ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0 is
+  <= 0), or the path itself proves it (it reaches the goal with admissible controls and
+  states: a certificate, whatever the interpolated V said);
 - ``open_loop``: the paper's "exact" trajectory: the grid path's control sequence applied to
   the model from the true start;
 - ``grid``: the paper's "approximated" trajectory: from the node nearest to the current point,
@@ -10,18 +12,25 @@
   For ``grid`` and ``open_loop``, ``feasible`` is the verdict stored at the start node.
 
 Every step goes through ``solver.model.step`` (eq. 10-11); the cost is eq. 19 and the energy
-``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13.
+``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13. ``admissible``
+says whether every state and control of the path is inside its bounds.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from solver.config import InputError
 from solver.grid import node_values
-from solver.model import stage_cost, step
+from solver.model import (
+    angle_violation,
+    control_violation,
+    position_violation,
+    stage_cost,
+    step,
+)
 from solver.policy import nearest_node, reoptimised
 from solver.table import Table
 
@@ -47,6 +56,7 @@ class Path:
     terminal_error: float
     reached: bool
     feasible: bool
+    admissible: bool
 
     def to_dict(self, table: str) -> dict[str, Any]:
         return {"table": table, **asdict(self)}
@@ -60,6 +70,10 @@ def rollout(table: Table, start: State, mode: str = "closed_loop") -> Path:
     table.cfg.check_state(start)
     if mode == "closed_loop":
         states, controls, feasible = _closed_loop(table, start)
+        path = _path(table, mode, start, states, controls, feasible)
+        if path.reached and path.admissible:
+            path = replace(path, feasible=True)
+        return path
     elif mode in ("grid", "open_loop"):
         states, controls, feasible = _grid(table, start)
         if mode == "open_loop":
@@ -98,6 +112,14 @@ def _grid(table: Table, start: State) -> tuple[list[State], list[tuple[float, fl
         controls.append(u)
         states.append(tuple(float(s) for s in step(*node, *u, table.problem)))  # type: ignore[arg-type]
     return states, controls, feasible
+
+
+def _admissible(table: Table, states: list[State], controls: list[tuple[float, float]]) -> bool:
+    p = table.problem
+    return all(
+        position_violation(x, y, p) <= 0.0 and angle_violation(psi, phi, p) <= 0.0
+        for x, y, psi, phi in states
+    ) and all(control_violation(td, pd, p) <= 0.0 for td, pd in controls)
 
 
 def _apply(table: Table, start: State, controls: list[tuple[float, float]]) -> list[State]:
@@ -144,4 +166,5 @@ def _path(
         terminal_error=error,
         reached=error <= cfg.goal_tolerance_m,
         feasible=feasible,
+        admissible=_admissible(table, states, controls),
     )

@@ -44,6 +44,16 @@ def test_every_rollout_obeys_the_model(small_exact_table: Table, mode: str) -> N
     )
     assert path.energy == pytest.approx(64 * path.cost)
     assert path.terminal_error == pytest.approx(math.hypot(path.x[-1] - 1, path.y[-1] - 1))
+    inside = all(
+        b.lo - 1e-6 * b.width <= v <= b.hi + 1e-6 * b.width
+        for state in states
+        for v, b in zip(state, cfg.state_bounds, strict=True)
+    ) and all(
+        b.lo - 1e-6 * b.width <= v <= b.hi + 1e-6 * b.width
+        for u in zip(path.theta_dot, path.phi_dot, strict=True)
+        for v, b in zip(u, cfg.control_bounds, strict=True)
+    )
+    assert path.admissible == inside
 
 
 def test_closed_loop_lands_on_the_goal_near_the_optimum(small_exact_table: Table) -> None:
