@@ -13,7 +13,8 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from solver.policy import control_at
+from solver.policy import METHODS, control_at
+from solver.rollout import rollout
 from solver.table import Table, TableError, open_table
 
 log = logging.getLogger("app.registry")
@@ -56,7 +57,9 @@ class Registry:
 
 
 def _warm_up(table: Table) -> None:
-    """One re-optimised control, so numba's compiled code is loaded before the first request."""
-    cfg = table.cfg
-    state = tuple((b.lo + b.hi) / 2 for b in cfg.state_bounds)
-    control_at(table, state, 0, "reoptimised")  # type: ignore[arg-type]
+    """A control by each method and a path, so numba's compiled code is loaded (or compiled)
+    before the first request rather than during it."""
+    state = tuple((b.lo + b.hi) / 2 for b in table.cfg.state_bounds)
+    for method in METHODS:
+        control_at(table, state, 0, method)  # type: ignore[arg-type]
+    rollout(table, state)  # type: ignore[arg-type]

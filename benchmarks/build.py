@@ -26,7 +26,7 @@ from solver.backup import StageArrays, evaluations, solve
 from solver.config import load_config, parse_config
 from solver.reference import reference_solve
 
-SMALL_GRID = {"x": 11, "y": 11, "psi": 9, "phi": 7}
+SMALL_GRID = {"x": 7, "y": 7, "psi": 7, "phi": 5}
 
 
 def _small_config(text: str) -> str:
@@ -90,10 +90,12 @@ def main() -> None:
     print(f"ratio kernel (default grid) / NumPy: {kernel_rate / numpy_rate:.0f}x")
 
     with tempfile.TemporaryDirectory() as out:
+        # VmHWM, the peak resident size of this process image (ru_maxrss would carry over
+        # the parent's peak across fork and exec)
         code = (
-            "import resource, sys; from solver.cli import main; "
+            "import re; from pathlib import Path; from solver.cli import main; "
             f"main(['build', {args.config!r}, '--out', {out!r}]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+            "print(re.search(r'VmHWM:\\s+(\\d+)', Path('/proc/self/status').read_text())[1])"
         )
         started = time.perf_counter()
         result = subprocess.run(

@@ -1,0 +1,35 @@
+# sphere-dp: the solver builds the default tables, the runtime stage serves them.
+#   docker build -t sphere-dp .                         (tables built into the image)
+#   docker build --build-arg BUILD_TABLES=0 -t sphere-dp .   (mount your own tables directory)
+#   docker run -p 8000:8000 sphere-dp
+#   docker run -p 8000:8000 -v "$PWD/tables:/srv/tables:ro" sphere-dp
+# Mount a directory, not a single file, so an atomically replaced table stays visible.
+
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 NUMBA_CACHE_DIR=/var/cache/numba
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY solver ./solver
+COPY app ./app
+RUN pip install .
+COPY tables/*.toml /srv/tables/
+ARG BUILD_TABLES=1
+# Build the tables and compile every kernel once, so the runtime starts from numba's cache.
+RUN mkdir -p /var/cache/numba \
+    && if [ "$BUILD_TABLES" = "1" ]; then python -m solver build /srv/tables/*.toml; fi \
+    && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables'))"
+
+FROM python:3.11-slim AS runtime
+ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
+    NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables
+RUN useradd --system --uid 10001 --no-create-home sphere
+COPY --from=build /opt/venv /opt/venv
+COPY --from=build --chown=sphere /var/cache/numba /var/cache/numba
+COPY --from=build /srv/tables /srv/tables
+USER sphere
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+CMD ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
