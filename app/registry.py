@@ -10,9 +10,11 @@ does not read every byte.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from solver.backup import StageArrays
+from solver.config import Axis
 from solver.policy import METHODS, control_at
 from solver.rollout import rollout
 from solver.table import Table, TableError, open_table
@@ -57,9 +59,18 @@ class Registry:
 
 
 def _warm_up(table: Table) -> None:
-    """A control by each method and a path, so numba's compiled code is loaded (or compiled)
-    before the first request rather than during it."""
-    state = tuple((b.lo + b.hi) / 2 for b in table.cfg.state_bounds)
+    """A control by each method and a path on a 2x2x2x2 stand-in with the table's config and
+    array types (read-only float32), so numba's compiled code is loaded (or compiled) before
+    the first request, without touching the table's own pages."""
+    cfg = replace(table.cfg, state_grid=tuple(Axis(a.lo, a.hi, 2) for a in table.cfg.state_grid))
+    arrays = StageArrays.allocate(cfg)
+    arrays.feasibility.fill(-1.0)
+    for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
+        array.fill(0.0)
+    for array in (arrays.cost_to_go, arrays.feasibility, arrays.theta_dot, arrays.phi_dot):
+        array.flags.writeable = False
+    stand_in = Table(cfg, arrays)
+    state = tuple((b.lo + b.hi) / 2 for b in cfg.state_bounds)
     for method in METHODS:
-        control_at(table, state, 0, method)  # type: ignore[arg-type]
-    rollout(table, state)  # type: ignore[arg-type]
+        control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
+    rollout(stand_in, state)  # type: ignore[arg-type]

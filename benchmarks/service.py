@@ -40,11 +40,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _rss_mb(pid: int) -> float:
+def _rss_mb(pid: int, field: str = "VmRSS") -> float:
+    """Resident memory; ``RssAnon`` is the private part, ``RssFile`` the mapped-file part
+    (the tables' pages, shared with other workers and reclaimable by the kernel)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(field + ":"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS")
+    raise RuntimeError(f"no {field}")
+
+
+def _memory(pid: int) -> str:
+    return (
+        f"RSS {_rss_mb(pid):.0f} MB (anonymous {_rss_mb(pid, 'RssAnon'):.0f} MB, "
+        f"file-backed {_rss_mb(pid, 'RssFile'):.0f} MB)"
+    )
 
 
 class Server:
@@ -81,7 +90,7 @@ class Server:
                 raise RuntimeError("the server did not become ready")
             time.sleep(0.02)
         self.ready_s = time.perf_counter() - started
-        self.rss_mb = _rss_mb(self.process.pid)
+        self.memory = _memory(self.process.pid)
 
     def stop(self) -> None:
         self.process.terminate()
@@ -131,10 +140,7 @@ def main() -> None:
     args = parser.parse_args()
 
     server = Server(args.tables)
-    print(
-        f"worker with {args.tables}: ready {server.ready_s:.2f} s after start, "
-        f"RSS {server.rss_mb:.0f} MB"
-    )
+    print(f"worker with {args.tables}: ready {server.ready_s:.2f} s after start, {server.memory}")
     try:
         trivial, control = [], []
         for _ in range(3):
@@ -163,7 +169,7 @@ def main() -> None:
             f"POST .../path closed loop: p50 {path['p50_ms']:.2f} ms, p99 {path['p99_ms']:.2f} "
             f"ms, {path['rate']:.0f} req/s (1 connection, latency seen by the client)"
         )
-        print(f"worker RSS after the load: {_rss_mb(server.process.pid):.0f} MB")
+        print(f"worker after the load: {_memory(server.process.pid)}")
     finally:
         server.stop()
 
@@ -176,12 +182,12 @@ def main() -> None:
                 httpx.get(
                     big.url + "/v1/tables/big/control?x=0.3&y=0.2&psi=0&phi=0"
                 ).raise_for_status()
-                after = _rss_mb(big.process.pid)
+                after = _memory(big.process.pid)
             finally:
                 big.stop()
             print(
                 f"worker with a {size_gb:.2f} GB table: ready {big.ready_s:.2f} s after start, "
-                f"RSS {big.rss_mb:.0f} MB at ready, {after:.0f} MB after a control request"
+                f"{big.memory} at ready; {after} after a control request"
             )
 
 
