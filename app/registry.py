@@ -62,7 +62,8 @@ def _warm_up(table: Table) -> None:
     """A control by each method and a path on a 2x2x2x2 stand-in with the table's config and
     array types (read-only float32), so numba's compiled code is loaded (or compiled) before
     the first request, without touching the table's own pages."""
-    cfg = replace(table.cfg, state_grid=tuple(Axis(a.lo, a.hi, 2) for a in table.cfg.state_grid))
+    x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in table.cfg.state_grid)
+    cfg = replace(table.cfg, state_grid=(x, y, psi, phi))
     arrays = StageArrays.allocate(cfg)
     arrays.feasibility.fill(-1.0)
     for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
