@@ -280,13 +280,17 @@ def _integer(table: dict[str, Any], label: str, minimum: int, default: int | Non
     return value
 
 
-def _pair(table: dict[str, Any], label: str) -> tuple[float, float]:
-    key = _leaf(label)
-    value = table.get(key)
+def _list(table: dict[str, Any], label: str, length: int, shape: str) -> list[Any]:
+    value = table.get(_leaf(label))
     if value is None:
         raise ConfigError(f"{label}: missing")
-    if not isinstance(value, list) or len(value) != 2:
-        raise ConfigError(f"{label}: must be a list of two numbers, got {value!r}")
+    if not isinstance(value, list) or len(value) != length:
+        raise ConfigError(f"{label}: must be {shape}, got {value!r}")
+    return value
+
+
+def _pair(table: dict[str, Any], label: str) -> tuple[float, float]:
+    value = _list(table, label, 2, "a list of two numbers")
     return _as_number(value[0], f"{label}[0]"), _as_number(value[1], f"{label}[1]")
 
 
@@ -298,12 +302,7 @@ def _bounds(table: dict[str, Any], label: str) -> Bounds:
 
 
 def _axis(table: dict[str, Any], label: str, bounds: Bounds, min_points: int) -> Axis:
-    key = _leaf(label)
-    value = table.get(key)
-    if value is None:
-        raise ConfigError(f"{label}: missing")
-    if not isinstance(value, list) or len(value) != 3:
-        raise ConfigError(f"{label}: must be [lo, hi, n], got {value!r}")
+    value = _list(table, label, 3, "[lo, hi, n]")
     lo = _as_number(value[0], f"{label}[0] (lo)")
     hi = _as_number(value[1], f"{label}[1] (hi)")
     n = value[2]
