@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -13,7 +17,7 @@ import pytest
 from solver import backup, table
 from solver.backup import StageArrays, solve
 from solver.table import DATASETS, SCHEMA_VERSION, TableError, build_table, open_table
-from tests.conftest import small_config
+from tests.conftest import ROOT, small_config
 
 CFG = small_config("tiny", mode="exact", horizon_s=8.0)
 
@@ -134,3 +138,30 @@ def test_failed_build_leaves_the_old_table_and_no_temporary(built: Path, monkeyp
     assert built.read_bytes() == before
     assert sorted(os.listdir(built.parent)) == ["tiny.h5"]
     assert backup.solve is not explode  # only the table module's reference was replaced
+
+
+def test_build_killed_midway_leaves_the_old_table(built: Path) -> None:
+    """SIGKILL during a build: the table under the final name is the old one, intact."""
+    before = built.read_bytes()
+    config = built.parent / "tiny.toml"
+    config.write_text(
+        small_config(
+            "tiny", nx=41, ny=41, npsi=31, nphi=15, ntd=16, npd=15, stages=10, horizon_s=10.0
+        ).source_toml
+    )
+    process = subprocess.Popen(
+        [sys.executable, "-m", "solver", "build", str(config)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while not list(built.parent.glob(".tiny.h5.*.tmp")):
+        assert process.poll() is None and time.monotonic() < deadline, "build ended too soon"
+        time.sleep(0.01)
+    time.sleep(0.3)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert built.read_bytes() == before
+    open_table(built, verify=True)
+    assert [p.name for p in built.parent.glob("*.h5")] == ["tiny.h5"]
