@@ -15,11 +15,13 @@ import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import Response
+from fastapi.responses import FileResponse, Response
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
@@ -40,6 +42,7 @@ from solver.rollout import rollout
 from solver.table import Table
 
 log = logging.getLogger("app")
+STATIC_DIR = Path(__file__).parent / "static"
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -194,6 +197,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def unexpected(request: Request, exc: Exception) -> Response:  # pragma: no cover
         log.exception("unexpected error on %s", request.url.path)
         return _error(500, [], "internal error", "internal")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    async def viewer() -> FileResponse:
+        """The viewer page (``app/static``): tables, paths and cost-to-go, drawn."""
+        return FileResponse(STATIC_DIR / "index.html")
 
     @app.get("/healthz", tags=["operations"])
     async def healthz() -> dict[str, str]:

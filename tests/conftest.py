@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+import httpx
 import pytest
 
 from solver.config import Config, parse_config
@@ -84,3 +92,45 @@ def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
         solver="rollout_refine = 2",
     )
     return build_table(cfg, tmp_path_factory.mktemp("tables") / "small_exact.h5")
+
+
+@contextmanager
+def uvicorn_serving(directory: Path) -> Iterator[str]:
+    """A real uvicorn process on a free loopback port serving ``directory``; yields its URL."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(directory), "PYTHONPATH": str(ROOT)}
+    command = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "app.main:app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+    ]
+    process = subprocess.Popen(
+        command, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if process.poll() is not None:
+                raise RuntimeError(process.stdout.read().decode() if process.stdout else "exited")
+            if time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not become ready in 60 s")
+            time.sleep(0.2)
+        yield url
+    finally:
+        process.terminate()
+        process.wait(timeout=10)

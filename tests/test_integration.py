@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,44 +10,15 @@ import pytest
 
 from solver.rollout import rollout
 from solver.table import build_table, open_table
-from tests.conftest import ROOT, small_config
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.conftest import small_config, uvicorn_serving
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
     directory = tmp_path_factory.mktemp("uvicorn")
     build_table(small_config("live", horizon_s=8.0), directory / "live.h5")
-    port = _free_port()
-    env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(directory), "PYTHONPATH": str(ROOT)}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
-         "--port", str(port), "--log-level", "warning"],
-        env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if process.poll() is not None:
-                raise RuntimeError(process.stdout.read().decode() if process.stdout else "exited")
-            time.sleep(0.2)
-        else:
-            raise RuntimeError("uvicorn did not become ready in 60 s")
+    with uvicorn_serving(directory) as url:
         yield url, directory / "live.h5"
-    finally:
-        process.terminate()
-        process.wait(timeout=10)
 
 
 def test_path_over_http_equals_the_solvers_rollout(server: tuple[str, Path]) -> None:
