@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, sync_playwright
 
-from solver.table import build_table
+from solver.table import Table, build_table
 from tests.conftest import small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"
@@ -25,27 +25,14 @@ FLAGS = [
 
 
 @pytest.fixture(scope="module")
-def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> Iterator[str]:
     directory = tmp_path_factory.mktemp("viewer")
-    build_table(
-        small_config(
-            "default",
-            stages=10,
-            horizon_s=10.0,
-            nx=21,
-            ny=21,
-            npsi=15,
-            nphi=9,
-            ntd=12,
-            npd=11,
-            solver="rollout_refine = 2",
-        ),
-        directory / "default.h5",
+    assert small_exact_table.path is not None
+    (directory / "default.h5").write_bytes(small_exact_table.path.read_bytes())
+    paper = small_config(
+        "paper", mode="paper", stages=10, horizon_s=10.0, solver='lookup = "nearest"'
     )
-    build_table(
-        small_config("paper", mode="paper", stages=10, horizon_s=10.0, solver='lookup = "nearest"'),
-        directory / "paper.h5",
-    )
+    build_table(paper, directory / "paper.h5")
     with uvicorn_serving(directory) as served:
         yield served
 
