@@ -7,6 +7,7 @@ import math
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -273,3 +274,26 @@ def test_empty_directory_is_not_ready(tmp_path: Path) -> None:
         assert ready.status_code == 503 and ready.json()["ready"] is False
         assert client.get("/v1/tables").json() == {"tables": []}
         assert client.get("/healthz").status_code == 200
+
+
+def test_random_admissible_requests_never_fail(client: TestClient, table: Table) -> None:
+    """Seeded random states, stages and methods inside the region: always a 200 with finite
+    numbers (JSON's encoder refuses NaN and Infinity, so a non-finite value would be a 500)."""
+    rng = np.random.default_rng(11)
+    cfg = table.cfg
+    for _ in range(60):
+        state = [float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds]
+        stage = int(rng.integers(cfg.stages))
+        method = str(rng.choice(["nearest", "interpolated", "reoptimised"]))
+        params = dict(zip(("x", "y", "psi", "phi"), state, strict=True))
+        control = client.get(
+            "/v1/tables/small_exact/control", params={**params, "stage": stage, "method": method}
+        )
+        assert control.status_code == 200, control.text
+        body = control.json()
+        assert math.isfinite(body["theta_dot"]) and math.isfinite(body["phi_dot"])
+        assert body["feasible"] == (body["cost_to_go"] is not None)
+        mode = str(rng.choice(["closed_loop", "open_loop", "grid"]))
+        path = client.post("/v1/tables/small_exact/path", json={"start": params, "mode": mode})
+        assert path.status_code == 200, path.text
+        assert all(math.isfinite(v) for v in path.json()["x"] + path.json()["theta_dot"])
