@@ -24,11 +24,12 @@ RUN mkdir -p /var/cache/numba \
 FROM python:3.11-slim AS runtime
 ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables
-RUN useradd --system --uid 10001 --no-create-home sphere
+RUN groupadd --system --gid 10001 sphere \
+    && useradd --system --uid 10001 --gid 10001 --no-create-home sphere
 COPY --from=build /opt/venv /opt/venv
-COPY --from=build --chown=sphere /var/cache/numba /var/cache/numba
+COPY --from=build --chown=10001:10001 /var/cache/numba /var/cache/numba
 COPY --from=build /srv/tables /srv/tables
-USER sphere
+USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]

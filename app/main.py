@@ -13,7 +13,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, MutableMapping
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -50,14 +50,22 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 
 
-def _json(content: Any, status_code: int = 200) -> Response:
+def _json(
+    content: Any, status_code: int = 200, headers: Mapping[str, str] | None = None
+) -> Response:
     """JSON without the encoder's round trip through pydantic: the bodies are plain data."""
     body = json.dumps(content, separators=(",", ":"), allow_nan=False).encode()
-    return Response(body, status_code=status_code, media_type="application/json")
+    return Response(body, status_code=status_code, media_type="application/json", headers=headers)
 
 
-def _error(status_code: int, loc: list[Any], msg: str, kind: str = "value_error") -> Response:
-    return _json({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code)
+def _error(
+    status_code: int,
+    loc: list[Any],
+    msg: str,
+    kind: str = "value_error",
+    headers: Mapping[str, str] | None = None,
+) -> Response:
+    return _json({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code, headers)
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -191,7 +199,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
-        return _error(exc.status_code, ["path"], str(exc.detail), "http_error")
+        loc = ["body"] if exc.status_code == 400 else ["path"]  # 400: a body that is not JSON
+        return _error(exc.status_code, loc, str(exc.detail), "http_error", exc.headers)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> Response:  # pragma: no cover
@@ -282,6 +291,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=f"Controls for a batch of states, columnar; at most {settings.max_batch} "
         "states (``SPHERE_DP_MAX_BATCH``), 413 beyond.",
         responses={
+            400: {"model": schemas.Problem},
             404: {"model": schemas.Problem},
             413: {"model": schemas.Problem},
             422: {"model": schemas.Problem},
@@ -332,7 +342,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "/v1/tables/{name}/path",
         response_model=schemas.Path,
         tags=["paths"],
-        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+        responses={
+            400: {"model": schemas.Problem},
+            404: {"model": schemas.Problem},
+            413: {"model": schemas.Problem},
+            422: {"model": schemas.Problem},
+        },
     )
     async def path(name: str, request: schemas.PathRequest) -> Response:
         """The full path from ``start`` at stage 0 (N controls, N+1 states)."""

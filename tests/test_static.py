@@ -1,9 +1,10 @@
-"""ruff (lint and format) and mypy over the code, as part of the test run (SPEC §7)."""
+"""ruff (lint and format), mypy and hadolint over the code, as part of the test run (SPEC §7)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -24,4 +25,10 @@ def test_ruff(args: list[str]) -> None:
 
 def test_mypy() -> None:
     result = _run(sys.executable, "-m", "mypy")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_hadolint() -> None:
+    hadolint = Path(sys.executable).parent / "hadolint"
+    result = _run(str(hadolint), "Dockerfile")
     assert result.returncode == 0, result.stdout + result.stderr
