@@ -9,6 +9,7 @@ that cannot reach the goal in time is a 200 with ``feasible: false``.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import math
@@ -160,9 +161,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         registry = Registry.load(settings.tables_dir)
         app.state.registry = registry
-        app.state.metadata = {name: t.metadata() for name, t in registry.tables.items()}
         metrics.tables.set(len(registry.tables))
+        watcher = None
+        if settings.reload_interval_s > 0 and settings.tables_dir.is_dir():
+            watcher = asyncio.create_task(watch(registry))
         yield
+        if watcher:
+            watcher.cancel()
+
+    async def watch(registry: Registry) -> None:
+        """Hot reload: rescan the tables directory every ``reload_interval_s``."""
+        while True:
+            await asyncio.sleep(settings.reload_interval_s)
+            try:
+                if await asyncio.to_thread(registry.refresh):
+                    metrics.tables.set(len(registry.tables))
+            except Exception:  # pragma: no cover - a scan must never stop the service
+                log.exception("rescanning %s failed", registry.directory)
 
     app = FastAPI(
         title="sphere-dp",
@@ -172,7 +187,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         debug=False,
     )
     app.state.registry = Registry(settings.tables_dir)
-    app.state.metadata = {}
     app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes, metrics=metrics)
 
     def table_or_404(name: str) -> Table | Response:
@@ -225,7 +239,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         body = {
             "ready": registry.ready,
             "tables": {
-                n: {"built_at": t.attrs.get("built_at"), "path": str(t.path)}
+                n: {
+                    "built_at": t.attrs.get("built_at"),
+                    "build": t.attrs.get("checksums", {}).get("cost_to_go", "")[:12],
+                    "path": str(t.path),
+                }
                 for n, t in registry.tables.items()
             },
             "skipped": registry.skipped,
@@ -238,14 +256,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/v1/tables", response_model=schemas.TableList, tags=["tables"])
     async def list_tables() -> Response:
-        return _json({"tables": list(app.state.metadata.values())})
+        return _json({"tables": list(app.state.registry.metadata.values())})
 
     @app.get("/v1/tables/{name}", tags=["tables"], responses={404: {"model": schemas.Problem}})
     async def table_metadata(name: str) -> Response:
         found = table_or_404(name)
         if isinstance(found, Response):
             return found
-        return _json(app.state.metadata[name])
+        return _json(app.state.registry.metadata[name])
 
     @app.get(
         "/v1/tables/{name}/control",

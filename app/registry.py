@@ -1,10 +1,16 @@
-"""The tables served: every valid ``*.h5`` in the tables directory, memory-mapped at start.
+"""The tables served: every valid ``*.h5`` in the tables directory, memory-mapped.
 
 Each file is validated by ``solver.table.open_table`` (schema version, embedded config,
 dataset presence, dtype, shape, contiguous layout, extent within the file) and mapped
 read-only with numpy after its h5py handle is closed. A file that fails is skipped with a log
 line naming it and the reason; checksums are left to ``python -m solver verify`` so that start
 does not read every byte.
+
+Hot reload: ``refresh`` rescans the directory and opens every file whose inode, size or mtime
+changed (a table replaced by atomic rename, as ``solver build`` writes them). A sound
+replacement is swapped in by replacing the dict of tables, so a request that already holds the
+old ``Table`` finishes on the old mapping; a broken one is refused with a log line and the old
+build stays served. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from solver.backup import StageArrays
 from solver.config import Axis
@@ -26,7 +33,9 @@ log = logging.getLogger("app.registry")
 class Registry:
     directory: Path
     tables: dict[str, Table] = field(default_factory=dict)
+    metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
+    _stamps: dict[str, tuple[int, int, int]] = field(default_factory=dict)
 
     @classmethod
     def load(cls, directory: Path) -> Registry:
@@ -34,24 +43,49 @@ class Registry:
         if not directory.is_dir():
             log.error("tables directory %s does not exist: serving no tables", directory)
             return registry
-        for path in sorted(directory.glob("*.h5")):
-            try:
-                table = open_table(path)
-                _warm_up(table)
-            except TableError as exc:
-                registry.skipped[path.name] = str(exc)
-                log.error("skipping table %s: %s", path, exc)
-                continue
-            registry.tables[table.cfg.name] = table
-            log.info(
-                "serving table %r from %s (built %s)",
-                table.cfg.name,
-                path,
-                table.attrs.get("built_at"),
-            )
+        registry.refresh()
         if not registry.tables:
             log.error("no valid table in %s", directory)
         return registry
+
+    def refresh(self) -> bool:
+        """Open the files that are new or changed since the last call; True if any was."""
+        changed = False
+        for path in sorted(self.directory.glob("*.h5")):
+            try:
+                info = path.stat()
+            except OSError:
+                continue
+            stamp = (info.st_ino, info.st_size, info.st_mtime_ns)
+            if self._stamps.get(path.name) == stamp:
+                continue
+            self._stamps[path.name] = stamp
+            changed = True
+            self._open(path)
+        return changed
+
+    def _open(self, path: Path) -> None:
+        try:
+            table = open_table(path)
+            _warm_up(table)
+        except (TableError, OSError) as exc:
+            self.skipped[path.name] = str(exc)
+            if path.stem in self.tables:
+                log.error(
+                    "refusing the replacement of table %r: %s; still serving the build of %s",
+                    path.stem,
+                    exc,
+                    self.tables[path.stem].attrs.get("built_at"),
+                )
+            else:
+                log.error("skipping table %s: %s", path, exc)
+            return
+        self.skipped.pop(path.name, None)
+        name = table.cfg.name
+        verb = "reloaded" if name in self.tables else "serving"
+        self.metadata = {**self.metadata, name: table.metadata()}
+        self.tables = {**self.tables, name: table}  # one reference swap: readers see either
+        log.info("%s table %r from %s (built %s)", verb, name, path, table.attrs.get("built_at"))
 
     @property
     def ready(self) -> bool:

@@ -4,15 +4,21 @@ and the reason, and the sound tables are served."""
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 
+from app.main import create_app
 from app.registry import Registry
-from solver.table import SCHEMA_VERSION, Table
+from app.settings import Settings
+from solver.table import SCHEMA_VERSION, Table, build_table
+from tests.conftest import small_config
 
 
 def test_broken_files_are_skipped_and_named(
@@ -60,3 +66,50 @@ def test_empty_and_absent_directories(tmp_path: Path, caplog: pytest.LogCaptureF
     messages = [r.getMessage() for r in caplog.records]
     assert f"no valid table in {tmp_path}" in messages
     assert any("does not exist" in m and "absent" in m for m in messages)
+
+
+def test_hot_reload_swaps_sound_builds_and_refuses_broken_ones(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A table replaced by atomic rename is served without a restart and without a failed
+    request; a broken replacement is refused with a log line and the old build stays."""
+    live = tmp_path / "live.h5"
+    build_table(small_config("live", horizon_s=8.0, nx=6), live)
+    settings = Settings(tables_dir=tmp_path, reload_interval_s=0.05)
+    with (
+        caplog.at_level(logging.INFO, logger="app.registry"),
+        TestClient(create_app(settings)) as client,
+    ):
+        first = client.get("/readyz").json()["tables"]["live"]["build"]
+        assert client.get("/v1/tables/live").json()["state_shape"][0] == 6
+
+        build_table(small_config("live", horizon_s=8.0, nx=9), live)  # tmp file, then rename
+        deadline = time.monotonic() + 10
+        while client.get("/v1/tables/live").json()["state_shape"][0] != 9:
+            response = client.get("/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0})
+            assert response.status_code == 200  # served throughout, old build or new
+            assert time.monotonic() < deadline, "the new build was not picked up"
+            time.sleep(0.02)
+        second = client.get("/readyz").json()["tables"]["live"]["build"]
+        assert second != first
+
+        junk = tmp_path / ".live.h5.junk.tmp"
+        junk.write_bytes(b"half a table" * 100)
+        os.replace(junk, live)
+        deadline = time.monotonic() + 10
+        while "live.h5" not in client.get("/readyz").json()["skipped"]:
+            assert time.monotonic() < deadline, "the broken replacement was not noticed"
+            time.sleep(0.02)
+        ready = client.get("/readyz").json()
+        assert ready["tables"]["live"]["build"] == second and ready["ready"] is True
+        assert (
+            client.get("/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0}).status_code
+            == 200
+        )
+    refusals = [
+        r.getMessage() for r in caplog.records if "refusing the replacement" in r.getMessage()
+    ]
+    assert (
+        len(refusals) == 1 and "'live'" in refusals[0] and "not a readable HDF5 file" in refusals[0]
+    )
+    assert any("reloaded table 'live'" in r.getMessage() for r in caplog.records)
