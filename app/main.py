@@ -162,18 +162,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         registry = Registry.load(settings.tables_dir)
         app.state.registry = registry
         metrics.tables.set(len(registry.tables))
-        watcher = None
-        if settings.reload_interval_s > 0 and settings.tables_dir.is_dir():
-            watcher = asyncio.create_task(watch(registry))
+        watcher = asyncio.create_task(watch(registry))
         yield
-        if watcher:
-            watcher.cancel()
+        watcher.cancel()
 
     async def watch(registry: Registry) -> None:
-        """Hot reload: rescan the tables directory every ``reload_interval_s``."""
+        """Check the checksums of the tables loaded at start, then hot reload: rescan the
+        tables directory every ``reload_interval_s``."""
         while True:
-            await asyncio.sleep(settings.reload_interval_s)
             try:
+                if await asyncio.to_thread(registry.verify_pending):
+                    metrics.tables.set(len(registry.tables))
+                if settings.reload_interval_s <= 0 or not registry.directory.is_dir():
+                    return
+                await asyncio.sleep(settings.reload_interval_s)
                 if await asyncio.to_thread(registry.refresh):
                     metrics.tables.set(len(registry.tables))
             except Exception:  # pragma: no cover - a scan must never stop the service

@@ -3,14 +3,15 @@
 Each file is validated by ``solver.table.open_table`` (schema version, embedded config,
 dataset presence, dtype, shape, contiguous layout, extent within the file) and mapped
 read-only with numpy after its h5py handle is closed. A file that fails is skipped with a log
-line naming it and the reason; checksums are left to ``python -m solver verify`` so that start
-does not read every byte.
+line naming it and the reason. Checksums are checked after start, in the background
+(``verify_pending``), so that start does not wait to read every byte: a table whose bytes do not
+match is then withdrawn with a log line.
 
 Hot reload: ``refresh`` rescans the directory and opens every file whose inode, size or mtime
-changed (a table replaced by atomic rename, as ``solver build`` writes them). A sound
-replacement is swapped in by replacing the dict of tables, so a request that already holds the
-old ``Table`` finishes on the old mapping; a broken one is refused with a log line and the old
-build stays served. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
+changed (a table replaced by atomic rename, as ``solver build`` writes them), checksums
+included. A sound replacement is swapped in by replacing the dict of tables, so a request that
+already holds the old ``Table`` finishes on the old mapping; a broken one is refused with a log
+line and the old build stays served. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from solver.backup import StageArrays
 from solver.config import Axis
 from solver.policy import METHODS, control_at
 from solver.rollout import rollout
-from solver.table import Table, TableError, open_table
+from solver.table import Table, TableError, open_table, verify_checksums
 
 log = logging.getLogger("app.registry")
 
@@ -36,6 +37,7 @@ class Registry:
     metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
     _stamps: dict[str, tuple[int, int, int]] = field(default_factory=dict)
+    _unverified: list[str] = field(default_factory=list)
 
     @classmethod
     def load(cls, directory: Path) -> Registry:
@@ -43,12 +45,13 @@ class Registry:
         if not directory.is_dir():
             log.error("tables directory %s does not exist: serving no tables", directory)
             return registry
-        registry.refresh()
+        registry.refresh(verify=False)
+        registry._unverified = list(registry.tables)
         if not registry.tables:
             log.error("no valid table in %s", directory)
         return registry
 
-    def refresh(self) -> bool:
+    def refresh(self, verify: bool = True) -> bool:
         """Open the files that are new or changed since the last call; True if any was."""
         changed = False
         for path in sorted(self.directory.glob("*.h5")):
@@ -61,12 +64,32 @@ class Registry:
                 continue
             self._stamps[path.name] = stamp
             changed = True
-            self._open(path)
+            self._open(path, verify)
         return changed
 
-    def _open(self, path: Path) -> None:
+    def verify_pending(self) -> bool:
+        """Check the checksums of the tables served since start unchecked; withdraw any whose
+        bytes do not match. True if one was withdrawn."""
+        withdrawn = False
+        while self._unverified:
+            name = self._unverified.pop()
+            table = self.tables.get(name)
+            if table is None:
+                continue
+            try:
+                verify_checksums(table)
+            except TableError as exc:
+                assert table.path is not None
+                self.skipped[table.path.name] = str(exc)
+                self.tables = {n: t for n, t in self.tables.items() if n != name}
+                self.metadata = {n: m for n, m in self.metadata.items() if n != name}
+                log.error("withdrawing table %r: %s", name, exc)
+                withdrawn = True
+        return withdrawn
+
+    def _open(self, path: Path, verify: bool) -> None:
         try:
-            table = open_table(path)
+            table = open_table(path, verify=verify)
             _warm_up(table)
         except (TableError, OSError) as exc:
             self.skipped[path.name] = str(exc)

@@ -226,11 +226,16 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
         raise TableError(f"{path}: {exc}") from exc
     table = Table(cfg, arrays, attrs, path)
     if verify:
-        for name, array in _arrays_of(arrays).items():
-            expected = attrs["checksums"].get(name)
-            if _sha256(array) != expected:
-                raise TableError(f"{path}: dataset {name!r} does not match its sha256 checksum")
+        verify_checksums(table)
     return table
+
+
+def verify_checksums(table: Table) -> None:
+    """Recompute every dataset's sha256 over the mapping; ``TableError`` names the first that
+    does not match what the writer recorded."""
+    for name, array in _arrays_of(table.arrays).items():
+        if _sha256(array) != table.attrs.get("checksums", {}).get(name):
+            raise TableError(f"{table.path}: dataset {name!r} does not match its sha256 checksum")
 
 
 def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:

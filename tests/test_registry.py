@@ -113,3 +113,33 @@ def test_hot_reload_swaps_sound_builds_and_refuses_broken_ones(
         len(refusals) == 1 and "'live'" in refusals[0] and "not a readable HDF5 file" in refusals[0]
     )
     assert any("reloaded table 'live'" in r.getMessage() for r in caplog.records)
+
+
+def test_a_flipped_byte_is_withdrawn_after_start(
+    tmp_path: Path, small_exact_table: Table, caplog: pytest.LogCaptureFixture
+) -> None:
+    assert small_exact_table.path is not None
+    for name in ("good", "flipped"):
+        shutil.copy(small_exact_table.path, tmp_path / f"{name}.h5")
+    with h5py.File(tmp_path / "flipped.h5") as f:
+        offset = f["phi_dot"].id.get_offset()
+    with open(tmp_path / "flipped.h5", "r+b") as fh:
+        fh.seek(offset + 1000)
+        byte = fh.read(1)
+        fh.seek(offset + 1000)
+        fh.write(bytes([byte[0] ^ 0x01]))
+    settings = Settings(tables_dir=tmp_path, reload_interval_s=0)
+    with (
+        caplog.at_level(logging.INFO, logger="app.registry"),
+        TestClient(create_app(settings)) as client,
+    ):
+        deadline = time.monotonic() + 10
+        while "flipped.h5" not in client.get("/readyz").json()["skipped"]:
+            assert time.monotonic() < deadline, "the checksum was not checked"
+            time.sleep(0.02)
+        assert list(client.get("/readyz").json()["tables"]) == ["good"]
+        assert client.get("/v1/tables/flipped").status_code == 404
+    lines = [
+        r.getMessage() for r in caplog.records if "withdrawing table 'flipped'" in r.getMessage()
+    ]
+    assert len(lines) == 1 and "dataset 'phi_dot' does not match its sha256 checksum" in lines[0]
