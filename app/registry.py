@@ -57,7 +57,10 @@ class Registry:
         for path in sorted(self.directory.glob("*.h5")):
             try:
                 info = path.stat()
-            except OSError:
+            except OSError as exc:  # a dangling link, say: nothing to open
+                if path.name not in self.skipped:
+                    self.skipped[path.name] = f"{path}: cannot be read ({exc.strerror})"
+                    log.error("skipping table %s: cannot be read (%s)", path, exc.strerror)
                 continue
             stamp = (info.st_ino, info.st_size, info.st_mtime_ns)
             if self._stamps.get(path.name) == stamp:

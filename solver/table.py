@@ -242,8 +242,10 @@ def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
     def fail(problem: str) -> TableError:
         return TableError(f"{path}: {problem}")
 
-    if not path.is_file():
+    if not path.exists():
         raise fail("no such file")
+    if not path.is_file():
+        raise fail("not a regular file")
     try:
         f = h5py.File(path, "r", locking=False)
     except OSError as exc:

@@ -38,6 +38,8 @@ def test_broken_files_are_skipped_and_named(
     with h5py.File(tmp_path / "missing.h5", "r+") as f:
         del f["theta_dot"]
     (tmp_path / "notes.txt").write_text("not a table, not even looked at")
+    (tmp_path / "dangling.h5").symlink_to(tmp_path / "nowhere.h5")
+    (tmp_path / "folder.h5").mkdir()
 
     with caplog.at_level(logging.INFO, logger="app.registry"):
         registry = Registry.load(tmp_path)
@@ -48,6 +50,8 @@ def test_broken_files_are_skipped_and_named(
         "schema.h5": f"schema version {SCHEMA_VERSION + 7} is not supported",
         "chunked.h5": "dataset 'cost_to_go' is chunked or compressed",
         "missing.h5": "dataset 'theta_dot' is missing",
+        "dangling.h5": "cannot be read (No such file or directory)",
+        "folder.h5": "not a regular file",
     }
     assert set(registry.skipped) == set(reasons)
     for file, reason in reasons.items():
