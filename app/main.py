@@ -168,7 +168,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     async def watch(registry: Registry) -> None:
         """Check the checksums of the tables loaded at start, then hot reload: rescan the
-        tables directory every ``reload_interval_s``."""
+        tables directory every ``reload_interval_s``. A failed scan is logged and retried at
+        the next interval; it never stops the service."""
         while True:
             try:
                 if await asyncio.to_thread(registry.verify_pending):
@@ -178,8 +179,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await asyncio.sleep(settings.reload_interval_s)
                 if await asyncio.to_thread(registry.refresh):
                     metrics.tables.set(len(registry.tables))
-            except Exception:  # pragma: no cover - a scan must never stop the service
+            except asyncio.CancelledError:
+                raise
+            except RuntimeError:  # the event loop's executor is shutting down: so are we
+                return
+            except Exception:  # pragma: no cover - logged, then retried after the interval
                 log.exception("rescanning %s failed", registry.directory)
+                await asyncio.sleep(max(settings.reload_interval_s, 1.0))
 
     app = FastAPI(
         title="sphere-dp",

@@ -23,7 +23,7 @@ from tests.conftest import small_config
 _directory = Path(tempfile.mkdtemp(prefix="sphere-dp-fuzz-"))
 atexit.register(shutil.rmtree, _directory, ignore_errors=True)
 build_table(small_config("fuzzed", horizon_s=8.0), _directory / "fuzzed.h5")
-app = create_app(Settings(tables_dir=_directory, max_batch=16))
+app = create_app(Settings(tables_dir=_directory, max_batch=16, reload_interval_s=0))
 _lifespan = TestClient(app)
 _lifespan.__enter__()  # the tables stay loaded for every generated call
 atexit.register(_lifespan.__exit__, None, None, None)
