@@ -21,11 +21,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from solver.backup import StageArrays
 from solver.config import Axis
 from solver.policy import METHODS, control_at
 from solver.rollout import rollout
-from solver.table import Table, TableError, open_table, verify_checksums
+from solver.table import StageArrays, Table, TableError, open_table, verify_checksums
 
 log = logging.getLogger("app.registry")
 

@@ -22,9 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from solver.backup import StageArrays, evaluations, solve
+from solver.backup import solve
 from solver.config import load_config, parse_config
 from solver.reference import reference_solve
+from solver.table import StageArrays, evaluations
 
 SMALL_GRID = {"x": 7, "y": 7, "psi": 7, "phi": 5}
 

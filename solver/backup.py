@@ -26,13 +26,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 
 from solver.config import Config
-from solver.grid import Grid, grid_of, locate
+from solver.grid import Grid, control_values, grid_of, locate
 from solver.model import (
     Problem,
     angle_violation,
@@ -42,39 +41,7 @@ from solver.model import (
     step,
     violation,
 )
-
-TABLE_DTYPE = np.float32
-
-
-@dataclass(frozen=True)
-class StageArrays:
-    """Per-stage results, each of shape (N, npsi, nphi, nx, ny) (see ``solver.table``)."""
-
-    cost_to_go: np.ndarray
-    feasibility: np.ndarray
-    theta_dot: np.ndarray
-    phi_dot: np.ndarray
-
-    @staticmethod
-    def allocate(cfg: Config) -> StageArrays:
-        shape = table_shape(cfg)
-        return StageArrays(*(np.empty(shape, TABLE_DTYPE) for _ in range(4)))
-
-
-def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
-    nx, ny, npsi, nphi = cfg.state_shape
-    return cfg.stages, npsi, nphi, nx, ny
-
-
-def control_values(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    td, pd = (np.array(a.values(), dtype=np.float64) for a in cfg.control_grid)
-    return td, pd
-
-
-def evaluations(cfg: Config) -> int:
-    """State-control evaluations of a build: one per state, per control, per stage."""
-    return cfg.stages * math.prod(cfg.state_shape) * math.prod(cfg.control_shape)
-
+from solver.table import TABLE_DTYPE, StageArrays
 
 ProgressCallback = Callable[[int, int], None]
 

@@ -14,12 +14,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from solver.backup import evaluations
+from solver.build import build_table
 from solver.config import ConfigError, load_config
 from solver.progress import StageProgress
 from solver.rollout import MODES as PATH_MODES
 from solver.rollout import rollout
-from solver.table import TableError, build_table, open_table
+from solver.table import TableError, evaluations, open_table
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 

@@ -48,6 +48,12 @@ def node_values(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
     return x, y, psi, phi
 
 
+def control_values(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The control grid's values (theta_dot, phi_dot), as float64 arrays."""
+    td, pd = (np.array(a.values(), dtype=np.float64) for a in cfg.control_grid)
+    return td, pd
+
+
 @numba.njit(cache=True, inline="always")
 def locate(value, origin, step, n, nearest):
     """Cell index i0 in [0, n-2] and weight w in [0, 1] of ``value`` (clamped to the grid).

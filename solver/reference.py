@@ -19,7 +19,7 @@ Arrays = dict[str, np.ndarray]
 
 
 def reference_solve(cfg: Config) -> Arrays:
-    """All stages, arrays shaped (N, npsi, nphi, nx, ny) like ``solver.backup.StageArrays``,
+    """All stages, arrays shaped (N, npsi, nphi, nx, ny) like ``solver.table.StageArrays``,
     and ``q`` (N, npsi, nphi, nx, ny, ntd*npd): the cost of each grid control (td-major),
     inf where it is infeasible (stage N-1 of exact mode: all inf, its control is continuous)."""
     x, y, psi, phi = (np.array(a.values()) for a in cfg.state_grid)

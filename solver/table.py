@@ -18,12 +18,9 @@ offset, close it, and ``numpy.memmap`` the bytes read-only: no HDF5 handle outli
 
 from __future__ import annotations
 
-import datetime as dt
 import hashlib
 import math
 import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -33,21 +30,39 @@ import h5py
 import numpy as np
 
 from solver import __version__
-from solver.backup import (
-    TABLE_DTYPE,
-    StageArrays,
-    control_values,
-    evaluations,
-    solve,
-    table_shape,
-)
 from solver.config import Config, ConfigError, parse_config
-from solver.grid import Grid, grid_of
+from solver.grid import Grid, control_values, grid_of
 from solver.model import Problem, problem_of
 
 SCHEMA_VERSION = 1
 DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
 _HASH_BLOCK = 1 << 24
+TABLE_DTYPE = np.float32
+
+
+@dataclass(frozen=True)
+class StageArrays:
+    """Per-stage results, each of shape (N, npsi, nphi, nx, ny) (module docstring)."""
+
+    cost_to_go: np.ndarray
+    feasibility: np.ndarray
+    theta_dot: np.ndarray
+    phi_dot: np.ndarray
+
+    @staticmethod
+    def allocate(cfg: Config) -> StageArrays:
+        shape = table_shape(cfg)
+        return StageArrays(*(np.empty(shape, TABLE_DTYPE) for _ in range(4)))
+
+
+def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
+    nx, ny, npsi, nphi = cfg.state_shape
+    return cfg.stages, npsi, nphi, nx, ny
+
+
+def evaluations(cfg: Config) -> int:
+    """State-control evaluations of a build: one per state, per control, per stage."""
+    return cfg.stages * math.prod(cfg.state_shape) * math.prod(cfg.control_shape)
 
 
 class TableError(Exception):
@@ -126,48 +141,10 @@ class Table:
 
 
 # ----------------------------------------------------------------------------- writing
+# (``solver.build`` solves into these; the reader below never needs the solver)
 
 
-def build_table(
-    cfg: Config, path: str | Path, progress: Callable[[int, int], None] | None = None
-) -> Table:
-    """Solve ``cfg`` straight into a new table file at ``path``, atomically (module docstring).
-
-    The arrays are computed in place in the file's memory-mapped datasets, so a build holds
-    one copy of the table. On any failure the temporary file is removed and ``path`` is left
-    as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        offsets = _create_datasets(tmp, cfg)
-        arrays = _map_datasets(tmp, "r+", table_shape(cfg), offsets)
-        build_seconds = solve(cfg, arrays, progress)
-        for array in _arrays_of(arrays).values():
-            assert isinstance(array, np.memmap)
-            array.flush()
-        checksums = {name: _sha256(a) for name, a in _arrays_of(arrays).items()}
-        del arrays
-        with h5py.File(tmp, "r+") as f:
-            f.attrs["built_at"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-            f.attrs["build_seconds"] = build_seconds
-            for name, digest in checksums.items():
-                f[name].attrs["sha256"] = digest
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return open_table(path)
-
-
-def _create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
+def create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
     """Create the file with its datasets allocated (uninitialised); return their offsets."""
     shape = table_shape(cfg)
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
@@ -186,7 +163,7 @@ def _create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
         return {name: int(ds.id.get_offset()) for name, ds in datasets.items()}
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_dir(directory: Path) -> None:
     fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -194,11 +171,11 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def _arrays_of(arrays: StageArrays) -> dict[str, np.ndarray]:
+def arrays_of(arrays: StageArrays) -> dict[str, np.ndarray]:
     return {name: getattr(arrays, name) for name in DATASETS}
 
 
-def _sha256(array: np.ndarray) -> str:
+def sha256_of(array: np.ndarray) -> str:
     flat = array.reshape(-1).view(np.uint8)
     digest = hashlib.sha256()
     for start in range(0, flat.size, _HASH_BLOCK):
@@ -219,7 +196,7 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
     path = Path(path)
     try:
         cfg, attrs, offsets = _inspect(path)
-        arrays = _map_datasets(path, "r", table_shape(cfg), offsets)
+        arrays = map_datasets(path, "r", table_shape(cfg), offsets)
     except TableError:
         raise
     except (OSError, ValueError, KeyError) as exc:
@@ -233,8 +210,8 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
 def verify_checksums(table: Table) -> None:
     """Recompute every dataset's sha256 over the mapping; ``TableError`` names the first that
     does not match what the writer recorded."""
-    for name, array in _arrays_of(table.arrays).items():
-        if _sha256(array) != table.attrs.get("checksums", {}).get(name):
+    for name, array in arrays_of(table.arrays).items():
+        if sha256_of(array) != table.attrs.get("checksums", {}).get(name):
             raise TableError(f"{table.path}: dataset {name!r} does not match its sha256 checksum")
 
 
@@ -294,7 +271,7 @@ def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
     return cfg, attrs, offsets
 
 
-def _map_datasets(
+def map_datasets(
     path: Path, mode: Literal["r", "r+"], shape: tuple[int, ...], offsets: dict[str, int]
 ) -> StageArrays:
     maps = {

@@ -14,8 +14,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from solver.build import build_table
 from solver.config import Config, parse_config
-from solver.table import Table, build_table
+from solver.table import Table
 
 ROOT = Path(__file__).resolve().parent.parent
 

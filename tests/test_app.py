@@ -13,9 +13,10 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
+from solver.build import build_table
 from solver.policy import control_at
 from solver.rollout import rollout
-from solver.table import Table, build_table, open_table
+from solver.table import Table, open_table
 from tests.conftest import small_config
 
 MAX_BATCH = 8

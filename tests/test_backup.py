@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver.backup import StageArrays, solve
+from solver.backup import solve
 from solver.reference import reference_solve
+from solver.table import StageArrays
 from tests.conftest import small_config
 
 CASES = {

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, settings
 
 from app.main import create_app
 from app.settings import Settings
-from solver.table import build_table
+from solver.build import build_table
 from tests.conftest import small_config
 
 # schemathesis parametrizes at import time, so the served table is built here

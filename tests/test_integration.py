@@ -8,8 +8,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from solver.build import build_table
 from solver.rollout import rollout
-from solver.table import build_table, open_table
+from solver.table import open_table
 from tests.conftest import small_config, uvicorn_serving
 
 

@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.registry import Registry
 from app.settings import Settings
-from solver.table import SCHEMA_VERSION, Table, build_table
+from solver.build import build_table
+from solver.table import SCHEMA_VERSION, Table
 from tests.conftest import small_config
 
 

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from solver.backup import StageArrays, solve
+from solver.backup import solve
 from solver.optimum import optimum
 from solver.policy import control_at
 from solver.reference import reference_step
 from solver.rollout import rollout
-from solver.table import Table
+from solver.table import StageArrays, Table
 from tests.conftest import small_config
 
 START = (0.0, 0.0, 0.0, 0.0)

@@ -32,3 +32,14 @@ def test_hadolint() -> None:
     hadolint = Path(sys.executable).parent / "hadolint"
     result = _run(str(hadolint), "Dockerfile")
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_the_app_never_imports_what_builds_tables() -> None:
+    code = (
+        "import sys, app.main\n"
+        "bad = [m for m in ('solver.backup', 'solver.build', 'solver.reference', 'solver.optimum')"
+        " if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    result = _run(sys.executable, "-c", code)
+    assert result.returncode == 0, result.stdout + result.stderr

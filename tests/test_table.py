@@ -14,9 +14,10 @@ import h5py
 import numpy as np
 import pytest
 
-from solver import backup, table
-from solver.backup import StageArrays, solve
-from solver.table import DATASETS, SCHEMA_VERSION, TableError, build_table, open_table
+from solver import backup, build
+from solver.backup import solve
+from solver.build import build_table
+from solver.table import DATASETS, SCHEMA_VERSION, StageArrays, TableError, open_table
 from tests.conftest import ROOT, small_config
 
 CFG = small_config("tiny", mode="exact", horizon_s=8.0)
@@ -132,12 +133,12 @@ def test_failed_build_leaves_the_old_table_and_no_temporary(built: Path, monkeyp
     def explode(*args, **kwargs):  # type: ignore[no-untyped-def]
         raise RuntimeError("killed midway")
 
-    monkeypatch.setattr(table, "solve", explode)
+    monkeypatch.setattr(build, "solve", explode)
     with pytest.raises(RuntimeError, match="killed midway"):
         build_table(CFG, built)
     assert built.read_bytes() == before
     assert sorted(os.listdir(built.parent)) == ["tiny.h5"]
-    assert backup.solve is not explode  # only the table module's reference was replaced
+    assert backup.solve is not explode  # only the build module's reference was replaced
 
 
 def test_build_killed_midway_leaves_the_old_table(built: Path) -> None:

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, sync_playwright
 
-from solver.table import Table, build_table
+from solver.build import build_table
+from solver.table import Table
 from tests.conftest import small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"

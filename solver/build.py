@@ -1,0 +1,69 @@
+"""``build_table``: solve a config straight into a new table file, atomically (SPEC §4).
+
+The arrays are computed in place in the file's memory-mapped datasets (``solver.table``
+writes the empty file and maps it), so a build holds one copy of the table; the file is built
+under a temporary name in the target directory, fsynced and renamed over the final name.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from solver.backup import solve
+from solver.config import Config
+from solver.table import (
+    Table,
+    arrays_of,
+    create_datasets,
+    fsync_dir,
+    map_datasets,
+    open_table,
+    sha256_of,
+    table_shape,
+)
+
+
+def build_table(
+    cfg: Config, path: str | Path, progress: Callable[[int, int], None] | None = None
+) -> Table:
+    """Solve ``cfg`` straight into a new table file at ``path``, atomically (module docstring).
+
+    The arrays are computed in place in the file's memory-mapped datasets, so a build holds
+    one copy of the table. On any failure the temporary file is removed and ``path`` is left
+    as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        offsets = create_datasets(tmp, cfg)
+        arrays = map_datasets(tmp, "r+", table_shape(cfg), offsets)
+        build_seconds = solve(cfg, arrays, progress)
+        for array in arrays_of(arrays).values():
+            assert isinstance(array, np.memmap)
+            array.flush()
+        checksums = {name: sha256_of(a) for name, a in arrays_of(arrays).items()}
+        del arrays
+        with h5py.File(tmp, "r+") as f:
+            f.attrs["built_at"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+            f.attrs["build_seconds"] = build_seconds
+            for name, digest in checksums.items():
+                f[name].attrs["sha256"] = digest
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return open_table(path)
