@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from solver.config import Config
-from solver.grid import Grid, control_values, grid_of, locate
+from solver.grid import Grid, control_values, grid_of, locate, locate_psi
 from solver.model import (
     Problem,
     angle_violation,
@@ -125,7 +125,7 @@ def compile_kernels(cfg: Config) -> float:
     numba's on-disk cache when it is current); return the seconds it took."""
     start = time.perf_counter()
     tiny = np.zeros((2, 2, 2, 2), TABLE_DTYPE)
-    g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2), problem_of(cfg)
+    g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, False), problem_of(cfg)
     td, pd = control_values(cfg)
     _last_stage_nodes(g, p, tiny, tiny, tiny, tiny)
     for analytic_next in (False, True):
@@ -272,11 +272,11 @@ def _backup_stage(
                     vy[j] = violation(y1, p.y_lo, p.y_hi)
                     iy0[j], wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
                 if not analytic_next:
-                    jp, wp = locate(psi1, g.psi0, g.hpsi, g.npsi, nearest)
+                    jp0, jp1, wp = locate_psi(psi1, g, nearest)
                     jq, wq = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
-                    _blend_planes(v_next, jp, jq, wp, wq, blend_v)
-                    _blend_planes(feasible_next, jp, jq, wp, wq, blend_f)
-                    _blend_planes(masked_cost_next, jp, jq, wp, wq, blend_c)
+                    _blend_planes(v_next, jp0, jp1, jq, wp, wq, blend_v)
+                    _blend_planes(feasible_next, jp0, jp1, jq, wp, wq, blend_f)
+                    _blend_planes(masked_cost_next, jp0, jp1, jq, wp, wq, blend_c)
                 for i in range(nx):
                     i0 = ix0[i]
                     a = wx[i]
@@ -318,8 +318,9 @@ def _backup_stage(
 
 
 @numba.njit(cache=True, inline="always")
-def _blend_planes(next_stage, jp, jq, wp, wq, out):
-    """out[x, y] = next_stage at (psi', phi') between nodes jp..jp+1, jq..jq+1, bilinearly."""
+def _blend_planes(next_stage, jp0, jp1, jq, wp, wq, out):
+    """out[x, y] = next_stage at (psi', phi') between heading nodes jp0, jp1 (weight wp on
+    jp1) and pendulum nodes jq, jq+1, bilinearly."""
     w00 = (1.0 - wp) * (1.0 - wq)
     w01 = (1.0 - wp) * wq
     w10 = wp * (1.0 - wq)
@@ -327,10 +328,10 @@ def _blend_planes(next_stage, jp, jq, wp, wq, out):
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):
             out[i, j] = (
-                w00 * next_stage[jp, jq, i, j]
-                + w01 * next_stage[jp, jq + 1, i, j]
-                + w10 * next_stage[jp + 1, jq, i, j]
-                + w11 * next_stage[jp + 1, jq + 1, i, j]
+                w00 * next_stage[jp0, jq, i, j]
+                + w01 * next_stage[jp0, jq + 1, i, j]
+                + w10 * next_stage[jp1, jq, i, j]
+                + w11 * next_stage[jp1, jq + 1, i, j]
             )
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 MODES = ("paper", "exact")
-KINDS = ("workspace",)
+KINDS = ("workspace", "relative")
 LOOKUPS = ("nearest", "linear")
 STATE_AXES = ("x", "y", "psi", "phi")
 CONTROL_AXES = ("theta_dot", "phi_dot")
@@ -46,9 +46,12 @@ class Axis:
     lo: float
     hi: float
     n: int
+    periodic: bool = False  # n nodes on [lo, hi), hi identified with lo (a relative heading)
 
     @property
     def step(self) -> float:
+        if self.periodic:
+            return (self.hi - self.lo) / self.n
         return (self.hi - self.lo) / (self.n - 1) if self.n > 1 else 0.0
 
     def values(self) -> list[float]:
@@ -70,7 +73,12 @@ class Bounds:
 
 @dataclass(frozen=True)
 class Config:
-    """Everything a table is built from. ``name`` is the config file's stem (SPEC §5)."""
+    """Everything a table is built from. ``name`` is the config file's stem (SPEC §5).
+
+    A ``relative`` table (SPEC §3 "Any goal, any start") lives in the goal's frame: its goal is
+    the origin, x and y are positions relative to it, bounded only by the grid's extent, which
+    covers a disc of radius ``range_m``; its heading axis is periodic on [-pi, pi).
+    """
 
     name: str
     kind: str
@@ -90,6 +98,7 @@ class Config:
     terminal_penalty: float
     rollout_refine: int
     source_toml: str
+    range_m: float | None = None  # relative tables: the largest start-goal distance served
 
     @property
     def dt_s(self) -> float:
@@ -109,16 +118,31 @@ class Config:
     def control_shape(self) -> tuple[int, int]:
         return self.control_grid[0].n, self.control_grid[1].n
 
+    @property
+    def relative(self) -> bool:
+        return self.kind == "relative"
+
     def check_state(self, state: tuple[float, float, float, float]) -> None:
-        """Raise ``InputError`` naming the first state component outside its bound."""
+        """Raise ``InputError`` naming the first state component outside its bound (for a
+        relative table, in its frame: within ``range_m`` of the goal, any heading)."""
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
             if not math.isfinite(value):
                 raise InputError(name, f"{name} must be a finite number, got {value!r}")
+            if self.relative and name in ("x", "y", "psi"):
+                continue
             if not bounds.contains(value):
                 raise InputError(
                     name,
                     f"{name}={value:g} is outside the admissible range "
                     f"[{bounds.lo:g}, {bounds.hi:g}]",
+                )
+        if self.relative:
+            distance = math.hypot(state[0], state[1])
+            if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
+                raise InputError(
+                    "start",
+                    f"the start is {distance:g} m from the goal, beyond the table's range "
+                    f"of {self.range_m:g} m",
                 )
 
 
@@ -129,7 +153,7 @@ _SCHEMA: dict[str, set[str]] = {
     "": {"kind", "mode", "robot", "task", "bounds", "grid", "solver"},
     "robot": {"radius_m", "gear_shaft", "gear_pendulum"},
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
-    "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS),
+    "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
     "grid": set(STATE_AXES + CONTROL_AXES),
     "solver": {"lookup", "terminal_penalty", "rollout_refine"},
 }
@@ -166,24 +190,16 @@ def parse_config(text: str, name: str) -> Config:
     gear_pendulum = _positive(robot, "robot.gear_pendulum")
     horizon_s = _positive(task, "task.horizon_s")
     stages = _integer(task, "task.stages", minimum=1)
-    goal = _pair(task, "task.goal")
     goal_tolerance_m = _positive(task, "task.goal_tolerance_m", default=1e-3)
-
-    state_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in STATE_BOUND_KEYS)
     control_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in CONTROL_BOUND_KEYS)
-    state_grid = tuple(
-        _axis(grid, f"grid.{a}", b, min_points=2)
-        for a, b in zip(STATE_AXES, state_bounds, strict=True)
-    )
     control_grid = tuple(
         _axis(grid, f"grid.{a}", b, min_points=1)
         for a, b in zip(CONTROL_AXES, control_bounds, strict=True)
     )
-    for label, value, b in (("x", goal[0], state_bounds[0]), ("y", goal[1], state_bounds[1])):
-        if not b.contains(value):
-            raise ConfigError(
-                f"task.goal: {label}={value:g} is outside bounds [{b.lo:g}, {b.hi:g}]"
-            )
+    if kind == "relative":
+        goal, range_m, state_bounds, state_grid = _relative_states(task, bounds, grid)
+    else:
+        goal, range_m, state_bounds, state_grid = _workspace_states(task, bounds, grid)
     if mode == "exact" and stages < 2:
         raise ConfigError("task.stages: exact mode needs at least 2 stages")
 
@@ -216,7 +232,68 @@ def parse_config(text: str, name: str) -> Config:
         terminal_penalty=terminal_penalty,
         rollout_refine=rollout_refine,
         source_toml=text,
+        range_m=range_m,
     )
+
+
+_States = tuple[tuple[float, float], float | None, tuple[Bounds, ...], tuple[Axis, ...]]
+
+
+def _workspace_states(
+    task: dict[str, Any], bounds: dict[str, Any], grid: dict[str, Any]
+) -> _States:
+    """Goal, state bounds and state grid of a workspace table: a fixed goal in a box."""
+    if "range_m" in bounds:
+        raise ConfigError("bounds.range_m: only a relative table has a range; this one has a box")
+    goal = _pair(task, "task.goal")
+    state_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in STATE_BOUND_KEYS)
+    state_grid = tuple(
+        _axis(grid, f"grid.{a}", b, min_points=2)
+        for a, b in zip(STATE_AXES, state_bounds, strict=True)
+    )
+    for label, value, b in (("x", goal[0], state_bounds[0]), ("y", goal[1], state_bounds[1])):
+        if not b.contains(value):
+            raise ConfigError(
+                f"task.goal: {label}={value:g} is outside bounds [{b.lo:g}, {b.hi:g}]"
+            )
+    return goal, None, state_bounds, state_grid
+
+
+def _relative_states(task: dict[str, Any], bounds: dict[str, Any], grid: dict[str, Any]) -> _States:
+    """Goal, state bounds and state grid of a relative table (``Config``'s docstring): the goal
+    is the origin, x and y are bounded by their grid, which must cover ``range_m`` either side,
+    and psi is periodic on [-pi, pi)."""
+    if "goal" in task:
+        raise ConfigError(
+            "task.goal: a relative table serves any goal; clients give it with each request"
+        )
+    for key in STATE_BOUND_KEYS[:3]:
+        if key in bounds:
+            raise ConfigError(
+                f"bounds.{key}: a relative table has no workspace box and a periodic heading; "
+                "bound the start-goal distance with bounds.range_m"
+            )
+    range_m = _positive(bounds, "bounds.range_m")
+    unbounded = Bounds(-math.inf, math.inf)
+    x_axis, y_axis = (_axis(grid, f"grid.{a}", unbounded, min_points=2) for a in ("x", "y"))
+    for label, a in (("grid.x", x_axis), ("grid.y", y_axis)):
+        if a.lo > -range_m or a.hi < range_m:
+            raise ConfigError(
+                f"{label}: grid [{a.lo:g}, {a.hi:g}] must cover bounds.range_m={range_m:g} "
+                "on both sides of the goal"
+            )
+    heading = Bounds(-math.pi, math.pi)
+    psi = _axis(grid, "grid.psi", heading, min_points=3)
+    if abs(psi.lo + math.pi) > _GRID_SLACK or abs(psi.hi - math.pi) > _GRID_SLACK:
+        raise ConfigError(
+            f"grid.psi: a relative table's heading is periodic: the grid must be "
+            f"[-pi, pi, n] (n nodes on [-pi, pi)), got [{psi.lo:g}, {psi.hi:g}]"
+        )
+    phi_bounds = _bounds(bounds, "bounds.phi_rad")
+    phi = _axis(grid, "grid.phi", phi_bounds, min_points=2)
+    state_bounds = (Bounds(x_axis.lo, x_axis.hi), Bounds(y_axis.lo, y_axis.hi), heading, phi_bounds)
+    state_grid = (x_axis, y_axis, Axis(-math.pi, math.pi, psi.n, periodic=True), phi)
+    return (0.0, 0.0), range_m, state_bounds, state_grid
 
 
 def _check_keys(raw: dict[str, Any]) -> None:

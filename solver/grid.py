@@ -1,10 +1,12 @@
 """Uniform state grids and the lookups of a stage's arrays at an arbitrary state.
 
 Arrays of one stage are laid out ``[psi, phi, x, y]`` (the x-y plane innermost and contiguous,
-since the model does not depend on x and y). Lookups are multilinear over the 16 surrounding
-nodes or, in the paper's nearest-node variant, snapped to the nearest node. The cost-to-go is
-interpolated from feasible nodes only (SPEC §3.2): weights of nodes whose feasibility value
-V > 0 are dropped and the rest renormalised, so an unreachable neighbour never leaks a penalty.
+since the model does not depend on x and y). A relative table's heading axis is periodic:
+``locate_psi`` wraps it, so the cell after the last node is the first. Lookups are multilinear
+over the 16 surrounding nodes or, in the paper's nearest-node variant, snapped to the nearest
+node. The cost-to-go is interpolated from feasible nodes only (SPEC §3.2): weights of nodes
+whose feasibility value V > 0 are dropped and the rest renormalised, so an unreachable
+neighbour never leaks a penalty.
 """
 
 from __future__ import annotations
@@ -33,12 +35,25 @@ class Grid(NamedTuple):
     phi0: float
     hphi: float
     nphi: int
+    psi_periodic: bool
 
 
 def grid_of(cfg: Config) -> Grid:
     x, y, psi, phi = cfg.state_grid
     return Grid(
-        x.lo, x.step, x.n, y.lo, y.step, y.n, psi.lo, psi.step, psi.n, phi.lo, phi.step, phi.n
+        x.lo,
+        x.step,
+        x.n,
+        y.lo,
+        y.step,
+        y.n,
+        psi.lo,
+        psi.step,
+        psi.n,
+        phi.lo,
+        phi.step,
+        phi.n,
+        psi.periodic,
     )
 
 
@@ -69,13 +84,30 @@ def locate(value, origin, step, n, nearest):
     return i0, w
 
 
+@numba.njit(cache=True, inline="always")
+def locate_psi(psi, g, nearest):
+    """Nodes i0, i1 around heading ``psi`` and the weight w of i1: psi lies at
+    ``(1 - w)*node[i0] + w*node[i1]``. On a periodic axis psi is first wrapped into
+    [psi0, psi0 + npsi*hpsi) and the last node's neighbour is node 0; otherwise ``locate``."""
+    if not g.psi_periodic:
+        i0, w = locate(psi, g.psi0, g.hpsi, g.npsi, nearest)
+        return i0, i0 + 1, w
+    t = (psi - g.psi0) / g.hpsi
+    t -= g.npsi * math.floor(t / g.npsi)
+    i0 = min(int(math.floor(t)), g.npsi - 1)
+    w = min(t - i0, 1.0)
+    if nearest:
+        w = 1.0 if w >= 0.5 else 0.0
+    return i0, (i0 + 1) % g.npsi, w
+
+
 @numba.njit(cache=True)
 def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     """(V, cost-to-go) of one stage at a state: V multilinear, cost from feasible nodes only.
 
     Returns cost = inf where no node with positive weight is feasible.
     """
-    ip, wp = locate(psi, g.psi0, g.hpsi, g.npsi, nearest)
+    ip0, ip1, wp = locate_psi(psi, g, nearest)
     iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, nearest)
     ix, wx = locate(x, g.x0, g.hx, g.nx, nearest)
     iy, wy = locate(y, g.y0, g.hy, g.ny, nearest)
@@ -84,6 +116,7 @@ def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     den = 0.0
     for a in range(2):
         fa = wp if a else 1.0 - wp
+        ip = ip1 if a else ip0
         for b in range(2):
             fb = fa * (wq if b else 1.0 - wq)
             for c in range(2):
@@ -92,9 +125,9 @@ def lookup(value_v, cost, g, x, y, psi, phi, nearest):
                     w = fc * (wy if d else 1.0 - wy)
                     if w == 0.0:
                         continue
-                    v = value_v[ip + a, iq + b, ix + c, iy + d]
+                    v = value_v[ip, iq + b, ix + c, iy + d]
                     v_sum += w * v
                     if v <= 0.0:
-                        num += w * cost[ip + a, iq + b, ix + c, iy + d]
+                        num += w * cost[ip, iq + b, ix + c, iy + d]
                         den += w
     return v_sum, (num / den if den > 0.0 else math.inf)

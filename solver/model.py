@@ -46,6 +46,7 @@ class Problem(NamedTuple):
     phi_dot_lo: float
     phi_dot_hi: float
     terminal_penalty: float
+    psi_periodic: bool  # a relative table: the heading is not bounded
 
 
 def problem_of(cfg: Config) -> Problem:
@@ -69,6 +70,7 @@ def problem_of(cfg: Config) -> Problem:
         pd.lo,
         pd.hi,
         cfg.terminal_penalty,
+        cfg.relative,
     )
 
 
@@ -106,7 +108,8 @@ def violation(value, lo, hi):
 
 @numba.njit(cache=True, inline="always")
 def angle_violation(psi, phi, p):
-    return max(violation(psi, p.psi_lo, p.psi_hi), violation(phi, p.phi_lo, p.phi_hi))
+    v_phi = violation(phi, p.phi_lo, p.phi_hi)
+    return v_phi if p.psi_periodic else max(violation(psi, p.psi_lo, p.psi_hi), v_phi)
 
 
 @numba.njit(cache=True, inline="always")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numba
 
 from solver.config import InputError
-from solver.grid import locate, lookup
+from solver.grid import locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
     last_stage,
@@ -133,11 +133,11 @@ def reoptimise(
 @numba.njit(cache=True)
 def nearest_node(g, x, y, psi, phi):
     """Indices (psi, phi, x, y) of the node nearest to the state."""
-    ip, wp = locate(psi, g.psi0, g.hpsi, g.npsi, True)
+    ip0, ip1, wp = locate_psi(psi, g, True)
     iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, True)
     ix, wx = locate(x, g.x0, g.hx, g.nx, True)
     iy, wy = locate(y, g.y0, g.hy, g.ny, True)
-    return ip + int(wp), iq + int(wq), ix + int(wx), iy + int(wy)
+    return ip1 if wp else ip0, iq + int(wq), ix + int(wx), iy + int(wy)
 
 
 def reoptimised(

@@ -44,9 +44,10 @@ def reference_solve(cfg: Config) -> Arrays:
         x1, y1, psi1, phi1 = reference_step(
             cfg, X[..., None], Y[..., None], PSI[..., None], PHI[..., None], TD, PD
         )
-        v_bound = np.maximum.reduce(
-            [_violation(v, b) for v, b in zip((x1, y1, psi1, phi1), cfg.state_bounds, strict=True)]
-        )
+        bounded = zip((x1, y1, psi1, phi1), cfg.state_bounds, strict=True)
+        if cfg.relative:  # the heading is periodic, not bounded
+            bounded = zip((x1, y1, phi1), cfg.state_bounds[:2] + cfg.state_bounds[3:], strict=True)
+        v_bound = np.maximum.reduce([_violation(v, b) for v, b in bounded])
         if cfg.mode == "exact" and k == n - 2:
             _, _, cost_next, v_next = reference_last_stage(cfg, x1, y1, psi1, phi1)
         elif k == n - 1:  # paper mode: grid-sampled terminal penalty, no terminal constraint
@@ -95,14 +96,14 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
     u = np.linalg.solve(m, rhs)[..., 0]
     td, pd = u[..., 0], u[..., 1]
     _, _, psi1, phi1 = reference_step(cfg, x, y, psi, phi, td, pd)
-    v = np.maximum.reduce(
-        [
-            _violation(td, cfg.control_bounds[0]),
-            _violation(pd, cfg.control_bounds[1]),
-            _violation(psi1, cfg.state_bounds[2]),
-            _violation(phi1, cfg.state_bounds[3]),
-        ]
-    )
+    violations = [
+        _violation(td, cfg.control_bounds[0]),
+        _violation(pd, cfg.control_bounds[1]),
+        _violation(phi1, cfg.state_bounds[3]),
+    ]
+    if not cfg.relative:
+        violations.append(_violation(psi1, cfg.state_bounds[2]))
+    v = np.maximum.reduce(violations)
     return td, pd, cfg.dt_s * (td**2 + cfg.phi_dot_weight * pd**2), v
 
 
@@ -113,26 +114,31 @@ def _violation(value: np.ndarray, bounds: Bounds) -> np.ndarray:
 def _interpolate(
     cfg: Config, v_grid: Any, cost_grid: Any, x: Any, y: Any, psi: Any, phi: Any
 ) -> Any:
-    """V multilinearly, cost from the feasible corners only (weights renormalised)."""
+    """V multilinearly, cost from the feasible corners only (weights renormalised); a periodic
+    axis is read at the value's angle modulo its period, the node after the last being node 0."""
     nearest = cfg.lookup == "nearest"
     corners = []
     for value, axis in zip((psi, phi, x, y), (2, 3, 0, 1), strict=True):
         a = cfg.state_grid[axis]
-        t = np.clip((value - a.lo) / a.step, 0, a.n - 1)
-        i0 = np.minimum(np.floor(t).astype(int), a.n - 2)
+        if a.periodic:
+            t = np.mod((value - a.lo) / a.step, a.n)
+            i0 = np.minimum(np.floor(t).astype(int), a.n - 1)
+        else:
+            t = np.clip((value - a.lo) / a.step, 0, a.n - 1)
+            i0 = np.minimum(np.floor(t).astype(int), a.n - 2)
         w = t - i0
         if nearest:
             w = (w >= 0.5).astype(float)
-        corners.append((i0, w))
+        corners.append((i0, w, a.n if a.periodic else 0))
     v_sum = np.zeros(x.shape)
     num = np.zeros(x.shape)
     den = np.zeros(x.shape)
     for bits in np.ndindex(2, 2, 2, 2):
         weight = np.ones(x.shape)
         index = []
-        for bit, (i0, w) in zip(bits, corners, strict=True):
+        for bit, (i0, w, period) in zip(bits, corners, strict=True):
             weight = weight * (w if bit else 1 - w)
-            index.append(i0 + bit)
+            index.append((i0 + bit) % period if period else i0 + bit)
         v_c = v_grid[tuple(index)]
         feasible = v_c <= 0
         v_sum += weight * v_c

@@ -77,6 +77,59 @@ def small_config(name: str = "small", **kwargs: object) -> Config:
     return parse_config(config_text(**kwargs), name=name)  # type: ignore[arg-type]
 
 
+RELATIVE_TEMPLATE = """
+kind = "relative"
+mode = "{mode}"
+
+[robot]
+radius_m = 0.2
+gear_shaft = 8.0
+gear_pendulum = 16.0
+
+[task]
+horizon_s = {horizon_s}
+stages = {stages}
+
+[bounds]
+range_m = {range_m}
+phi_rad = [-0.5235987755982988, 0.5235987755982988]
+theta_dot_rad_s = [0.0, 1.5707963267948966]
+phi_dot_rad_s = [-0.7853981633974483, 0.7853981633974483]
+
+[grid]
+x = [-{half}, {half}, {nx}]
+y = [-{half}, {half}, {ny}]
+psi = [-3.141592653589793, 3.141592653589793, {npsi}]
+phi = [-0.5235987755982988, 0.5235987755982988, {nphi}]
+theta_dot = [0.0, 1.5707963267948966, {ntd}]
+phi_dot = [-0.7853981633974483, 0.7853981633974483, {npd}]
+
+[solver]
+{solver}
+"""
+
+
+def relative_config(
+    name: str = "small_relative",
+    mode: str = "exact",
+    *,
+    stages: int = 4,
+    horizon_s: float = 4.0,
+    range_m: float = 0.5,
+    half: float = 0.6,
+    nx: int = 7,
+    ny: int = 6,
+    npsi: int = 6,
+    nphi: int = 4,
+    ntd: int = 5,
+    npd: int = 4,
+    solver: str = "",
+) -> Config:
+    """A goal-relative config (SPEC §3 "Any goal, any start"): periodic heading, no box."""
+    fields = {k: v for k, v in locals().items() if k != "name"}
+    return parse_config(RELATIVE_TEMPLATE.format(**fields), name=name)
+
+
 @pytest.fixture(scope="session")
 def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
     """A coarse exact-mode table of the paper's task, T = 10 s, N = 10, built to a real file."""

@@ -1,4 +1,5 @@
-"""The numba backup kernel against the plain-NumPy reference on tiny grids, in both modes."""
+"""The numba backup kernel against the plain-NumPy reference on tiny grids, in both modes and
+both table kinds (a relative table's periodic heading included)."""
 
 from __future__ import annotations
 
@@ -6,21 +7,31 @@ import numpy as np
 import pytest
 
 from solver.backup import solve
+from solver.config import Config
 from solver.reference import reference_solve
 from solver.table import StageArrays
-from tests.conftest import small_config
+from tests.conftest import relative_config, small_config
 
 CASES = {
     "exact": dict(mode="exact", horizon_s=8.0),
     "paper-nearest": dict(mode="paper", solver='lookup = "nearest"\nterminal_penalty = 50.0'),
     "paper-linear": dict(mode="paper", solver='lookup = "linear"\nterminal_penalty = 50.0'),
     "exact-long": dict(mode="exact", stages=6, horizon_s=8.0, gx=0.6, gy=0.8, nphi=5, npd=5),
+    "relative-exact": dict(kind="relative", stages=5, horizon_s=5.0),
+    "relative-paper": dict(kind="relative", mode="paper", solver="terminal_penalty = 50.0"),
 }
+
+
+def case_config(case: str) -> Config:
+    kwargs = dict(CASES[case])
+    if kwargs.pop("kind", "workspace") == "relative":
+        return relative_config(**kwargs)  # type: ignore[arg-type]
+    return small_config(**kwargs)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_kernel_equals_reference(case: str) -> None:
-    cfg = small_config(**CASES[case])  # type: ignore[arg-type]
+    cfg = case_config(case)
     fast = StageArrays.allocate(cfg)
     solve(cfg, fast)
     ref = reference_solve(cfg)
