@@ -38,8 +38,7 @@ from app.query import PARAMETERS, QueryError, parse_control_query
 from app.registry import Registry
 from app.settings import Settings
 from solver.config import STATE_AXES, InputError
-from solver.policy import control_at
-from solver.rollout import rollout
+from solver.relative import control_toward, plan
 from solver.table import Table
 
 log = logging.getLogger("app")
@@ -287,11 +286,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return found
         try:
             query = parse_control_query(request.query_params)
-            c = control_at(found, query.state, query.stage, query.method)
+            c = control_toward(found, query.state, query.stage, query.method, query.goal)
         except QueryError as exc:
             return _error(422, ["query", exc.field], str(exc), exc.kind)
         except InputError as exc:
-            return _error(422, ["query", exc.field], str(exc))
+            return _error(422, ["query", "goal_x" if exc.field == "goal" else exc.field], str(exc))
         x, y, psi, phi = query.state
         stage, method = query.stage, query.method
         cfg = found.cfg
@@ -315,7 +314,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response_model=schemas.Controls,
         tags=["controls"],
         description=f"Controls for a batch of states, columnar; at most {settings.max_batch} "
-        "states (``SPHERE_DP_MAX_BATCH``), 413 beyond.",
+        f"states (``SPHERE_DP_MAX_BATCH``), {settings.max_relative_batch} on a relative table "
+        "(``SPHERE_DP_MAX_RELATIVE_BATCH``), 413 beyond.",
         responses={
             400: {"model": schemas.Problem},
             404: {"model": schemas.Problem},
@@ -327,19 +327,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         found = table_or_404(name)
         if isinstance(found, Response):
             return found
-        if len(request.states) > settings.max_batch:
+        limit = settings.max_relative_batch if found.cfg.relative else settings.max_batch
+        if len(request.states) > limit:
             return _error(
                 413,
                 ["body", "states"],
-                f"{len(request.states)} states exceed the batch limit of {settings.max_batch}",
+                f"{len(request.states)} states exceed the batch limit of {limit}",
                 "too_large",
             )
         columns: dict[str, list[Any]] = {
             k: [] for k in ("theta_dot", "phi_dot", "cost_to_go", "feasible")
         }
+        goal = None if request.goal is None else (request.goal.x, request.goal.y)
         for i, row in enumerate(request.states):
             try:
-                c = control_at(found, tuple(row), request.stage, request.method)  # type: ignore[arg-type]
+                c = control_toward(found, tuple(row), request.stage, request.method, goal)  # type: ignore[arg-type]
             except InputError as exc:
                 if exc.field in STATE_AXES:
                     loc = ["body", "states", i, STATE_AXES.index(exc.field)]
@@ -376,23 +378,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         },
     )
     async def path(name: str, request: schemas.PathRequest) -> Response:
-        """The full path from ``start`` at stage 0 (N controls, N+1 states)."""
+        """The full path from ``start`` at stage 0 (N controls, N+1 states); for a relative
+        table to ``goal``, both in world coordinates (and the path in world coordinates)."""
         found = table_or_404(name)
         if isinstance(found, Response):
             return found
-        cfg = found.cfg
-        if request.goal is not None and (request.goal.x, request.goal.y) != cfg.goal:
-            return _error(
-                422,
-                ["body", "goal"],
-                f"table {name!r} is a {cfg.kind} table: its goal is fixed at "
-                f"({cfg.goal[0]:g}, {cfg.goal[1]:g}); omit goal",
-            )
-        s = request.start
+        s, g = request.start, request.goal
+        goal = None if g is None else (g.x, g.y)
         try:
-            result = rollout(found, (s.x, s.y, s.psi, s.phi), request.mode)
+            result = plan(found, (s.x, s.y, s.psi, s.phi), goal, request.mode)
         except InputError as exc:
-            return _error(422, ["body", "start", exc.field], str(exc))
+            loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
+            return _error(422, loc, str(exc))
         return _json(result.to_dict(name))
 
     return app

@@ -16,6 +16,7 @@ from typing import Any
 from solver.policy import METHODS
 
 _FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", False))
+_GOAL = ("goal_x", "goal_y")
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,7 @@ class ControlQuery:
     state: tuple[float, float, float, float]
     stage: int
     method: str
+    goal: tuple[float, float] | None  # relative tables only: goal_x, goal_y in world coordinates
 
 
 class QueryError(ValueError):
@@ -33,26 +35,12 @@ class QueryError(ValueError):
 
 
 def parse_control_query(query: Mapping[str, str]) -> ControlQuery:
-    """The state, stage and method of a control request; ``QueryError`` names the field."""
-    values = []
-    for name, _, required in _FLOATS:
-        text = query.get(name)
-        if text is None:
-            if required:
-                raise QueryError(name, "Field required", "missing")
-            values.append(0.0)
-            continue
-        try:
-            value = float(text)
-        except ValueError:
-            raise QueryError(
-                name, f"Input should be a valid number, got {text!r}", "float_parsing"
-            ) from None
-        if not math.isfinite(value):
-            raise QueryError(
-                name, f"Input should be a finite number, got {text!r}", "finite_number"
-            )
-        values.append(value)
+    """The state, stage, method and goal of a control request; ``QueryError`` names the field."""
+    values = [_number(query, name, required) for name, _, required in _FLOATS]
+    goal_x, goal_y = (_number(query, name, False, None) for name in _GOAL)
+    if (goal_x is None) != (goal_y is None):
+        missing = "goal_y" if goal_y is None else "goal_x"
+        raise QueryError(missing, "Field required with the other goal coordinate", "missing")
     stage_text = query.get("stage", "0")
     try:
         stage = int(stage_text)
@@ -65,7 +53,27 @@ def parse_control_query(query: Mapping[str, str]) -> ControlQuery:
         raise QueryError(
             "method", "Input should be 'nearest', 'interpolated' or 'reoptimised'", "literal_error"
         )
-    return ControlQuery((values[0], values[1], values[2], values[3]), stage, method)
+    goal = None if goal_x is None or goal_y is None else (goal_x, goal_y)
+    return ControlQuery((values[0], values[1], values[2], values[3]), stage, method, goal)  # type: ignore[arg-type]
+
+
+def _number(
+    query: Mapping[str, str], name: str, required: bool, default: float | None = 0.0
+) -> float | None:
+    text = query.get(name)
+    if text is None:
+        if required:
+            raise QueryError(name, "Field required", "missing")
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        raise QueryError(
+            name, f"Input should be a valid number, got {text!r}", "float_parsing"
+        ) from None
+    if not math.isfinite(value):
+        raise QueryError(name, f"Input should be a finite number, got {text!r}", "finite_number")
+    return value
 
 
 PARAMETERS: list[dict[str, Any]] = [
@@ -92,4 +100,15 @@ PARAMETERS: list[dict[str, Any]] = [
         "required": False,
         "schema": {"type": "string", "enum": list(METHODS), "default": "reoptimised"},
     },
+    *(
+        {
+            "name": name,
+            "in": "query",
+            "required": False,
+            "description": f"goal {name[-1]} [m] in world coordinates, both or neither: "
+            "required by a relative table; a workspace table's goal is fixed",
+            "schema": {"type": "number"},
+        }
+        for name in _GOAL
+    ),
 ]

@@ -52,6 +52,7 @@ class ControlsRequest(_Strict):
     )
     stage: int = 0
     method: Method = "reoptimised"
+    goal: Goal | None = Field(None, description="world coordinates; only for relative tables")
 
 
 class Controls(BaseModel):
@@ -71,7 +72,9 @@ class Controls(BaseModel):
 class PathRequest(_Strict):
     start: State
     mode: PathMode = "closed_loop"
-    goal: Goal | None = Field(None, description="only for relative tables")
+    goal: Goal | None = Field(
+        None, description="world coordinates; required by relative tables, else the fixed goal"
+    )
 
 
 class Path(BaseModel):

@@ -14,6 +14,11 @@ class Settings(BaseSettings):
 
     tables_dir: Path = Field(Path("tables"), description="directory of NAME.h5 tables to serve")
     max_batch: int = Field(1000, ge=1, description="most states in one batch-controls request")
+    max_relative_batch: int = Field(
+        50,
+        ge=1,
+        description="most states in one batch on a relative table (each plans in a few frames)",
+    )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     reload_interval_s: float = Field(
         2.0, ge=0, description="rescan the tables directory this often (0: never)"

@@ -99,6 +99,7 @@ class Config:
     rollout_refine: int
     source_toml: str
     range_m: float | None = None  # relative tables: the largest start-goal distance served
+    rotations: int = 1  # relative tables: frames tried per request (solver.relative)
 
     @property
     def dt_s(self) -> float:
@@ -140,8 +141,8 @@ class Config:
             distance = math.hypot(state[0], state[1])
             if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
                 raise InputError(
-                    "start",
-                    f"the start is {distance:g} m from the goal, beyond the table's range "
+                    "x",
+                    f"the position is {distance:g} m from the goal, beyond the table's range "
                     f"of {self.range_m:g} m",
                 )
 
@@ -155,7 +156,7 @@ _SCHEMA: dict[str, set[str]] = {
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
     "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
     "grid": set(STATE_AXES + CONTROL_AXES),
-    "solver": {"lookup", "terminal_penalty", "rollout_refine"},
+    "solver": {"lookup", "terminal_penalty", "rollout_refine", "rotations"},
 }
 _REQUIRED_TABLES = ("robot", "task", "bounds", "grid")
 
@@ -212,6 +213,14 @@ def parse_config(text: str, name: str) -> Config:
     if mode == "exact" and "terminal_penalty" in solver:
         raise ConfigError("solver.terminal_penalty: only paper mode uses a terminal penalty")
     rollout_refine = _integer(solver, "solver.rollout_refine", minimum=1, default=1)
+    default_rotations = min(8, state_grid[2].n) if kind == "relative" else 1
+    rotations = _integer(solver, "solver.rotations", minimum=1, default=default_rotations)
+    if kind != "relative" and rotations != 1:
+        raise ConfigError("solver.rotations: only a relative table plans in rotated frames")
+    if rotations > state_grid[2].n:
+        raise ConfigError(
+            f"solver.rotations: at most one per heading node ({state_grid[2].n}), got {rotations}"
+        )
 
     return Config(
         name=name,
@@ -233,6 +242,7 @@ def parse_config(text: str, name: str) -> Config:
         rollout_refine=rollout_refine,
         source_toml=text,
         range_m=range_m,
+        rotations=rotations,
     )
 
 

@@ -2,9 +2,11 @@
 
 Decision variables: the N controls, continuous within their bounds. Objective: eq. 19.
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly
-on the goal. Solved by SciPy's SLSQP from several initial guesses (seeded random ones, a few
-constant ones, and any warm starts the caller gives), best feasible kept. Needs SciPy (a dev
-dependency); used by the tests and the accuracy benchmark, never by builds or the service.
+on the goal. For a relative table only phi is bounded: no box, a periodic heading (its goal is
+the origin of the frame the start is given in). Solved by SciPy's SLSQP from several initial
+guesses (seeded random ones, a few constant ones, and any warm starts the caller gives), best
+feasible kept. Needs SciPy (a dev dependency); used by the tests and the accuracy benchmark,
+never by builds or the service.
 """
 
 from __future__ import annotations
@@ -85,8 +87,13 @@ def optimum(
     n = cfg.stages
     (td_b, pd_b) = cfg.control_bounds
     # the model's bounds hold to BOUND_TOLERANCE of their width (solver.model.violation)
-    lo = np.array([b.lo - BOUND_TOLERANCE * b.width for b in cfg.state_bounds])
-    hi = np.array([b.hi + BOUND_TOLERANCE * b.width for b in cfg.state_bounds])
+    bounded = [3] if cfg.relative else [0, 1, 2, 3]
+    lo = np.array(
+        [cfg.state_bounds[i].lo - BOUND_TOLERANCE * cfg.state_bounds[i].width for i in bounded]
+    )
+    hi = np.array(
+        [cfg.state_bounds[i].hi + BOUND_TOLERANCE * cfg.state_bounds[i].width for i in bounded]
+    )
     goal = np.array(cfg.goal)
     w = cfg.phi_dot_weight
 
@@ -114,11 +121,11 @@ def optimum(
         return trajectory(z)[1][-1, :2]
 
     def inside(z: np.ndarray) -> np.ndarray:
-        s = trajectory(z)[0][1:]
+        s = trajectory(z)[0][1:, bounded]
         return np.concatenate([(s - lo).ravel(), (hi - s).ravel()])
 
     def inside_jac(z: np.ndarray) -> np.ndarray:
-        d = trajectory(z)[1][1:].reshape(-1, 2 * n)
+        d = trajectory(z)[1][1:, bounded].reshape(-1, 2 * n)
         return np.concatenate([d, -d])
 
     rng = np.random.default_rng(seed)

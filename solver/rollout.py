@@ -65,32 +65,37 @@ class Path:
 State = tuple[float, float, float, float]
 
 
-def rollout(table: Table, start: State, mode: str = "closed_loop") -> Path:
-    """The path from ``start`` (at stage 0) in ``mode``; ``InputError`` on bad input."""
+def rollout(table: Table, start: State, mode: str = "closed_loop", stage: int = 0) -> Path:
+    """The path from ``start`` at ``stage`` (N - stage controls) in ``mode``; ``InputError``
+    on bad input."""
     table.cfg.check_state(start)
+    if not 0 <= stage <= table.cfg.stages - 1:
+        raise InputError("stage", f"stage={stage} is out of range [0, {table.cfg.stages - 1}]")
     if mode == "closed_loop":
-        states, controls, feasible = _closed_loop(table, start)
-        path = _path(table, mode, start, states, controls, feasible)
+        states, controls, feasible = _closed_loop(table, start, stage)
+        path = _path(table, mode, start, stage, states, controls, feasible)
         if path.reached and path.admissible:
             path = replace(path, feasible=True)
         return path
     elif mode in ("grid", "open_loop"):
-        states, controls, feasible = _grid(table, start)
+        states, controls, feasible = _grid(table, start, stage)
         if mode == "open_loop":
             states = _apply(table, start, controls)
     else:
         raise InputError("mode", f"mode={mode!r} must be one of {', '.join(MODES)}")
-    return _path(table, mode, start, states, controls, feasible)
+    return _path(table, mode, start, stage, states, controls, feasible)
 
 
-def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[float, float]], bool]:
+def _closed_loop(
+    table: Table, start: State, first: int
+) -> tuple[list[State], list[tuple[float, float]], bool]:
     cfg, p = table.cfg, table.problem
     states, controls = [start], []
     feasible = False
     state = start
-    for k in range(cfg.stages):
+    for k in range(first, cfg.stages):
         td, pd, _, v = reoptimised(table, k, state)
-        if k == 0:  # the table's verdict at the true start
+        if k == first:  # the table's verdict at the true start
             feasible = bool(v <= 0.0)
         controls.append((float(td), float(pd)))
         state = tuple(float(s) for s in step(*state, td, pd, p))  # type: ignore[assignment]
@@ -98,14 +103,16 @@ def _closed_loop(table: Table, start: State) -> tuple[list[State], list[tuple[fl
     return states, controls, feasible
 
 
-def _grid(table: Table, start: State) -> tuple[list[State], list[tuple[float, float]], bool]:
+def _grid(
+    table: Table, start: State, first: int
+) -> tuple[list[State], list[tuple[float, float]], bool]:
     x, y, psi, phi = node_values(table.cfg)
     arrays = table.arrays
     ip, iq, ix, iy = nearest_node(table.grid, *start)
-    feasible = bool(arrays.feasibility[0, ip, iq, ix, iy] <= 0.0)
+    feasible = bool(arrays.feasibility[first, ip, iq, ix, iy] <= 0.0)
     states: list[State] = [(float(x[ix]), float(y[iy]), float(psi[ip]), float(phi[iq]))]
     controls = []
-    for k in range(table.cfg.stages):
+    for k in range(first, table.cfg.stages):
         ip, iq, ix, iy = nearest_node(table.grid, *states[-1])
         node = (float(x[ix]), float(y[iy]), float(psi[ip]), float(phi[iq]))
         u = (float(arrays.theta_dot[k, ip, iq, ix, iy]), float(arrays.phi_dot[k, ip, iq, ix, iy]))
@@ -133,6 +140,7 @@ def _path(
     table: Table,
     mode: str,
     start: State,
+    first: int,
     states: list[State],
     controls: list[tuple[float, float]],
     feasible: bool,
@@ -152,7 +160,7 @@ def _path(
         mode=mode,
         start=dict(zip(("x", "y", "psi", "phi"), start, strict=True)),
         goal={"x": cfg.goal[0], "y": cfg.goal[1]},
-        t=[k * cfg.dt_s for k in range(cfg.stages + 1)],
+        t=[k * cfg.dt_s for k in range(first, cfg.stages + 1)],
         x=[s[0] for s in states],
         y=[s[1] for s in states],
         psi=[s[2] for s in states],

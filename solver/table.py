@@ -118,7 +118,7 @@ class Table:
                 n: [b.lo, b.hi] for n, b in zip(control_names, cfg.control_bounds, strict=True)
             },
             "state_grid": {
-                n: {"lo": a.lo, "hi": a.hi, "n": a.n}
+                n: {"lo": a.lo, "hi": a.hi, "n": a.n, "periodic": a.periodic}
                 for n, a in zip(("x", "y", "psi", "phi"), cfg.state_grid, strict=True)
             },
             "control_grid": {
@@ -130,6 +130,8 @@ class Table:
             "lookup": cfg.lookup,
             "terminal_penalty": cfg.terminal_penalty if cfg.mode == "paper" else None,
             "rollout_refine": cfg.rollout_refine,
+            "range_m": cfg.range_m,
+            "rotations": cfg.rotations,
             "schema_version": self.attrs.get("schema_version", SCHEMA_VERSION),
             "solver_version": self.attrs.get("solver_version", __version__),
             "built_at": self.attrs.get("built_at"),

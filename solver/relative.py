@@ -1,0 +1,137 @@
+"""Plans between world positions through a relative table (SPEC §3 "Any goal, any start").
+
+``plan`` and ``control_toward`` are the entry points for a request to any table: a workspace
+table has its goal fixed and is planned as is.
+
+A relative table is solved in the goal's frame: the goal is its origin and the heading axis is
+periodic. The model (eq. 10-11) does not depend on the position and turns with the heading: a
+world displacement is ``R(psi) [phi_dot, theta_dot*cos(phi)]``, so rotating the world by ``a``
+maps a solution onto a solution with ``psi + a`` and the same controls and cost. A request in
+world coordinates is therefore translated and rotated into the table's frame,
+
+    p_table = R(a) (p_world - goal),    psi_table = psi_world + a,
+
+planned there with the table's own rollout, and its states mapped back; controls, cost, energy
+and terminal error do not change. ``rotation`` chooses ``a`` among a few candidates by the
+plans they give; the start-goal distance, which the table's range bounds, is the same in every
+frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from solver.config import InputError
+from solver.policy import Control, control_at
+from solver.rollout import Path, State, rollout
+from solver.table import Table
+
+Goal = tuple[float, float]
+
+
+def rotations(table: Table, start: State) -> list[float]:
+    """The candidate rotations of a request: ``cfg.rotations`` of them, each putting the start's
+    heading on one of evenly spaced heading nodes (no heading interpolation at the start)."""
+    g, count = table.grid, table.cfg.rotations
+    nodes = [round(j * g.npsi / count) for j in range(count)]
+    return [math.remainder(g.psi0 + i * g.hpsi - start[2], 2 * math.pi) for i in nodes]
+
+
+def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[float, Path]:
+    """The rotation ``a`` of the world into the table's frame for a request, and the table-frame
+    closed-loop path from ``start`` at ``stage`` under it.
+
+    The model is exactly rotation-invariant but the table's interpolation is not, so each
+    candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
+    one kept reaches the goal with admissible states and controls at the least cost; if none
+    does, the one that ends nearest to the goal. Ties go to the earlier candidate.
+    """
+    best: tuple[tuple[bool, float], float, Path] | None = None
+    for a in rotations(table, start):
+        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+        good = path.reached and path.admissible
+        key = (not good, path.cost if good else path.terminal_error)
+        if best is None or key < best[0]:
+            best = (key, a, path)
+    assert best is not None  # cfg.rotations >= 1
+    return best[1], best[2]
+
+
+def to_table_frame(state: State, goal: Goal, a: float) -> State:
+    """A world state in the table's frame under rotation ``a`` (module docstring)."""
+    dx, dy = state[0] - goal[0], state[1] - goal[1]
+    c, s = math.cos(a), math.sin(a)
+    return (c * dx - s * dy, s * dx + c * dy, state[2] + a, state[3])
+
+
+def to_world(state: State, goal: Goal, a: float) -> State:
+    """The inverse of ``to_table_frame``."""
+    c, s = math.cos(a), math.sin(a)
+    x, y = state[0], state[1]
+    return (goal[0] + c * x + s * y, goal[1] - s * x + c * y, state[2] - a, state[3])
+
+
+def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal | None:
+    """The goal to plan toward in world coordinates, or None for a workspace table (whose goal
+    is fixed); ``InputError`` naming the field for a goal missing, not finite or not the fixed
+    one, a non-finite start or a stage out of range."""
+    cfg = table.cfg
+    if not cfg.relative:
+        if goal is not None and tuple(goal) != cfg.goal:
+            raise InputError(
+                "goal",
+                f"table {cfg.name!r} is a workspace table: its goal is fixed at "
+                f"({cfg.goal[0]:g}, {cfg.goal[1]:g}); omit goal",
+            )
+        return None
+    if goal is None:
+        raise InputError("goal", f"table {cfg.name!r} is a relative table: give the goal")
+    for name, value in zip(("x", "y"), goal, strict=True):
+        if not math.isfinite(value):
+            raise InputError("goal", f"goal {name} must be a finite number, got {value!r}")
+    for name, value in zip(("x", "y", "psi", "phi"), start, strict=True):
+        if not math.isfinite(value):
+            raise InputError(name, f"{name} must be a finite number, got {value!r}")
+    if not 0 <= stage <= cfg.stages - 1:
+        raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
+    return goal
+
+
+def plan(table: Table, start: State, goal: Goal | None = None, mode: str = "closed_loop") -> Path:
+    """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
+    coordinates, with the answer's states, start and goal in world coordinates; on a workspace
+    table to its fixed goal (``goal`` omitted or equal to it). ``InputError`` on bad input, a
+    start beyond a relative table's range included."""
+    world_goal = _checked(table, start, goal, 0)
+    if world_goal is None:
+        return rollout(table, start, mode)
+    a, path = rotation(table, start, world_goal)
+    if mode != "closed_loop":
+        path = rollout(table, to_table_frame(start, world_goal, a), mode)
+    world = [
+        to_world(s, world_goal, a) for s in zip(path.x, path.y, path.psi, path.phi, strict=True)
+    ]
+    return replace(
+        path,
+        start=dict(zip(("x", "y", "psi", "phi"), start, strict=True)),
+        goal={"x": world_goal[0], "y": world_goal[1]},
+        x=[s[0] for s in world],
+        y=[s[1] for s in world],
+        psi=[s[2] for s in world],
+        phi=[s[3] for s in world],
+    )
+
+
+def control_toward(
+    table: Table, state: State, stage: int, method: str, goal: Goal | None = None
+) -> Control:
+    """The control at ``state`` and ``stage`` by ``method`` (``solver.policy.control_at``): on
+    a relative table toward a world ``goal``, in the frame that ``rotation`` picks from there
+    (so that following it stage by stage drives the path that a plan from this state shows;
+    controls are the same in every frame); on a workspace table toward its fixed goal."""
+    world_goal = _checked(table, state, goal, stage)
+    if world_goal is None:
+        return control_at(table, state, stage, method)
+    a, _ = rotation(table, state, world_goal, stage)
+    return control_at(table, to_table_frame(state, world_goal, a), stage, method)
