@@ -1,11 +1,16 @@
 """Accuracy of a table's closed loop against the nonlinear-program optimum (SPEC §6).
 
     python benchmarks/accuracy.py [tables/default.h5] [--starts 200] [--seed 0]
+    python benchmarks/accuracy.py tables/relative.h5
 
-Prints, for the paper's start (0, 0, 0, 0): terminal error and cost gap; for seeded random
-admissible starts (uniform in the state bounds): how many the optimiser reaches, how many of
-those the closed loop reaches within 1 mm, the median and 90th-percentile cost gap, and how
-often the table's verdict (``feasible``) agrees with the optimiser's.
+Prints, for the paper's start (0, 0, 0, 0) (to the goal (1, 1) on a relative table): terminal
+error and cost gap; for seeded random admissible starts (uniform in the state bounds; on a
+relative table, (start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of
+the table's range around it, any heading): how many the optimiser reaches, how many of those
+the closed loop reaches within 1 mm with every state and control in bounds, the median and
+90th-percentile cost gap, and how often the table's verdict (``feasible``) agrees with the
+optimiser's. A relative pair's optimum is that of the same problem in the goal's frame: no
+box, periodic heading (``solver.optimum``), warm-started from the service's plan.
 """
 
 from __future__ import annotations
@@ -17,18 +22,19 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from solver.optimum import optimum
-from solver.rollout import rollout
+from solver.relative import plan, to_table_frame
 from solver.table import open_table
 
 GUESSES = 8
 
 
-def _evaluate(args: tuple[str, tuple[float, ...]]) -> dict[str, float]:
-    file, start = args
+def _evaluate(args: tuple[str, tuple[float, ...], tuple[float, float] | None]) -> dict[str, float]:
+    file, start, goal = args
     table = _table(file)
-    path = rollout(table, start)
+    path = plan(table, start, goal)  # type: ignore[arg-type]
     warm = [np.column_stack([path.theta_dot, path.phi_dot])] if path.reached else []
-    best = optimum(table.cfg, start, guesses=GUESSES, warm_starts=warm)
+    frame_start = start if goal is None else to_table_frame(start, goal, 0.0)  # type: ignore[arg-type]
+    best = optimum(table.cfg, frame_start, guesses=GUESSES, warm_starts=warm)
     return {
         "optimum_feasible": best.feasible,
         "optimum_cost": best.cost,
@@ -49,6 +55,22 @@ def _table(file: str):  # type: ignore[no-untyped-def]
     return _CACHE[file]
 
 
+def _random_case(cfg, rng):  # type: ignore[no-untyped-def]
+    """A random admissible start (and, for a relative table, a goal), module docstring."""
+    if not cfg.relative:
+        return tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds), None
+    goal = tuple(float(v) for v in rng.uniform(-3.0, 3.0, 2))
+    r, bearing = cfg.range_m * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+    phi = cfg.state_bounds[3]
+    start = (
+        goal[0] + float(r * np.cos(bearing)),
+        goal[1] + float(r * np.sin(bearing)),
+        float(rng.uniform(-np.pi, np.pi)),
+        float(rng.uniform(phi.lo, phi.hi)),
+    )
+    return start, goal
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("table", nargs="?", default="tables/default.h5")
@@ -61,10 +83,10 @@ def main() -> None:
     cfg = table.cfg
     print(
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
-        f"refine {cfg.rollout_refine}"
+        f"refine {cfg.rollout_refine}" + (f", rotations {cfg.rotations}" if cfg.relative else "")
     )
 
-    paper = _evaluate((args.table, (0.0, 0.0, 0.0, 0.0)))
+    paper = _evaluate((args.table, (0.0, 0.0, 0.0, 0.0), (1.0, 1.0) if cfg.relative else None))
     gap = paper["cost"] / paper["optimum_cost"] - 1
     print(
         f"paper start (0, 0, 0, 0): terminal error {paper['error_m'] * 1e3:.4f} mm, "
@@ -72,12 +94,10 @@ def main() -> None:
     )
 
     rng = np.random.default_rng(args.seed)
-    starts = [
-        tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds) for _ in range(args.starts)
-    ]
+    cases = [_random_case(cfg, rng) for _ in range(args.starts)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(_evaluate, [(args.table, s) for s in starts], chunksize=4))
+        rows = list(pool.map(_evaluate, [(args.table, *c) for c in cases], chunksize=4))
     seconds = time.perf_counter() - t0
 
     feasible = [r for r in rows if r["optimum_feasible"]]

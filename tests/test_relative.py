@@ -1,0 +1,238 @@
+"""Goal-relative tables (SPEC §3 "Any goal, any start"): config, frames, plans, service."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from solver.build import build_table
+from solver.config import ConfigError, InputError, parse_config
+from solver.optimum import optimum
+from solver.reference import reference_step
+from solver.relative import control_toward, plan, rotation, to_table_frame, to_world
+from solver.table import Table
+from tests.conftest import RELATIVE_TEMPLATE, relative_config
+
+GOAL = (-0.87, -1.14)
+START = (-0.9, -0.7, 3.0, 0.05)  # 0.44 m from GOAL, heading roughly at it
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory: pytest.TempPathFactory) -> Table:
+    cfg = relative_config(
+        "rel",
+        stages=10,
+        horizon_s=10.0,
+        range_m=0.6,
+        half=0.8,
+        nx=21,
+        ny=21,
+        npsi=24,
+        nphi=13,
+        ntd=12,
+        npd=13,
+        solver="rollout_refine = 2\nrotations = 6",
+    )
+    return build_table(cfg, tmp_path_factory.mktemp("relative") / "rel.h5")
+
+
+def _text(**replace: str) -> str:
+    fields = dict(mode="exact", horizon_s=4.0, stages=4, range_m=0.5, half=0.6, nx=7, ny=6)
+    text = RELATIVE_TEMPLATE.format(**fields, npsi=6, nphi=4, ntd=5, npd=4, solver="")
+    for old, new in replace.items():
+        text = text.replace(old, new)
+    return text
+
+
+def test_config_has_its_goal_at_the_origin_and_a_periodic_heading() -> None:
+    cfg = parse_config(_text(), "r")
+    assert cfg.relative and cfg.goal == (0.0, 0.0) and cfg.range_m == 0.5
+    psi = cfg.state_grid[2]
+    assert psi.periodic and psi.n == 6 and psi.step == pytest.approx(2 * math.pi / 6)
+    assert psi.values()[-1] == pytest.approx(math.pi - 2 * math.pi / 6)
+    assert cfg.rotations == 6  # at most one per heading node
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("[task]\n", "[task]\ngoal = [1.0, 1.0]\n", "task.goal: a relative table serves any goal"),
+        ("[bounds]\n", "[bounds]\nx_m = [0.0, 1.0]\n", "bounds.x_m: a relative table has no"),
+        (
+            "x = [-0.6, 0.6,",
+            "x = [-0.4, 0.6,",
+            "grid.x: grid [-0.4, 0.6] must cover bounds.range_m",
+        ),
+        ("psi = [-3.141592653589793,", "psi = [-3.0,", "grid.psi: a relative table's heading"),
+        ("range_m = 0.5\n", "", "bounds.range_m: missing"),
+        ("[solver]\n", "[solver]\nrotations = 7\n", "solver.rotations: at most one per heading"),
+    ],
+)
+def test_config_errors_name_the_key(old: str, new: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        parse_config(_text(**{old: new}), "r")
+
+
+def test_frames_invert_and_preserve_the_distance() -> None:
+    for a in (0.0, 1.0, -2.5, math.pi):
+        there = to_table_frame(START, GOAL, a)
+        assert math.hypot(there[0], there[1]) == pytest.approx(math.dist(START[:2], GOAL))
+        assert to_world(there, GOAL, a) == pytest.approx(START)
+
+
+def test_plan_obeys_the_model_in_world_coordinates_and_reaches_the_goal(table: Table) -> None:
+    path = plan(table, START, GOAL)
+    assert path.reached and path.admissible and path.feasible
+    assert path.start == dict(zip(["x", "y", "psi", "phi"], START, strict=True))
+    assert path.goal == {"x": GOAL[0], "y": GOAL[1]}
+    state = START
+    for k, u in enumerate(zip(path.theta_dot, path.phi_dot, strict=True)):
+        state = reference_step(table.cfg, *state, *u)
+        assert state == pytest.approx(
+            (path.x[k + 1], path.y[k + 1], path.psi[k + 1], path.phi[k + 1])
+        )
+    assert math.dist(state[:2], GOAL) == pytest.approx(path.terminal_error, abs=1e-12)
+    assert path.terminal_error <= 1e-9  # the exact last stage
+
+
+def test_moving_and_turning_the_world_moves_and_turns_the_plan(table: Table) -> None:
+    """The model is invariant under translation and rotation (module docstring of
+    ``solver.relative``): the same pair moved and turned gets the same controls and cost."""
+    base = plan(table, START, GOAL)
+    b, shift = 0.9, (2.0, -1.0)
+    c, s = math.cos(b), math.sin(b)
+
+    def move(x: float, y: float) -> tuple[float, float]:
+        return c * x - s * y + shift[0], s * x + c * y + shift[1]
+
+    moved = plan(table, (*move(*START[:2]), START[2] + b, START[3]), move(*GOAL))
+    assert moved.cost == pytest.approx(base.cost, rel=1e-9)
+    assert moved.theta_dot == pytest.approx(base.theta_dot, abs=1e-9)
+    assert moved.phi_dot == pytest.approx(base.phi_dot, abs=1e-9)
+    for k in range(len(base.x)):
+        assert (moved.x[k], moved.y[k]) == pytest.approx(move(base.x[k], base.y[k]), abs=1e-9)
+
+
+def test_the_chosen_rotation_is_the_cheapest_reaching_candidate(table: Table) -> None:
+    from solver.relative import rotations
+    from solver.rollout import rollout
+
+    a, best = rotation(table, START, GOAL)
+    costs = []
+    for candidate in rotations(table, START):
+        path = rollout(table, to_table_frame(START, GOAL, candidate))
+        if path.reached and path.admissible:
+            costs.append(path.cost)
+    assert len(costs) >= 2 and best.cost == min(costs)
+    assert a in rotations(table, START)
+
+
+def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
+    """Seeded pairs within range on the coarse test table: the closed loop reaches most of them,
+    its cost never beats the nonlinear program's (warm-started from it) and stays within a
+    factor of it; the optimum is computed in the goal's frame with no box."""
+    rng = np.random.default_rng(3)
+    reachable, reached, gaps = 0, 0, []
+    for _ in range(8):
+        goal = tuple(rng.uniform(-2.0, 2.0, 2))
+        r, bearing = 0.5 * math.sqrt(rng.uniform()), rng.uniform(-math.pi, math.pi)
+        start = (
+            goal[0] + r * math.cos(bearing),
+            goal[1] + r * math.sin(bearing),
+            rng.uniform(-3, 3),
+            0.0,
+        )
+        path = plan(table, start, goal)  # type: ignore[arg-type]
+        warm = [np.column_stack([path.theta_dot, path.phi_dot])]
+        frame_start = to_table_frame(start, goal, 0.0)  # type: ignore[arg-type]
+        best = optimum(table.cfg, frame_start, guesses=4, warm_starts=warm)
+        reachable += best.feasible
+        if best.feasible and path.reached and path.admissible:
+            reached += 1
+            assert best.cost <= path.cost + 1e-9
+            gaps.append(path.cost / best.cost - 1)
+    assert reachable >= 6 and reached >= reachable - 2
+    assert float(np.median(gaps)) < 0.6
+
+
+def test_request_errors_name_the_field(table: Table) -> None:
+    far = (GOAL[0] + 0.7, GOAL[1], 0.0, 0.0)
+    with pytest.raises(InputError, match="0.7 m from the goal, beyond the table's range of 0.6 m"):
+        plan(table, far, GOAL)
+    with pytest.raises(InputError, match="relative table: give the goal") as missing:
+        plan(table, START)
+    assert missing.value.field == "goal"
+    with pytest.raises(InputError, match="goal x must be a finite number"):
+        control_toward(table, START, 0, "reoptimised", (math.nan, 0.0))
+    with pytest.raises(InputError, match="stage=10 is out of range"):
+        control_toward(table, START, 10, "reoptimised", GOAL)
+
+
+# ----------------------------------------------------------------------------- service
+
+
+@pytest.fixture(scope="module")
+def client(table: Table, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    directory: Path = tmp_path_factory.mktemp("served_relative")
+    assert table.path is not None
+    (directory / "rel.h5").write_bytes(table.path.read_bytes())
+    settings = Settings(tables_dir=directory, max_relative_batch=3, reload_interval_s=0)
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+def test_service_plans_from_world_start_to_world_goal(client: TestClient, table: Table) -> None:
+    meta = client.get("/v1/tables/rel").json()
+    assert meta["kind"] == "relative" and meta["range_m"] == 0.6
+    assert meta["state_grid"]["psi"]["periodic"] is True
+    body = {
+        "start": dict(zip(["x", "y", "psi", "phi"], START, strict=True)),
+        "goal": {"x": GOAL[0], "y": GOAL[1]},
+    }
+    answer = client.post("/v1/tables/rel/path", json=body)
+    assert answer.status_code == 200
+    path, direct = answer.json(), plan(table, START, GOAL)
+    assert path["x"] == pytest.approx(direct.x) and path["y"] == pytest.approx(direct.y)
+    assert path["reached"] is True and path["goal"] == {"x": GOAL[0], "y": GOAL[1]}
+    assert (path["x"][-1], path["y"][-1]) == pytest.approx(GOAL, abs=1e-9)
+
+
+def test_service_controls_toward_a_goal(client: TestClient, table: Table) -> None:
+    x, y, psi, phi = START
+    query = f"x={x}&y={y}&psi={psi}&phi={phi}&stage=0&goal_x={GOAL[0]}&goal_y={GOAL[1]}"
+    got = client.get(f"/v1/tables/rel/control?{query}").json()
+    direct = control_toward(table, START, 0, "reoptimised", GOAL)
+    assert got["theta_dot"] == pytest.approx(direct.theta_dot)
+    assert got["phi_dot"] == pytest.approx(direct.phi_dot)
+    # the first control of the plan from here
+    assert got["theta_dot"] == pytest.approx(plan(table, START, GOAL).theta_dot[0])
+    batch = {"states": [list(START)] * 2, "goal": {"x": GOAL[0], "y": GOAL[1]}}
+    columns = client.post("/v1/tables/rel/controls", json=batch).json()
+    assert columns["theta_dot"] == pytest.approx([direct.theta_dot] * 2)
+
+
+def test_service_errors_for_relative_requests(client: TestClient) -> None:
+    start = {"x": GOAL[0] + 0.7, "y": GOAL[1], "psi": 0.0, "phi": 0.0}
+    far = client.post(
+        "/v1/tables/rel/path", json={"start": start, "goal": {"x": GOAL[0], "y": GOAL[1]}}
+    )
+    assert far.status_code == 422
+    assert far.json()["detail"][0]["loc"] == ["body", "start", "x"]
+    assert "beyond the table's range of 0.6 m" in far.json()["detail"][0]["msg"]
+    no_goal = client.post("/v1/tables/rel/path", json={"start": start})
+    assert no_goal.status_code == 422 and no_goal.json()["detail"][0]["loc"] == ["body", "goal"]
+    half = client.get("/v1/tables/rel/control?x=0&y=0&psi=0&goal_x=1")
+    assert half.status_code == 422 and half.json()["detail"][0]["loc"] == ["query", "goal_y"]
+    no_goal_query = client.get("/v1/tables/rel/control?x=0&y=0&psi=0")
+    assert no_goal_query.status_code == 422
+    assert no_goal_query.json()["detail"][0]["loc"] == ["query", "goal_x"]
+    too_many = {"states": [list(START)] * 4, "goal": {"x": GOAL[0], "y": GOAL[1]}}
+    big = client.post("/v1/tables/rel/controls", json=too_many)
+    assert big.status_code == 413 and "batch limit of 3" in big.json()["detail"][0]["msg"]
