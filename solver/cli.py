@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from solver.build import build_table
-from solver.config import ConfigError, load_config
+from solver.config import ConfigError, InputError, load_config
 from solver.progress import StageProgress
+from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
-from solver.rollout import rollout
 from solver.table import TableError, evaluations, open_table
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
@@ -90,9 +90,17 @@ def _parser() -> argparse.ArgumentParser:
     path.add_argument("--json", action="store_true", help="print the Path as JSON")
     path.set_defaults(run=_path)
 
-    figure = sub.add_parser("figure", help="render the paper's Fig. 1-3 from the paper table")
+    figure = sub.add_parser(
+        "figure",
+        help="render the paper's Fig. 1-3 from the paper table, or, from a relative table, "
+        "paths to one goal from starts around it",
+    )
     figure.add_argument("file", type=Path, nargs="?", default=Path("tables/paper.h5"))
-    figure.add_argument("--out", type=Path, default=Path("docs/paper_fig3.png"))
+    figure.add_argument(
+        "--out",
+        type=Path,
+        help="PNG (default: docs/paper_fig3.png, or docs/relative_paths.png for a relative table)",
+    )
     figure.set_defaults(run=_figure)
     return parser
 
@@ -147,12 +155,12 @@ def _verify(args: argparse.Namespace) -> int:
 
 def _path(args: argparse.Namespace) -> int:
     table = open_table(args.file)
-    if args.goal is not None and tuple(args.goal) != table.cfg.goal:
-        raise ValueError(
-            f"--goal: table {table.cfg.name!r} is a {table.cfg.kind} table with its goal fixed "
-            f"at {table.cfg.goal}"
-        )
-    path = rollout(table, tuple(args.start), args.mode)
+    goal = None if args.goal is None else tuple(args.goal)
+    try:
+        path = plan(table, tuple(args.start), goal, args.mode)
+    except InputError as exc:
+        flag = "--goal" if exc.field == "goal" else "--start"
+        raise ValueError(f"{flag}: {exc}") from None
     if args.json:
         print(json.dumps(_finite(path.to_dict(table.cfg.name))))
         return EXIT_OK
@@ -165,9 +173,14 @@ def _path(args: argparse.Namespace) -> int:
 
 
 def _figure(args: argparse.Namespace) -> int:
-    from solver.figure import render_paper_figure
+    from solver.figure import render_paper_figure, render_relative_figure
 
-    for line in render_paper_figure(open_table(args.file), args.out):
+    table = open_table(args.file)
+    if table.cfg.relative:
+        lines = render_relative_figure(table, args.out or Path("docs/relative_paths.png"))
+    else:
+        lines = render_paper_figure(table, args.out or Path("docs/paper_fig3.png"))
+    for line in lines:
         print(line)
     return EXIT_OK
 

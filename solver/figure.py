@@ -1,10 +1,14 @@
 """The paper's Fig. 1-3, redrawn from the paper table: the grid ("approximated") path, the
-open-loop ("exact") path from (0, 0, 0), and both overlaid. Needs the ``plot`` extra."""
+open-loop ("exact") path from (0, 0, 0), and both overlaid; and, from a relative table, the
+closed-loop paths to one goal from starts around it. Needs the ``plot`` extra."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Any
 
+from solver.relative import plan
 from solver.rollout import rollout
 from solver.table import Table
 
@@ -13,8 +17,7 @@ PAPER_GRID_END = (0.9919, 1.0012)
 PAPER_OPEN_LOOP_END = (0.9158, 0.9220)
 
 
-def render_paper_figure(table: Table, out: Path) -> list[str]:
-    """Write the figure to ``out`` (PNG) and return the lines comparing the end points."""
+def _pyplot() -> Any:
     try:
         import matplotlib
 
@@ -22,6 +25,12 @@ def render_paper_figure(table: Table, out: Path) -> list[str]:
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ValueError("the figure needs matplotlib: pip install 'sphere-dp[plot]'") from exc
+    return plt
+
+
+def render_paper_figure(table: Table, out: Path) -> list[str]:
+    """Write the figure to ``out`` (PNG) and return the lines comparing the end points."""
+    plt = _pyplot()
 
     grid = rollout(table, PAPER_START, "grid")
     open_loop = rollout(table, PAPER_START, "open_loop")
@@ -72,3 +81,49 @@ def render_paper_figure(table: Table, out: Path) -> list[str]:
         f"terminal error {closed_loop.terminal_error * 1e3:.2f} mm",
         f"figure written to {out}",
     ]
+
+
+RELATIVE_GOAL = (2.0, 1.0)
+
+
+def render_relative_figure(table: Table, out: Path, starts: int = 12) -> list[str]:
+    """Closed-loop paths to ``RELATIVE_GOAL`` (world coordinates) from ``starts`` starts around
+    it, at 0.4, 0.7 and 0.95 of the table's range in turn, heading at the goal, across it or
+    away from it; write the PNG to ``out`` and return one line per path."""
+    plt = _pyplot()
+    assert table.cfg.range_m is not None
+    gx, gy = RELATIVE_GOAL
+    fig, ax = plt.subplots(figsize=(6.4, 6.4), constrained_layout=True)
+    ax.add_patch(plt.Circle(RELATIVE_GOAL, table.cfg.range_m, fill=False, ls="--", color="grey"))
+    lines = []
+    for i in range(starts):
+        bearing = 2 * math.pi * i / starts
+        r = table.cfg.range_m * (0.4, 0.7, 0.95)[i % 3]
+        x, y = gx + r * math.cos(bearing), gy + r * math.sin(bearing)
+        # heading psi rolls the robot along (-sin psi, cos psi): at the goal, across or away
+        at_goal = math.atan2(-(gx - x), gy - y)
+        psi = at_goal + (0.0, math.pi / 2, 3 * math.pi / 4, -math.pi / 4)[i % 4]
+        path = plan(table, (x, y, psi, 0.0), RELATIVE_GOAL)
+        good = path.reached and path.admissible
+        ax.plot(path.x, path.y, "o-", ms=2.5, lw=1.2, color="tab:green" if good else "tab:red")
+        ax.annotate(
+            "",
+            xy=(x - 0.15 * math.sin(psi), y + 0.15 * math.cos(psi)),
+            xytext=(x, y),
+            arrowprops={"arrowstyle": "->", "color": "k"},
+        )
+        lines.append(
+            f"start ({x:.3f}, {y:.3f}, psi {psi:.3f}): reached {good}, "
+            f"terminal error {path.terminal_error * 1e3:.3f} mm, cost {path.cost:.3f}"
+        )
+    ax.plot(gx, gy, marker="*", color="k", ms=14, ls="none")
+    ax.set(
+        title=f"table {table.cfg.name!r}: {starts} starts to the goal {RELATIVE_GOAL}",
+        xlabel="x [m]",
+        ylabel="y [m]",
+        aspect="equal",
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return [*lines, f"figure written to {out}"]

@@ -80,6 +80,7 @@ def optimum(
     guesses: int = 8,
     seed: int = 0,
     warm_starts: Sequence[np.ndarray] = (),
+    max_iterations: int = 300,
 ) -> Optimum:
     """Best feasible solution of the nonlinear program from ``start`` (module docstring)."""
     from scipy.optimize import minimize
@@ -159,7 +160,7 @@ def optimum(
             keep(z0)
         result = minimize(
             objective, z0, jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
-            options={"maxiter": 300, "ftol": 1e-12},
+            options={"maxiter": max_iterations, "ftol": 1e-12},
         )  # fmt: skip
         keep(result.x)
     if best is None:

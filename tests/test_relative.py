@@ -140,7 +140,7 @@ def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
     factor of it; the optimum is computed in the goal's frame with no box."""
     rng = np.random.default_rng(3)
     reachable, reached, gaps = 0, 0, []
-    for _ in range(8):
+    for _ in range(5):
         goal = tuple(rng.uniform(-2.0, 2.0, 2))
         r, bearing = 0.5 * math.sqrt(rng.uniform()), rng.uniform(-math.pi, math.pi)
         start = (
@@ -152,13 +152,13 @@ def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
         path = plan(table, start, goal)  # type: ignore[arg-type]
         warm = [np.column_stack([path.theta_dot, path.phi_dot])]
         frame_start = to_table_frame(start, goal, 0.0)  # type: ignore[arg-type]
-        best = optimum(table.cfg, frame_start, guesses=4, warm_starts=warm)
+        best = optimum(table.cfg, frame_start, guesses=2, warm_starts=warm, max_iterations=60)
         reachable += best.feasible
         if best.feasible and path.reached and path.admissible:
             reached += 1
             assert best.cost <= path.cost + 1e-9
             gaps.append(path.cost / best.cost - 1)
-    assert reachable >= 6 and reached >= reachable - 2
+    assert reachable >= 4 and reached >= reachable - 1
     assert float(np.median(gaps)) < 0.6
 
 

@@ -11,7 +11,7 @@ from playwright.sync_api import Page, sync_playwright
 
 from solver.build import build_table
 from solver.table import Table
-from tests.conftest import small_config, uvicorn_serving
+from tests.conftest import relative_config, small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = [
@@ -34,15 +34,28 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
         "paper", mode="paper", stages=10, horizon_s=10.0, solver='lookup = "nearest"'
     )
     build_table(paper, directory / "paper.h5")
+    relative = relative_config(
+        "relative", stages=10, horizon_s=10.0, range_m=0.6, half=0.8, nx=21, ny=21, npsi=24,
+        nphi=13, ntd=12, npd=13, solver="rollout_refine = 2\nrotations = 6",
+    )  # fmt: skip
+    build_table(relative, directory / "relative.h5")
     with uvicorn_serving(directory) as served:
         yield served
 
 
-def _press_and_drag(page: Page, x: float, y: float, dx_px: float, dy_px: float) -> None:
-    """Press at world (x, y) on the 1 m box (the page pads it by 8 %) and drag by pixels."""
+def _press_and_drag(
+    page: Page,
+    x: float,
+    y: float,
+    dx_px: float,
+    dy_px: float,
+    view: tuple[float, float] = (1.0, 0.0),
+) -> None:
+    """Press at world (x, y) and drag by pixels. The page shows the square ``view`` (side,
+    lowest coordinate: the 1 m box by default) padded by 8 % of its side."""
     box = page.locator("#plane").bounding_box()
     assert box is not None
-    size, origin = 1.16, -0.08
+    size, origin = 1.16 * view[0], view[1] - 0.08 * view[0]
     px = box["x"] + (x - origin) / size * box["width"]
     py = box["y"] + box["height"] - (y - origin) / size * box["height"]
     page.mouse.move(px, py)
@@ -85,5 +98,31 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         _press_and_drag(page, 0.03, 0.03, 0, -60)
         page.wait_for_function("document.body.dataset.paths === '3'")
         page.screenshot(path=str(tmp_path / "paper.png"))
+
+        # a relative table: click sets the goal, then a start 0.44 m from it heading at it
+        page.select_option("#table", "relative")
+        page.wait_for_function("document.getElementById('status').textContent.includes('any goal')")
+        view = (2 * 1.6 * 0.6, -1.6 * 0.6)  # the square the page shows around the origin
+        page.select_option("#role", "goal")
+        _press_and_drag(page, 0.3, -0.2, 0, 0, view)
+        goal = page.locator("#goal-point").inner_text()
+        gx, gy = (float(v) for v in goal.strip("()").split(","))
+        assert abs(gx - 0.3) < 0.01 and abs(gy + 0.2) < 0.01
+        page.select_option("#role", "start")
+        page.evaluate("document.body.dataset.pathPoints = '0'")
+        _press_and_drag(page, gx - 0.03, gy + 0.44, 0, 60, view)  # dragged down: psi = pi
+        page.wait_for_function("Number(document.body.dataset.pathPoints) > 0")
+        assert page.locator("#end-point").inner_text() == goal
+        assert page.locator("#status").inner_text().startswith("reached")
+        page.screenshot(path=str(tmp_path / "relative.png"))
+        # beyond the range: refused, naming it (the browser logs the 422 it was answered)
+        assert errors == []
+        _press_and_drag(page, gx + 0.7, gy, 0, 60, view)
+        page.wait_for_function(
+            "document.getElementById('status').textContent.startsWith('refused')"
+        )
+        assert "beyond the table's range of 0.6 m" in page.locator("#status").inner_text()
         browser.close()
-    assert errors == []
+    assert errors == [
+        "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
+    ]

@@ -1,6 +1,8 @@
 // sphere-dp viewer: pick a table, press on the plane for a start, drag for its heading psi;
 // the closed-loop path (and, for paper-mode tables, the open-loop and grid paths) come from
 // POST /v1/tables/{name}/path, the cost-to-go picture from POST /v1/tables/{name}/controls.
+// A relative table serves any goal: "click sets goal" moves it (world coordinates), the dashed
+// circle is the table's range around it.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -15,6 +17,7 @@ let start = null; // {x, y, psi, phi}
 let drag = null;
 let paths = {};
 let costMap = null;
+let goal = null; // {x, y}: the table's fixed goal, or the one chosen for a relative table
 
 async function getJSON(url, options) {
   const response = await fetch(url, options);
@@ -38,9 +41,15 @@ function post(url, body) {
 
 // ---------------------------------------------------------------- geometry
 
+// the plane shown: the workspace box, or for a relative table a square around the origin
+function extent() {
+  if (meta.kind !== "relative") return [meta.state_bounds.x_m, meta.state_bounds.y_m];
+  const half = 1.6 * meta.range_m;
+  return [[-half, half], [-half, half]];
+}
+
 function frame() {
-  const [x0, x1] = meta.state_bounds.x_m;
-  const [y0, y1] = meta.state_bounds.y_m;
+  const [[x0, x1], [y0, y1]] = extent();
   const pad = 0.08 * Math.max(x1 - x0, y1 - y0);
   const size = Math.max(x1 - x0, y1 - y0) + 2 * pad;
   return { x0: x0 - pad, y0: y0 - pad, size };
@@ -74,13 +83,20 @@ function draw() {
   ctx.clearRect(0, 0, plane.width, plane.height);
   if (!meta) return;
   if (costMap) drawCostMap();
-  const [x0, x1] = meta.state_bounds.x_m;
-  const [y0, y1] = meta.state_bounds.y_m;
-  const [ax, ay] = toCanvas(x0, y1);
-  const [bx, by] = toCanvas(x1, y0);
   ctx.setLineDash([6, 4]);
   ctx.strokeStyle = "#555";
-  ctx.strokeRect(ax, ay, bx - ax, by - ay);
+  if (meta.kind === "relative") {
+    const [gx, gy] = toCanvas(goal.x, goal.y);
+    const radius = toCanvas(goal.x + meta.range_m, goal.y)[0] - gx;
+    ctx.beginPath();
+    ctx.arc(gx, gy, radius, 0, 2 * Math.PI);
+    ctx.stroke();
+  } else {
+    const [[x0, x1], [y0, y1]] = extent();
+    const [ax, ay] = toCanvas(x0, y1);
+    const [bx, by] = toCanvas(x1, y0);
+    ctx.strokeRect(ax, ay, bx - ax, by - ay);
+  }
   ctx.setLineDash([]);
   for (const mode of ["grid", "open_loop", "closed_loop"]) {
     if (paths[mode]) drawPath(paths[mode], COLORS[mode], mode !== "closed_loop");
@@ -109,7 +125,7 @@ function drawCostMap() {
 }
 
 function drawGoal() {
-  const [gx, gy] = toCanvas(meta.goal.x, meta.goal.y);
+  const [gx, gy] = toCanvas(goal.x, goal.y);
   ctx.fillStyle = "#000";
   ctx.beginPath();
   for (let i = 0; i < 10; i += 1) {
@@ -194,6 +210,7 @@ function fmt(value, digits = 4) {
 
 function report(path) {
   $("start-point").textContent = `(${fmt(start.x)}, ${fmt(start.y)}), psi ${fmt(start.psi, 3)}`;
+  $("goal-point").textContent = `(${fmt(goal.x)}, ${fmt(goal.y)})`;
   $("end-point").textContent = `(${fmt(path.x.at(-1))}, ${fmt(path.y.at(-1))})`;
   $("terminal-error").textContent = `${fmt(path.terminal_error * 1000, 3)} mm`;
   $("cost").textContent = fmt(path.cost);
@@ -225,7 +242,8 @@ function report(path) {
 
 async function loadCostMap(psi) {
   costMap = null;
-  if (!$("show-cost").checked) return;
+  // a relative table plans each state in several frames: too dear for a whole picture
+  if (!$("show-cost").checked || meta.kind === "relative") return;
   const [x0, x1] = meta.state_bounds.x_m;
   const [y0, y1] = meta.state_bounds.y_m;
   const xs = [];
@@ -246,7 +264,9 @@ async function requestPaths() {
   setStatus("planning…", "");
   try {
     const results = await Promise.all(
-      modes.map((mode) => post(`/v1/tables/${meta.name}/path`, { start, mode })),
+      modes.map((mode) =>
+        post(`/v1/tables/${meta.name}/path`, meta.kind === "relative" ? { start, goal, mode } : { start, mode }),
+      ),
     );
     paths = Object.fromEntries(modes.map((mode, i) => [mode, results[i]]));
     document.body.dataset.paths = String(modes.length);
@@ -266,14 +286,28 @@ async function selectTable() {
   Object.assign($("phi"), { min: lo.toFixed(3), max: hi.toFixed(3) });
   start = null;
   paths = {};
+  goal = { x: meta.goal.x, y: meta.goal.y };
+  const relative = meta.kind === "relative";
+  $("role-label").hidden = !relative;
+  $("role").value = "start";
+  $("show-cost").disabled = relative;
+  $("goal-point").textContent = `(${fmt(goal.x)}, ${fmt(goal.y)})`;
   await loadCostMap(0);
-  setStatus(`table ${meta.name}: ${meta.mode} mode, N = ${meta.N}, T = ${meta.T} s — pick a start`, "");
+  const range = relative ? `, any goal, starts within ${meta.range_m} m of it` : "";
+  setStatus(`table ${meta.name}: ${meta.kind}, ${meta.mode} mode, N = ${meta.N}, T = ${meta.T} s${range} — pick a start`, "");
   draw();
 }
 
 plane.addEventListener("mousedown", (event) => {
   if (!meta) return;
   const [x, y] = eventWorld(event);
+  if ($("role").value === "goal") {
+    goal = { x, y };
+    $("goal-point").textContent = `(${fmt(goal.x)}, ${fmt(goal.y)})`;
+    if (start) requestPaths();
+    else draw();
+    return;
+  }
   drag = { x, y };
   start = { x, y, psi: 0, phi: Number($("phi").value) };
   draw();
@@ -309,7 +343,7 @@ async function main() {
     setStatus("no tables served", "bad");
     return;
   }
-  for (const t of tables) $("table").add(new Option(`${t.name} (${t.mode})`, t.name));
+  for (const t of tables) $("table").add(new Option(`${t.name} (${t.kind}, ${t.mode})`, t.name));
   $("table").value = tables.some((t) => t.name === "default") ? "default" : tables[0].name;
   await selectTable();
   document.body.dataset.ready = "true";
