@@ -1,7 +1,8 @@
 """Runs inside the container (its own Python, stdlib only), as the smoke test's health check.
 
-Passes when the service is healthy and ready, and a closed-loop path on the default table from the
-paper's start (0, 0, 0, 0) reaches the goal (1, 1) within 0.1 mm.
+Passes when the service is healthy and ready with every default table, and closed-loop paths from
+the paper's start (0, 0, 0, 0) to the goal (1, 1) reach it within 0.1 mm: on the default table and
+on the relative one (which is given the goal).
 """
 
 import json
@@ -9,11 +10,13 @@ import sys
 import urllib.request
 
 BASE = "http://127.0.0.1:8000"
+GOAL = {"x": 1.0, "y": 1.0}
 
 
 def fetch(path: str, body: dict | None = None) -> dict:
     data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(BASE + path, data=data, headers={"content-type": "application/json"})
+    headers = {"content-type": "application/json"}
+    request = urllib.request.Request(BASE + path, data=data, headers=headers)
     with urllib.request.urlopen(request, timeout=10) as response:
         return json.load(response)
 
@@ -21,11 +24,17 @@ def fetch(path: str, body: dict | None = None) -> dict:
 def main() -> int:
     fetch("/healthz")
     served = sorted(fetch("/readyz")["tables"])
-    path = fetch("/v1/tables/default/path", {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}})
-    end = (path["x"][-1], path["y"][-1])
-    print(f"served {served}; default path ends at ({end[0]:.5f}, {end[1]:.5f}), "
-          f"terminal error {path['terminal_error'] * 1e3:.4f} mm, cost {path['cost']:.4f}")
-    ok = {"default", "paper"} <= set(served) and path["reached"] and path["terminal_error"] <= 1e-4 and len(path["x"]) == 11
+    start = {"x": 0, "y": 0, "psi": 0, "phi": 0}
+    ok = {"default", "paper", "relative"} <= set(served)
+    for name, body in (("default", {"start": start}), ("relative", {"start": start, "goal": GOAL})):
+        path = fetch(f"/v1/tables/{name}/path", body)
+        error = path["terminal_error"]
+        print(
+            f"{name}: path ends at ({path['x'][-1]:.5f}, {path['y'][-1]:.5f}), "
+            f"terminal error {error * 1e3:.4f} mm, cost {path['cost']:.4f}"
+        )
+        ok = ok and path["reached"] and error <= 1e-4 and len(path["x"]) == 11
+    print(f"served {served}: {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 
 
