@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numba
+import numpy as np
 
 from solver.config import InputError
 from solver.grid import locate, locate_psi, lookup
@@ -29,6 +30,7 @@ from solver.model import (
     stage_cost,
     step,
     terminal_penalty,
+    violation,
 )
 from solver.table import Table
 
@@ -63,6 +65,83 @@ def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arr
 
 
 @numba.njit(cache=True)
+def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values, pd_values):
+    """``_evaluate`` over the whole control grid at a stage whose successor is interpolated,
+    with what depends on one control axis computed once per value: the heading's and the
+    pendulum's next values, cells and violations, and each axis's share of the displacement
+    and of the stage cost. Returns (best td, pd, cost, least-violating td, pd, least V)."""
+    n_td, n_pd = td_values.size, pd_values.size
+    rdt = p.radius_m * p.dt_s
+    c_phi, s_psi, c_psi = math.cos(phi), math.sin(psi), math.cos(psi)
+    ip0 = np.empty(n_td, np.int64)
+    ip1 = np.empty(n_td, np.int64)
+    wp = np.empty(n_td)
+    v_td = np.empty(n_td)
+    dx_td = np.empty(n_td)
+    dy_td = np.empty(n_td)
+    l_td = np.empty(n_td)
+    for a in range(n_td):
+        td = td_values[a]
+        psi1 = psi - p.dt_s * td * math.sin(phi)
+        ip0[a], ip1[a], wp[a] = locate_psi(psi1, g, nearest)
+        v_td[a] = -math.inf if p.psi_periodic else violation(psi1, p.psi_lo, p.psi_hi)
+        dx_td[a] = -rdt * td * c_phi * s_psi
+        dy_td[a] = rdt * td * c_phi * c_psi
+        l_td[a] = p.dt_s * td * td
+    iq = np.empty(n_pd, np.int64)
+    wq = np.empty(n_pd)
+    v_pd = np.empty(n_pd)
+    dx_pd = np.empty(n_pd)
+    dy_pd = np.empty(n_pd)
+    l_pd = np.empty(n_pd)
+    for b in range(n_pd):
+        pd = pd_values[b]
+        phi1 = phi + p.dt_s * pd
+        iq[b], wq[b] = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
+        v_pd[b] = violation(phi1, p.phi_lo, p.phi_hi)
+        dx_pd[b] = rdt * pd * c_psi
+        dy_pd[b] = rdt * pd * s_psi
+        l_pd[b] = p.dt_s * p.phi_dot_weight * pd * pd
+    best_cost = math.inf
+    best_v = math.inf
+    best_td = best_pd = least_td = least_pd = 0.0
+    for a in range(n_td):
+        for b in range(n_pd):
+            x1 = x + (dx_td[a] + dx_pd[b])
+            y1 = y + (dy_td[a] + dy_pd[b])
+            ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
+            iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
+            v_sum = 0.0
+            num = 0.0
+            den = 0.0
+            for c in range(2):
+                fc = wp[a] if c else 1.0 - wp[a]
+                jp = ip1[a] if c else ip0[a]
+                for d in range(2):
+                    fd = fc * (wq[b] if d else 1.0 - wq[b])
+                    jq = iq[b] + d
+                    for e in range(2):
+                        fe = fd * (wx if e else 1.0 - wx)
+                        for f in range(2):
+                            w = fe * (wy if f else 1.0 - wy)
+                            if w == 0.0:
+                                continue
+                            vn = v_next[jp, jq, ix + e, iy + f]
+                            v_sum += w * vn
+                            if vn <= 0.0:
+                                num += w * cost_next[jp, jq, ix + e, iy + f]
+                                den += w
+            v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_sum)
+            if v < best_v:
+                best_v, least_td, least_pd = v, td_values[a], pd_values[b]
+            if v <= 0.0 and den > 0.0:
+                total = l_td[a] + l_pd[b] + num / den
+                if total < best_cost:
+                    best_cost, best_td, best_pd = total, td_values[a], pd_values[b]
+    return best_td, best_pd, best_cost, least_td, least_pd, best_v
+
+
+@numba.njit(cache=True)
 def reoptimise(
     k,
     x,
@@ -92,18 +171,35 @@ def reoptimise(
             pd = min(max(pd, p.phi_dot_lo), p.phi_dot_hi)
             cost = math.inf
         return td, pd, cost, v
-    best_cost = math.inf
-    best_v = math.inf
-    best_td = best_pd = least_td = least_pd = 0.0
-    for td in td_values:
-        for pd in pd_values:
-            v, total = _evaluate(
-                k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
-            )
-            if v < best_v:
-                best_v, least_td, least_pd = v, td, pd
-            if v <= 0.0 and total < best_cost:
-                best_cost, best_td, best_pd = total, td, pd
+    interpolated = k < n_stages - (2 if exact else 1)
+    if interpolated:
+        best_td, best_pd, best_cost, least_td, least_pd, best_v = _grid_search(
+            k,
+            x,
+            y,
+            psi,
+            phi,
+            nearest,
+            arrays_v[k + 1],
+            arrays_cost[k + 1],
+            g,
+            p,
+            td_values,
+            pd_values,
+        )
+    else:
+        best_cost = math.inf
+        best_v = math.inf
+        best_td = best_pd = least_td = least_pd = 0.0
+        for td in td_values:
+            for pd in pd_values:
+                v, total = _evaluate(
+                    k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
+                )
+                if v < best_v:
+                    best_v, least_td, least_pd = v, td, pd
+                if v <= 0.0 and total < best_cost:
+                    best_cost, best_td, best_pd = total, td, pd
     if refine > 1:
         td_lo, td_hi = td_values[0], td_values[-1]
         pd_lo, pd_hi = pd_values[0], pd_values[-1]
