@@ -111,6 +111,13 @@ def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, nearest)
     ix, wx = locate(x, g.x0, g.hx, g.nx, nearest)
     iy, wy = locate(y, g.y0, g.hy, g.ny, nearest)
+    return interpolate(value_v, cost, ip0, ip1, wp, iq, wq, ix, wx, iy, wy)
+
+
+@numba.njit(cache=True, inline="always")
+def interpolate(value_v, cost, ip0, ip1, wp, iq, wq, ix, wx, iy, wy):
+    """``lookup`` from located cells: heading nodes ip0, ip1 (weight wp on ip1), pendulum
+    nodes iq, iq+1 (wq), x nodes ix, ix+1 (wx), y nodes iy, iy+1 (wy)."""
     v_sum = 0.0
     num = 0.0
     den = 0.0

@@ -22,7 +22,7 @@ import numba
 import numpy as np
 
 from solver.config import InputError
-from solver.grid import locate, locate_psi, lookup
+from solver.grid import interpolate, locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
     last_stage,
@@ -111,31 +111,14 @@ def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values,
             y1 = y + (dy_td[a] + dy_pd[b])
             ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
             iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
-            v_sum = 0.0
-            num = 0.0
-            den = 0.0
-            for c in range(2):
-                fc = wp[a] if c else 1.0 - wp[a]
-                jp = ip1[a] if c else ip0[a]
-                for d in range(2):
-                    fd = fc * (wq[b] if d else 1.0 - wq[b])
-                    jq = iq[b] + d
-                    for e in range(2):
-                        fe = fd * (wx if e else 1.0 - wx)
-                        for f in range(2):
-                            w = fe * (wy if f else 1.0 - wy)
-                            if w == 0.0:
-                                continue
-                            vn = v_next[jp, jq, ix + e, iy + f]
-                            v_sum += w * vn
-                            if vn <= 0.0:
-                                num += w * cost_next[jp, jq, ix + e, iy + f]
-                                den += w
-            v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_sum)
+            v_tail, cost_tail = interpolate(
+                v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
+            )
+            v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
             if v < best_v:
                 best_v, least_td, least_pd = v, td_values[a], pd_values[b]
-            if v <= 0.0 and den > 0.0:
-                total = l_td[a] + l_pd[b] + num / den
+            if v <= 0.0:
+                total = l_td[a] + l_pd[b] + cost_tail
                 if total < best_cost:
                     best_cost, best_td, best_pd = total, td_values[a], pd_values[b]
     return best_td, best_pd, best_cost, least_td, least_pd, best_v

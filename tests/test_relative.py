@@ -18,7 +18,7 @@ from solver.optimum import optimum
 from solver.reference import reference_step
 from solver.relative import control_toward, plan, rotation, to_table_frame, to_world
 from solver.table import Table
-from tests.conftest import RELATIVE_TEMPLATE, relative_config
+from tests.conftest import RELATIVE_TEMPLATE, coarse_relative_config
 
 GOAL = (-0.87, -1.14)
 START = (-0.9, -0.7, 3.0, 0.05)  # 0.44 m from GOAL, heading roughly at it
@@ -26,20 +26,7 @@ START = (-0.9, -0.7, 3.0, 0.05)  # 0.44 m from GOAL, heading roughly at it
 
 @pytest.fixture(scope="module")
 def table(tmp_path_factory: pytest.TempPathFactory) -> Table:
-    cfg = relative_config(
-        "rel",
-        stages=10,
-        horizon_s=10.0,
-        range_m=0.6,
-        half=0.8,
-        nx=21,
-        ny=21,
-        npsi=24,
-        nphi=13,
-        ntd=12,
-        npd=13,
-        solver="rollout_refine = 2\nrotations = 6",
-    )
+    cfg = coarse_relative_config("rel")
     return build_table(cfg, tmp_path_factory.mktemp("relative") / "rel.h5")
 
 

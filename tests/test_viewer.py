@@ -11,7 +11,7 @@ from playwright.sync_api import Page, sync_playwright
 
 from solver.build import build_table
 from solver.table import Table
-from tests.conftest import relative_config, small_config, uvicorn_serving
+from tests.conftest import coarse_relative_config, small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = [
@@ -34,10 +34,7 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
         "paper", mode="paper", stages=10, horizon_s=10.0, solver='lookup = "nearest"'
     )
     build_table(paper, directory / "paper.h5")
-    relative = relative_config(
-        "relative", stages=10, horizon_s=10.0, range_m=0.6, half=0.8, nx=21, ny=21, npsi=24,
-        nphi=13, ntd=12, npd=13, solver="rollout_refine = 2\nrotations = 6",
-    )  # fmt: skip
+    relative = coarse_relative_config("relative")
     build_table(relative, directory / "relative.h5")
     with uvicorn_serving(directory) as served:
         yield served
