@@ -69,6 +69,14 @@ class Registry:
             self._open(path, verify)
         return changed
 
+    @staticmethod
+    def _replaced(table: Table) -> bool:
+        try:
+            info = table.path.stat()  # type: ignore[union-attr]
+        except OSError:
+            return False
+        return (info.st_dev, info.st_ino) != table.attrs["file_id"]
+
     def verify_pending(self) -> bool:
         """Check the checksums of the tables served since start unchecked; withdraw any whose
         bytes do not match. True if one was withdrawn."""
@@ -76,7 +84,7 @@ class Registry:
         while self._unverified:
             name = self._unverified.pop()
             table = self.tables.get(name)
-            if table is None:
+            if table is None or self._replaced(table):  # a replacement is checked when opened
                 continue
             try:
                 verify_checksums(table)

@@ -199,6 +199,8 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
     try:
         cfg, attrs, offsets = _inspect(path)
         arrays = map_datasets(path, "r", table_shape(cfg), offsets)
+        info = path.stat()
+        attrs = {**attrs, "offsets": offsets, "file_id": (info.st_dev, info.st_ino)}
     except TableError:
         raise
     except (OSError, ValueError, KeyError) as exc:
@@ -210,11 +212,30 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
 
 
 def verify_checksums(table: Table) -> None:
-    """Recompute every dataset's sha256 over the mapping; ``TableError`` names the first that
-    does not match what the writer recorded."""
-    for name, array in arrays_of(table.arrays).items():
-        if sha256_of(array) != table.attrs.get("checksums", {}).get(name):
-            raise TableError(f"{table.path}: dataset {name!r} does not match its sha256 checksum")
+    """Recompute every dataset's sha256 from the file the table maps; ``TableError`` names the
+    first that does not match what the writer recorded, or a file replaced since it was mapped.
+
+    The bytes are read with plain reads, not through the mapping, so that checking a table does
+    not make its pages resident in the process (they stay in the page cache only)."""
+    nbytes = math.prod(table_shape(table.cfg)) * np.dtype(TABLE_DTYPE).itemsize
+    with open(table.path, "rb") as f:  # type: ignore[arg-type]
+        info = os.fstat(f.fileno())
+        if (info.st_dev, info.st_ino) != table.attrs["file_id"]:
+            raise TableError(f"{table.path}: replaced since it was opened")
+        for name in DATASETS:
+            f.seek(table.attrs["offsets"][name])
+            digest = hashlib.sha256()
+            left = nbytes
+            while left:
+                block = f.read(min(left, _HASH_BLOCK))
+                if not block:
+                    raise TableError(f"{table.path}: dataset {name!r} is cut short")
+                digest.update(block)
+                left -= len(block)
+            if digest.hexdigest() != table.attrs.get("checksums", {}).get(name):
+                raise TableError(
+                    f"{table.path}: dataset {name!r} does not match its sha256 checksum"
+                )
 
 
 def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:

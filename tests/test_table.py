@@ -17,7 +17,7 @@ import pytest
 from solver import backup, build
 from solver.backup import solve
 from solver.build import build_table
-from solver.table import DATASETS, SCHEMA_VERSION, StageArrays, TableError, open_table
+from solver.table import DATASETS, SCHEMA_VERSION, StageArrays, Table, TableError, open_table
 from tests.conftest import ROOT, small_config
 
 CFG = small_config("tiny", mode="exact", horizon_s=8.0)
@@ -166,3 +166,30 @@ def test_build_killed_midway_leaves_the_old_table(built: Path) -> None:
     assert built.read_bytes() == before
     open_table(built, verify=True)
     assert [p.name for p in built.parent.glob("*.h5")] == ["tiny.h5"]
+
+
+def _resident_bytes_of(path: Path) -> int:
+    """Resident bytes of this process's mappings of ``path`` (/proc/self/smaps)."""
+    total, inside = 0, False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        fields = line.split()
+        if len(fields) >= 5 and "-" in fields[0] and ":" in fields[3]:  # a mapping's header
+            inside = len(fields) >= 6 and fields[5] == str(path)
+        elif inside and fields[0] == "Rss:":
+            total += int(fields[1]) * 1024
+    return total
+
+
+def test_verifying_checksums_does_not_make_the_table_resident(
+    small_exact_table: Table, tmp_path: Path
+) -> None:
+    """A worker verifies its tables in the background; that must not pull them into its
+    resident memory (SPEC §6: RSS does not grow with table size)."""
+    assert small_exact_table.path is not None
+    copy = tmp_path / "copy.h5"
+    shutil.copy(small_exact_table.path, copy)
+    table = open_table(copy, verify=True)
+    size = copy.stat().st_size
+    assert size > 8e6 and _resident_bytes_of(copy) < 0.05 * size
+    table.arrays.cost_to_go[0].sum()  # reading a stage through the mapping makes it resident
+    assert _resident_bytes_of(copy) > 0.05 * size / 4
