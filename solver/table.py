@@ -37,6 +37,7 @@ from solver.model import Problem, problem_of
 SCHEMA_VERSION = 1
 DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
 _HASH_BLOCK = 1 << 24
+_READ_BLOCK = 1 << 20  # verification reads the file in blocks of this size
 TABLE_DTYPE = np.float32
 
 
@@ -218,7 +219,9 @@ def verify_checksums(table: Table) -> None:
     The bytes are read with plain reads, not through the mapping, so that checking a table does
     not make its pages resident in the process (they stay in the page cache only)."""
     nbytes = math.prod(table_shape(table.cfg)) * np.dtype(TABLE_DTYPE).itemsize
-    with open(table.path, "rb") as f:  # type: ignore[arg-type]
+    buffer = memoryview(bytearray(_READ_BLOCK))
+    assert table.path is not None
+    with open(table.path, "rb", buffering=0) as f:
         info = os.fstat(f.fileno())
         if (info.st_dev, info.st_ino) != table.attrs["file_id"]:
             raise TableError(f"{table.path}: replaced since it was opened")
@@ -227,11 +230,11 @@ def verify_checksums(table: Table) -> None:
             digest = hashlib.sha256()
             left = nbytes
             while left:
-                block = f.read(min(left, _HASH_BLOCK))
-                if not block:
+                got = f.readinto(buffer[: min(left, _READ_BLOCK)])
+                if not got:
                     raise TableError(f"{table.path}: dataset {name!r} is cut short")
-                digest.update(block)
-                left -= len(block)
+                digest.update(buffer[:got])
+                left -= got
             if digest.hexdigest() != table.attrs.get("checksums", {}).get(name):
                 raise TableError(
                     f"{table.path}: dataset {name!r} does not match its sha256 checksum"
