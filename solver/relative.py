@@ -128,8 +128,8 @@ def control_toward(
 ) -> Control:
     """The control at ``state`` and ``stage`` by ``method`` (``solver.policy.control_at``): on
     a relative table toward a world ``goal``, in the frame that ``rotation`` picks from there
-    (so that following it stage by stage drives the path that a plan from this state shows;
-    controls are the same in every frame); on a workspace table toward its fixed goal."""
+    (the first control of the plan from this state; controls are the same in every frame); on
+    a workspace table toward its fixed goal."""
     world_goal = _checked(table, state, goal, stage)
     if world_goal is None:
         return control_at(table, state, stage, method)
