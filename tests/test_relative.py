@@ -223,3 +223,16 @@ def test_service_errors_for_relative_requests(client: TestClient) -> None:
     too_many = {"states": [list(START)] * 4, "goal": {"x": GOAL[0], "y": GOAL[1]}}
     big = client.post("/v1/tables/rel/controls", json=too_many)
     assert big.status_code == 413 and "batch limit of 3" in big.json()["detail"][0]["msg"]
+
+
+def test_following_the_controls_does_as_well_as_the_plan(table: Table) -> None:
+    """A client that asks for the control at every stage re-plans each time (README): it
+    reaches the goal at no more cost than the plan from the start."""
+    planned = plan(table, START, GOAL)
+    state, cost = START, 0.0
+    for k in range(table.cfg.stages):
+        c = control_toward(table, state, k, "reoptimised", GOAL)
+        state = reference_step(table.cfg, *state, c.theta_dot, c.phi_dot)
+        cost += table.cfg.dt_s * (c.theta_dot**2 + table.cfg.phi_dot_weight * c.phi_dot**2)
+    assert math.dist(state[:2], GOAL) <= table.cfg.goal_tolerance_m
+    assert cost <= planned.cost + 1e-9
