@@ -16,9 +16,13 @@ For every stage k = N-1, ..., 0, every node s and every control u of the grid (p
   and stage N-2 evaluates that closed form at the true next state instead of interpolating it.
 
 The model does not depend on x and y, so for one (psi, phi, u) the next state's offset and the
-(psi', phi') interpolation weights are the same over the whole x-y plane: the kernel first
-blends the four (psi', phi') neighbour planes of the next stage, then reads that blended plane
-at the shifted x-y positions.
+(psi', phi') interpolation weights are the same over the whole x-y plane. Per cell (psi, phi) and
+theta_dot the kernel blends the two psi' neighbour planes once (for every phi'); per phi_dot the
+x-y shift is uniform, so each output row is a weighted sum of 8 contiguous, shifted source rows
+with weights constant along y: vectorised passes over the rows compute V, then (only in rows with
+a feasible node) the feasible weight and masked cost. These stages compute in float32, the tables'
+type; a float32 V too close to 0 to trust its sign is recomputed by the float64 lookup, so the
+verdicts V <= 0 are the float64 ones. The closed-form stages stay in float64.
 """
 
 from __future__ import annotations
@@ -29,12 +33,15 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
+from numba.core import types
+from numba.extending import intrinsic
 
 from solver.config import Config
 from solver.grid import Grid, control_values, grid_of, locate, locate_psi
 from solver.model import (
     Problem,
     angle_violation,
+    control_violation,
     last_stage,
     problem_of,
     stage_cost,
@@ -214,7 +221,6 @@ def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):
                     out_pd[ip, iq, ix, iy] = pd
 
 
-@numba.njit(cache=True, parallel=True)
 def _backup_stage(
     v_next,
     feasible_next,
@@ -235,109 +241,482 @@ def _backup_stage(
     ``analytic_next``: the next stage is the exact last stage, evaluated in closed form at the
     true next state (``v_next`` and friends are then unused).
     """
+    if analytic_next:
+        _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd)
+    else:
+        _backup_interpolated(
+            v_next,
+            feasible_next,
+            masked_cost_next,
+            g,
+            p,
+            td_values,
+            pd_values,
+            nearest,
+            out_v,
+            out_cost,
+            out_td,
+            out_pd,
+        )
+
+
+@intrinsic
+def _wide_vectors(typingctx):
+    """Let LLVM vectorise the calling function with 512-bit registers where the CPU has them
+    (its default on AVX-512 CPUs prefers 256-bit ones): an LLVM function attribute, added
+    past llvmlite's list of known attributes."""
+
+    def codegen(context, builder, signature, args):
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+
+    return types.none(), codegen
+
+
+# The interpolated stages compute in float32, the tables' type, one float32 lane per node along
+# y, rows padded to a multiple of LANES. A float32 V within BORDER (relative to the largest
+# |V| it was interpolated from; its rounding error is below 1e-6 of that) of 0 is settled in
+# float64 by the float64 lookup, so every verdict V <= 0 is the float64 one.
+LANES = 16
+SCALAR = np.float32
+TINY = np.float32(1e-45)  # the least positive float32: keeps a positive violation positive
+BORDER = 1e-6
+
+
+@numba.njit(cache=True, inline="always")
+def _narrow(value):
+    """``value`` as float32, a positive value staying positive (so v <= 0 keeps its verdict)."""
+    narrow = SCALAR(value)
+    return TINY if value > 0.0 and narrow <= 0.0 else narrow
+
+
+@numba.njit(cache=True)
+def _y_padding(g, p, td_values, pd_values):
+    """Columns of edge values that a y row may need on either side, so that a row read at any
+    control's y shift stays inside the padded row (a bound on |dy| / hy, plus margin)."""
+    td_max = max(abs(td_values.min()), abs(td_values.max()))
+    pd_max = max(abs(pd_values.min()), abs(pd_values.max()))
+    return int(p.radius_m * p.dt_s * (td_max + pd_max) / g.hy) + 2
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def _backup_interpolated(
+    v_next,
+    feasible_next,
+    masked_cost_next,
+    g,
+    p,
+    td_values,
+    pd_values,
+    nearest,
+    out_v,
+    out_cost,
+    out_td,
+    out_pd,
+):
+    """A stage whose next stage is interpolated (module docstring).
+
+    Per cell (psi, phi) and heading rate theta_dot, the next heading psi' is fixed: the two
+    psi' neighbour planes of V, feasibility and masked cost are blended once, for every phi'
+    plane, into y-padded float32 rows (``q``). Per phi_dot, the x-y shift is then the same at
+    every node, so each output row is a weighted sum of 8 contiguous source rows (2 phi'
+    planes x 2 x rows x 2 y offsets) with weights constant along y (``_accumulate``). Where
+    one y offset and weight would not reproduce the per-node lookup, ``_accumulate_general``
+    reads node by node.
+    """
+    nx, ny, nphi = g.nx, g.ny, g.nphi
+    npd = pd_values.size
+    pad = _y_padding(g, p, td_values, pd_values)
+    nyv = -(-ny // LANES) * LANES
+    nyp = pad + nyv + pad + 1
+    plane = nx * nyp
+    volume = nphi * plane
+    row_max = np.empty((g.npsi, nphi, nx))
+    for jp in range(g.npsi):
+        for jq in range(nphi):
+            for i in range(nx):
+                row_max[jp, jq, i] = np.abs(v_next[jp, jq, i]).max()
+    for cell in numba.prange(g.npsi * nphi):
+        ip = cell // nphi
+        iq = cell % nphi
+        psi = g.psi0 + ip * g.hpsi
+        phi = g.phi0 + iq * g.hphi
+        q = np.zeros(3 * volume, SCALAR)
+        jq_of = np.empty(npd, np.int64)
+        wq_of = np.empty(npd)
+        for ipd in range(npd):
+            _, _, _, phi1 = step(0.0, 0.0, psi, phi, td_values[0], pd_values[ipd], p)
+            jq_of[ipd], wq_of[ipd] = locate(phi1, g.phi0, g.hphi, nphi, nearest)
+        q_lo, q_hi = jq_of.min(), jq_of.max() + 1
+        vy = np.full(nyv, np.inf, SCALAR)  # the padding lanes are never feasible
+        iy0 = np.empty(ny, np.int64)
+        wy = np.empty(ny)
+        row_start = np.empty(nx, np.int64)
+        row_i0 = np.empty(nx, np.int64)
+        row_a = np.empty(nx)
+        row_weights = np.empty((nx, 8), SCALAR)
+        row_v = np.empty(nx, SCALAR)
+        row_tol = np.empty(nx, SCALAR)
+        best_v = np.full((nx, nyv), np.inf, SCALAR)
+        best_cost = np.full((nx, nyv), np.inf, SCALAR)
+        best_u = np.full((nx, nyv), -1.0, SCALAR)
+        least_u = np.full((nx, nyv), -1.0, SCALAR)
+        v_row = np.empty(nyv, SCALAR)
+        for itd in range(td_values.size):
+            td = td_values[itd]
+            _, _, psi1, _ = step(0.0, 0.0, psi, phi, td, pd_values[0], p)
+            jp0, jp1, wp = locate_psi(psi1, g, nearest)
+            # the edge columns this theta_dot's y shifts read
+            oy_lo, oy_hi = 0, -1
+            for ipd in range(npd):
+                _, dy, _, _ = step(0.0, 0.0, psi, phi, td, pd_values[ipd], p)
+                oy = int(math.floor(dy / g.hy))
+                oy_lo, oy_hi = min(oy_lo, oy), max(oy_hi, oy)
+            left = min(-oy_lo, pad)
+            right = min(oy_hi + 1, nyp - pad - ny)
+            _blend_psi(v_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 0)
+            _blend_psi(feasible_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, volume)
+            _blend_psi(
+                masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 2 * volume
+            )
+            for ipd in range(npd):
+                pd = pd_values[ipd]
+                dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
+                v_angles = angle_violation(psi1, phi1, p)
+                jq, wq = jq_of[ipd], wq_of[ipd]
+                # the y shift as one offset and weight for the whole row, checked against
+                # the per-node lookup (clamped at the edges, where the padding repeats them)
+                s = dy / g.hy
+                oy = int(math.floor(s))
+                b = s - oy
+                if nearest:
+                    b = 1.0 if b >= 0.5 else 0.0
+                uniform = -left <= oy < min(right, pad)
+                for j in range(ny):
+                    y1 = g.y0 + j * g.hy + dy
+                    vy[j] = _narrow(violation(y1, p.y_lo, p.y_hi))
+                    iy0[j], wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
+                    shifted = min(max(j + oy + b, 0.0), ny - 1.0)
+                    if abs(shifted - (iy0[j] + wy[j])) > 1e-9:
+                        uniform = False
+                w0 = (1.0 - wq) * (1.0 - b)
+                w1 = (1.0 - wq) * b
+                w2 = wq * (1.0 - b)
+                w3 = wq * b
+                for i in range(nx):
+                    x1 = g.x0 + i * g.hx + dx
+                    row_v[i] = _narrow(max(v_angles, violation(x1, p.x_lo, p.x_hi)))
+                    i0, a = locate(x1, g.x0, g.hx, nx, nearest)
+                    row_i0[i], row_a[i] = i0, a
+                    row_start[i] = jq * plane + i0 * nyp + pad
+                    a0 = 1.0 - a
+                    weights = (a0 * w0, a0 * w1, a0 * w2, a0 * w3, a * w0, a * w1, a * w2, a * w3)
+                    for k in range(8):
+                        row_weights[i, k] = weights[k]
+                    largest = 0.0
+                    for jp in (jp0, jp1):
+                        for c in range(2):
+                            for r in range(2):
+                                largest = max(largest, row_max[jp, jq + c, i0 + r])
+                    row_tol[i] = BORDER * largest
+                cost_here = stage_cost(td, pd, p)
+                u = SCALAR(itd * npd + ipd)
+                if uniform:
+                    _accumulate(
+                        q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy,
+                        SCALAR(cost_here), u, best_v, best_cost, best_u, least_u, v_row,
+                        v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
+                    )  # fmt: skip
+                else:
+                    _accumulate_general(
+                        v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, wq,
+                        row_i0, row_a, iy0, wy, row_v, vy, cost_here, u,
+                        best_v, best_cost, best_u, least_u,
+                    )  # fmt: skip
+        _write_cell(
+            best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
+            out_v, out_cost, out_td, out_pd,
+        )  # fmt: skip
+
+
+@numba.njit(cache=True, inline="always")
+def _blend_psi(next_stage, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, offset):
+    """q[offset + (jq*nx + i)*nyp + pad + j] = next_stage at heading psi' (between nodes jp0
+    and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], blended in
+    float64; each row extended with its edge values by ``left`` and ``right`` columns."""
+    nx, ny = next_stage.shape[2], next_stage.shape[3]
+    w0 = 1.0 - wp
+    for jq in range(q_lo, q_hi + 1):
+        for i in range(nx):
+            start = np.uint64(offset + (jq * nx + i) * nyp + pad)
+            for j in range(ny):
+                q[start + np.uint64(j)] = SCALAR(
+                    w0 * next_stage[jp0, jq, i, j] + wp * next_stage[jp1, jq, i, j]
+                )
+            first = q[start]
+            before = start - np.uint64(left)
+            for k in range(left):
+                q[before + np.uint64(k)] = first
+            last = q[start + np.uint64(ny - 1)]
+            end = start + np.uint64(ny)
+            for k in range(right):
+                q[end + np.uint64(k)] = last
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def _accumulate(
+    q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy, cost_here, u,
+    best_v, best_cost, best_u, least_u, v_row,
+    v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
+):  # fmt: skip
+    """One control at every node of a cell: output row i is read from rows i0, i0 + 1 of
+    phi' planes jq, jq + 1 (from ``row_start[i]``, shifted by ``oy`` columns) with the 8
+    weights ``row_weights[i]``.
+
+    A first pass per row computes V (``_settle`` redoes in float64 any within ``row_tol``
+    of 0), a second keeps the least-violating control; only a row with a feasible node takes
+    the third, the feasible weight and the masked cost, and keeps the cheapest feasible
+    control.
+    Unsigned offsets: no negative-index wrap-around in the loops."""
+    _wide_vectors()
+    one = np.uint64(1)
+    u_plane = np.uint64(plane)
+    u_row = np.uint64(nyp)
+    u_volume = np.uint64(volume)
+    inf = SCALAR(np.inf)
+    nan = SCALAR(np.nan)
+    for i in range(best_v.shape[0]):
+        k0, k1, k2, k3 = row_weights[i, 0], row_weights[i, 1], row_weights[i, 2], row_weights[i, 3]
+        k4, k5, k6, k7 = row_weights[i, 4], row_weights[i, 5], row_weights[i, 6], row_weights[i, 7]
+        v_x = row_v[i]
+        tol = row_tol[i]
+        r0 = np.uint64(row_start[i] + oy)
+        r1 = r0 + u_row
+        r2 = r0 + u_plane
+        r3 = r2 + u_row
+        unsure = False
+        for j in range(best_v.shape[1]):
+            c0 = np.uint64(j) + r0
+            c1 = np.uint64(j) + r1
+            c2 = np.uint64(j) + r2
+            c3 = np.uint64(j) + r3
+            v_tail = (
+                k0 * q[c0] + k1 * q[c0 + one] + k2 * q[c2] + k3 * q[c2 + one]
+                + k4 * q[c1] + k5 * q[c1 + one] + k6 * q[c3] + k7 * q[c3 + one]
+            )  # fmt: skip
+            v_bound = max(v_x, vy[j])
+            close = (abs(v_tail) <= tol) & (v_bound <= 0.0)
+            v_row[j] = nan if close else max(v_bound, v_tail)
+            unsure |= close
+        if unsure:
+            _settle(v_next, jp0, jp1, wp, jq, wq, row_i0[i], row_a[i], iy0, wy, v_x, vy, v_row)
+        # (a loop of its own: with fewer arrays in each, each is vectorised)
+        feasible = False
+        for j in range(best_v.shape[1]):
+            v = v_row[j]
+            bv = best_v[i, j]
+            less = v < bv
+            least_u[i, j] = u if less else least_u[i, j]
+            best_v[i, j] = v if less else bv
+            feasible |= v <= 0.0
+        if not feasible:
+            continue
+        f0 = r0 + u_volume
+        f1 = r1 + u_volume
+        f2 = r2 + u_volume
+        f3 = r3 + u_volume
+        m0 = f0 + u_volume
+        m1 = f1 + u_volume
+        m2 = f2 + u_volume
+        m3 = f3 + u_volume
+        for j in range(best_v.shape[1]):
+            a0 = np.uint64(j) + f0
+            a1 = np.uint64(j) + f1
+            a2 = np.uint64(j) + f2
+            a3 = np.uint64(j) + f3
+            b0 = np.uint64(j) + m0
+            b1 = np.uint64(j) + m1
+            b2 = np.uint64(j) + m2
+            b3 = np.uint64(j) + m3
+            den = (
+                k0 * q[a0] + k1 * q[a0 + one] + k2 * q[a2] + k3 * q[a2 + one]
+                + k4 * q[a1] + k5 * q[a1 + one] + k6 * q[a3] + k7 * q[a3 + one]
+            )  # fmt: skip
+            num = (
+                k0 * q[b0] + k1 * q[b0 + one] + k2 * q[b2] + k3 * q[b2 + one]
+                + k4 * q[b1] + k5 * q[b1 + one] + k6 * q[b3] + k7 * q[b3 + one]
+            )  # fmt: skip
+            total = cost_here + (num / den if den > 0.0 else inf)
+            bc = best_cost[i, j]
+            take = (v_row[j] <= 0.0) & (total < bc)
+            best_u[i, j] = u if take else best_u[i, j]
+            best_cost[i, j] = total if take else bc
+
+
+@numba.njit(cache=True)
+def _settle(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0, wy, v_x, vy, v_row):
+    """V again, by the float64 lookup, at the nodes of a row whose float32 V was too close
+    to 0 to trust its sign (``v_row`` NaN there)."""
+    for j in range(iy0.size):
+        if v_row[j] != v_row[j]:
+            v_tail = _lookup64(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0[j], wy[j])
+            v_row[j] = max(max(v_x, vy[j]), _narrow(v_tail))
+
+
+@numba.njit(cache=True, inline="always")
+def _lookup64(next_stage, jp0, jp1, wp, jq, wq, i0, a, j0, b):
+    """next_stage at heading psi' (nodes jp0, jp1, weight wp on jp1), pendulum angle phi'
+    (node jq, weight wq on jq + 1) and fractional x-y position (i0 + a, j0 + b), in float64:
+    the four (psi', phi') planes blended, then read bilinearly."""
+    w00 = (1.0 - wp) * (1.0 - wq)
+    w01 = (1.0 - wp) * wq
+    w10 = wp * (1.0 - wq)
+    w11 = wp * wq
+    corners = np.empty(4)
+    for c in range(4):
+        i, j = i0 + c // 2, j0 + c % 2
+        corners[c] = (
+            w00 * next_stage[jp0, jq, i, j]
+            + w01 * next_stage[jp0, jq + 1, i, j]
+            + w10 * next_stage[jp1, jq, i, j]
+            + w11 * next_stage[jp1, jq + 1, i, j]
+        )
+    return (1.0 - a) * ((1.0 - b) * corners[0] + b * corners[1]) + a * (
+        (1.0 - b) * corners[2] + b * corners[3]
+    )
+
+
+@numba.njit(cache=True)
+def _accumulate_general(
+    v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
+    row_v, vy, cost_here, u, best_v, best_cost, best_u, least_u,
+):  # fmt: skip
+    """``_accumulate`` by the float64 lookup node by node, at the per-node y lookups
+    (iy0, wy): the fallback where one y offset and weight per row would not do."""
+    for i in range(best_v.shape[0]):
+        i0, a = row_i0[i], row_a[i]
+        for j in range(iy0.size):
+            j0, b = iy0[j], wy[j]
+            v_tail = _lookup64(v_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            den = _lookup64(feasible_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            num = _lookup64(masked_cost_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            v = max(max(row_v[i], vy[j]), _narrow(v_tail))
+            if v < best_v[i, j]:
+                best_v[i, j] = v
+                least_u[i, j] = u
+            if v <= 0.0:
+                total = SCALAR(cost_here + (num / den if den > 0.0 else math.inf))
+                if total < best_cost[i, j]:
+                    best_cost[i, j] = total
+                    best_u[i, j] = u
+
+
+@numba.njit(cache=True, inline="always")
+def _write_cell(
+    best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
+    out_v, out_cost, out_td, out_pd,
+):  # fmt: skip
+    """Store a cell's result: V, and the cheapest feasible control and its cost where V <= 0,
+    else cost inf and the least-violating control (0, 0 if there is none)."""
+    npd = pd_values.size
+    for i in range(best_v.shape[0]):
+        for j in range(ny):
+            out_v[ip, iq, i, j] = best_v[i, j]
+            if best_v[i, j] <= 0.0:
+                out_cost[ip, iq, i, j] = best_cost[i, j]
+                u = int(best_u[i, j])
+            else:
+                out_cost[ip, iq, i, j] = math.inf
+                u = int(least_u[i, j])
+            out_td[ip, iq, i, j] = td_values[u // npd] if u >= 0 else 0.0
+            out_pd[ip, iq, i, j] = pd_values[u % npd] if u >= 0 else 0.0
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd):
+    """Stage N-2 of exact mode: the next stage is the exact last stage, evaluated in closed
+    form (``solver.model.last_stage``) at the true next state. The trigonometry of the next
+    angles is the same over the x-y plane and taken out of the node loops; the arithmetic is
+    ``last_stage``'s, operation for operation."""
     nx, ny = g.nx, g.ny
+    npd = pd_values.size
+    rdt = p.radius_m * p.dt_s
     for cell in numba.prange(g.npsi * g.nphi):
         ip = cell // g.nphi
         iq = cell % g.nphi
         psi = g.psi0 + ip * g.hpsi
         phi = g.phi0 + iq * g.hphi
-        blend_v = np.empty((nx, ny))
-        blend_f = np.empty((nx, ny))
-        blend_c = np.empty((nx, ny))
-        ix0 = np.empty(nx, np.int64)
-        wx = np.empty(nx)
-        vx = np.empty(nx)
-        iy0 = np.empty(ny, np.int64)
-        wy = np.empty(ny)
         vy = np.empty(ny)
-        best_cost = np.full((nx, ny), math.inf)
+        to_goal_y = np.empty(ny)
+        row_v = np.empty(nx)
+        to_goal_x = np.empty(nx)
+        v_row = np.empty(ny)
+        total_row = np.empty(ny)
         best_v = np.full((nx, ny), math.inf)
-        best_td = np.zeros((nx, ny))
-        best_pd = np.zeros((nx, ny))
-        least_td = np.zeros((nx, ny))
-        least_pd = np.zeros((nx, ny))
+        best_cost = np.full((nx, ny), math.inf)
+        best_u = np.full((nx, ny), -1.0)
+        least_u = np.full((nx, ny), -1.0)
         for itd in range(td_values.size):
             td = td_values[itd]
-            for ipd in range(pd_values.size):
+            for ipd in range(npd):
                 pd = pd_values[ipd]
+                u = float(itd * npd + ipd)
                 dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
                 cost_here = stage_cost(td, pd, p)
                 v_angles = angle_violation(psi1, phi1, p)
-                for i in range(nx):
-                    x1 = g.x0 + i * g.hx + dx
-                    vx[i] = violation(x1, p.x_lo, p.x_hi)
-                    ix0[i], wx[i] = locate(x1, g.x0, g.hx, nx, nearest)
                 for j in range(ny):
                     y1 = g.y0 + j * g.hy + dy
                     vy[j] = violation(y1, p.y_lo, p.y_hi)
-                    iy0[j], wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
-                if not analytic_next:
-                    jp0, jp1, wp = locate_psi(psi1, g, nearest)
-                    jq, wq = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
-                    _blend_planes(v_next, jp0, jp1, jq, wp, wq, blend_v)
-                    _blend_planes(feasible_next, jp0, jp1, jq, wp, wq, blend_f)
-                    _blend_planes(masked_cost_next, jp0, jp1, jq, wp, wq, blend_c)
+                    to_goal_y[j] = (p.goal_y_m - y1) / rdt
                 for i in range(nx):
-                    i0 = ix0[i]
-                    a = wx[i]
-                    for j in range(ny):
-                        v_bound = max(v_angles, vx[i], vy[j])
-                        if analytic_next:
-                            x1 = g.x0 + i * g.hx + dx
-                            y1 = g.y0 + j * g.hy + dy
-                            _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
-                        else:
-                            j0 = iy0[j]
-                            b = wy[j]
-                            v_tail = _bilinear(blend_v, i0, j0, a, b)
-                            den = _bilinear(blend_f, i0, j0, a, b)
-                            num = _bilinear(blend_c, i0, j0, a, b)
-                            cost_next = num / den if den > 0.0 else math.inf
-                        v = max(v_bound, v_tail)
-                        if v < best_v[i, j]:
-                            best_v[i, j] = v
-                            least_td[i, j] = td
-                            least_pd[i, j] = pd
-                        if v <= 0.0:
-                            total = cost_here + cost_next
-                            if total < best_cost[i, j]:
-                                best_cost[i, j] = total
-                                best_td[i, j] = td
-                                best_pd[i, j] = pd
-        for i in range(nx):
-            for j in range(ny):
-                out_v[ip, iq, i, j] = best_v[i, j]
-                if best_v[i, j] <= 0.0:
-                    out_cost[ip, iq, i, j] = best_cost[i, j]
-                    out_td[ip, iq, i, j] = best_td[i, j]
-                    out_pd[ip, iq, i, j] = best_pd[i, j]
-                else:
-                    out_cost[ip, iq, i, j] = math.inf
-                    out_td[ip, iq, i, j] = least_td[i, j]
-                    out_pd[ip, iq, i, j] = least_pd[i, j]
+                    x1 = g.x0 + i * g.hx + dx
+                    row_v[i] = max(v_angles, violation(x1, p.x_lo, p.x_hi))
+                    to_goal_x[i] = (p.goal_x_m - x1) / rdt
+                _accumulate_analytic(
+                    p, psi1, phi1, math.sin(psi1), math.cos(psi1), math.sin(phi1),
+                    math.cos(phi1), row_v, to_goal_x, vy, to_goal_y, cost_here, u,
+                    best_v, best_cost, best_u, least_u, v_row, total_row,
+                )  # fmt: skip
+        _write_cell(
+            best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
+            out_v, out_cost, out_td, out_pd,
+        )  # fmt: skip
 
 
-@numba.njit(cache=True, inline="always")
-def _blend_planes(next_stage, jp0, jp1, jq, wp, wq, out):
-    """out[x, y] = next_stage at (psi', phi') between heading nodes jp0, jp1 (weight wp on
-    jp1) and pendulum nodes jq, jq+1, bilinearly."""
-    w00 = (1.0 - wp) * (1.0 - wq)
-    w01 = (1.0 - wp) * wq
-    w10 = wp * (1.0 - wq)
-    w11 = wp * wq
-    for i in range(out.shape[0]):
-        for j in range(out.shape[1]):
-            out[i, j] = (
-                w00 * next_stage[jp0, jq, i, j]
-                + w01 * next_stage[jp0, jq + 1, i, j]
-                + w10 * next_stage[jp1, jq, i, j]
-                + w11 * next_stage[jp1, jq + 1, i, j]
-            )
-
-
-@numba.njit(cache=True, inline="always")
-def _bilinear(plane, i0, j0, a, b):
-    """plane at fractional position (i0 + a, j0 + b)."""
-    return (1.0 - a) * ((1.0 - b) * plane[i0, j0] + b * plane[i0, j0 + 1]) + a * (
-        (1.0 - b) * plane[i0 + 1, j0] + b * plane[i0 + 1, j0 + 1]
-    )
+@numba.njit(cache=True, error_model="numpy")
+def _accumulate_analytic(
+    p, psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y, cost_here, u,
+    best_v, best_cost, best_u, least_u, v_row, total_row,
+):  # fmt: skip
+    """One control at every node of a cell, the next stage in closed form: per row, V and
+    the cost (``solver.model.last_stage``'s arithmetic, with the next angles' trigonometry
+    given), then the least-violating keep, then, in a row with a feasible node, the cheapest
+    keep; three loops, each vectorised."""
+    _wide_vectors()
+    for i in range(best_v.shape[0]):
+        v_x = row_v[i]
+        gx = to_goal_x[i]
+        for j in range(best_v.shape[1]):
+            td2 = (-s_psi * gx + c_psi * to_goal_y[j]) / c_phi
+            pd2 = c_psi * gx + s_psi * to_goal_y[j]
+            psi2 = psi1 - p.dt_s * td2 * s_phi
+            phi2 = phi1 + p.dt_s * pd2
+            v_tail = max(control_violation(td2, pd2, p), angle_violation(psi2, phi2, p))
+            v_row[j] = max(max(v_x, vy[j]), v_tail)
+            total_row[j] = cost_here + stage_cost(td2, pd2, p)
+        feasible = False
+        for j in range(best_v.shape[1]):
+            v = v_row[j]
+            bv = best_v[i, j]
+            less = v < bv
+            least_u[i, j] = u if less else least_u[i, j]
+            best_v[i, j] = v if less else bv
+            feasible |= v <= 0.0
+        if not feasible:
+            continue
+        for j in range(best_v.shape[1]):
+            total = total_row[j]
+            bc = best_cost[i, j]
+            take = (v_row[j] <= 0.0) & (total < bc)
+            best_u[i, j] = u if take else best_u[i, j]
+            best_cost[i, j] = total if take else bc
