@@ -439,20 +439,22 @@ def _backup_interpolated(
         )  # fmt: skip
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, fastmath={"contract"})
 def _blend_psi(next_stage, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, offset):
     """q[offset + (jq*nx + i)*nyp + pad + j] = next_stage at heading psi' (between nodes jp0
-    and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], blended in
-    float64; each row extended with its edge values by ``left`` and ``right`` columns."""
+    and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], in float32;
+    each row extended with its edge values by ``left`` and ``right`` columns."""
+    _wide_vectors()
     nx, ny = next_stage.shape[2], next_stage.shape[3]
-    w0 = 1.0 - wp
+    w0 = SCALAR(1.0 - wp)
+    w1 = SCALAR(wp)
     for jq in range(q_lo, q_hi + 1):
         for i in range(nx):
             start = np.uint64(offset + (jq * nx + i) * nyp + pad)
+            row0 = next_stage[jp0, jq, i]
+            row1 = next_stage[jp1, jq, i]
             for j in range(ny):
-                q[start + np.uint64(j)] = SCALAR(
-                    w0 * next_stage[jp0, jq, i, j] + wp * next_stage[jp1, jq, i, j]
-                )
+                q[start + np.uint64(j)] = w0 * row0[j] + w1 * row1[j]
             first = q[start]
             before = start - np.uint64(left)
             for k in range(left):
