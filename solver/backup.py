@@ -33,8 +33,6 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
-from numba.core import types
-from numba.extending import intrinsic
 
 from solver.config import Config
 from solver.grid import Grid, control_values, grid_of, locate, locate_psi
@@ -260,19 +258,6 @@ def _backup_stage(
         )
 
 
-@intrinsic
-def _wide_vectors(typingctx):
-    """Let LLVM vectorise the calling function with 512-bit registers where the CPU has them
-    (its default on AVX-512 CPUs prefers 256-bit ones): an LLVM function attribute, added
-    past llvmlite's list of known attributes."""
-
-    def codegen(context, builder, signature, args):
-        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
-        return context.get_dummy_value()
-
-    return types.none(), codegen
-
-
 # The interpolated stages compute in float32, the tables' type, one float32 lane per node along
 # y, rows padded to a multiple of LANES. A float32 V within BORDER (relative to the largest
 # |V| it was interpolated from; its rounding error is below 1e-6 of that) of 0 is settled in
@@ -444,7 +429,6 @@ def _blend_psi(next_stage, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, o
     """q[offset + (jq*nx + i)*nyp + pad + j] = next_stage at heading psi' (between nodes jp0
     and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], in float32;
     each row extended with its edge values by ``left`` and ``right`` columns."""
-    _wide_vectors()  # type: ignore[call-arg]  # an intrinsic: numba passes typingctx
     nx, ny = next_stage.shape[2], next_stage.shape[3]
     w0 = SCALAR(1.0 - wp)
     w1 = SCALAR(wp)
@@ -480,7 +464,6 @@ def _accumulate(
     the third, the feasible weight and the masked cost, and keeps the cheapest feasible
     control.
     Unsigned offsets: no negative-index wrap-around in the loops."""
-    _wide_vectors()  # type: ignore[call-arg]  # an intrinsic: numba passes typingctx
     one = np.uint64(1)
     u_plane = np.uint64(plane)
     u_row = np.uint64(nyp)
@@ -694,7 +677,6 @@ def _accumulate_analytic(
     the cost (``solver.model.last_stage``'s arithmetic, with the next angles' trigonometry
     given), then the least-violating keep, then, in a row with a feasible node, the cheapest
     keep; three loops, each vectorised."""
-    _wide_vectors()  # type: ignore[call-arg]  # an intrinsic: numba passes typingctx
     for i in range(best_v.shape[0]):
         v_x = row_v[i]
         gx = to_goal_x[i]
