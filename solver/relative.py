@@ -30,20 +30,12 @@ from solver.table import Table
 Goal = tuple[float, float]
 
 
-def rotations(table: Table, start: State) -> tuple[list[float], list[float]]:
-    """The candidate rotations of a request, in two rounds of ``cfg.rotations``: each puts the
-    start's heading on a heading node (no heading interpolation at the start), the first round
-    on evenly spaced nodes, the second on the nodes halfway between them (those not already in
-    the first)."""
+def rotations(table: Table, start: State) -> list[float]:
+    """The candidate rotations of a request: ``cfg.rotations`` of them, each putting the start's
+    heading on one of evenly spaced heading nodes (no heading interpolation at the start)."""
     g, count = table.grid, table.cfg.rotations
-    first = [round(j * g.npsi / count) for j in range(count)]
-    second = [round((j + 0.5) * g.npsi / count) % g.npsi for j in range(count)]
-    second = sorted(set(second) - set(first), key=second.index)
-
-    def angles(nodes: list[int]) -> list[float]:
-        return [math.remainder(g.psi0 + i * g.hpsi - start[2], 2 * math.pi) for i in nodes]
-
-    return angles(first), angles(second)
+    nodes = [round(j * g.npsi / count) for j in range(count)]
+    return [math.remainder(g.psi0 + i * g.hpsi - start[2], 2 * math.pi) for i in nodes]
 
 
 def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[float, Path]:
@@ -53,21 +45,16 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
     The model is exactly rotation-invariant but the table's interpolation is not, so each
     candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
     one kept reaches the goal with admissible states and controls at the least cost; if none
-    does, the one that ends nearest to the goal. The second round is tried only when no
-    candidate of the first reaches. Ties go to the earlier candidate.
+    does, the one that ends nearest to the goal. Ties go to the earlier candidate.
     """
     best: tuple[tuple[bool, float], float, Path] | None = None
-    for candidates in rotations(table, start):
-        for a in candidates:
-            path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
-            good = path.reached and path.admissible
-            key = (not good, path.cost if good else path.terminal_error)
-            if best is None or key < best[0]:
-                best = (key, a, path)
-        assert best is not None  # cfg.rotations >= 1
-        if not best[0][0]:  # a candidate reaches: no second round
-            break
-    assert best is not None
+    for a in rotations(table, start):
+        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+        good = path.reached and path.admissible
+        key = (not good, path.cost if good else path.terminal_error)
+        if best is None or key < best[0]:
+            best = (key, a, path)
+    assert best is not None  # cfg.rotations >= 1
     return best[1], best[2]
 
 

@@ -112,15 +112,13 @@ def test_the_chosen_rotation_is_the_cheapest_reaching_candidate(table: Table) ->
     from solver.rollout import rollout
 
     a, best = rotation(table, START, GOAL)
-    first, second = rotations(table, START)
-    assert len(first) == 6 and len(second) == 6 and not set(first) & set(second)
     costs = []
-    for candidate in first:
+    for candidate in rotations(table, START):
         path = rollout(table, to_table_frame(START, GOAL, candidate))
         if path.reached and path.admissible:
             costs.append(path.cost)
-    assert len(costs) >= 2 and best.cost == min(costs)  # one reaches: no second round
-    assert a in first
+    assert len(costs) >= 2 and best.cost == min(costs)
+    assert a in rotations(table, START)
 
 
 def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
