@@ -668,7 +668,7 @@ def _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd
         )  # fmt: skip
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", fastmath={"arcp", "contract"})
 def _accumulate_analytic(
     p, psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y, cost_here, u,
     best_v, best_cost, best_u, least_u, v_row, total_row,
