@@ -1,11 +1,12 @@
 """Sustained mixed load against a real uvicorn worker (the deployment issue's load figure).
 
-    python benchmarks/load.py [--tables tables] [--seconds 60] [--connections 64]
+    python benchmarks/load.py [--tables tables] [--seconds 60] [--connections 64] [--warmup 5]
 
 wrk holds the connections for the whole run, cycling through a single control, a batch of
 three controls and a closed-loop path on the default table. Prints requests/s, latency
 percentiles, the error count (non-2xx responses and socket errors) and the worker's resident
-memory before and after, with the drift.
+memory at start, after a short warm-up run (which maps in the table pages these requests read)
+and after the measured run: the drift is from the warm-up to the end.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from service import Server, _rss_mb
+from service import Server, _memory, _rss_mb
 
 LUA = """
 local requests = {}
@@ -36,36 +37,32 @@ end
 """
 
 
+def _wrk(connections: int, seconds: int, script: str, url: str) -> str:
+    command = ["wrk", "-t2", f"-c{connections}", f"-d{seconds}s", "--timeout", "10s", "--latency"]
+    return subprocess.run(
+        [*command, "-s", script, url], capture_output=True, text=True, check=True
+    ).stdout
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--tables", type=Path, default=Path("tables"))
     parser.add_argument("--seconds", type=int, default=60)
     parser.add_argument("--connections", type=int, default=64)
+    parser.add_argument("--warmup", type=int, default=5, help="seconds of load before 'before'")
     args = parser.parse_args()
     server = Server(args.tables)
     try:
-        before = _rss_mb(server.process.pid)
         with tempfile.NamedTemporaryFile("w", suffix=".lua") as lua:
             lua.write(LUA)
             lua.flush()
-            out = subprocess.run(
-                [
-                    "wrk",
-                    "-t2",
-                    f"-c{args.connections}",
-                    f"-d{args.seconds}s",
-                    "--timeout",
-                    "10s",
-                    "--latency",
-                    "-s",
-                    lua.name,
-                    server.url,
-                ],
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-        after = _rss_mb(server.process.pid)
+            started_text = _memory(server.process.pid)
+            _wrk(args.connections, args.warmup, lua.name, server.url)
+            before, before_anon = (_rss_mb(server.process.pid, f) for f in ("VmRSS", "RssAnon"))
+            before_text = _memory(server.process.pid)
+            out = _wrk(args.connections, args.seconds, lua.name, server.url)
+            after, after_anon = (_rss_mb(server.process.pid, f) for f in ("VmRSS", "RssAnon"))
+            after_text = _memory(server.process.pid)
     finally:
         server.stop()
     rate = re.search(r"Requests/sec:\s+([\d.]+)", out)
@@ -82,9 +79,12 @@ def main() -> None:
         f"  errors: non-2xx {int(non2xx[1]) if non2xx else 0}, "
         f"socket {sockets[1] if sockets else 'none'}"
     )
+    print(f"  worker at start:     {started_text}")
+    print(f"  after the warm-up:   {before_text}")
+    print(f"  after the run:       {after_text}")
     print(
-        f"  worker RSS {before:.0f} MB before, {after:.0f} MB after "
-        f"(drift {after / before - 1:+.1%})"
+        f"  drift: RSS {after / before - 1:+.1%}, "
+        f"anonymous (private) {after_anon / before_anon - 1:+.1%}"
     )
 
 

@@ -41,7 +41,7 @@ def _free_port() -> int:
 
 
 def _rss_mb(pid: int, field: str = "VmRSS") -> float:
-    """Resident memory; ``RssAnon`` is the private part, ``RssFile`` the mapped-file part
+    """Resident memory in MiB; ``RssAnon`` is the private part, ``RssFile`` the mapped-file part
     (the tables' pages, shared with other workers and reclaimable by the kernel)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith(field + ":"):
@@ -51,8 +51,8 @@ def _rss_mb(pid: int, field: str = "VmRSS") -> float:
 
 def _memory(pid: int) -> str:
     return (
-        f"RSS {_rss_mb(pid):.0f} MB (anonymous {_rss_mb(pid, 'RssAnon'):.0f} MB, "
-        f"file-backed {_rss_mb(pid, 'RssFile'):.0f} MB)"
+        f"RSS {_rss_mb(pid):.0f} MiB (anonymous {_rss_mb(pid, 'RssAnon'):.0f} MiB, "
+        f"file-backed {_rss_mb(pid, 'RssFile'):.0f} MiB)"
     )
 
 
