@@ -35,7 +35,7 @@ import numba
 import numpy as np
 
 from solver.config import Config
-from solver.grid import Grid, control_values, grid_of, locate, locate_psi
+from solver.grid import Grid, control_values, grid_of, locate, locate_psi, multilinear
 from solver.model import (
     Problem,
     angle_violation,
@@ -540,35 +540,12 @@ def _accumulate(
 
 @numba.njit(cache=True)
 def _settle(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0, wy, v_x, vy, v_row):
-    """V again, by the float64 lookup, at the nodes of a row whose float32 V was too close
-    to 0 to trust its sign (``v_row`` NaN there)."""
+    """V again, by the float64 lookup (``solver.grid.multilinear``), at the nodes of a row
+    whose float32 V was too close to 0 to trust its sign (``v_row`` NaN there)."""
     for j in range(iy0.size):
         if v_row[j] != v_row[j]:
-            v_tail = _lookup64(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0[j], wy[j])
+            v_tail = multilinear(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0[j], wy[j])
             v_row[j] = max(max(v_x, vy[j]), _narrow(v_tail))
-
-
-@numba.njit(cache=True, inline="always")
-def _lookup64(next_stage, jp0, jp1, wp, jq, wq, i0, a, j0, b):
-    """next_stage at heading psi' (nodes jp0, jp1, weight wp on jp1), pendulum angle phi'
-    (node jq, weight wq on jq + 1) and fractional x-y position (i0 + a, j0 + b), in float64:
-    the four (psi', phi') planes blended, then read bilinearly."""
-    w00 = (1.0 - wp) * (1.0 - wq)
-    w01 = (1.0 - wp) * wq
-    w10 = wp * (1.0 - wq)
-    w11 = wp * wq
-    corners = np.empty(4)
-    for c in range(4):
-        i, j = i0 + c // 2, j0 + c % 2
-        corners[c] = (
-            w00 * next_stage[jp0, jq, i, j]
-            + w01 * next_stage[jp0, jq + 1, i, j]
-            + w10 * next_stage[jp1, jq, i, j]
-            + w11 * next_stage[jp1, jq + 1, i, j]
-        )
-    return (1.0 - a) * ((1.0 - b) * corners[0] + b * corners[1]) + a * (
-        (1.0 - b) * corners[2] + b * corners[3]
-    )
 
 
 @numba.njit(cache=True)
@@ -582,9 +559,9 @@ def _accumulate_general(
         i0, a = row_i0[i], row_a[i]
         for j in range(iy0.size):
             j0, b = iy0[j], wy[j]
-            v_tail = _lookup64(v_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
-            den = _lookup64(feasible_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
-            num = _lookup64(masked_cost_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            v_tail = multilinear(v_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            den = multilinear(feasible_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            num = multilinear(masked_cost_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
             v = max(max(row_v[i], vy[j]), _narrow(v_tail))
             if v < best_v[i, j]:
                 best_v[i, j] = v

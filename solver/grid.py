@@ -138,3 +138,25 @@ def interpolate(value_v, cost, ip0, ip1, wp, iq, wq, ix, wx, iy, wy):
                         num += w * cost[ip, iq + b, ix + c, iy + d]
                         den += w
     return v_sum, (num / den if den > 0.0 else math.inf)
+
+
+@numba.njit(cache=True, inline="always")
+def multilinear(array, ip0, ip1, wp, iq, wq, ix, wx, iy, wy):
+    """``array`` (one stage) at located cells, as ``interpolate`` takes them, in float64 and
+    without masking: the four (psi, phi) planes blended, then read bilinearly in x-y."""
+    w00 = (1.0 - wp) * (1.0 - wq)
+    w01 = (1.0 - wp) * wq
+    w10 = wp * (1.0 - wq)
+    w11 = wp * wq
+    corners = np.empty(4)
+    for c in range(4):
+        i, j = ix + c // 2, iy + c % 2
+        corners[c] = (
+            w00 * array[ip0, iq, i, j]
+            + w01 * array[ip0, iq + 1, i, j]
+            + w10 * array[ip1, iq, i, j]
+            + w11 * array[ip1, iq + 1, i, j]
+        )
+    return (1.0 - wx) * ((1.0 - wy) * corners[0] + wy * corners[1]) + wx * (
+        (1.0 - wy) * corners[2] + wy * corners[3]
+    )

@@ -16,7 +16,8 @@ from solver.build import build_table
 from solver.config import ConfigError, InputError, parse_config
 from solver.optimum import optimum
 from solver.reference import reference_step
-from solver.relative import control_toward, plan, rotation, to_table_frame, to_world
+from solver.relative import control_toward, plan, rotation, rotations, to_table_frame, to_world
+from solver.rollout import rollout
 from solver.table import Table
 from tests.conftest import RELATIVE_TEMPLATE, coarse_relative_config
 
@@ -108,9 +109,6 @@ def test_moving_and_turning_the_world_moves_and_turns_the_plan(table: Table) -> 
 
 
 def test_the_chosen_rotation_is_the_cheapest_reaching_candidate(table: Table) -> None:
-    from solver.relative import rotations
-    from solver.rollout import rollout
-
     a, best = rotation(table, START, GOAL)
     costs = []
     for candidate in rotations(table, START):
