@@ -31,6 +31,7 @@ from prometheus_client import (
     Histogram,
     generate_latest,
 )
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import schemas
@@ -38,7 +39,8 @@ from app.query import PARAMETERS, QueryError, parse_control_query
 from app.registry import Registry
 from app.settings import Settings
 from solver.config import STATE_AXES, InputError
-from solver.relative import control_toward, plan
+from solver.policy import Control
+from solver.relative import Goal, control_toward, plan
 from solver.table import Table
 
 log = logging.getLogger("app")
@@ -70,6 +72,20 @@ def _error(
 
 def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
+
+
+def _batch(
+    table: Table, states: list[list[float]], stage: int, method: str, goal: Goal | None
+) -> tuple[list[Control], tuple[int, InputError] | None]:
+    """``control_toward`` for each state in order, up to the first bad one: the controls, and
+    that state's index and error (None if all were good)."""
+    found = []
+    for i, row in enumerate(states):
+        try:
+            found.append(control_toward(table, tuple(row), stage, method, goal))  # type: ignore[arg-type]
+        except InputError as exc:
+            return found, (i, exc)
+    return found, None
 
 
 class Metrics:
@@ -286,7 +302,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return found
         try:
             query = parse_control_query(request.query_params)
-            c = control_toward(found, query.state, query.stage, query.method, query.goal)
+            args = (found, query.state, query.stage, query.method, query.goal)
+            if found.cfg.relative:  # a rollout per candidate frame: milliseconds, off the loop
+                c = await run_in_threadpool(control_toward, *args)
+            else:  # tens of microseconds: a thread hand-off would cost as much
+                c = control_toward(*args)
         except QueryError as exc:
             return _error(422, ["query", exc.field], str(exc), exc.kind)
         except InputError as exc:
@@ -335,34 +355,30 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 f"{len(request.states)} states exceed the batch limit of {limit}",
                 "too_large",
             )
-        columns: dict[str, list[Any]] = {
-            k: [] for k in ("theta_dot", "phi_dot", "cost_to_go", "feasible")
-        }
         goal = None if request.goal is None else (request.goal.x, request.goal.y)
-        for i, row in enumerate(request.states):
-            try:
-                c = control_toward(found, tuple(row), request.stage, request.method, goal)  # type: ignore[arg-type]
-            except InputError as exc:
-                if exc.field in STATE_AXES:
-                    loc = ["body", "states", i, STATE_AXES.index(exc.field)]
-                    return _error(422, loc, f"states[{i}]: {exc}")
-                return _error(422, ["body", exc.field], str(exc))
-            columns["theta_dot"].append(c.theta_dot)
-            columns["phi_dot"].append(c.phi_dot)
-            columns["cost_to_go"].append(_finite_or_none(c.cost_to_go))
-            columns["feasible"].append(c.feasible)
+        found_controls, failed = await run_in_threadpool(
+            _batch, found, request.states, request.stage, request.method, goal
+        )
+        if failed is not None:
+            i, exc = failed
+            if exc.field in STATE_AXES:
+                loc = ["body", "states", i, STATE_AXES.index(exc.field)]
+                return _error(422, loc, f"states[{i}]: {exc}")
+            return _error(422, ["body", exc.field], str(exc))
         cfg = found.cfg
+        theta_dot = [c.theta_dot for c in found_controls]
+        phi_dot = [c.phi_dot for c in found_controls]
         return _json(
             {
                 "table": name,
                 "stage": request.stage,
                 "method": request.method,
-                "theta_dot": columns["theta_dot"],
-                "phi_dot": columns["phi_dot"],
-                "omega_shaft": [cfg.gear_shaft * u for u in columns["theta_dot"]],
-                "omega_pendulum": [cfg.gear_pendulum * u for u in columns["phi_dot"]],
-                "cost_to_go": columns["cost_to_go"],
-                "feasible": columns["feasible"],
+                "theta_dot": theta_dot,
+                "phi_dot": phi_dot,
+                "omega_shaft": [cfg.gear_shaft * u for u in theta_dot],
+                "omega_pendulum": [cfg.gear_pendulum * u for u in phi_dot],
+                "cost_to_go": [_finite_or_none(c.cost_to_go) for c in found_controls],
+                "feasible": [c.feasible for c in found_controls],
             }
         )
 
@@ -386,7 +402,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         s, g = request.start, request.goal
         goal = None if g is None else (g.x, g.y)
         try:
-            result = plan(found, (s.x, s.y, s.psi, s.phi), goal, request.mode)
+            result = await run_in_threadpool(
+                plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
+            )
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
             return _error(422, loc, str(exc))

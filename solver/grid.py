@@ -101,7 +101,7 @@ def locate_psi(psi, g, nearest):
     return i0, (i0 + 1) % g.npsi, w
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     """(V, cost-to-go) of one stage at a state: V multilinear, cost from feasible nodes only.
 

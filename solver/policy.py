@@ -124,7 +124,7 @@ def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values,
     return best_td, best_pd, best_cost, least_td, least_pd, best_v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def reoptimise(
     k,
     x,
@@ -209,7 +209,7 @@ def reoptimise(
     return least_td, least_pd, math.inf, best_v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def nearest_node(g, x, y, psi, phi):
     """Indices (psi, phi, x, y) of the node nearest to the state."""
     ip0, ip1, wp = locate_psi(psi, g, True)

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+import app.main as app_main
 from app.main import create_app
 from app.settings import Settings
 from solver.build import build_table
@@ -221,6 +224,45 @@ def test_service_errors_for_relative_requests(client: TestClient) -> None:
     too_many = {"states": [list(START)] * 4, "goal": {"x": GOAL[0], "y": GOAL[1]}}
     big = client.post("/v1/tables/rel/controls", json=too_many)
     assert big.status_code == 413 and "batch limit of 3" in big.json()["detail"][0]["msg"]
+
+
+_GOAL = {"x": GOAL[0], "y": GOAL[1]}
+_START = dict(zip(["x", "y", "psi", "phi"], START, strict=True))
+
+
+@pytest.mark.parametrize(
+    ("solver_call", "method", "url", "body"),
+    [
+        ("control_toward", "GET", "/v1/tables/rel/control?x=0&y=0&psi=0&goal_x=0&goal_y=0", None),
+        ("plan", "POST", "/v1/tables/rel/path", {"start": _START, "goal": _GOAL}),
+        ("_batch", "POST", "/v1/tables/rel/controls", {"states": [list(START)], "goal": _GOAL}),
+    ],
+)
+def test_planning_runs_off_the_event_loop(
+    client: TestClient,
+    monkeypatch: pytest.MonkeyPatch,
+    solver_call: str,
+    method: str,
+    url: str,
+    body: dict | None,  # type: ignore[type-arg]
+) -> None:
+    """While a request plans (held here until released), the service answers others."""
+    planning, release = threading.Event(), threading.Event()
+    real = getattr(app_main, solver_call)
+
+    def held(*args: object) -> object:
+        planning.set()
+        release.wait(timeout=10)
+        return real(*args)
+
+    monkeypatch.setattr(app_main, solver_call, held)
+    with ThreadPoolExecutor(1) as pool:
+        slow = pool.submit(client.request, method, url, json=body)
+        assert planning.wait(timeout=10)
+        assert client.get("/healthz").status_code == 200
+        assert not slow.done()  # still planning: the health check did not wait for it
+        release.set()
+        assert slow.result(timeout=10).status_code == 200
 
 
 def test_following_the_controls_does_as_well_as_the_plan(table: Table) -> None:
