@@ -17,7 +17,7 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, MutableMapping
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -44,6 +44,7 @@ from solver.relative import Goal, control_toward, plan
 from solver.table import Table
 
 log = logging.getLogger("app")
+T = TypeVar("T")
 STATIC_DIR = Path(__file__).parent / "static"
 
 Scope = MutableMapping[str, Any]
@@ -72,6 +73,20 @@ def _error(
 
 def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
+
+
+async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
+    """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
+
+    Heavy is a relative table's request (a closed-loop rollout per candidate frame, ~10 ms) or a
+    batch (up to a second): on the loop it would stall every other request of this worker; the
+    numba entry points release the GIL, so it also runs beside them. A workspace table's control
+    (~0.1 ms) or path (~1 ms) stays on the loop: a hand-off to a thread and back costs 0.4-0.8 ms
+    on a 2-core machine.
+    """
+    if heavy:
+        return await run_in_threadpool(function, *args)
+    return function(*args)
 
 
 def _batch(
@@ -302,11 +317,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return found
         try:
             query = parse_control_query(request.query_params)
-            args = (found, query.state, query.stage, query.method, query.goal)
-            if found.cfg.relative:  # a rollout per candidate frame: milliseconds, off the loop
-                c = await run_in_threadpool(control_toward, *args)
-            else:  # tens of microseconds: a thread hand-off would cost as much
-                c = control_toward(*args)
+            c = await _compute(
+                found.cfg.relative,
+                control_toward,
+                found,
+                query.state,
+                query.stage,
+                query.method,
+                query.goal,
+            )
         except QueryError as exc:
             return _error(422, ["query", exc.field], str(exc), exc.kind)
         except InputError as exc:
@@ -402,8 +421,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         s, g = request.start, request.goal
         goal = None if g is None else (g.x, g.y)
         try:
-            result = await run_in_threadpool(
-                plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
+            result = await _compute(
+                found.cfg.relative, plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
             )
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
