@@ -259,16 +259,63 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.exception("unexpected error on %s", request.url.path)
         return _error(500, [], "internal error", "internal")
 
+    # Routes match in this order: the hot ones first.
+    @app.get("/healthz", tags=["operations"])
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get(
+        "/v1/tables/{name}/control",
+        response_model=schemas.Control,
+        tags=["controls"],
+        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+        openapi_extra={"parameters": PARAMETERS},
+    )
+    async def control(request: Request) -> Response:
+        """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
+        name = request.path_params["name"]
+        found = table_or_404(name)
+        if isinstance(found, Response):
+            return found
+        try:
+            query = parse_control_query(request.scope["query_string"])
+            c = await _compute(
+                found.cfg.relative,
+                control_toward,
+                found,
+                query.state,
+                query.stage,
+                query.method,
+                query.goal,
+            )
+        except QueryError as exc:
+            return _error(422, ["query", exc.field], str(exc), exc.kind)
+        except InputError as exc:
+            return _error(422, ["query", "goal_x" if exc.field == "goal" else exc.field], str(exc))
+        x, y, psi, phi = query.state
+        stage, method = query.stage, query.method
+        cfg = found.cfg
+        return _json(
+            {
+                "table": name,
+                "stage": stage,
+                "state": {"x": x, "y": y, "psi": psi, "phi": phi},
+                "theta_dot": c.theta_dot,
+                "phi_dot": c.phi_dot,
+                "omega_shaft": cfg.gear_shaft * c.theta_dot,
+                "omega_pendulum": cfg.gear_pendulum * c.phi_dot,
+                "cost_to_go": _finite_or_none(c.cost_to_go),
+                "feasible": c.feasible,
+                "method": method,
+            }
+        )
+
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", include_in_schema=False)
     async def viewer() -> FileResponse:
         """The viewer page (``app/static``): tables, paths and cost-to-go, drawn."""
         return FileResponse(STATIC_DIR / "index.html")
-
-    @app.get("/healthz", tags=["operations"])
-    async def healthz() -> dict[str, str]:
-        return {"status": "ok"}
 
     @app.get("/readyz", tags=["operations"], responses={503: {"model": schemas.Problem}})
     async def readyz() -> Response:
@@ -302,51 +349,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if isinstance(found, Response):
             return found
         return _json(app.state.registry.metadata[name])
-
-    @app.get(
-        "/v1/tables/{name}/control",
-        response_model=schemas.Control,
-        tags=["controls"],
-        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
-        openapi_extra={"parameters": PARAMETERS},
-    )
-    async def control(name: str, request: Request) -> Response:
-        """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
-        found = table_or_404(name)
-        if isinstance(found, Response):
-            return found
-        try:
-            query = parse_control_query(request.query_params)
-            c = await _compute(
-                found.cfg.relative,
-                control_toward,
-                found,
-                query.state,
-                query.stage,
-                query.method,
-                query.goal,
-            )
-        except QueryError as exc:
-            return _error(422, ["query", exc.field], str(exc), exc.kind)
-        except InputError as exc:
-            return _error(422, ["query", "goal_x" if exc.field == "goal" else exc.field], str(exc))
-        x, y, psi, phi = query.state
-        stage, method = query.stage, query.method
-        cfg = found.cfg
-        return _json(
-            {
-                "table": name,
-                "stage": stage,
-                "state": {"x": x, "y": y, "psi": psi, "phi": phi},
-                "theta_dot": c.theta_dot,
-                "phi_dot": c.phi_dot,
-                "omega_shaft": cfg.gear_shaft * c.theta_dot,
-                "omega_pendulum": cfg.gear_pendulum * c.phi_dot,
-                "cost_to_go": _finite_or_none(c.cost_to_go),
-                "feasible": c.feasible,
-                "method": method,
-            }
-        )
 
     @app.post(
         "/v1/tables/{name}/controls",

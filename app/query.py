@@ -12,6 +12,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import parse_qsl
 
 from solver.policy import METHODS
 
@@ -34,8 +35,9 @@ class QueryError(ValueError):
         self.kind = kind
 
 
-def parse_control_query(query: Mapping[str, str]) -> ControlQuery:
+def parse_control_query(query_string: bytes) -> ControlQuery:
     """The state, stage, method and goal of a control request; ``QueryError`` names the field."""
+    query = _pairs(query_string)
     values = [_number(query, name, required) for name, _, required in _FLOATS]
     goal_x, goal_y = (_number(query, name, False, None) for name in _GOAL)
     if (goal_x is None) != (goal_y is None):
@@ -55,6 +57,15 @@ def parse_control_query(query: Mapping[str, str]) -> ControlQuery:
         )
     goal = None if goal_x is None or goal_y is None else (goal_x, goal_y)
     return ControlQuery((values[0], values[1], values[2], values[3]), stage, method, goal)  # type: ignore[arg-type]
+
+
+def _pairs(query_string: bytes) -> dict[str, str]:
+    """The query string's name-value pairs, the last of a repeated name kept (as Starlette's
+    ``request.query_params``); percent-decoded only when it has escapes."""
+    text = query_string.decode("latin-1")
+    if "%" in text or "+" in text:
+        return dict(parse_qsl(text, keep_blank_values=True))
+    return dict(pair.partition("=")[::2] for pair in text.split("&") if pair)
 
 
 def _number(
@@ -77,6 +88,7 @@ def _number(
 
 
 PARAMETERS: list[dict[str, Any]] = [
+    {"name": "name", "in": "path", "required": True, "schema": {"type": "string"}},
     *(
         {
             "name": name,

@@ -4,9 +4,10 @@
 
 Starts a real uvicorn process (one worker) on a free loopback port and drives it with wrk
 (Debian's ``wrk``). Prints, in one run:
-- requests/s and p50/p99 latency of ``GET .../control`` (default method ``reoptimised``)
-  against ``GET /healthz`` served by the same process and settings, alternated three times,
-  with the median ratio;
+- requests/s and p50/p99 latency of ``GET .../control`` with each method (``reoptimised``,
+  the default: a search over the table's controls; ``interpolated`` and ``nearest``: reads of
+  the table) against ``GET /healthz`` served by the same process and settings, alternated three
+  times, with the median ratio of each;
 - p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
 - the worker's resident memory after start and its time from process start to ready;
 - with ``--big``: the same memory and start figures for a table of >= 1 GB, built here into a
@@ -28,6 +29,8 @@ import time
 from pathlib import Path
 
 import httpx
+
+from solver.policy import METHODS
 
 CONTROL = "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05"
 PATH_BODY = {"start": {"x": 0.0, "y": 0.0, "psi": 0.0, "phi": 0.0}}
@@ -142,22 +145,23 @@ def main() -> None:
     server = Server(args.tables)
     print(f"worker with {args.tables}: ready {server.ready_s:.2f} s after start, {server.memory}")
     try:
-        trivial, control = [], []
+        urls = {"GET /healthz (trivial)": "/healthz"}
+        urls |= {f"GET .../control {m}": f"{CONTROL}&method={m}" for m in METHODS}
+        runs: dict[str, list[dict[str, float]]] = {name: [] for name in urls}
         for _ in range(3):
-            trivial.append(wrk(server.url + "/healthz", args.seconds, args.connections))
-            control.append(wrk(server.url + CONTROL, args.seconds, args.connections))
-        for name, runs in (("GET /healthz (trivial)", trivial), ("GET .../control", control)):
+            for name, url in urls.items():
+                runs[name].append(wrk(server.url + url, args.seconds, args.connections))
+        trivial = runs["GET /healthz (trivial)"]
+        for name, measured in runs.items():
+            ratios = [r["rate"] / t["rate"] for r, t in zip(measured, trivial, strict=True)]
             print(
-                f"{name:24} {statistics.median(r['rate'] for r in runs):8.0f} req/s, "
-                f"p50 {statistics.median(r['p50_ms'] for r in runs):.2f} ms, "
-                f"p99 {statistics.median(r['p99_ms'] for r in runs):.2f} ms, "
-                f"errors {sum(r['errors'] for r in runs)} ({args.connections} connections)"
+                f"{name:34} {statistics.median(r['rate'] for r in measured):6.0f} req/s, "
+                f"p50 {statistics.median(r['p50_ms'] for r in measured):.2f} ms, "
+                f"p99 {statistics.median(r['p99_ms'] for r in measured):.2f} ms, "
+                f"errors {sum(r['errors'] for r in measured)}; / trivial: median "
+                f"{statistics.median(ratios):.1%} ({', '.join(f'{r:.1%}' for r in ratios)})"
             )
-        ratios = [c["rate"] / t["rate"] for c, t in zip(control, trivial, strict=True)]
-        print(
-            f"control / trivial rate: median {statistics.median(ratios):.1%} "
-            f"({', '.join(f'{r:.1%}' for r in ratios)})"
-        )
+        print(f"({args.connections} connections, {args.seconds} s per run)")
         with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as lua:
             lua.write(
                 'wrk.method = "POST"\nwrk.headers["Content-Type"] = "application/json"\n'

@@ -123,6 +123,17 @@ def test_default_method_is_reoptimised(client: TestClient) -> None:
     assert body["method"] == "reoptimised" and body["stage"] == 0 and body["state"]["phi"] == 0.0
 
 
+def test_control_query_is_read_as_starlette_reads_it(client: TestClient) -> None:
+    """Escapes are decoded, a repeated name keeps its last value, an empty one is an error."""
+    plain = client.get("/v1/tables/small_exact/control?x=0.2&y=0.1&psi=0&method=nearest").json()
+    escaped = "x=%30.2&y=0.1&psi=+0&method=near%65st&x=0.2"
+    assert client.get(f"/v1/tables/small_exact/control?{escaped}").json() == plain
+    repeated = client.get("/v1/tables/small_exact/control?x=0.9&y=0.1&psi=0&method=nearest&x=0.2")
+    assert repeated.json() == plain
+    empty = client.get("/v1/tables/small_exact/control?x=&y=0.1&psi=0")
+    assert empty.status_code == 422 and _detail(empty)["loc"] == ["query", "x"]
+
+
 def test_unreachable_state_is_200_infeasible(client: TestClient) -> None:
     response = client.get("/v1/tables/small_exact/control?x=0&y=0&psi=1.5&phi=0.5")
     assert response.status_code == 200
