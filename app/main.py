@@ -78,11 +78,11 @@ def _finite_or_none(value: float) -> float | None:
 async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
 
-    Heavy is a relative table's request (a closed-loop rollout per candidate frame, ~10 ms) or a
-    batch (up to a second): on the loop it would stall every other request of this worker; the
-    numba entry points release the GIL, so it also runs beside them. A workspace table's control
-    (~0.1 ms) or path (~1 ms) stays on the loop: a hand-off to a thread and back costs 0.4-0.8 ms
-    on a 2-core machine.
+    Heavy is a relative table's control (a closed-loop rollout per candidate frame, ~10 ms): on
+    the loop it would stall every other request of this worker; the numba entry points release
+    the GIL, so it also runs beside them. A workspace table's control (~0.1 ms) stays on the
+    loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine. Paths (a rescue
+    can take tens of milliseconds) and batches always go to the pool.
     """
     if heavy:
         return await run_in_threadpool(function, *args)
@@ -423,8 +423,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         s, g = request.start, request.goal
         goal = None if g is None else (g.x, g.y)
         try:
-            result = await _compute(
-                found.cfg.relative, plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
+            result = await run_in_threadpool(
+                plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
             )
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]

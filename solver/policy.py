@@ -65,12 +65,30 @@ def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arr
 
 
 @numba.njit(cache=True)
-def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values, pd_values):
-    """``_evaluate`` over the whole control grid at a stage whose successor is interpolated,
-    with what depends on one control axis computed once per value: the heading's and the
-    pendulum's next values, cells and violations, and each axis's share of the displacement
-    and of the stage cost. Returns (best td, pd, cost, least-violating td, pd, least V)."""
+def _scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
+    """``_evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
+    total is inf where V > 0.
+
+    Where the successor is interpolated, what depends on one control axis is computed once per
+    value: the heading's and the pendulum's next values, cells and violations, and each axis's
+    share of the displacement and of the stage cost."""
     n_td, n_pd = td_values.size, pd_values.size
+    v_of = np.empty((n_td, n_pd))
+    total_of = np.full((n_td, n_pd), np.inf)
+    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+        for a in range(n_td):
+            for b in range(n_pd):
+                v, total = _evaluate(
+                    k, x, y, psi, phi, td_values[a], pd_values[b], n_stages, exact, nearest,
+                    arrays_v, arrays_cost, g, p,
+                )  # fmt: skip
+                v_of[a, b] = v
+                if v <= 0.0:
+                    total_of[a, b] = total
+        return v_of, total_of
+    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
     rdt = p.radius_m * p.dt_s
     c_phi, s_psi, c_psi = math.cos(phi), math.sin(psi), math.cos(psi)
     ip0 = np.empty(n_td, np.int64)
@@ -102,9 +120,6 @@ def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values,
         dx_pd[b] = rdt * pd * c_psi
         dy_pd[b] = rdt * pd * s_psi
         l_pd[b] = p.dt_s * p.phi_dot_weight * pd * pd
-    best_cost = math.inf
-    best_v = math.inf
-    best_td = best_pd = least_td = least_pd = 0.0
     for a in range(n_td):
         for b in range(n_pd):
             x1 = x + (dx_td[a] + dx_pd[b])
@@ -115,13 +130,21 @@ def _grid_search(k, x, y, psi, phi, nearest, v_next, cost_next, g, p, td_values,
                 v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
             )
             v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
-            if v < best_v:
-                best_v, least_td, least_pd = v, td_values[a], pd_values[b]
+            v_of[a, b] = v
             if v <= 0.0:
-                total = l_td[a] + l_pd[b] + cost_tail
-                if total < best_cost:
-                    best_cost, best_td, best_pd = total, td_values[a], pd_values[b]
-    return best_td, best_pd, best_cost, least_td, least_pd, best_v
+                total_of[a, b] = l_td[a] + l_pd[b] + cost_tail
+    return v_of, total_of
+
+
+@numba.njit(cache=True, nogil=True)
+def scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
+    """``_scores``, callable from Python: (V, total cost) of every grid control."""
+    return _scores(
+        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
+        pd_values,
+    )  # fmt: skip
 
 
 @numba.njit(cache=True, nogil=True)
@@ -144,8 +167,9 @@ def reoptimise(
 ):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
-    Searches the table's control grid, then, with ``refine > 1``, a patch around the winner
-    spanning one grid step either way at ``1/refine`` of the grid step.
+    Searches the table's control grid (``_scores``; the first in grid order among equals),
+    then, with ``refine > 1``, a patch around the winner spanning one grid step either way at
+    ``1/refine`` of the grid step.
     """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -154,35 +178,15 @@ def reoptimise(
             pd = min(max(pd, p.phi_dot_lo), p.phi_dot_hi)
             cost = math.inf
         return td, pd, cost, v
-    interpolated = k < n_stages - (2 if exact else 1)
-    if interpolated:
-        best_td, best_pd, best_cost, least_td, least_pd, best_v = _grid_search(
-            k,
-            x,
-            y,
-            psi,
-            phi,
-            nearest,
-            arrays_v[k + 1],
-            arrays_cost[k + 1],
-            g,
-            p,
-            td_values,
-            pd_values,
-        )
-    else:
-        best_cost = math.inf
-        best_v = math.inf
-        best_td = best_pd = least_td = least_pd = 0.0
-        for td in td_values:
-            for pd in pd_values:
-                v, total = _evaluate(
-                    k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
-                )
-                if v < best_v:
-                    best_v, least_td, least_pd = v, td, pd
-                if v <= 0.0 and total < best_cost:
-                    best_cost, best_td, best_pd = total, td, pd
+    v_of, total_of = _scores(
+        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
+        pd_values,
+    )  # fmt: skip
+    n_pd = pd_values.size
+    best, least = np.argmin(total_of), np.argmin(v_of)
+    best_td, best_pd = td_values[best // n_pd], pd_values[best % n_pd]
+    least_td, least_pd = td_values[least // n_pd], pd_values[least % n_pd]
+    best_cost, best_v = total_of.flat[best], v_of.flat[least]
     if refine > 1:
         td_lo, td_hi = td_values[0], td_values[-1]
         pd_lo, pd_hi = pd_values[0], pd_values[-1]
@@ -237,6 +241,30 @@ def reoptimised(
         *table.controls,
         cfg.rollout_refine,
     )
+
+
+def ranked(
+    table: Table, stage: int, state: tuple[float, float, float, float]
+) -> list[tuple[float, float]]:
+    """The table's feasible grid controls at the true state, cheapest total first (the order
+    of ``reoptimise``'s grid search)."""
+    cfg = table.cfg
+    _, total = scores(
+        stage,
+        *state,
+        cfg.stages,
+        cfg.mode == "exact",
+        cfg.lookup == "nearest",
+        table.arrays.feasibility,
+        table.arrays.cost_to_go,
+        table.grid,
+        table.problem,
+        *table.controls,
+    )
+    order = np.argsort(total, axis=None, kind="stable")
+    order = order[np.isfinite(total.flat[order])]
+    td, pd = table.controls
+    return [(float(td[i // pd.size]), float(pd[i % pd.size])) for i in order]
 
 
 def control_at(

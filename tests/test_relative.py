@@ -18,6 +18,7 @@ from app.settings import Settings
 from solver.build import build_table
 from solver.config import ConfigError, InputError, parse_config
 from solver.optimum import optimum
+from solver.policy import control_at
 from solver.reference import reference_step
 from solver.relative import control_toward, plan, rotation, rotations, to_table_frame, to_world
 from solver.rollout import rollout
@@ -161,6 +162,20 @@ def test_request_errors_name_the_field(table: Table) -> None:
         control_toward(table, START, 0, "reoptimised", (math.nan, 0.0))
     with pytest.raises(InputError, match="stage=10 is out of range"):
         control_toward(table, START, 10, "reoptimised", GOAL)
+
+
+def test_a_rescued_plan_gives_its_first_control(table: Table) -> None:
+    """No frame's feedback rule reaches from here; the plan is rescued at stage 0, and the
+    control toward the goal is the rescued plan's, not the rule's."""
+    start = (-0.5, -0.87, 2.77, -0.43)
+    path = plan(table, start, GOAL)
+    assert path.reached and path.admissible and path.rescued_at == 0
+    c = control_toward(table, start, 0, "reoptimised", GOAL)
+    assert (c.theta_dot, c.phi_dot) == (path.theta_dot[0], path.phi_dot[0])
+    assert c.feasible and c.cost_to_go == path.cost
+    a, _ = rotation(table, start, GOAL)
+    rule = control_at(table, to_table_frame(start, GOAL, a), 0, "reoptimised")
+    assert (rule.theta_dot, rule.phi_dot) != (c.theta_dot, c.phi_dot)
 
 
 # ----------------------------------------------------------------------------- service

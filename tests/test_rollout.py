@@ -10,9 +10,9 @@ import pytest
 
 from solver.backup import solve
 from solver.optimum import optimum
-from solver.policy import control_at
+from solver.policy import control_at, ranked
 from solver.reference import reference_step
-from solver.rollout import rollout
+from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.table import StageArrays, Table
 from tests.conftest import small_config
 
@@ -68,6 +68,41 @@ def test_closed_loop_lands_on_the_goal_near_the_optimum(small_exact_table: Table
     best = optimum(cfg, START, guesses=4)
     assert best.feasible
     assert best.cost <= path.cost <= 1.03 * best.cost  # coarse table: within 3 %
+
+
+# On the coarse table the feedback rule alone leaves the box from here, though the table
+# says the goal is reachable.
+RESCUED_START = (0.76, 0.5, 0.09, 0.3)
+
+
+def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
+    small_exact_table: Table,
+) -> None:
+    table, cfg = small_exact_table, small_exact_table.cfg
+    rule = rollout(table, RESCUED_START, rescue=False)
+    assert rule.feasible and not (rule.reached and rule.admissible)
+    path = rollout(table, RESCUED_START)
+    assert path.reached and path.admissible and path.feasible
+    k = path.rescued_at
+    assert k is not None
+    assert (path.theta_dot[:k], path.phi_dot[:k]) == (rule.theta_dot[:k], rule.phi_dot[:k])
+    states = list(zip(path.x, path.y, path.psi, path.phi, strict=True))
+    assert (path.theta_dot[k], path.phi_dot[k]) in ranked(table, k, states[k])[:RESCUE_CANDIDATES]
+    assert (path.theta_dot[k], path.phi_dot[k]) != (rule.theta_dot[k], rule.phi_dot[k])
+    for i in range(cfg.stages):
+        expected = reference_step(cfg, *states[i], path.theta_dot[i], path.phi_dot[i])
+        assert states[i + 1] == pytest.approx(expected, abs=1e-12)
+    assert optimum(cfg, RESCUED_START, guesses=4).cost <= path.cost + 1e-9
+
+
+def test_a_closed_loop_that_reaches_follows_the_feedback_rule(small_exact_table: Table) -> None:
+    path = rollout(small_exact_table, START)
+    assert path.rescued_at is None
+    assert path == rollout(small_exact_table, START, rescue=False)
+    for k, state in enumerate(zip(path.x, path.y, path.psi, path.phi, strict=True)):
+        if k < small_exact_table.cfg.stages:
+            control = control_at(small_exact_table, state, k, "reoptimised")
+            assert (control.theta_dot, control.phi_dot) == (path.theta_dot[k], path.phi_dot[k])
 
 
 def test_grid_and_open_loop_share_controls(small_exact_table: Table) -> None:
