@@ -82,7 +82,7 @@ async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     the loop it would stall every other request of this worker; the numba entry points release
     the GIL, so it also runs beside them. A workspace table's control (~0.1 ms) stays on the
     loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine. Paths (a rescue
-    can take tens of milliseconds) and batches always go to the pool.
+    or a rollout improvement can take tens of milliseconds) and batches always go to the pool.
     """
     if heavy:
         return await run_in_threadpool(function, *args)

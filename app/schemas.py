@@ -99,11 +99,11 @@ class Path(BaseModel):
     reached: bool = Field(description="terminal_error is within the table's goal tolerance")
     feasible: bool = Field(description="the goal can be reached from the start in time")
     admissible: bool = Field(description="every state and control is inside its bounds")
-    rescued_at: int | None = Field(
+    deviates_at: int | None = Field(
         None,
-        description="closed loop: the stage from which the path leaves the feedback rule of "
-        "the control endpoint's `reoptimised` method (that rule alone would not reach the goal "
-        "admissibly, so this path takes another of the table's best controls there); null "
+        description="closed loop: the first stage where the path leaves the feedback rule of "
+        "the control endpoint's `reoptimised` method on a workspace table (there the rule alone "
+        "would not reach the goal admissibly, or a rollout of it found a cheaper path); null "
         "when it follows the rule throughout",
     )
 

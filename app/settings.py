@@ -15,9 +15,10 @@ class Settings(BaseSettings):
     tables_dir: Path = Field(Path("tables"), description="directory of NAME.h5 tables to serve")
     max_batch: int = Field(1000, ge=1, description="most states in one batch-controls request")
     max_relative_batch: int = Field(
-        50,
+        16,
         ge=1,
-        description="most states in one batch on a relative table (each plans in a few frames)",
+        description="most states in one batch on a relative table (each state is planned, in "
+        "a few frames and improved by rollouts: ~50 ms)",
     )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     reload_interval_s: float = Field(

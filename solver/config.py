@@ -100,6 +100,7 @@ class Config:
     source_toml: str
     range_m: float | None = None  # relative tables: the largest start-goal distance served
     rotations: int = 1  # relative tables: frames tried per request (solver.relative)
+    rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.rollout)
 
     @property
     def dt_s(self) -> float:
@@ -156,7 +157,7 @@ _SCHEMA: dict[str, set[str]] = {
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
     "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
     "grid": set(STATE_AXES + CONTROL_AXES),
-    "solver": {"lookup", "terminal_penalty", "rollout_refine", "rotations"},
+    "solver": {"lookup", "terminal_penalty", "rollout_refine", "rotations", "rollout_candidates"},
 }
 _REQUIRED_TABLES = ("robot", "task", "bounds", "grid")
 
@@ -213,6 +214,7 @@ def parse_config(text: str, name: str) -> Config:
     if mode == "exact" and "terminal_penalty" in solver:
         raise ConfigError("solver.terminal_penalty: only paper mode uses a terminal penalty")
     rollout_refine = _integer(solver, "solver.rollout_refine", minimum=1, default=1)
+    rollout_candidates = _integer(solver, "solver.rollout_candidates", minimum=0, default=0)
     default_rotations = min(8, state_grid[2].n) if kind == "relative" else 1
     rotations = _integer(solver, "solver.rotations", minimum=1, default=default_rotations)
     if kind != "relative" and rotations != 1:
@@ -243,6 +245,7 @@ def parse_config(text: str, name: str) -> Config:
         source_toml=text,
         range_m=range_m,
         rotations=rotations,
+        rollout_candidates=rollout_candidates,
     )
 
 

@@ -44,25 +44,27 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
 
     The model is exactly rotation-invariant but the table's interpolation is not, so each
     candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
-    one kept reaches the goal with admissible states and controls at the least cost; if none
-    does, the first candidate whose start the table deems feasible is rescued (see
-    ``solver.rollout``), and failing that the one that ends nearest to the goal. Ties go to the
-    earlier candidate.
+    one kept reaches the goal with admissible states and controls at the least cost under the
+    feedback rule alone, and is then improved by rollouts (``solver.rollout``); if none
+    reaches, the first candidate whose start the table deems feasible is rescued, and failing
+    that the one that ends nearest to the goal is kept. Ties go to the earlier candidate.
     """
     best: tuple[tuple[bool, float], float, Path] | None = None
     for a in rotations(table, start):
-        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage, rescue=False)
+        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage, improve=False)
         key = (not path.good, path.cost if path.good else path.terminal_error)
         if best is None or key < best[0]:
             best = (key, a, path)
     assert best is not None  # cfg.rotations >= 1
-    if not best[2].good:
-        for a in rotations(table, start):
-            path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
-            if path.good:
-                return a, path
-            if path.feasible:  # the rescue was tried in this frame and found nothing
-                break
+    if best[2].good:
+        a = best[1]
+        return a, rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+    for a in rotations(table, start):
+        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+        if path.good:
+            return a, path
+        if path.feasible:  # the rescue was tried in this frame and found nothing
+            break
     return best[1], best[2]
 
 
@@ -142,6 +144,6 @@ def control_toward(
     if world_goal is None:
         return control_at(table, state, stage, method)
     a, path = rotation(table, state, world_goal, stage)
-    if method == "reoptimised" and path.rescued_at == stage:  # not the feedback rule's control
+    if method == "reoptimised" and path.deviates_at == stage:  # not the feedback rule's control
         return Control(stage, path.theta_dot[0], path.phi_dot[0], path.cost, True, method)
     return control_at(table, to_table_frame(state, world_goal, a), stage, method)

@@ -4,12 +4,13 @@
   (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (SPEC §3.3);
   ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0 is
   <= 0), or the path itself proves it (it reaches the goal with admissible controls and
-  states: a certificate, whatever the interpolated V said). Where the table says feasible but
-  that feedback rule does not reach (the interpolated V is optimistic near the edge of the
-  reachable set), the path is rescued: at the earliest stage where it helps, it takes instead
-  the cheapest of the table's best-ranked controls whose continuation under the rule reaches
-  the goal admissibly (a rollout of the rule, simulated on the true model); ``rescued_at``
-  names that stage;
+  states: a certificate, whatever the interpolated V said). That feedback rule is improved by
+  rollouts of it (Bertsekas' rollout algorithm, simulated on the true model): where the table
+  says feasible but the rule alone does not reach (the interpolated V is optimistic near the
+  edge of the reachable set), the path is rescued by the ``RESCUE_CANDIDATES`` best-ranked
+  table controls at each stage; with ``[solver] rollout_candidates = M``, a path that does
+  reach is improved by M of them. ``deviates_at`` names the first stage where the path leaves
+  the rule;
 - ``open_loop``: the paper's "exact" trajectory: the grid path's control sequence applied to
   the model from the true start;
 - ``grid``: the paper's "approximated" trajectory: from the node nearest to the current point,
@@ -40,7 +41,7 @@ from solver.policy import nearest_node, ranked, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
-# How many of the table's best-ranked controls a rescue tries at a stage.
+# How many of the table's best-ranked controls a rescue tries at each stage.
 RESCUE_CANDIDATES = 32
 
 
@@ -64,7 +65,7 @@ class Path:
     reached: bool
     feasible: bool
     admissible: bool
-    rescued_at: int | None = None  # closed loop: the stage where it left the feedback rule
+    deviates_at: int | None = None  # closed loop: the first stage where it left the rule
 
     @property
     def good(self) -> bool:
@@ -79,18 +80,21 @@ State = tuple[float, float, float, float]
 
 
 def rollout(
-    table: Table, start: State, mode: str = "closed_loop", stage: int = 0, rescue: bool = True
+    table: Table, start: State, mode: str = "closed_loop", stage: int = 0, improve: bool = True
 ) -> Path:
-    """The path from ``start`` at ``stage`` (N - stage controls) in ``mode``, a closed loop
-    rescued where it needs it unless ``rescue`` is False; ``InputError`` on bad input."""
+    """The path from ``start`` at ``stage`` (N - stage controls) in ``mode``; a closed loop is
+    rescued or improved by rollouts (module docstring) unless ``improve`` is False.
+    ``InputError`` on bad input."""
     table.cfg.check_state(start)
     if not 0 <= stage <= table.cfg.stages - 1:
         raise InputError("stage", f"stage={stage} is out of range [0, {table.cfg.stages - 1}]")
     if mode == "closed_loop":
         states, controls, feasible = _closed_loop(table, start, stage)
         path = _path(table, mode, start, stage, states, controls, feasible)
-        if rescue and feasible and not path.good:
-            path = _rescue(table, path, states, controls, stage) or path
+        if improve and feasible:
+            m = table.cfg.rollout_candidates if path.good else RESCUE_CANDIDATES
+            if m:
+                path = _improve(table, path, states, controls, stage, m)
         return replace(path, feasible=True) if path.good else path
     elif mode in ("grid", "open_loop"):
         states, controls, feasible = _grid(table, start, stage)
@@ -118,21 +122,21 @@ def _closed_loop(
     return states, controls, feasible
 
 
-def _rescue(
+def _improve(
     table: Table,
     path: Path,
     states: list[State],
     controls: list[tuple[float, float]],
     first: int,
-) -> Path | None:
-    """The closed loop's ``path`` rescued (module docstring), or None if no rescue reaches.
+    candidates: int,
+) -> Path:
+    """The closed loop's ``path`` (its ``states`` and ``controls``) improved by rollouts.
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
-    admissible), each of the ``RESCUE_CANDIDATES`` controls of lowest table cost
+    admissible), each of the ``candidates`` controls of lowest table cost
     (``solver.policy.ranked``), followed by the feedback rule from the next state, replaces
     the path if it reaches the goal admissibly and the path does not, or does so more cheaply.
-    So the path leaves the rule at the earliest stage where that reaches, and is improved at
-    every later stage (a rollout of the rule, as in Bertsekas' rollout algorithm).
+    A path that does not reach thus leaves the rule at the earliest stage where that reaches.
     """
     cfg = table.cfg
     best = path
@@ -140,7 +144,7 @@ def _rescue(
         i = k - first
         if not _admissible(table, states[i : i + 1], []):
             break
-        for u in ranked(table, k, states[i])[:RESCUE_CANDIDATES]:
+        for u in ranked(table, k, states[i])[:candidates]:
             if u == controls[i]:
                 continue
             after = tuple(float(v) for v in step(*states[i], *u, table.problem))
@@ -155,14 +159,14 @@ def _rescue(
                 states[: i + 1] + tail_states,
                 controls[:i] + [u] + tail_controls,
                 path.feasible,
-                rescued_at=k if best.rescued_at is None else best.rescued_at,
+                deviates_at=k if best.deviates_at is None else best.deviates_at,
             )
             if candidate.good and (not best.good or candidate.cost < best.cost):
                 best = candidate
         if best.good:
             states = list(zip(best.x, best.y, best.psi, best.phi, strict=True))
             controls = list(zip(best.theta_dot, best.phi_dot, strict=True))
-    return best if best.good else None
+    return best
 
 
 def _grid(
@@ -206,7 +210,7 @@ def _path(
     states: list[State],
     controls: list[tuple[float, float]],
     feasible: bool,
-    rescued_at: int | None = None,
+    deviates_at: int | None = None,
 ) -> Path:
     cfg, p = table.cfg, table.problem
     theta_dot = [u[0] for u in controls]
@@ -238,5 +242,5 @@ def _path(
         reached=error <= cfg.goal_tolerance_m,
         feasible=feasible,
         admissible=_admissible(table, states, controls),
-        rescued_at=rescued_at,
+        deviates_at=deviates_at,
     )

@@ -133,6 +133,7 @@ class Table:
             "rollout_refine": cfg.rollout_refine,
             "range_m": cfg.range_m,
             "rotations": cfg.rotations,
+            "rollout_candidates": cfg.rollout_candidates,
             "schema_version": self.attrs.get("schema_version", SCHEMA_VERSION),
             "solver_version": self.attrs.get("solver_version", __version__),
             "built_at": self.attrs.get("built_at"),

@@ -78,6 +78,7 @@ def test_shipped_configs_load() -> None:
         (lambda t: t + "terminal_penalty = 10.0\n", "solver.terminal_penalty: only paper mode"),
         (lambda t: t.replace("stages = 4", "stages = 1"), "exact mode needs at least 2 stages"),
         (lambda t: t + "rollout_refine = 0\n", "solver.rollout_refine: must be >= 1"),
+        (lambda t: t + "rollout_candidates = -1\n", "solver.rollout_candidates: must be >= 0"),
         (
             lambda t: t.replace("x = [0.0, 1.0, 6]", "x = [0.5, 0.5, 6]"),
             "grid.x: lo=0.5 must be < hi=0.5",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections.abc import Iterator
@@ -169,13 +170,36 @@ def test_a_rescued_plan_gives_its_first_control(table: Table) -> None:
     control toward the goal is the rescued plan's, not the rule's."""
     start = (-0.5, -0.87, 2.77, -0.43)
     path = plan(table, start, GOAL)
-    assert path.reached and path.admissible and path.rescued_at == 0
+    assert path.reached and path.admissible and path.deviates_at == 0
     c = control_toward(table, start, 0, "reoptimised", GOAL)
     assert (c.theta_dot, c.phi_dot) == (path.theta_dot[0], path.phi_dot[0])
     assert c.feasible and c.cost_to_go == path.cost
     a, _ = rotation(table, start, GOAL)
     rule = control_at(table, to_table_frame(start, GOAL, a), 0, "reoptimised")
     assert (rule.theta_dot, rule.phi_dot) != (c.theta_dot, c.phi_dot)
+
+
+def test_rollout_candidates_improve_every_plan(table: Table) -> None:
+    """With ``rollout_candidates``, a plan the feedback rule completes is replaced by a cheaper
+    rollout where one exists: never dearer, the same up to where it deviates."""
+    improving = dataclasses.replace(table, cfg=dataclasses.replace(table.cfg, rollout_candidates=4))
+    rng = np.random.default_rng(3)
+    cheaper = 0
+    for _ in range(12):
+        r, bearing = 0.55 * math.sqrt(rng.uniform()), rng.uniform(-math.pi, math.pi)
+        start = (r * math.cos(bearing), r * math.sin(bearing), rng.uniform(-3, 3), 0.0)
+        rule = rollout(improving, start, improve=False)
+        path = rollout(improving, start)
+        if not (rule.reached and rule.admissible):
+            continue
+        assert path.reached and path.admissible and path.cost <= rule.cost
+        if path.deviates_at is not None:
+            k = path.deviates_at
+            assert path.theta_dot[:k] == rule.theta_dot[:k] and path.phi_dot[:k] == rule.phi_dot[:k]
+            cheaper += path.cost < rule.cost
+        else:
+            assert path == rule
+    assert cheaper >= 3
 
 
 # ----------------------------------------------------------------------------- service

@@ -79,11 +79,11 @@ def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
     small_exact_table: Table,
 ) -> None:
     table, cfg = small_exact_table, small_exact_table.cfg
-    rule = rollout(table, RESCUED_START, rescue=False)
+    rule = rollout(table, RESCUED_START, improve=False)
     assert rule.feasible and not (rule.reached and rule.admissible)
     path = rollout(table, RESCUED_START)
     assert path.reached and path.admissible and path.feasible
-    k = path.rescued_at
+    k = path.deviates_at
     assert k is not None
     assert (path.theta_dot[:k], path.phi_dot[:k]) == (rule.theta_dot[:k], rule.phi_dot[:k])
     states = list(zip(path.x, path.y, path.psi, path.phi, strict=True))
@@ -97,8 +97,8 @@ def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
 
 def test_a_closed_loop_that_reaches_follows_the_feedback_rule(small_exact_table: Table) -> None:
     path = rollout(small_exact_table, START)
-    assert path.rescued_at is None
-    assert path == rollout(small_exact_table, START, rescue=False)
+    assert path.deviates_at is None
+    assert path == rollout(small_exact_table, START, improve=False)
     for k, state in enumerate(zip(path.x, path.y, path.psi, path.phi, strict=True)):
         if k < small_exact_table.cfg.stages:
             control = control_at(small_exact_table, state, k, "reoptimised")
