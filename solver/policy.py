@@ -4,8 +4,9 @@
 - ``interpolated``: the stored controls interpolated multilinearly from the feasible
   neighbouring nodes (the nearest node's control where none is feasible);
 - ``reoptimised``: the control re-chosen at the true state by the backup's own rule (eq. 3-4
-  with level-set feasibility), over the table's control grid and then a patch around the
-  winner at ``1/rollout_refine`` of the grid step;
+  with level-set feasibility), over the table's control grid and, with ``rollout_refine > 1``,
+  a patch around the winner at ``1/rollout_refine`` of the grid step and the controls that
+  land the next state exactly on a bound;
   in ``exact`` mode the last stage is solved in closed form and the stage before it evaluates
   that closed form at the true next state. This is what the closed-loop rollout applies.
 
@@ -147,6 +148,57 @@ def scores(
     )  # fmt: skip
 
 
+@numba.njit(cache=True)
+def _bound_controls(x, y, psi, phi, p, td_values, pd_values):
+    """Controls that put the next state exactly on a bound (eq. 10-11 solved for one control):
+    phi on each of its bounds (with each grid theta_dot); on a workspace table x or y on each
+    side of the box (for each grid theta_dot, the phi_dot that does it) and psi on each of its
+    bounds (for each grid phi_dot). Only those within the control bounds; as (td, pd) arrays.
+
+    Optimal paths ride the bounds they press against (the pendulum's angle, the box's sides
+    near a corner goal); a grid of controls lands on a bound by accident only."""
+    n_td, n_pd = td_values.size, pd_values.size
+    out_td = np.empty(6 * n_td + 2 * n_pd)
+    out_pd = np.empty(6 * n_td + 2 * n_pd)
+    n = 0
+    rdt = p.radius_m * p.dt_s
+    c_phi, s_phi, s_psi, c_psi = math.cos(phi), math.sin(phi), math.sin(psi), math.cos(psi)
+    for bound in (p.phi_lo, p.phi_hi):
+        pd = (bound - phi) / p.dt_s
+        if p.phi_dot_lo <= pd <= p.phi_dot_hi:
+            for a in range(n_td):
+                out_td[n], out_pd[n] = td_values[a], pd
+                n += 1
+    if not p.psi_periodic:
+        for a in range(n_td):
+            td = td_values[a]
+            for bound, along_x in (
+                (p.x_lo, True),
+                (p.x_hi, True),
+                (p.y_lo, False),
+                (p.y_hi, False),
+            ):
+                if along_x:  # x' = x + rdt*(-td*cos(phi)*sin(psi) + pd*cos(psi))
+                    if abs(c_psi) < 1e-12:
+                        continue
+                    pd = ((bound - x) / rdt + td * c_phi * s_psi) / c_psi
+                else:  # y' = y + rdt*(td*cos(phi)*cos(psi) + pd*sin(psi))
+                    if abs(s_psi) < 1e-12:
+                        continue
+                    pd = ((bound - y) / rdt - td * c_phi * c_psi) / s_psi
+                if p.phi_dot_lo <= pd <= p.phi_dot_hi:
+                    out_td[n], out_pd[n] = td, pd
+                    n += 1
+        if abs(s_phi) > 1e-12:
+            for bound in (p.psi_lo, p.psi_hi):  # psi' = psi - dt*td*sin(phi)
+                td = (psi - bound) / (p.dt_s * s_phi)
+                if p.theta_dot_lo <= td <= p.theta_dot_hi:
+                    for b in range(n_pd):
+                        out_td[n], out_pd[n] = td, pd_values[b]
+                        n += 1
+    return out_td[:n], out_pd[:n]
+
+
 @numba.njit(cache=True, nogil=True)
 def reoptimise(
     k,
@@ -168,8 +220,9 @@ def reoptimise(
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
     Searches the table's control grid (``_scores``; the first in grid order among equals),
-    then, with ``refine > 1``, a patch around the winner spanning one grid step either way at
-    ``1/refine`` of the grid step.
+    then, with ``refine > 1``, a finer set: a patch around the winner spanning one grid step
+    either way at ``1/refine`` of the grid step, and the controls that put the next state
+    exactly on a bound (``_bound_controls``).
     """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -208,6 +261,16 @@ def reoptimise(
                     best_v, least_td, least_pd = v, td, pd
                 if v <= 0.0 and total < best_cost:
                     best_cost, best_td, best_pd = total, td, pd
+        bound_td, bound_pd = _bound_controls(x, y, psi, phi, p, td_values, pd_values)
+        for i in range(bound_td.size):
+            td, pd = bound_td[i], bound_pd[i]
+            v, total = _evaluate(
+                k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
+            )
+            if v < best_v:
+                best_v, least_td, least_pd = v, td, pd
+            if v <= 0.0 and total < best_cost:
+                best_cost, best_td, best_pd = total, td, pd
     if best_v <= 0.0:
         return best_td, best_pd, best_cost, best_v
     return least_td, least_pd, math.inf, best_v

@@ -10,7 +10,7 @@ import pytest
 
 from solver.backup import solve
 from solver.optimum import optimum
-from solver.policy import control_at, ranked
+from solver.policy import _bound_controls, control_at, ranked
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.table import StageArrays, Table
@@ -160,6 +160,45 @@ def test_reoptimised_control_at_a_node_matches_the_backup(mode: str) -> None:
             float(arrays.theta_dot[index]),
             float(arrays.phi_dot[index]),
         )
+
+
+@pytest.mark.parametrize(
+    "state",
+    [(0.9, 0.95, 0.3, 0.4), (0.05, 0.5, -1.4, -0.45), (0.5, 0.5, 0.0, 0.0), (0.97, 0.02, 1.5, 0.5)],
+)
+def test_bound_controls_land_exactly_on_a_bound(small_exact_table: Table, state: tuple) -> None:  # type: ignore[type-arg]
+    """Each of the refined search's bound controls is admissible and puts the next state on a
+    bound (eq. 10-11 by the independent reference step); every reachable bound gets some."""
+    cfg, table = small_exact_table.cfg, small_exact_table
+    tds, pds = _bound_controls(*state, table.problem, *table.controls)
+    (td_b, pd_b), hit = cfg.control_bounds, set()
+    for td, pd in zip(tds, pds, strict=True):
+        assert td_b.lo <= td <= td_b.hi and pd_b.lo <= pd <= pd_b.hi
+        after = reference_step(cfg, *state, td, pd)
+        on = {
+            (axis, side)
+            for axis, (value, bounds) in enumerate(zip(after, cfg.state_bounds, strict=True))
+            for side, edge in (("lo", bounds.lo), ("hi", bounds.hi))
+            if abs(value - edge) < 1e-12
+        }
+        assert on, f"({td}, {pd}) lands on no bound"
+        hit |= on
+    # every bound the next state crosses as phi_dot sweeps its range with a grid theta_dot
+    # (x, y, phi), or as theta_dot sweeps its range with a grid phi_dot (psi)
+    td_grid, pd_grid = (axis.values() for axis in cfg.control_grid)
+    by_td = [
+        (reference_step(cfg, *state, td, pd_b.lo), reference_step(cfg, *state, td, pd_b.hi))
+        for td in td_grid
+    ]
+    by_pd = [
+        (reference_step(cfg, *state, td_b.lo, pd), reference_step(cfg, *state, td_b.hi, pd))
+        for pd in pd_grid
+    ]
+    for axis, bounds in enumerate(cfg.state_bounds):
+        for side, edge in (("lo", bounds.lo), ("hi", bounds.hi)):
+            sweeps = by_pd if axis == 2 else by_td
+            crossed = any((a[axis] - edge) * (b[axis] - edge) <= 0 for a, b in sweeps)
+            assert ((axis, side) in hit) == crossed, (axis, side)
 
 
 def test_interpolated_control_at_a_node_is_the_stored_one(small_exact_table: Table) -> None:
