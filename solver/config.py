@@ -124,13 +124,14 @@ class Config:
     def relative(self) -> bool:
         return self.kind == "relative"
 
-    def check_state(self, state: tuple[float, float, float, float]) -> None:
-        """Raise ``InputError`` naming the first state component outside its bound (for a
-        relative table, in its frame: within ``range_m`` of the goal, any heading)."""
+    def check_state(self, state: tuple[float, float, float, float], stage: int = 0) -> None:
+        """Raise ``InputError`` naming the first state component outside its bound. A relative
+        table's state is in its frame, any heading: at stage 0 (a start) within ``range_m`` of
+        the goal; later (a path under way may swing wider) within the grid's extent."""
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
             if not math.isfinite(value):
                 raise InputError(name, f"{name} must be a finite number, got {value!r}")
-            if self.relative and name in ("x", "y", "psi"):
+            if self.relative and (name == "psi" or name in ("x", "y") and stage == 0):
                 continue
             if not bounds.contains(value):
                 raise InputError(
@@ -138,7 +139,7 @@ class Config:
                     f"{name}={value:g} is outside the admissible range "
                     f"[{bounds.lo:g}, {bounds.hi:g}]",
                 )
-        if self.relative:
+        if self.relative and stage == 0:
             distance = math.hypot(state[0], state[1])
             if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
                 raise InputError(

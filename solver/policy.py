@@ -339,9 +339,9 @@ def control_at(
     non-finite component, a stage out of range or an unknown method.
     """
     cfg, arrays, g = table.cfg, table.arrays, table.grid
-    cfg.check_state(state)
     if not 0 <= stage <= cfg.stages - 1:
         raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
+    cfg.check_state(state, stage)
     if method not in METHODS:
         raise InputError("method", f"method={method!r} must be one of {', '.join(METHODS)}")
     x, y, psi, phi = state

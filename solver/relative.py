@@ -50,17 +50,29 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
     that the one that ends nearest to the goal is kept. Ties go to the earlier candidate.
     """
     best: tuple[tuple[bool, float], float, Path] | None = None
+    refused: InputError | None = None
     for a in rotations(table, start):
-        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage, improve=False)
+        try:
+            path = rollout(
+                table, to_table_frame(start, goal, a), "closed_loop", stage, improve=False
+            )
+        except InputError as exc:  # under way, a state can be outside the extent in this frame
+            refused = refused or exc
+            continue
         key = (not path.good, path.cost if path.good else path.terminal_error)
         if best is None or key < best[0]:
             best = (key, a, path)
-    assert best is not None  # cfg.rotations >= 1
+    if best is None:
+        assert refused is not None  # cfg.rotations >= 1
+        raise refused
     if best[2].good:
         a = best[1]
         return a, rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
     for a in rotations(table, start):
-        path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+        try:
+            path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
+        except InputError:
+            continue
         if path.good:
             return a, path
         if path.feasible:  # the rescue was tried in this frame and found nothing
@@ -137,13 +149,14 @@ def control_toward(
     table: Table, state: State, stage: int, method: str, goal: Goal | None = None
 ) -> Control:
     """The control at ``state`` and ``stage`` by ``method`` (``solver.policy.control_at``): on
-    a relative table toward a world ``goal``, in the frame that ``rotation`` picks from there
-    (the first control of the plan from this state; controls are the same in every frame); on
-    a workspace table toward its fixed goal."""
+    a workspace table toward its fixed goal; on a relative table toward a world ``goal``, in
+    the frame that ``rotation`` picks from there, and for ``reoptimised`` the first control of
+    the plan from this state (with the plan's cost when it reaches; controls are the same in
+    every frame)."""
     world_goal = _checked(table, state, goal, stage)
     if world_goal is None:
         return control_at(table, state, stage, method)
     a, path = rotation(table, state, world_goal, stage)
-    if method == "reoptimised" and path.deviates_at == stage:  # not the feedback rule's control
+    if method == "reoptimised" and path.good:  # the plan's cost is measured, not estimated
         return Control(stage, path.theta_dot[0], path.phi_dot[0], path.cost, True, method)
     return control_at(table, to_table_frame(state, world_goal, a), stage, method)

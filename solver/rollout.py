@@ -85,9 +85,9 @@ def rollout(
     """The path from ``start`` at ``stage`` (N - stage controls) in ``mode``; a closed loop is
     rescued or improved by rollouts (module docstring) unless ``improve`` is False.
     ``InputError`` on bad input."""
-    table.cfg.check_state(start)
     if not 0 <= stage <= table.cfg.stages - 1:
         raise InputError("stage", f"stage={stage} is out of range [0, {table.cfg.stages - 1}]")
+    table.cfg.check_state(start, stage)
     if mode == "closed_loop":
         states, controls, feasible = _closed_loop(table, start, stage)
         path = _path(table, mode, start, stage, states, controls, feasible)

@@ -165,6 +165,19 @@ def test_request_errors_name_the_field(table: Table) -> None:
         control_toward(table, START, 10, "reoptimised", GOAL)
 
 
+def test_a_state_under_way_may_lie_beyond_the_range(table: Table) -> None:
+    """The range bounds a start; later a path may swing wider, within the grid's extent."""
+    wide = (GOAL[0] + 0.65, GOAL[1], 0.3, 0.0)  # range 0.6 m, extent +-0.8 m
+    with pytest.raises(InputError, match="beyond the table's range of 0.6 m"):
+        control_toward(table, wide, 0, "reoptimised", GOAL)
+    c = control_toward(table, wide, 2, "reoptimised", GOAL)
+    assert c.stage == 2 and math.isfinite(c.theta_dot)
+    _, path = rotation(table, wide, GOAL, 2)
+    assert len(path.theta_dot) == table.cfg.stages - 2
+    with pytest.raises(InputError, match="outside the admissible range"):
+        control_toward(table, (GOAL[0] + 1.2, GOAL[1] + 1.2, 0.0, 0.0), 2, "nearest", GOAL)
+
+
 def test_a_rescued_plan_gives_its_first_control(table: Table) -> None:
     """No frame's feedback rule reaches from here; the plan is rescued at stage 0, and the
     control toward the goal is the rescued plan's, not the rule's."""
