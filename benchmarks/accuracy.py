@@ -8,8 +8,9 @@ error and cost gap; for seeded random admissible starts (uniform in the state bo
 relative table, (start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of
 the table's range around it, any heading): how many the optimiser reaches, how many of those
 the closed loop reaches within 1 mm with every state and control in bounds, the median and
-90th-percentile cost gap, and how often the table's verdict (``feasible``) agrees with the
-optimiser's. A relative pair's optimum is that of the same problem in the goal's frame: no
+90th-percentile cost gap (also over the paths that follow the feedback rule throughout, with no
+rollout rescue or improvement), and how often the table's verdict (``feasible``) agrees with
+the optimiser's. A relative pair's optimum is that of the same problem in the goal's frame: no
 box, periodic heading (``solver.optimum``), warm-started from the service's plan.
 """
 
@@ -42,6 +43,7 @@ def _evaluate(args: tuple[str, tuple[float, ...], tuple[float, float] | None]) -
         "error_m": path.terminal_error,
         "cost": path.cost,
         "verdict": path.feasible,
+        "deviates": path.deviates_at is not None,
         "start": start,
     }
 
@@ -114,6 +116,13 @@ def main() -> None:
         print(
             f"  cost gap median / p90 / max {np.median(gaps):.2%} / "
             f"{np.percentile(gaps, 90):.2%} / {gaps.max():.2%}"
+        )
+    ruled = np.array([r["cost"] / r["optimum_cost"] - 1 for r in reached if not r["deviates"]])
+    if ruled.size:
+        print(
+            f"  of those, {len(reached) - ruled.size} left the feedback rule (rollouts: rescued "
+            f"or improved); the {ruled.size} that follow it throughout: gap median / p90 "
+            f"{np.median(ruled):.2%} / {np.percentile(ruled, 90):.2%}"
         )
     for r in sorted(reached, key=lambda r: r["optimum_cost"] / r["cost"])[: args.worst]:
         print(
