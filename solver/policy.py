@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -149,6 +150,30 @@ def scores(
 
 
 @numba.njit(cache=True)
+def _patch(td0, pd0, td_values, pd_values, refine):
+    """The refined patch around (td0, pd0): one grid step either way at ``1/refine`` of the
+    grid step, within the control bounds, (td0, pd0) itself left out; as (td, pd) arrays."""
+    td_lo, td_hi = td_values[0], td_values[-1]
+    pd_lo, pd_hi = pd_values[0], pd_values[-1]
+    h_td = (td_hi - td_lo) / max(td_values.size - 1, 1) / refine
+    h_pd = (pd_hi - pd_lo) / max(pd_values.size - 1, 1) / refine
+    out_td = np.empty((2 * refine - 1) ** 2)
+    out_pd = np.empty((2 * refine - 1) ** 2)
+    n = 0
+    for i in range(-refine + 1, refine):
+        td = td0 + i * h_td
+        if td < td_lo or td > td_hi:
+            continue
+        for j in range(-refine + 1, refine):
+            pd = pd0 + j * h_pd
+            if pd < pd_lo or pd > pd_hi or (i == 0 and j == 0):
+                continue
+            out_td[n], out_pd[n] = td, pd
+            n += 1
+    return out_td[:n], out_pd[:n]
+
+
+@numba.njit(cache=True)
 def _bound_controls(x, y, psi, phi, p, td_values, pd_values):
     """Controls that put the next state exactly on a bound (eq. 10-11 solved for one control):
     phi on each of its bounds (with each grid theta_dot); on a workspace table x or y on each
@@ -241,29 +266,13 @@ def reoptimise(
     least_td, least_pd = td_values[least // n_pd], pd_values[least % n_pd]
     best_cost, best_v = total_of.flat[best], v_of.flat[least]
     if refine > 1:
-        td_lo, td_hi = td_values[0], td_values[-1]
-        pd_lo, pd_hi = pd_values[0], pd_values[-1]
-        h_td = (td_hi - td_lo) / max(td_values.size - 1, 1) / refine
-        h_pd = (pd_hi - pd_lo) / max(pd_values.size - 1, 1) / refine
         td0, pd0 = (best_td, best_pd) if best_v <= 0.0 else (least_td, least_pd)
-        for i in range(-refine + 1, refine):
-            td = td0 + i * h_td
-            if td < td_lo or td > td_hi:
-                continue
-            for j in range(-refine + 1, refine):
-                pd = pd0 + j * h_pd
-                if pd < pd_lo or pd > pd_hi or (i == 0 and j == 0):
-                    continue
-                v, total = _evaluate(
-                    k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
-                )
-                if v < best_v:
-                    best_v, least_td, least_pd = v, td, pd
-                if v <= 0.0 and total < best_cost:
-                    best_cost, best_td, best_pd = total, td, pd
+        patch_td, patch_pd = _patch(td0, pd0, td_values, pd_values, refine)
         bound_td, bound_pd = _bound_controls(x, y, psi, phi, p, td_values, pd_values)
-        for i in range(bound_td.size):
-            td, pd = bound_td[i], bound_pd[i]
+        refined_td = np.concatenate((patch_td, bound_td))
+        refined_pd = np.concatenate((patch_pd, bound_pd))
+        for i in range(refined_td.size):
+            td, pd = refined_td[i], refined_pd[i]
             v, total = _evaluate(
                 k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
             )
@@ -286,12 +295,12 @@ def nearest_node(g, x, y, psi, phi):
     return ip1 if wp else ip0, iq + int(wq), ix + int(wx), iy + int(wy)
 
 
-def reoptimised(
+def _search_args(
     table: Table, stage: int, state: tuple[float, float, float, float]
-) -> tuple[float, float, float, float]:
-    """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
+) -> tuple[Any, ...]:
+    """The arguments of the numba search (``scores``, ``reoptimise``) for a table at a state."""
     cfg = table.cfg
-    return reoptimise(
+    return (
         stage,
         *state,
         cfg.stages,
@@ -302,8 +311,15 @@ def reoptimised(
         table.grid,
         table.problem,
         *table.controls,
-        cfg.rollout_refine,
     )
+
+
+def reoptimised(
+    table: Table, stage: int, state: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
+    args = (*_search_args(table, stage, state), table.cfg.rollout_refine)
+    return reoptimise(*args)
 
 
 def ranked(
@@ -311,19 +327,7 @@ def ranked(
 ) -> list[tuple[float, float]]:
     """The table's feasible grid controls at the true state, cheapest total first (the order
     of ``reoptimise``'s grid search)."""
-    cfg = table.cfg
-    _, total = scores(
-        stage,
-        *state,
-        cfg.stages,
-        cfg.mode == "exact",
-        cfg.lookup == "nearest",
-        table.arrays.feasibility,
-        table.arrays.cost_to_go,
-        table.grid,
-        table.problem,
-        *table.controls,
-    )
+    _, total = scores(*_search_args(table, stage, state))
     order = np.argsort(total, axis=None, kind="stable")
     order = order[np.isfinite(total.flat[order])]
     td, pd = table.controls
