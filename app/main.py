@@ -41,10 +41,13 @@ from app.settings import Settings
 from solver.config import STATE_AXES, InputError
 from solver.policy import Control
 from solver.relative import Goal, control_toward, plan
+from solver.rollout import improvable
 from solver.table import Table
 
 log = logging.getLogger("app")
 T = TypeVar("T")
+# A workspace batch of at most this many states (~1 ms) is answered on the event loop.
+INLINE_BATCH = 16
 STATIC_DIR = Path(__file__).parent / "static"
 
 Scope = MutableMapping[str, Any]
@@ -78,11 +81,13 @@ def _finite_or_none(value: float) -> float | None:
 async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
 
-    Heavy is a relative table's control (a closed-loop rollout per candidate frame, ~10 ms): on
-    the loop it would stall every other request of this worker; the numba entry points release
-    the GIL, so it also runs beside them. A workspace table's control (~0.1 ms) stays on the
-    loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine. Paths (a rescue
-    or a rollout improvement can take tens of milliseconds) and batches always go to the pool.
+    Heavy is a request to a relative table (a closed-loop rollout per candidate frame, improved
+    by rollouts: ~50 ms), a batch of more than ``INLINE_BATCH`` states, or a path's rollouts (a
+    rescue: tens of milliseconds): on the loop they would stall every other request of this
+    worker; the numba entry points release the GIL, so they also run beside them. The rest
+    (a workspace control ~0.1 ms, a path under the feedback rule ~1 ms) stays on the loop: a
+    hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under load the
+    threads' contention for the GIL cost a third of the throughput (benchmarks/load.py).
     """
     if heavy:
         return await run_in_threadpool(function, *args)
@@ -377,8 +382,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "too_large",
             )
         goal = None if request.goal is None else (request.goal.x, request.goal.y)
-        found_controls, failed = await run_in_threadpool(
-            _batch, found, request.states, request.stage, request.method, goal
+        found_controls, failed = await _compute(
+            found.cfg.relative or len(request.states) > INLINE_BATCH,
+            _batch,
+            found,
+            request.states,
+            request.stage,
+            request.method,
+            goal,
         )
         if failed is not None:
             i, exc = failed
@@ -422,10 +433,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return found
         s, g = request.start, request.goal
         goal = None if g is None else (g.x, g.y)
+        start = (s.x, s.y, s.psi, s.phi)
         try:
-            result = await run_in_threadpool(
-                plan, found, (s.x, s.y, s.psi, s.phi), goal, request.mode
-            )
+            if found.cfg.relative:
+                result = await run_in_threadpool(plan, found, start, goal, request.mode)
+            else:  # the feedback rule on the loop (~1 ms); rollouts, where they apply, off it
+                result = plan(found, start, goal, request.mode, improve=False)
+                if improvable(found, result):
+                    result = await run_in_threadpool(plan, found, start, goal, request.mode)
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
             return _error(422, loc, str(exc))

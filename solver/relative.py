@@ -120,14 +120,21 @@ def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal 
     return goal
 
 
-def plan(table: Table, start: State, goal: Goal | None = None, mode: str = "closed_loop") -> Path:
+def plan(
+    table: Table,
+    start: State,
+    goal: Goal | None = None,
+    mode: str = "closed_loop",
+    improve: bool = True,
+) -> Path:
     """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
     coordinates, with the answer's states, start and goal in world coordinates; on a workspace
-    table to its fixed goal (``goal`` omitted or equal to it). ``InputError`` on bad input, a
-    start beyond a relative table's range included."""
+    table to its fixed goal (``goal`` omitted or equal to it), without rollouts if not
+    ``improve``. ``InputError`` on bad input, a start beyond a relative table's range
+    included."""
     world_goal = _checked(table, start, goal, 0)
     if world_goal is None:
-        return rollout(table, start, mode)
+        return rollout(table, start, mode, improve=improve)
     a, path = rotation(table, start, world_goal)
     if mode != "closed_loop":
         path = rollout(table, to_table_frame(start, world_goal, a), mode)

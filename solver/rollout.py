@@ -105,6 +105,17 @@ def rollout(
     return _path(table, mode, start, stage, states, controls, feasible)
 
 
+def improvable(table: Table, path: Path) -> bool:
+    """Whether ``rollout`` could answer other than ``path``, a closed loop run without
+    ``improve``: the table deems its start feasible and it does not reach (a rescue), or the
+    table improves every path (``rollout_candidates``)."""
+    return (
+        path.mode == "closed_loop"
+        and path.feasible
+        and (not path.good or table.cfg.rollout_candidates > 0)
+    )
+
+
 def _closed_loop(
     table: Table, start: State, first: int
 ) -> tuple[list[State], list[tuple[float, float]], bool]:

@@ -139,6 +139,11 @@ def coarse_relative_config(name: str) -> Config:
     )  # fmt: skip
 
 
+# On ``small_exact_table`` the feedback rule alone leaves the box from here, though the table
+# says the goal is reachable: the closed loop is rescued.
+RESCUED_START = (0.76, 0.5, 0.09, 0.3)
+
+
 @pytest.fixture(scope="session")
 def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
     """A coarse exact-mode table of the paper's task, T = 10 s, N = 10, built to a real file."""

@@ -17,7 +17,7 @@ from solver.build import build_table
 from solver.policy import control_at
 from solver.rollout import rollout
 from solver.table import Table, open_table
-from tests.conftest import small_config
+from tests.conftest import RESCUED_START, small_config
 
 MAX_BATCH = 8
 
@@ -216,6 +216,16 @@ def test_path_is_the_solvers_rollout(client: TestClient, table: Table, mode: str
     expected = rollout(table, (0.1, 0.05, 0.2, 0.0), mode).to_dict("small_exact")
     assert body == json.loads(json.dumps(expected))  # floats survive JSON exactly
     assert len(body["t"]) == 11 and len(body["theta_dot"]) == 10
+
+
+def test_a_rescued_path_is_the_solvers(client: TestClient, table: Table) -> None:
+    """The feedback rule alone does not reach from here: the service's answer is the rescued
+    rollout (computed off the event loop), not the rule's path."""
+    start = dict(zip(["x", "y", "psi", "phi"], RESCUED_START, strict=True))
+    body = client.post("/v1/tables/small_exact/path", json={"start": start}).json()
+    expected = rollout(table, RESCUED_START)
+    assert expected.deviates_at is not None and expected.reached and expected.admissible
+    assert body == json.loads(json.dumps(expected.to_dict("small_exact")))
 
 
 def test_default_path_is_closed_loop_and_reaches(client: TestClient) -> None:

@@ -14,7 +14,7 @@ from solver.policy import _bound_controls, control_at, ranked
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.table import StageArrays, Table
-from tests.conftest import small_config
+from tests.conftest import RESCUED_START, small_config
 
 START = (0.0, 0.0, 0.0, 0.0)
 
@@ -68,11 +68,6 @@ def test_closed_loop_lands_on_the_goal_near_the_optimum(small_exact_table: Table
     best = optimum(cfg, START, guesses=4)
     assert best.feasible
     assert best.cost <= path.cost <= 1.03 * best.cost  # coarse table: within 3 %
-
-
-# On the coarse table the feedback rule alone leaves the box from here, though the table
-# says the goal is reachable.
-RESCUED_START = (0.76, 0.5, 0.09, 0.3)
 
 
 def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
