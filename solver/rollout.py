@@ -8,9 +8,9 @@
   rollouts of it (Bertsekas' rollout algorithm, simulated on the true model): where the table
   says feasible but the rule alone does not reach (the interpolated V is optimistic near the
   edge of the reachable set), the path is rescued by the ``RESCUE_CANDIDATES`` best-ranked
-  table controls at each stage; with ``[solver] rollout_candidates = M``, a path that does
-  reach is improved by M of them. ``deviates_at`` names the first stage where the path leaves
-  the rule;
+  table controls at each stage; with ``[solver] rollout_candidates = M``, a path that reaches
+  at a higher cost than the table's estimate at its start is improved by M of them.
+  ``deviates_at`` names the first stage where the path leaves the rule;
 - ``open_loop``: the paper's "exact" trajectory: the grid path's control sequence applied to
   the model from the true start;
 - ``grid``: the paper's "approximated" trajectory: from the node nearest to the current point,
@@ -89,12 +89,11 @@ def rollout(
         raise InputError("stage", f"stage={stage} is out of range [0, {table.cfg.stages - 1}]")
     table.cfg.check_state(start, stage)
     if mode == "closed_loop":
-        states, controls, feasible = _closed_loop(table, start, stage)
+        states, controls, feasible, estimate = _closed_loop(table, start, stage)
         path = _path(table, mode, start, stage, states, controls, feasible)
-        if improve and feasible:
-            m = table.cfg.rollout_candidates if path.good else RESCUE_CANDIDATES
-            if m:
-                path = _improve(table, path, states, controls, stage, m)
+        m = _candidates(table, path, feasible, estimate) if improve else 0
+        if m:
+            path = _improve(table, path, states, controls, stage, m)
         return replace(path, feasible=True) if path.good else path
     elif mode in ("grid", "open_loop"):
         states, controls, feasible = _grid(table, start, stage)
@@ -105,32 +104,47 @@ def rollout(
     return _path(table, mode, start, stage, states, controls, feasible)
 
 
+def _candidates(table: Table, path: Path, feasible: bool, estimate: float) -> int:
+    """How many controls per stage rollouts try on ``path``, the feedback rule's closed loop:
+    ``RESCUE_CANDIDATES`` where the table deems the start ``feasible`` but the path does not
+    reach; ``rollout_candidates`` where it reaches at a higher cost than the table's
+    ``estimate`` at its start (an interpolated cost-to-go broke its promise on the way);
+    otherwise none."""
+    if not feasible:
+        return 0
+    if not path.good:
+        return RESCUE_CANDIDATES
+    return table.cfg.rollout_candidates if path.cost > estimate else 0
+
+
 def improvable(table: Table, path: Path) -> bool:
     """Whether ``rollout`` could answer other than ``path``, a closed loop run without
-    ``improve``: the table deems its start feasible and it does not reach (a rescue), or the
-    table improves every path (``rollout_candidates``)."""
-    return (
-        path.mode == "closed_loop"
-        and path.feasible
-        and (not path.good or table.cfg.rollout_candidates > 0)
-    )
+    ``improve`` (its start and stage re-scored: one search)."""
+    if path.mode != "closed_loop":
+        return False
+    stage = table.cfg.stages - len(path.theta_dot)
+    start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
+    _, _, estimate, v = reoptimised(table, stage, start)
+    return _candidates(table, path, bool(v <= 0.0), estimate) > 0
 
 
 def _closed_loop(
     table: Table, start: State, first: int
-) -> tuple[list[State], list[tuple[float, float]], bool]:
+) -> tuple[list[State], list[tuple[float, float]], bool, float]:
+    """The feedback rule from ``start`` at stage ``first``: states, controls, the table's
+    verdict at the start and its cost-to-go estimate there (inf when infeasible)."""
     cfg, p = table.cfg, table.problem
     states, controls = [start], []
-    feasible = False
+    feasible, estimate = False, math.inf
     state = start
     for k in range(first, cfg.stages):
-        td, pd, _, v = reoptimised(table, k, state)
+        td, pd, cost, v = reoptimised(table, k, state)
         if k == first:  # the table's verdict at the true start
-            feasible = bool(v <= 0.0)
+            feasible, estimate = bool(v <= 0.0), float(cost)
         controls.append((float(td), float(pd)))
         state = tuple(float(s) for s in step(*state, td, pd, p))  # type: ignore[assignment]
         states.append(state)
-    return states, controls, feasible
+    return states, controls, feasible, estimate
 
 
 def _improve(
@@ -161,7 +175,7 @@ def _improve(
             after = tuple(float(v) for v in step(*states[i], *u, table.problem))
             if not _admissible(table, [after], []):  # type: ignore[list-item]
                 continue
-            tail_states, tail_controls, _ = _closed_loop(table, after, k + 1)  # type: ignore[arg-type]
+            tail_states, tail_controls, _, _ = _closed_loop(table, after, k + 1)  # type: ignore[arg-type]
             candidate = _path(
                 table,
                 path.mode,

@@ -19,7 +19,7 @@ from app.settings import Settings
 from solver.build import build_table
 from solver.config import ConfigError, InputError, parse_config
 from solver.optimum import optimum
-from solver.policy import control_at
+from solver.policy import control_at, reoptimised
 from solver.reference import reference_step
 from solver.relative import control_toward, plan, rotation, rotations, to_table_frame, to_world
 from solver.rollout import rollout
@@ -192,9 +192,10 @@ def test_a_rescued_plan_gives_its_first_control(table: Table) -> None:
     assert (rule.theta_dot, rule.phi_dot) != (c.theta_dot, c.phi_dot)
 
 
-def test_rollout_candidates_improve_every_plan(table: Table) -> None:
-    """With ``rollout_candidates``, a plan the feedback rule completes is replaced by a cheaper
-    rollout where one exists: never dearer, the same up to where it deviates."""
+def test_rollout_candidates_improve_plans_dearer_than_the_estimate(table: Table) -> None:
+    """With ``rollout_candidates``, a plan the feedback rule completes at a higher cost than the
+    table's estimate at its start is replaced by a cheaper rollout where one exists: never
+    dearer, the same up to where it deviates; a plan within the estimate is left alone."""
     improving = dataclasses.replace(table, cfg=dataclasses.replace(table.cfg, rollout_candidates=4))
     rng = np.random.default_rng(3)
     cheaper = 0
@@ -206,6 +207,8 @@ def test_rollout_candidates_improve_every_plan(table: Table) -> None:
         if not (rule.reached and rule.admissible):
             continue
         assert path.reached and path.admissible and path.cost <= rule.cost
+        if rule.cost <= reoptimised(improving, 0, start)[2]:
+            assert path == rule
         if path.deviates_at is not None:
             k = path.deviates_at
             assert path.theta_dot[:k] == rule.theta_dot[:k] and path.phi_dot[:k] == rule.phi_dot[:k]
