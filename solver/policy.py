@@ -334,6 +334,15 @@ def ranked(
     return [(float(td[i // pd.size]), float(pd[i % pd.size])) for i in order]
 
 
+def bound_controls(
+    table: Table, state: tuple[float, float, float, float]
+) -> list[tuple[float, float]]:
+    """``_bound_controls`` for a table: the controls that put the next state exactly on a
+    bound."""
+    td, pd = _bound_controls(*state, table.problem, *table.controls)
+    return [(float(a), float(b)) for a, b in zip(td, pd, strict=True)]
+
+
 def control_at(
     table: Table, state: tuple[float, float, float, float], stage: int, method: str
 ) -> Control:

@@ -8,8 +8,9 @@
   rollouts of it (Bertsekas' rollout algorithm, simulated on the true model): where the table
   says feasible but the rule alone does not reach (the interpolated V is optimistic near the
   edge of the reachable set), the path is rescued by the ``RESCUE_CANDIDATES`` best-ranked
-  table controls at each stage; with ``[solver] rollout_candidates = M``, a path that reaches
-  at a higher cost than the table's estimate at its start is improved by M of them.
+  table controls and the bound-landing controls at each stage; with
+  ``[solver] rollout_candidates = M``, a path that reaches at a higher cost than the table's
+  estimate at its start is improved by M of them.
   ``deviates_at`` names the first stage where the path leaves the rule;
 - ``open_loop``: the paper's "exact" trajectory: the grid path's control sequence applied to
   the model from the true start;
@@ -37,7 +38,7 @@ from solver.model import (
     stage_cost,
     step,
 )
-from solver.policy import nearest_node, ranked, reoptimised
+from solver.policy import bound_controls, nearest_node, ranked, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
@@ -93,7 +94,7 @@ def rollout(
         path = _path(table, mode, start, stage, states, controls, feasible)
         m = _candidates(table, path, feasible, estimate) if improve else 0
         if m:
-            path = _improve(table, path, states, controls, stage, m)
+            path = _improve(table, path, states, controls, stage, m, rescue=not path.good)
         return replace(path, feasible=True) if path.good else path
     elif mode in ("grid", "open_loop"):
         states, controls, feasible = _grid(table, start, stage)
@@ -154,14 +155,17 @@ def _improve(
     controls: list[tuple[float, float]],
     first: int,
     candidates: int,
+    rescue: bool,
 ) -> Path:
     """The closed loop's ``path`` (its ``states`` and ``controls``) improved by rollouts.
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
     admissible), each of the ``candidates`` controls of lowest table cost
-    (``solver.policy.ranked``), followed by the feedback rule from the next state, replaces
-    the path if it reaches the goal admissibly and the path does not, or does so more cheaply.
-    A path that does not reach thus leaves the rule at the earliest stage where that reaches.
+    (``solver.policy.ranked``) and, in a ``rescue``, each control that lands on a bound
+    (``solver.policy.bound_controls``: detours that ride a bound the table's grid misses),
+    followed by the feedback rule from the next state, replaces the path if it reaches the goal
+    admissibly and the path does not, or does so more cheaply. A path that does not reach thus
+    leaves the rule at the earliest stage where that reaches.
     """
     cfg = table.cfg
     best = path
@@ -169,7 +173,10 @@ def _improve(
         i = k - first
         if not _admissible(table, states[i : i + 1], []):
             break
-        for u in ranked(table, k, states[i])[:candidates]:
+        tried = ranked(table, k, states[i])[:candidates]
+        if rescue:
+            tried += bound_controls(table, states[i])
+        for u in tried:
             if u == controls[i]:
                 continue
             after = tuple(float(v) for v in step(*states[i], *u, table.problem))

@@ -10,7 +10,7 @@ import pytest
 
 from solver.backup import solve
 from solver.optimum import optimum
-from solver.policy import _bound_controls, control_at, ranked
+from solver.policy import _bound_controls, bound_controls, control_at, ranked
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.table import StageArrays, Table
@@ -82,7 +82,8 @@ def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
     assert k is not None
     assert (path.theta_dot[:k], path.phi_dot[:k]) == (rule.theta_dot[:k], rule.phi_dot[:k])
     states = list(zip(path.x, path.y, path.psi, path.phi, strict=True))
-    assert (path.theta_dot[k], path.phi_dot[k]) in ranked(table, k, states[k])[:RESCUE_CANDIDATES]
+    tried = ranked(table, k, states[k])[:RESCUE_CANDIDATES] + bound_controls(table, states[k])
+    assert (path.theta_dot[k], path.phi_dot[k]) in tried
     assert (path.theta_dot[k], path.phi_dot[k]) != (rule.theta_dot[k], rule.phi_dot[k])
     for i in range(cfg.stages):
         expected = reference_step(cfg, *states[i], path.theta_dot[i], path.phi_dot[i])
