@@ -41,7 +41,7 @@ from app.settings import Settings
 from solver.config import STATE_AXES, InputError
 from solver.policy import Control
 from solver.relative import Goal, control_toward, plan
-from solver.rollout import improvable
+from solver.rollout import improvable, improved
 from solver.table import Table
 
 log = logging.getLogger("app")
@@ -440,7 +440,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             else:  # the feedback rule on the loop (~1 ms); rollouts, where they apply, off it
                 result = plan(found, start, goal, request.mode, improve=False)
                 if improvable(found, result):
-                    result = await run_in_threadpool(plan, found, start, goal, request.mode)
+                    result = await run_in_threadpool(improved, found, result)
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
             return _error(422, loc, str(exc))

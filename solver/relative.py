@@ -24,7 +24,7 @@ from dataclasses import replace
 
 from solver.config import InputError
 from solver.policy import Control, control_at
-from solver.rollout import Path, State, rollout
+from solver.rollout import Path, State, improved, rollout
 from solver.table import Table
 
 Goal = tuple[float, float]
@@ -49,7 +49,7 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
     reaches, the first candidate whose start the table deems feasible is rescued, and failing
     that the one that ends nearest to the goal is kept. Ties go to the earlier candidate.
     """
-    best: tuple[tuple[bool, float], float, Path] | None = None
+    candidates: list[tuple[float, Path]] = []
     refused: InputError | None = None
     for a in rotations(table, start):
         try:
@@ -59,25 +59,22 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
         except InputError as exc:  # under way, a state can be outside the extent in this frame
             refused = refused or exc
             continue
-        key = (not path.good, path.cost if path.good else path.terminal_error)
-        if best is None or key < best[0]:
-            best = (key, a, path)
-    if best is None:
+        candidates.append((a, path))
+    if not candidates:
         assert refused is not None  # cfg.rotations >= 1
         raise refused
-    if best[2].good:
-        a = best[1]
-        return a, rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
-    for a in rotations(table, start):
-        try:
-            path = rollout(table, to_table_frame(start, goal, a), "closed_loop", stage)
-        except InputError:
-            continue
-        if path.good:
-            return a, path
-        if path.feasible:  # the rescue was tried in this frame and found nothing
+    a, path = min(
+        candidates, key=lambda c: (not c[1].good, c[1].cost if c[1].good else c[1].terminal_error)
+    )
+    if path.good:
+        return a, improved(table, path)
+    for a_rescued, rule in candidates:
+        if rule.feasible:  # the first frame whose start the table deems feasible
+            rescued = improved(table, rule)
+            if rescued.good:
+                return a_rescued, rescued
             break
-    return best[1], best[2]
+    return a, path
 
 
 def to_table_frame(state: State, goal: Goal, a: float) -> State:

@@ -92,9 +92,8 @@ def rollout(
     if mode == "closed_loop":
         states, controls, feasible, estimate = _closed_loop(table, start, stage)
         path = _path(table, mode, start, stage, states, controls, feasible)
-        m = _candidates(table, path, feasible, estimate) if improve else 0
-        if m:
-            path = _improve(table, path, states, controls, stage, m, rescue=not path.good)
+        if improve:
+            return _improved(table, path, feasible, estimate)
         return replace(path, feasible=True) if path.good else path
     elif mode in ("grid", "open_loop"):
         states, controls, feasible = _grid(table, start, stage)
@@ -118,15 +117,30 @@ def _candidates(table: Table, path: Path, feasible: bool, estimate: float) -> in
     return table.cfg.rollout_candidates if path.cost > estimate else 0
 
 
-def improvable(table: Table, path: Path) -> bool:
-    """Whether ``rollout`` could answer other than ``path``, a closed loop run without
-    ``improve`` (its start and stage re-scored: one search)."""
-    if path.mode != "closed_loop":
-        return False
+def _scored(table: Table, path: Path) -> tuple[bool, float]:
+    """The table's verdict and cost-to-go estimate at a closed loop's start (one search)."""
     stage = table.cfg.stages - len(path.theta_dot)
-    start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
-    _, _, estimate, v = reoptimised(table, stage, start)
-    return _candidates(table, path, bool(v <= 0.0), estimate) > 0
+    _, _, estimate, v = reoptimised(table, stage, (path.x[0], path.y[0], path.psi[0], path.phi[0]))
+    return bool(v <= 0.0), float(estimate)
+
+
+def improvable(table: Table, path: Path) -> bool:
+    """Whether ``improved`` would change ``path``, a closed loop run without ``improve``."""
+    return path.mode == "closed_loop" and _candidates(table, path, *_scored(table, path)) > 0
+
+
+def improved(table: Table, path: Path) -> Path:
+    """``path``, a closed loop run without ``improve``, as ``rollout`` with it answers."""
+    return _improved(table, path, *_scored(table, path))
+
+
+def _improved(table: Table, path: Path, feasible: bool, estimate: float) -> Path:
+    """The feedback rule's ``path`` rescued or improved where ``_candidates`` says; ``feasible``
+    once it reaches."""
+    m = _candidates(table, path, feasible, estimate)
+    if m:
+        path = _improve(table, path, m, rescue=not path.good)
+    return replace(path, feasible=True) if path.good else path
 
 
 def _closed_loop(
@@ -148,16 +162,8 @@ def _closed_loop(
     return states, controls, feasible, estimate
 
 
-def _improve(
-    table: Table,
-    path: Path,
-    states: list[State],
-    controls: list[tuple[float, float]],
-    first: int,
-    candidates: int,
-    rescue: bool,
-) -> Path:
-    """The closed loop's ``path`` (its ``states`` and ``controls``) improved by rollouts.
+def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
+    """The closed loop's ``path`` improved by rollouts.
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
     admissible), each of the ``candidates`` controls of lowest table cost
@@ -168,6 +174,9 @@ def _improve(
     leaves the rule at the earliest stage where that reaches.
     """
     cfg = table.cfg
+    first = cfg.stages - len(path.theta_dot)
+    states = list(zip(path.x, path.y, path.psi, path.phi, strict=True))
+    controls = list(zip(path.theta_dot, path.phi_dot, strict=True))
     best = path
     for k in range(first, cfg.stages - 1):
         i = k - first
