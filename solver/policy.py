@@ -4,9 +4,11 @@
 - ``interpolated``: the stored controls interpolated multilinearly from the feasible
   neighbouring nodes (the nearest node's control where none is feasible);
 - ``reoptimised``: the control re-chosen at the true state by the backup's own rule (eq. 3-4
-  with level-set feasibility), over the table's control grid and, with ``rollout_refine > 1``,
-  a patch around the winner at ``1/rollout_refine`` of the grid step and the controls that
-  land the next state exactly on a bound;
+  with level-set feasibility) over the table's control grid, searched locally from the
+  controls the table stores around the state (the whole grid where that finds nothing
+  feasible), and, with ``rollout_refine > 1``, a patch around the winner at
+  ``1/rollout_refine`` of the grid step and the controls that land the next state exactly on
+  a bound;
   in ``exact`` mode the last stage is solved in closed form and the stage before it evaluates
   that closed form at the true next state. This is what the closed-loop rollout applies.
 
@@ -66,33 +68,14 @@ def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arr
     return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
 
 
-@numba.njit(cache=True)
-def _scores(
-    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
-):
-    """``_evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
-    total is inf where V > 0.
-
-    Where the successor is interpolated, what depends on one control axis is computed once per
-    value: the heading's and the pendulum's next values, cells and violations, and each axis's
-    share of the displacement and of the stage cost."""
+@numba.njit(cache=True, inline="always")
+def _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values):
+    """What one control axis alone decides at the true state, once per grid value (eq. 10-11,
+    19): per theta_dot the next heading's cell (ip0, ip1, wp) and violation, its share of the
+    displacement and of the stage cost; per phi_dot the same for the pendulum's angle."""
     n_td, n_pd = td_values.size, pd_values.size
-    v_of = np.empty((n_td, n_pd))
-    total_of = np.full((n_td, n_pd), np.inf)
-    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
-        for a in range(n_td):
-            for b in range(n_pd):
-                v, total = _evaluate(
-                    k, x, y, psi, phi, td_values[a], pd_values[b], n_stages, exact, nearest,
-                    arrays_v, arrays_cost, g, p,
-                )  # fmt: skip
-                v_of[a, b] = v
-                if v <= 0.0:
-                    total_of[a, b] = total
-        return v_of, total_of
-    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
     rdt = p.radius_m * p.dt_s
-    c_phi, s_psi, c_psi = math.cos(phi), math.sin(psi), math.cos(psi)
+    c_phi, s_phi, s_psi, c_psi = math.cos(phi), math.sin(phi), math.sin(psi), math.cos(psi)
     ip0 = np.empty(n_td, np.int64)
     ip1 = np.empty(n_td, np.int64)
     wp = np.empty(n_td)
@@ -102,7 +85,7 @@ def _scores(
     l_td = np.empty(n_td)
     for a in range(n_td):
         td = td_values[a]
-        psi1 = psi - p.dt_s * td * math.sin(phi)
+        psi1 = psi - p.dt_s * td * s_phi
         ip0[a], ip1[a], wp[a] = locate_psi(psi1, g, nearest)
         v_td[a] = -math.inf if p.psi_periodic else violation(psi1, p.psi_lo, p.psi_hi)
         dx_td[a] = -rdt * td * c_phi * s_psi
@@ -122,19 +105,54 @@ def _scores(
         dx_pd[b] = rdt * pd * c_psi
         dy_pd[b] = rdt * pd * s_psi
         l_pd[b] = p.dt_s * p.phi_dot_weight * pd * pd
+    return (ip0, ip1, wp, v_td, dx_td, dy_td, l_td), (iq, wq, v_pd, dx_pd, dy_pd, l_pd)
+
+
+@numba.njit(cache=True, inline="always")
+def _grid_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms):
+    """(V, total cost) of grid control (a, b) from ``_axis_terms``, the successor interpolated
+    in the next stage's arrays; the total is inf where V > 0."""
+    ip0, ip1, wp, v_td, dx_td, dy_td, l_td = td_terms
+    iq, wq, v_pd, dx_pd, dy_pd, l_pd = pd_terms
+    x1 = x + (dx_td[a] + dx_pd[b])
+    y1 = y + (dy_td[a] + dy_pd[b])
+    ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
+    iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
+    v_tail, cost_tail = interpolate(
+        v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
+    )
+    v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
+    return v, (l_td[a] + l_pd[b] + cost_tail if v <= 0.0 else math.inf)
+
+
+@numba.njit(cache=True)
+def _scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
+    """``_evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
+    total is inf where V > 0. Where the successor is interpolated, what depends on one control
+    axis is computed once per value (``_axis_terms``)."""
+    n_td, n_pd = td_values.size, pd_values.size
+    v_of = np.empty((n_td, n_pd))
+    total_of = np.full((n_td, n_pd), np.inf)
+    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+        for a in range(n_td):
+            for b in range(n_pd):
+                v, total = _evaluate(
+                    k, x, y, psi, phi, td_values[a], pd_values[b], n_stages, exact, nearest,
+                    arrays_v, arrays_cost, g, p,
+                )  # fmt: skip
+                v_of[a, b] = v
+                if v <= 0.0:
+                    total_of[a, b] = total
+        return v_of, total_of
+    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
+    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
     for a in range(n_td):
         for b in range(n_pd):
-            x1 = x + (dx_td[a] + dx_pd[b])
-            y1 = y + (dy_td[a] + dy_pd[b])
-            ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
-            iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
-            v_tail, cost_tail = interpolate(
-                v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
+            v_of[a, b], total_of[a, b] = _grid_control(
+                a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
             )
-            v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
-            v_of[a, b] = v
-            if v <= 0.0:
-                total_of[a, b] = l_td[a] + l_pd[b] + cost_tail
     return v_of, total_of
 
 
@@ -147,6 +165,89 @@ def scores(
         k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
         pd_values,
     )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _pair_scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_of, pd_of
+):
+    """``_scores`` of the controls (td_of[i], pd_of[i]): V and total cost, arrays (n,)."""
+    n = td_of.size
+    v_of = np.empty(n)
+    total_of = np.full(n, np.inf)
+    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+        for i in range(n):
+            v, total = _evaluate(
+                k, x, y, psi, phi, td_of[i], pd_of[i], n_stages, exact, nearest, arrays_v,
+                arrays_cost, g, p,
+            )  # fmt: skip
+            v_of[i] = v
+            if v <= 0.0:
+                total_of[i] = total
+        return v_of, total_of
+    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
+    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_of, pd_of)
+    for i in range(n):
+        v_of[i], total_of[i] = _grid_control(
+            i, i, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
+        )
+    return v_of, total_of
+
+
+@numba.njit(cache=True)
+def _descend(
+    k, x, y, psi, phi, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g, p, td_values,
+    pd_values,
+):  # fmt: skip
+    """The cheapest grid control that a local search finds at the true state at stage k:
+    (a, b, total cost, least V seen); a = -1 where it found no feasible control.
+
+    Seeds: the controls stored at the feasible nodes of the state's cell (the backup's argmins
+    there, rounded to the grid). From each, steepest descent over the 3 x 3 neighbouring grid
+    controls until none is cheaper. The best of all controls evaluated (the first in grid order
+    among equals) is returned. It is the grid's argmin where the total cost is unimodal around
+    the seeds, which ``benchmarks/accuracy.py`` measures along the paths (SPEC §3.2)."""
+    n_td, n_pd = td_values.size, pd_values.size
+    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
+    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
+    total_of = np.full((n_td, n_pd), np.nan)  # nan: not evaluated yet
+    h_td = (td_values[-1] - td_values[0]) / max(n_td - 1, 1)
+    h_pd = (pd_values[-1] - pd_values[0]) / max(n_pd - 1, 1)
+    jp0, jp1, _ = locate_psi(psi, g, False)
+    jq, _ = locate(phi, g.phi0, g.hphi, g.nphi, False)
+    jx, _ = locate(x, g.x0, g.hx, g.nx, False)
+    jy, _ = locate(y, g.y0, g.hy, g.ny, False)
+    best, best_a, best_b, least_v = math.inf, -1, -1, math.inf
+    for corner in range(16):
+        node = (jp1 if corner & 8 else jp0, jq + (corner >> 2 & 1), jx + (corner >> 1 & 1))
+        iy = jy + (corner & 1)
+        if arrays_v[k, node[0], node[1], node[2], iy] > 0.0:
+            continue
+        a = round((stored_td[k, node[0], node[1], node[2], iy] - td_values[0]) / h_td)
+        b = round((stored_pd[k, node[0], node[1], node[2], iy] - pd_values[0]) / h_pd)
+        a, b = min(max(a, 0), n_td - 1), min(max(b, 0), n_pd - 1)
+        if total_of[a, b] == total_of[a, b]:  # an evaluated control: its descent is done
+            continue
+        here = math.inf
+        while True:
+            next_a, next_b = a, b
+            for i in range(max(a - 1, 0), min(a + 2, n_td)):
+                for j in range(max(b - 1, 0), min(b + 2, n_pd)):
+                    total = total_of[i, j]
+                    if total != total:
+                        v, total = _grid_control(
+                            i, j, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
+                        )
+                        total_of[i, j] = total
+                        least_v = min(least_v, v)
+                        if total < best or total == best and i * n_pd + j < best_a * n_pd + best_b:
+                            best, best_a, best_b = total, i, j
+                    if total < here:
+                        here, next_a, next_b = total, i, j
+            if (next_a, next_b) == (a, b):
+                break
+            a, b = next_a, next_b
+    return (best_a if best < math.inf else -1), best_b, best, least_v
 
 
 @numba.njit(cache=True)
@@ -240,14 +341,18 @@ def reoptimise(
     p,
     td_values,
     pd_values,
+    stored_td,
+    stored_pd,
     refine,
 ):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
-    Searches the table's control grid (``_scores``; the first in grid order among equals),
-    then, with ``refine > 1``, a finer set: a patch around the winner spanning one grid step
-    either way at ``1/refine`` of the grid step, and the controls that put the next state
-    exactly on a bound (``_bound_controls``).
+    Searches the table's control grid: where the successor is interpolated, by the local
+    search ``_descend`` seeded with the controls stored around the state, and over the whole
+    grid (``_scores``; the first in grid order among equals) where that finds nothing feasible
+    or the tail is not interpolated. Then, with ``refine > 1``, a finer set: a patch around the
+    winner spanning one grid step either way at ``1/refine`` of the grid step, and the
+    controls that put the next state exactly on a bound (``_bound_controls``).
     """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -256,26 +361,37 @@ def reoptimise(
             pd = min(max(pd, p.phi_dot_lo), p.phi_dot_hi)
             cost = math.inf
         return td, pd, cost, v
-    v_of, total_of = _scores(
-        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
-        pd_values,
-    )  # fmt: skip
-    n_pd = pd_values.size
-    best, least = np.argmin(total_of), np.argmin(v_of)
-    best_td, best_pd = td_values[best // n_pd], pd_values[best % n_pd]
-    least_td, least_pd = td_values[least // n_pd], pd_values[least % n_pd]
-    best_cost, best_v = total_of.flat[best], v_of.flat[least]
+    a = -1
+    if not (k == n_stages - 1 or exact and k == n_stages - 2):  # the tail is interpolated
+        a, b, best_cost, best_v = _descend(
+            k, x, y, psi, phi, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g, p,
+            td_values, pd_values,
+        )  # fmt: skip
+    if a >= 0:
+        best_td = least_td = td_values[a]
+        best_pd = least_pd = pd_values[b]
+    else:
+        v_of, total_of = _scores(
+            k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p,
+            td_values, pd_values,
+        )  # fmt: skip
+        n_pd = pd_values.size
+        best, least = np.argmin(total_of), np.argmin(v_of)
+        best_td, best_pd = td_values[best // n_pd], pd_values[best % n_pd]
+        least_td, least_pd = td_values[least // n_pd], pd_values[least % n_pd]
+        best_cost, best_v = total_of.flat[best], v_of.flat[least]
     if refine > 1:
         td0, pd0 = (best_td, best_pd) if best_v <= 0.0 else (least_td, least_pd)
         patch_td, patch_pd = _patch(td0, pd0, td_values, pd_values, refine)
         bound_td, bound_pd = _bound_controls(x, y, psi, phi, p, td_values, pd_values)
         refined_td = np.concatenate((patch_td, bound_td))
         refined_pd = np.concatenate((patch_pd, bound_pd))
+        refined_v, refined_total = _pair_scores(
+            k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p,
+            refined_td, refined_pd,
+        )  # fmt: skip
         for i in range(refined_td.size):
-            td, pd = refined_td[i], refined_pd[i]
-            v, total = _evaluate(
-                k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p
-            )
+            td, pd, v, total = refined_td[i], refined_pd[i], refined_v[i], refined_total[i]
             if v < best_v:
                 best_v, least_td, least_pd = v, td, pd
             if v <= 0.0 and total < best_cost:
@@ -318,7 +434,8 @@ def reoptimised(
     table: Table, stage: int, state: tuple[float, float, float, float]
 ) -> tuple[float, float, float, float]:
     """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
-    args = (*_search_args(table, stage, state), table.cfg.rollout_refine)
+    stored = (table.arrays.theta_dot, table.arrays.phi_dot)
+    args = (*_search_args(table, stage, state), *stored, table.cfg.rollout_refine)
     return reoptimise(*args)
 
 

@@ -10,7 +10,15 @@ import pytest
 
 from solver.backup import solve
 from solver.optimum import optimum
-from solver.policy import _bound_controls, bound_controls, control_at, ranked
+from solver.policy import (
+    _bound_controls,
+    _search_args,
+    bound_controls,
+    control_at,
+    ranked,
+    reoptimise,
+    scores,
+)
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.table import StageArrays, Table
@@ -224,3 +232,36 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
             gaps.append(path.cost / best.cost - 1)
     assert len(gaps) >= 4
     assert float(np.median(gaps)) < 0.10
+
+
+def test_reoptimised_search_finds_the_grid_minimum_at_most_states() -> None:
+    """The local search (``policy._descend``) tries a subset of the control grid: what it finds
+    costs what the whole grid's scores say it costs, never less than their minimum, and at most
+    random states exactly that minimum."""
+    cfg = small_config(stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5, ntd=17, npd=15)
+    arrays = StageArrays.allocate(cfg)
+    solve(cfg, arrays)
+    table = Table(cfg, arrays)
+    td_values, pd_values = table.controls
+    rng = np.random.default_rng(3)
+    found = minimal = 0
+    for _ in range(400):
+        k = int(rng.integers(0, cfg.stages - 2))  # the stages whose successor is interpolated
+        state = (
+            rng.uniform(0, 1),
+            rng.uniform(0, 1),
+            rng.uniform(-1.5, 1.5),
+            rng.uniform(-0.5, 0.5),
+        )
+        _, total = scores(*_search_args(table, k, state))
+        td, pd, cost, v = reoptimise(
+            *_search_args(table, k, state), arrays.theta_dot, arrays.phi_dot, 1
+        )
+        if not np.isfinite(total).any():
+            assert v > 0 and math.isinf(cost)
+            continue
+        a, b = int(np.flatnonzero(td_values == td)[0]), int(np.flatnonzero(pd_values == pd)[0])
+        assert cost == total[a, b] and cost >= total.min()
+        found += 1
+        minimal += cost == total.min()
+    assert found >= 100 and minimal >= 0.95 * found, (found, minimal)
