@@ -14,7 +14,14 @@ import json
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, MutableMapping
+from collections.abc import (
+    AsyncIterator,
+    Awaitable,
+    Callable,
+    Coroutine,
+    Mapping,
+    MutableMapping,
+)
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, TypeVar
@@ -22,6 +29,7 @@ from typing import Any, TypeVar
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -188,6 +196,16 @@ def _too_large(limit: int) -> Response:
     return _error(413, ["body"], f"request body exceeds the limit of {limit} bytes", "too_large")
 
 
+class RequestRoute(APIRoute):
+    """A route whose endpoint takes the ``Request`` and returns the ``Response`` itself,
+    documented in OpenAPI as declared: FastAPI's parameter solving, which parses the query
+    string, the headers and the cookies of every request, is skipped. For the hot control
+    endpoint, which parses its query by hand (``app.query``)."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        return self.endpoint
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metrics = Metrics()
@@ -269,13 +287,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
-    @app.get(
-        "/v1/tables/{name}/control",
-        response_model=schemas.Control,
-        tags=["controls"],
-        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
-        openapi_extra={"parameters": PARAMETERS},
-    )
     async def control(request: Request) -> Response:
         """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
         name = request.path_params["name"]
@@ -314,6 +325,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "method": method,
             }
         )
+
+    app.router.add_api_route(
+        "/v1/tables/{name}/control",
+        control,
+        methods=["GET"],
+        route_class_override=RequestRoute,
+        response_model=schemas.Control,
+        tags=["controls"],
+        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+        openapi_extra={"parameters": PARAMETERS},
+    )
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
