@@ -6,7 +6,7 @@ Starts a real uvicorn process (one worker) on a free loopback port and drives it
 (Debian's ``wrk``). Prints, in one run:
 - requests/s and p50/p99 latency of ``GET .../control`` with each method (``reoptimised``,
   the default: a search over the table's controls; ``interpolated`` and ``nearest``: reads of
-  the table) against ``GET /healthz`` served by the same process and settings, alternated three
+  the table) against ``GET /healthz`` served by the same process and settings, alternated five
   times, with the median ratio of each;
 - p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
 - the worker's resident memory after start and its time from process start to ready;
@@ -34,6 +34,7 @@ from solver.policy import METHODS
 
 CONTROL = "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05"
 PATH_BODY = {"start": {"x": 0.0, "y": 0.0, "psi": 0.0, "phi": 0.0}}
+ROUNDS = 5  # each endpoint measured this many times, alternating; medians reported
 BIG_GRID = {"x": 61, "y": 61, "psi": 61, "phi": 29}  # 6.6e6 states x 10 stages x 16 B
 
 
@@ -148,7 +149,7 @@ def main() -> None:
         urls = {"GET /healthz (trivial)": "/healthz"}
         urls |= {f"GET .../control {m}": f"{CONTROL}&method={m}" for m in METHODS}
         runs: dict[str, list[dict[str, float]]] = {name: [] for name in urls}
-        for _ in range(3):
+        for _ in range(ROUNDS):
             for name, url in urls.items():
                 runs[name].append(wrk(server.url + url, args.seconds, args.connections))
         trivial = runs["GET /healthz (trivial)"]
