@@ -90,12 +90,13 @@ async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
 
     Heavy is a request to a relative table (a closed-loop rollout per candidate frame, improved
-    by rollouts: ~50 ms), a batch of more than ``INLINE_BATCH`` states, or a path's rollouts (a
-    rescue: tens of milliseconds): on the loop they would stall every other request of this
-    worker; the numba entry points release the GIL, so they also run beside them. The rest
-    (a workspace control ~0.1 ms, a path under the feedback rule ~1 ms) stays on the loop: a
-    hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under load the
-    threads' contention for the GIL cost a third of the throughput (benchmarks/load.py).
+    by rollouts: median 8 ms, p90 30 ms), a batch of more than ``INLINE_BATCH`` states, or a
+    path's rollouts (a rescue: tens of milliseconds): on the loop they would stall every other
+    request of this worker; the numba entry points release the GIL, so they also run beside
+    them. The rest (a workspace control ~20 µs, a path under the feedback rule ~1 ms) stays on
+    the loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under
+    load the threads' contention for the GIL cost a third of the throughput
+    (benchmarks/load.py).
     """
     if heavy:
         return await run_in_threadpool(function, *args)
