@@ -196,8 +196,8 @@ def _pair_scores(
 
 @numba.njit(cache=True)
 def _descend(
-    k, x, y, psi, phi, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g, p, td_values,
-    pd_values,
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g,
+    p, td_values, pd_values,
 ):  # fmt: skip
     """The cheapest grid control that a local search finds at the true state at stage k:
     (a, b, total cost, least V seen); a = -1 where it found no feasible control.
@@ -206,9 +206,12 @@ def _descend(
     there, rounded to the grid). From each, steepest descent over the 3 x 3 neighbouring grid
     controls until none is cheaper. The best of all controls evaluated (the first in grid order
     among equals) is returned. It is the grid's argmin where the total cost is unimodal around
-    the seeds, which ``benchmarks/accuracy.py`` measures along the paths (SPEC §3.2)."""
+    the seeds, which ``benchmarks/accuracy.py`` measures along the paths (SPEC §3.2). Controls
+    are scored as ``_scores`` scores them (``_grid_control``, or ``_evaluate`` where the tail
+    is not interpolated)."""
     n_td, n_pd = td_values.size, pd_values.size
-    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
+    interpolated = not (k == n_stages - 1 or exact and k == n_stages - 2)
+    v_next, cost_next = arrays_v[min(k + 1, n_stages - 1)], arrays_cost[min(k + 1, n_stages - 1)]
     td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
     total_of = np.full((n_td, n_pd), np.nan)  # nan: not evaluated yet
     h_td = (td_values[-1] - td_values[0]) / max(n_td - 1, 1)
@@ -235,9 +238,16 @@ def _descend(
                 for j in range(max(b - 1, 0), min(b + 2, n_pd)):
                     total = total_of[i, j]
                     if total != total:
-                        v, total = _grid_control(
-                            i, j, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
-                        )
+                        if interpolated:
+                            v, total = _grid_control(
+                                i, j, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
+                            )
+                        else:
+                            v, total = _evaluate(
+                                k, x, y, psi, phi, td_values[i], pd_values[j], n_stages, exact,
+                                nearest, arrays_v, arrays_cost, g, p,
+                            )  # fmt: skip
+                            total = total if v <= 0.0 else math.inf
                         total_of[i, j] = total
                         least_v = min(least_v, v)
                         if total < best or total == best and i * n_pd + j < best_a * n_pd + best_b:
@@ -347,12 +357,12 @@ def reoptimise(
 ):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
-    Searches the table's control grid: where the successor is interpolated, by the local
-    search ``_descend`` seeded with the controls stored around the state, and over the whole
-    grid (``_scores``; the first in grid order among equals) where that finds nothing feasible
-    or the tail is not interpolated. Then, with ``refine > 1``, a finer set: a patch around the
-    winner spanning one grid step either way at ``1/refine`` of the grid step, and the
-    controls that put the next state exactly on a bound (``_bound_controls``).
+    Searches the table's control grid by the local search ``_descend``, seeded with the
+    controls stored around the state, and over the whole grid (``_scores``; the first in grid
+    order among equals) where that finds nothing feasible. Then, with ``refine > 1``, a finer
+    set: a patch around the winner spanning one grid step either way at ``1/refine`` of the
+    grid step, and the controls that put the next state exactly on a bound
+    (``_bound_controls``).
     """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -361,12 +371,10 @@ def reoptimise(
             pd = min(max(pd, p.phi_dot_lo), p.phi_dot_hi)
             cost = math.inf
         return td, pd, cost, v
-    a = -1
-    if not (k == n_stages - 1 or exact and k == n_stages - 2):  # the tail is interpolated
-        a, b, best_cost, best_v = _descend(
-            k, x, y, psi, phi, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g, p,
-            td_values, pd_values,
-        )  # fmt: skip
+    a, b, best_cost, best_v = _descend(
+        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, stored_td, stored_pd,
+        g, p, td_values, pd_values,
+    )  # fmt: skip
     if a >= 0:
         best_td = least_td = td_values[a]
         best_pd = least_pd = pd_values[b]

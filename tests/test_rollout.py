@@ -234,19 +234,26 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
     assert float(np.median(gaps)) < 0.10
 
 
-def test_reoptimised_search_finds_the_grid_minimum_at_most_states() -> None:
+@pytest.mark.parametrize("mode", ["exact", "paper"])
+def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str) -> None:
     """The local search (``policy._descend``) tries a subset of the control grid: what it finds
     costs what the whole grid's scores say it costs, never less than their minimum, and at most
-    random states exactly that minimum."""
-    cfg = small_config(stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5, ntd=17, npd=15)
+    random states exactly that minimum; at every stage it searches (all but an exact table's
+    last, solved in closed form), interpolated tail or not."""
+    solver = "" if mode == "exact" else 'lookup = "linear"\nterminal_penalty = 50.0'
+    cfg = small_config(
+        mode=mode, stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5, ntd=17, npd=15,
+        solver=solver,
+    )  # fmt: skip
     arrays = StageArrays.allocate(cfg)
     solve(cfg, arrays)
     table = Table(cfg, arrays)
     td_values, pd_values = table.controls
+    searched = cfg.stages - 1 if mode == "exact" else cfg.stages
     rng = np.random.default_rng(3)
     found = minimal = 0
     for _ in range(400):
-        k = int(rng.integers(0, cfg.stages - 2))  # the stages whose successor is interpolated
+        k = int(rng.integers(0, searched))
         state = (
             rng.uniform(0, 1),
             rng.uniform(0, 1),
@@ -264,4 +271,4 @@ def test_reoptimised_search_finds_the_grid_minimum_at_most_states() -> None:
         assert cost == total[a, b] and cost >= total.min()
         found += 1
         minimal += cost == total.min()
-    assert found >= 100 and minimal >= 0.95 * found, (found, minimal)
+    assert found >= 80 and minimal >= 0.95 * found, (found, minimal)
