@@ -203,19 +203,22 @@ def _descend(
     (a, b, total cost, least V seen); a = -1 where it found no feasible control.
 
     Seeds: the controls stored at the feasible nodes of the state's cell (the backup's argmins
-    there, rounded to the grid). From each, steepest descent over the 3 x 3 neighbouring grid
-    controls until none is cheaper. The best of all controls evaluated (the first in grid order
-    among equals) is returned. It is the grid's argmin where the total cost is unimodal around
-    the seeds, which ``benchmarks/accuracy.py`` measures along the paths (SPEC §3.2). Controls
-    are scored as ``_scores`` scores them (``_grid_control``, or ``_evaluate`` where the tail
-    is not interpolated)."""
+    there, rounded to the grid). From each seed no descent has passed through, steepest descent
+    over the 3 x 3 neighbouring grid controls until none is cheaper. The best of all controls
+    evaluated (the first in grid order among equals) is returned: the grid's argmin where the
+    total cost is unimodal around the seeds (``benchmarks/search.py`` measures how often).
+    Controls are scored as ``_scores`` scores them (``_grid_control``, or ``_evaluate`` where
+    the tail is not interpolated). Multilinear lookups only: a nearest-node lookup makes the
+    cost flat over runs of controls, where a descent stalls."""
     n_td, n_pd = td_values.size, pd_values.size
     interpolated = not (k == n_stages - 1 or exact and k == n_stages - 2)
     v_next, cost_next = arrays_v[min(k + 1, n_stages - 1)], arrays_cost[min(k + 1, n_stages - 1)]
     td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
     total_of = np.full((n_td, n_pd), np.nan)  # nan: not evaluated yet
-    h_td = (td_values[-1] - td_values[0]) / max(n_td - 1, 1)
-    h_pd = (pd_values[-1] - pd_values[0]) / max(n_pd - 1, 1)
+    passed = np.zeros((n_td, n_pd), np.bool_)  # a descent has been at this control
+    # the control grid's steps (1 on an axis of one value: every control rounds to it)
+    h_td = (td_values[-1] - td_values[0]) / (n_td - 1) if n_td > 1 else 1.0
+    h_pd = (pd_values[-1] - pd_values[0]) / (n_pd - 1) if n_pd > 1 else 1.0
     jp0, jp1, _ = locate_psi(psi, g, False)
     jq, _ = locate(phi, g.phi0, g.hphi, g.nphi, False)
     jx, _ = locate(x, g.x0, g.hx, g.nx, False)
@@ -229,10 +232,11 @@ def _descend(
         a = round((stored_td[k, node[0], node[1], node[2], iy] - td_values[0]) / h_td)
         b = round((stored_pd[k, node[0], node[1], node[2], iy] - pd_values[0]) / h_pd)
         a, b = min(max(a, 0), n_td - 1), min(max(b, 0), n_pd - 1)
-        if total_of[a, b] == total_of[a, b]:  # an evaluated control: its descent is done
+        if passed[a, b]:  # a descent went on from here already
             continue
         here = math.inf
         while True:
+            passed[a, b] = True
             next_a, next_b = a, b
             for i in range(max(a - 1, 0), min(a + 2, n_td)):
                 for j in range(max(b - 1, 0), min(b + 2, n_pd)):
@@ -359,10 +363,11 @@ def reoptimise(
 
     Searches the table's control grid by the local search ``_descend``, seeded with the
     controls stored around the state, and over the whole grid (``_scores``; the first in grid
-    order among equals) where that finds nothing feasible. Then, with ``refine > 1``, a finer
-    set: a patch around the winner spanning one grid step either way at ``1/refine`` of the
-    grid step, and the controls that put the next state exactly on a bound
-    (``_bound_controls``).
+    order among equals) where that finds nothing feasible or the lookup is ``nearest``. Then,
+    with ``refine > 1``, a finer set: a patch around the winner spanning one grid step either
+    way at ``1/refine`` of the grid step, and the controls that put the next state exactly on
+    a bound (``_bound_controls``). V is the least V among the controls tried: <= 0 exactly
+    when a feasible one was found.
     """
     if exact and k == n_stages - 1:
         td, pd, cost, v = last_stage(x, y, psi, phi, p)
@@ -371,10 +376,12 @@ def reoptimise(
             pd = min(max(pd, p.phi_dot_lo), p.phi_dot_hi)
             cost = math.inf
         return td, pd, cost, v
-    a, b, best_cost, best_v = _descend(
-        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, stored_td, stored_pd,
-        g, p, td_values, pd_values,
-    )  # fmt: skip
+    a = -1
+    if not nearest:
+        a, b, best_cost, best_v = _descend(
+            k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, stored_td,
+            stored_pd, g, p, td_values, pd_values,
+        )  # fmt: skip
     if a >= 0:
         best_td = least_td = td_values[a]
         best_pd = least_pd = pd_values[b]
@@ -450,8 +457,8 @@ def reoptimised(
 def ranked(
     table: Table, stage: int, state: tuple[float, float, float, float]
 ) -> list[tuple[float, float]]:
-    """The table's feasible grid controls at the true state, cheapest total first (the order
-    of ``reoptimise``'s grid search)."""
+    """The table's feasible grid controls at the true state, cheapest total first (the whole
+    grid's scores, ``_scores``; equals in grid order)."""
     _, total = scores(*_search_args(table, stage, state))
     order = np.argsort(total, axis=None, kind="stable")
     order = order[np.isfinite(total.flat[order])]

@@ -234,13 +234,19 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
     assert float(np.median(gaps)) < 0.10
 
 
-@pytest.mark.parametrize("mode", ["exact", "paper"])
-def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str) -> None:
-    """The local search (``policy._descend``) tries a subset of the control grid: what it finds
-    costs what the whole grid's scores say it costs, never less than their minimum, and at most
-    random states exactly that minimum; at every stage it searches (all but an exact table's
-    last, solved in closed form), interpolated tail or not."""
-    solver = "" if mode == "exact" else 'lookup = "linear"\nterminal_penalty = 50.0'
+@pytest.mark.parametrize(
+    ("mode", "solver"),
+    [
+        ("exact", ""),
+        ("paper", 'lookup = "linear"\nterminal_penalty = 50.0'),
+        ("paper", 'lookup = "nearest"\nterminal_penalty = 50.0'),  # tables/paper.toml's lookup
+    ],
+)
+def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str, solver: str) -> None:
+    """The control search (``policy._descend``, the whole grid for nearest-node lookups) finds
+    what the whole grid's scores say it costs, and at most random states exactly their minimum;
+    at every stage it searches (all but an exact table's last, solved in closed form),
+    interpolated tail or not."""
     cfg = small_config(
         mode=mode, stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5, ntd=17, npd=15,
         solver=solver,
@@ -268,7 +274,23 @@ def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str) -> 
             assert v > 0 and math.isinf(cost)
             continue
         a, b = int(np.flatnonzero(td_values == td)[0]), int(np.flatnonzero(pd_values == pd)[0])
-        assert cost == total[a, b] and cost >= total.min()
+        assert cost == total[a, b]
         found += 1
         minimal += cost == total.min()
     assert found >= 80 and minimal >= 0.95 * found, (found, minimal)
+
+
+def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
+    cfg = small_config(stages=4, ntd=1)  # theta_dot = 0 only: the robot can only swing sideways
+    arrays = StageArrays.allocate(cfg)
+    solve(cfg, arrays)
+    table = Table(cfg, arrays)
+    feasible = np.argwhere(arrays.feasibility[: cfg.stages - 1] <= 0)
+    assert len(feasible)  # near the goal
+    for k, ip, iq, ix, iy in feasible[:20]:
+        axes = ((0, ix), (1, iy), (2, ip), (3, iq))
+        node = tuple(cfg.state_grid[a].values()[i] for a, i in axes)
+        control = control_at(table, node, int(k), "reoptimised")  # type: ignore[arg-type]
+        assert control.feasible and control.theta_dot == 0.0
+        expected = float(arrays.cost_to_go[k, ip, iq, ix, iy])
+        assert control.cost_to_go == pytest.approx(expected, rel=1e-5)
