@@ -1,0 +1,135 @@
+"""The re-optimised control's search (``solver.policy.reoptimise``): how often and how fast.
+
+    python benchmarks/search.py [tables/default.h5 ...] [--states 1000] [--seed 0]
+
+For each table, over seeded random admissible states at random stages (each stage the search
+runs at: all but an exact table's last; on a relative table, states in its grid's extent)
+that have a feasible grid control, prints:
+- how often the grid control that the search picks (``reoptimise`` with ``refine = 1``: the
+  seeded local search of ``_descend``, or the whole grid where it applies) is the whole grid's
+  own minimum (``scores``), and the median and largest excess cost where it is not;
+- the median time per call from Python of the search alone, of the whole-grid scoring
+  (``scores``: the grid part of the search before the local one), their ratio, and of the
+  full search with the table's ``rollout_refine`` (the control endpoint's and the closed
+  loop's), at the state of ``benchmarks/service.py`` and over the random states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from solver.policy import _search_args, reoptimise, scores
+from solver.table import Table, open_table
+
+SERVICE_STATE = (0.31, 0.22, 0.1, 0.05)  # benchmarks/service.py's control request, stage 0
+REPEATS = 200
+
+
+def _median_us(function: Callable[..., Any], *args: Any) -> float:
+    function(*args)
+    times = []
+    for _ in range(REPEATS):
+        started = time.perf_counter()
+        function(*args)
+        times.append(time.perf_counter() - started)
+    return statistics.median(times) * 1e6
+
+
+def _random_state(table: Table, rng: np.random.Generator) -> tuple[float, float, float, float]:
+    cfg = table.cfg
+    if not cfg.relative:
+        return tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)  # type: ignore[return-value]
+    x, y, _, _ = cfg.state_grid
+    phi = cfg.state_bounds[3]
+    return (
+        float(rng.uniform(x.lo, x.hi)),
+        float(rng.uniform(y.lo, y.hi)),
+        float(rng.uniform(-np.pi, np.pi)),
+        float(rng.uniform(phi.lo, phi.hi)),
+    )
+
+
+def _search(table: Table, stage: int, state: tuple[float, ...], refine: int) -> Any:
+    stored = (table.arrays.theta_dot, table.arrays.phi_dot)
+    return reoptimise(*_search_args(table, stage, state), *stored, refine)  # type: ignore[arg-type]
+
+
+def measure(table: Table, states: int, rng: np.random.Generator) -> None:
+    cfg = table.cfg
+    searched = cfg.stages - 1 if cfg.mode == "exact" else cfg.stages
+    td_values, pd_values = table.controls
+    minimal, excess, local_us, grid_us, refined_us = 0, [], [], [], []
+    found = 0
+    while found < states:
+        stage, state = int(rng.integers(0, searched)), _random_state(table, rng)
+        _, total = scores(*_search_args(table, stage, state))  # type: ignore[arg-type]
+        if not np.isfinite(total).any():
+            continue
+        found += 1
+        td, pd, cost, _ = _search(table, stage, state, 1)
+        best = float(total.min())
+        a, b = np.flatnonzero(td_values == td)[0], np.flatnonzero(pd_values == pd)[0]
+        assert cost == total[a, b], "the search's cost is not the grid's score of its control"
+        if cost == best:
+            minimal += 1
+        else:
+            excess.append(cost / best - 1.0)
+        if found <= 100:  # timing: the first 100 states
+            local_us.append(_median_us(_search, table, stage, state, 1))
+            grid_us.append(_median_us(scores, *_search_args(table, stage, state)))
+            refined_us.append(_median_us(_search, table, stage, state, cfg.rollout_refine))
+    print(
+        f"  {states} random states with a feasible grid control: the search picks the grid's "
+        f"minimum at {minimal / states:.1%}"
+        + (
+            f"; elsewhere {statistics.median(excess):.2%} dearer (median), {max(excess):.1%} "
+            "at most"
+            if excess
+            else ""
+        )
+    )
+    local, grid = statistics.median(local_us), statistics.median(grid_us)
+    print(
+        f"  per call over 100 of them (median): search {local:.1f} us, whole-grid scoring "
+        f"{grid:.1f} us (x{grid / local:.1f}); with refine {cfg.rollout_refine} "
+        f"{statistics.median(refined_us):.1f} us"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument(
+        "tables",
+        nargs="*",
+        default=["tables/default.h5", "tables/relative.h5", "tables/paper.h5"],
+    )
+    parser.add_argument("--states", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    for file in args.tables:
+        table = open_table(file)
+        cfg = table.cfg
+        print(
+            f"{file}: {cfg.mode}, lookup {cfg.lookup}, controls {tuple(cfg.control_shape)}, "
+            f"refine {cfg.rollout_refine}"
+        )
+        if not cfg.relative:
+            search = _median_us(_search, table, 0, SERVICE_STATE, 1)
+            grid = _median_us(scores, *_search_args(table, 0, SERVICE_STATE))
+            refined = _median_us(_search, table, 0, SERVICE_STATE, cfg.rollout_refine)
+            print(
+                f"  at {SERVICE_STATE}, stage 0: search {search:.1f} us, whole-grid scoring "
+                f"{grid:.1f} us (x{grid / search:.1f}); with refine {cfg.rollout_refine} "
+                f"{refined:.1f} us"
+            )
+        measure(table, args.states, np.random.default_rng(args.seed))
+
+
+if __name__ == "__main__":
+    main()
