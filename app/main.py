@@ -204,6 +204,8 @@ class RequestRoute(APIRoute):
     endpoint, which parses its query by hand (``app.query``)."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        if self.dependant.dependencies:  # they would be documented but never run
+            raise ValueError(f"{self.path}: a RequestRoute takes no dependencies")
         return self.endpoint
 
 

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fastapi import Depends, FastAPI
 from fastapi.testclient import TestClient
 
-from app.main import create_app
+from app.main import RequestRoute, create_app
 from app.settings import Settings
 from solver.build import build_table
 from solver.policy import control_at
@@ -319,3 +320,30 @@ def test_random_admissible_requests_never_fail(client: TestClient, table: Table)
         path = client.post("/v1/tables/small_exact/path", json={"start": params, "mode": mode})
         assert path.status_code == 200, path.text
         assert all(math.isfinite(v) for v in path.json()["x"] + path.json()["theta_dot"])
+
+
+def test_an_unexpected_failure_is_a_json_500_without_a_trace(
+    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The control route answers through its own handler (``RequestRoute``); a failure inside
+    it still reaches the app's last-resort handler."""
+
+    def broken(*args: object) -> None:
+        raise RuntimeError("secret internals")
+
+    monkeypatch.setattr("app.main.control_toward", broken)
+    settings = Settings(tables_dir=tables_dir)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        response = client.get("/v1/tables/small_exact/control?x=0.1&y=0.1&psi=0&phi=0")
+    assert response.status_code == 500
+    assert response.json() == {"detail": [{"loc": [], "msg": "internal error", "type": "internal"}]}
+    assert "secret" not in response.text and "Traceback" not in response.text
+
+
+def test_a_request_route_refuses_dependencies() -> None:
+    async def endpoint(request: object) -> None:
+        pass
+
+    app = FastAPI(dependencies=[Depends(lambda: None)])
+    with pytest.raises(ValueError, match="a RequestRoute takes no dependencies"):
+        app.router.add_api_route("/x", endpoint, route_class_override=RequestRoute)
