@@ -10,6 +10,8 @@ Starts a real uvicorn process (one worker) on a free loopback port and drives it
   times, with the median ratio of each;
 - p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
 - the worker's resident memory after start and its time from process start to ready;
+- the app's own time per request, its ASGI callable driven directly in this process (no
+  server, no network): ``/healthz`` and the control request with each method, medians;
 - with ``--big``: the same memory and start figures for a table of >= 1 GB, built here into a
   temporary directory (not committed).
 """
@@ -17,6 +19,7 @@ Starts a real uvicorn process (one worker) on a free loopback port and drives it
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import re
@@ -135,6 +138,49 @@ def _big_tables(directory: Path) -> Path:
     return directory
 
 
+async def _asgi_medians(
+    tables: Path, urls: dict[str, str], repeats: int = 5000
+) -> dict[str, float]:
+    """Median microseconds per GET of each url through the app's ASGI callable, in-process."""
+    os.environ["SPHERE_DP_TABLES_DIR"] = str(tables)
+    from app.main import create_app  # after the settings' environment is set
+
+    app = create_app()
+
+    async def get(url: str) -> int:
+        path, _, query = url.partition("?")
+        scope = {
+            "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
+            "scheme": "http", "path": path, "raw_path": path.encode(), "root_path": "",
+            "query_string": query.encode(), "headers": [(b"host", b"127.0.0.1")],
+            "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
+        }  # fmt: skip
+        status = []
+
+        async def receive() -> dict[str, object]:
+            return {"type": "http.request", "body": b"", "more_body": False}
+
+        async def send(message: dict[str, object]) -> None:
+            if message["type"] == "http.response.start":
+                status.append(message["status"])
+
+        await app(scope, receive, send)
+        return status[0]
+
+    medians = {}
+    async with app.router.lifespan_context(app):
+        for name, url in urls.items():
+            if await get(url) != 200:
+                raise RuntimeError(f"{url} did not answer 200")
+            times = []
+            for _ in range(repeats):
+                started = time.perf_counter()
+                await get(url)
+                times.append(time.perf_counter() - started)
+            medians[name] = statistics.median(times) * 1e6
+    return medians
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--tables", type=Path, default=Path("tables"))
@@ -177,6 +223,12 @@ def main() -> None:
         print(f"worker after the load: {_memory(server.process.pid)}")
     finally:
         server.stop()
+
+    medians = asyncio.run(_asgi_medians(args.tables, urls))
+    print(
+        "in-process, the app's ASGI callable driven directly (median per request): "
+        + ", ".join(f"{name.removeprefix('GET ')} {us:.0f} us" for name, us in medians.items())
+    )
 
     if args.big:
         with tempfile.TemporaryDirectory() as tmp:
