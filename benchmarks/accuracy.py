@@ -10,7 +10,8 @@ the table's range around it, any heading): how many the optimiser reaches, how m
 the closed loop reaches within 1 mm with every state and control in bounds, the median and
 90th-percentile cost gap (also over the paths that follow the feedback rule throughout, with no
 rollout rescue or improvement), and how often the table's verdict (``feasible``) agrees with
-the optimiser's. A relative pair's optimum is that of the same problem in the goal's frame: no
+the optimiser's; and the time per plan (the service's path), in this process, over the first
+100 cases. A relative pair's optimum is that of the same problem in the goal's frame: no
 box, periodic heading (``solver.optimum``), warm-started from the service's plan.
 """
 
@@ -27,6 +28,7 @@ from solver.relative import plan, to_table_frame
 from solver.table import open_table
 
 GUESSES = 8
+PLAN_TIMED = 100  # the cases whose plans are timed
 
 
 def _evaluate(args: tuple[str, tuple[float, ...], tuple[float, float] | None]) -> dict[str, float]:
@@ -139,6 +141,15 @@ def main() -> None:
         f"  verdict agrees             {agree}/{len(rows)} ({agree / len(rows):.1%}); "
         f"table feasible but optimiser not: {false_pos}, optimiser feasible but table not: "
         f"{false_neg}"
+    )
+    times_ms = []
+    for start, goal in cases[:PLAN_TIMED]:
+        started = time.perf_counter()
+        plan(table, start, goal)  # type: ignore[arg-type]
+        times_ms.append((time.perf_counter() - started) * 1e3)
+    print(
+        f"  time per plan ({len(times_ms)} cases, one process): median "
+        f"{np.median(times_ms):.1f} ms, p90 {np.percentile(times_ms, 90):.1f} ms"
     )
 
 
