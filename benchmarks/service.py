@@ -33,6 +33,8 @@ from pathlib import Path
 
 import httpx
 
+from app.main import create_app
+from app.settings import Settings
 from solver.policy import METHODS
 
 CONTROL = "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05"
@@ -142,10 +144,7 @@ async def _asgi_medians(
     tables: Path, urls: dict[str, str], repeats: int = 5000
 ) -> dict[str, float]:
     """Median microseconds per GET of each url through the app's ASGI callable, in-process."""
-    os.environ["SPHERE_DP_TABLES_DIR"] = str(tables)
-    from app.main import create_app  # after the settings' environment is set
-
-    app = create_app()
+    app = create_app(Settings(tables_dir=tables))
 
     async def get(url: str) -> int:
         path, _, query = url.partition("?")

@@ -126,52 +126,11 @@ def _grid_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_ter
 
 
 @numba.njit(cache=True)
-def _scores(
-    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
-):
-    """``_evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
-    total is inf where V > 0. Where the successor is interpolated, what depends on one control
-    axis is computed once per value (``_axis_terms``)."""
-    n_td, n_pd = td_values.size, pd_values.size
-    v_of = np.empty((n_td, n_pd))
-    total_of = np.full((n_td, n_pd), np.inf)
-    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
-        for a in range(n_td):
-            for b in range(n_pd):
-                v, total = _evaluate(
-                    k, x, y, psi, phi, td_values[a], pd_values[b], n_stages, exact, nearest,
-                    arrays_v, arrays_cost, g, p,
-                )  # fmt: skip
-                v_of[a, b] = v
-                if v <= 0.0:
-                    total_of[a, b] = total
-        return v_of, total_of
-    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
-    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
-    for a in range(n_td):
-        for b in range(n_pd):
-            v_of[a, b], total_of[a, b] = _grid_control(
-                a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
-            )
-    return v_of, total_of
-
-
-@numba.njit(cache=True, nogil=True)
-def scores(
-    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
-):
-    """``_scores``, callable from Python: (V, total cost) of every grid control."""
-    return _scores(
-        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
-        pd_values,
-    )  # fmt: skip
-
-
-@numba.njit(cache=True)
 def _pair_scores(
     k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_of, pd_of
 ):
-    """``_scores`` of the controls (td_of[i], pd_of[i]): V and total cost, arrays (n,)."""
+    """V and total cost of each control (td_of[i], pd_of[i]) as ``_evaluate`` scores it (the
+    total inf where V > 0), arrays (n,); an interpolated tail through their per-axis terms."""
     n = td_of.size
     v_of = np.empty(n)
     total_of = np.full(n, np.inf)
@@ -195,6 +154,44 @@ def _pair_scores(
 
 
 @numba.njit(cache=True)
+def _scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
+    """``_evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
+    total is inf where V > 0. Where the successor is interpolated, what depends on one control
+    axis is computed once per value (``_axis_terms``)."""
+    n_td, n_pd = td_values.size, pd_values.size
+    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+        every = np.arange(n_td * n_pd)  # the grid's controls, row-major
+        v, total = _pair_scores(
+            k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p,
+            td_values[every // n_pd], pd_values[every % n_pd],
+        )  # fmt: skip
+        return v.reshape((n_td, n_pd)), total.reshape((n_td, n_pd))
+    v_of = np.empty((n_td, n_pd))
+    total_of = np.empty((n_td, n_pd))
+    v_next, cost_next = arrays_v[k + 1], arrays_cost[k + 1]
+    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
+    for a in range(n_td):
+        for b in range(n_pd):
+            v_of[a, b], total_of[a, b] = _grid_control(
+                a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
+            )
+    return v_of, total_of
+
+
+@numba.njit(cache=True, nogil=True)
+def scores(
+    k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values, pd_values
+):
+    """``_scores``, callable from Python: (V, total cost) of every grid control."""
+    return _scores(
+        k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p, td_values,
+        pd_values,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
 def _descend(
     k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, stored_td, stored_pd, g,
     p, td_values, pd_values,
@@ -213,7 +210,11 @@ def _descend(
     n_td, n_pd = td_values.size, pd_values.size
     interpolated = not (k == n_stages - 1 or exact and k == n_stages - 2)
     v_next, cost_next = arrays_v[min(k + 1, n_stages - 1)], arrays_cost[min(k + 1, n_stages - 1)]
-    td_terms, pd_terms = _axis_terms(x, y, psi, phi, nearest, g, p, td_values, pd_values)
+    # the per-axis terms serve interpolated tails only: none are computed for the others
+    n_td_terms, n_pd_terms = (n_td, n_pd) if interpolated else (0, 0)
+    td_terms, pd_terms = _axis_terms(
+        x, y, psi, phi, nearest, g, p, td_values[:n_td_terms], pd_values[:n_pd_terms]
+    )
     total_of = np.full((n_td, n_pd), np.nan)  # nan: not evaluated yet
     passed = np.zeros((n_td, n_pd), np.bool_)  # a descent has been at this control
     # the control grid's steps (1 on an axis of one value: every control rounds to it)
