@@ -459,11 +459,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         s, g = request.start, request.goal
         goal = None if g is None else (g.x, g.y)
         start = (s.x, s.y, s.psi, s.phi)
+        refine = request.refine and request.mode == "closed_loop"
         try:
-            if found.cfg.relative:
-                result = await run_in_threadpool(plan, found, start, goal, request.mode)
+            if found.cfg.relative or refine:
+                result = await run_in_threadpool(
+                    plan, found, start, goal, request.mode, True, request.refine
+                )
             else:  # the feedback rule on the loop (~1 ms); rollouts, where they apply, off it
-                result = plan(found, start, goal, request.mode, improve=False)
+                result = plan(found, start, goal, request.mode, improve=False, refine=False)
                 if improvable(found, result):
                     result = await run_in_threadpool(improved, found, result)
         except InputError as exc:

@@ -53,7 +53,9 @@ def parse_control_query(query_string: bytes) -> ControlQuery:
     method = query.get("method", "reoptimised")
     if method not in METHODS:
         raise QueryError(
-            "method", "Input should be 'nearest', 'interpolated' or 'reoptimised'", "literal_error"
+            "method",
+            "Input should be " + ", ".join(f"'{m}'" for m in METHODS[:-1]) + f" or '{METHODS[-1]}'",
+            "literal_error",
         )
     goal = None if goal_x is None or goal_y is None else (goal_x, goal_y)
     return ControlQuery((values[0], values[1], values[2], values[3]), stage, method, goal)  # type: ignore[arg-type]

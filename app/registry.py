@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from solver.config import Axis
-from solver.policy import METHODS, control_at
+from solver.policy import TABLE_METHODS, control_at
 from solver.rollout import rollout
 from solver.table import StageArrays, Table, TableError, open_table, verify_checksums
 
@@ -139,6 +139,6 @@ def _warm_up(table: Table) -> None:
         array.flags.writeable = False
     stand_in = Table(cfg, arrays)
     state = tuple((b.lo + b.hi) / 2 for b in cfg.state_bounds)
-    for method in METHODS:
+    for method in TABLE_METHODS:
         control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
     rollout(stand_in, state)  # type: ignore[arg-type]

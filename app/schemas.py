@@ -11,7 +11,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Method = Literal["nearest", "interpolated", "reoptimised"]
+Method = Literal["nearest", "interpolated", "reoptimised", "refined"]
 PathMode = Literal["closed_loop", "open_loop", "grid"]
 
 
@@ -75,6 +75,20 @@ class PathRequest(_Strict):
     goal: Goal | None = Field(
         None, description="world coordinates; required by relative tables, else the fixed goal"
     )
+    refine: bool = Field(
+        True,
+        description="closed loop: polish the table's path into the local optimum of the "
+        "discrete problem (false: the table's path as it is)",
+    )
+
+
+class Optimality(BaseModel):
+    """How a polish ended (IPOPT on the discrete problem from the table's path)."""
+
+    converged: bool
+    iterations: int
+    kkt_residual: float = Field(description="stationarity residual, relative to the gradient")
+    max_violation: float = Field(description="largest constraint violation [m or rad]")
 
 
 class Path(BaseModel):
@@ -104,7 +118,17 @@ class Path(BaseModel):
         description="closed loop: the first stage where the path leaves the feedback rule of "
         "the control endpoint's `reoptimised` method on a workspace table (there the rule alone "
         "would not reach the goal admissibly, or a rollout of it found a cheaper path); null "
-        "when it follows the rule throughout",
+        "when it follows the rule throughout; of the table's path where it was polished",
+    )
+    refined: bool = Field(
+        False, description="the path is the table's path polished into the local optimum"
+    )
+    table_cost: float | None = Field(
+        None, description="the table's path's cost J, where a polish was tried"
+    )
+    optimality: Optimality | None = Field(None, description="the polish, where one was tried")
+    refine_note: str | None = Field(
+        None, description="why a polish that was tried is not the answer (refined false)"
     )
 
 

@@ -1,70 +1,53 @@
-"""Accuracy of a table's closed loop against the nonlinear-program optimum (SPEC §6).
+"""Accuracy of the served paths against an independent, cold reference optimum (SPEC §6).
 
-    python benchmarks/accuracy.py [tables/default.h5] [--starts 200] [--seed 0]
+    python benchmarks/accuracy.py [tables/default.h5] [--cases 500] [--seed 0]
     python benchmarks/accuracy.py tables/relative.h5
 
-Prints, for the paper's start (0, 0, 0, 0) (to the goal (1, 1) on a relative table): terminal
-error and cost gap; for seeded random admissible starts (uniform in the state bounds; on a
-relative table, (start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of
-the table's range around it, any heading): how many the optimiser reaches, how many of those
-the closed loop reaches within 1 mm with every state and control in bounds, the median and
-90th-percentile cost gap (also over the paths that follow the feedback rule throughout, with no
-rollout rescue or improvement), and how often the table's verdict (``feasible``) agrees with
-the optimiser's; and the time per plan (the service's path), in this process, over the first
-100 cases. A relative pair's optimum is that of the same problem in the goal's frame: no
-box, periodic heading (``solver.optimum``), warm-started from the service's plan.
+Cases: seeded random admissible starts (uniform in the state bounds); on a relative table,
+(start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of the table's range
+around it, any heading, phi uniform in its bounds. For each, the service's path (``plan``:
+polished) and the table's path (``refine=False``), both replayed by the reference's own model
+(``solver.optimum.replay``), against the reference optimum (``solver.optimum``: SLSQP from 16
+cold guesses, never from a plan; a relative pair's optimum in the goal's frame, no box,
+periodic heading). Gaps are signed: a negative gap means the reference missed the optimum.
+
+The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
+seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
+terminal error and gap; how many cases the reference reaches and how many of those each path
+reaches within 1 mm with every state and control in bounds; the gap's median, p90, p95, p99,
+max and the shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
+the polish changed; and the time per plan in this process (table path, polish).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path as FilePath
+from typing import Any
 
 import numpy as np
 
-from solver.optimum import optimum
-from solver.relative import plan, to_table_frame
+from solver.config import Config
+from solver.optimum import optimum, replay
+from solver.polish import polished
+from solver.relative import plan
 from solver.table import open_table
 
-GUESSES = 8
-PLAN_TIMED = 100  # the cases whose plans are timed
+GUESSES = 16
+CACHE = FilePath(__file__).parent / "optima"
+REACHED_M = 1e-3
 
 
-def _evaluate(args: tuple[str, tuple[float, ...], tuple[float, float] | None]) -> dict[str, float]:
-    file, start, goal = args
-    table = _table(file)
-    path = plan(table, start, goal)  # type: ignore[arg-type]
-    warm = [np.column_stack([path.theta_dot, path.phi_dot])] if path.reached else []
-    frame_start = start if goal is None else to_table_frame(start, goal, 0.0)  # type: ignore[arg-type]
-    best = optimum(table.cfg, frame_start, guesses=GUESSES, warm_starts=warm)
-    return {
-        "optimum_feasible": best.feasible,
-        "optimum_cost": best.cost,
-        "reached": path.terminal_error <= 1e-3 and path.admissible,
-        "error_m": path.terminal_error,
-        "cost": path.cost,
-        "verdict": path.feasible,
-        "deviates": path.deviates_at is not None,
-        "start": start,
-    }
-
-
-_CACHE: dict[str, object] = {}
-
-
-def _table(file: str):  # type: ignore[no-untyped-def]
-    if file not in _CACHE:
-        _CACHE[file] = open_table(file)
-    return _CACHE[file]
-
-
-def _random_case(cfg, rng):  # type: ignore[no-untyped-def]
+def _random_case(cfg: Config, rng: np.random.Generator) -> tuple[tuple[float, ...], Any]:
     """A random admissible start (and, for a relative table, a goal), module docstring."""
     if not cfg.relative:
         return tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds), None
     goal = tuple(float(v) for v in rng.uniform(-3.0, 3.0, 2))
-    r, bearing = cfg.range_m * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+    r, bearing = cfg.range_m * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)  # type: ignore[operator]
     phi = cfg.state_bounds[3]
     start = (
         goal[0] + float(r * np.cos(bearing)),
@@ -75,82 +58,156 @@ def _random_case(cfg, rng):  # type: ignore[no-untyped-def]
     return start, goal
 
 
+def _goal_frame(start: tuple[float, ...], goal: Any) -> tuple[float, ...]:
+    """A case's start in the frame the reference solves it in: a relative pair's start less
+    its goal (the model does not depend on the position), a workspace start as it is."""
+    if goal is None:
+        return start
+    return (start[0] - goal[0], start[1] - goal[1], start[2], start[3])
+
+
+def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
+    file, start, guesses = args
+    best = optimum(open_table(file).cfg, start, guesses=guesses)
+    return {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
+
+
+def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
+    """The reference's optimum at each start in its frame, from the cache where it has it."""
+    digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
+    path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{GUESSES}.json"
+    cached = json.loads(path.read_text()) if path.exists() else {}
+    keys = [json.dumps([round(v, 12) for v in s]) for s in starts]
+    missing = [(k, s) for k, s in zip(keys, starts, strict=True) if k not in cached]
+    if missing:
+        print(f"  reference: {len(missing)} optima to compute ({workers} processes) ...")
+        with ProcessPoolExecutor(workers) as pool:
+            found = pool.map(_reference, [(file, s, GUESSES) for _, s in missing], chunksize=2)
+            for (k, _), value in zip(missing, found, strict=True):
+                cached[k] = value
+        CACHE.mkdir(exist_ok=True)
+        path.write_text(json.dumps(cached, indent=0, sort_keys=True))
+    return [cached[k] for k in keys]
+
+
+def _gaps(rows: list[dict[str, Any]], label: str) -> None:
+    """The reached share and the signed gap's distribution of one kind of path."""
+    feasible = [r for r in rows if r["ref"]["feasible"]]
+    good = [r for r in feasible if r[label]["good"]]
+    gaps = np.array([r[label]["cost"] / r["ref"]["cost"] - 1 for r in good])
+    print(
+        f"  {label:6s}: reached within 1 mm and in bounds {len(good)}/{len(feasible)} "
+        f"({len(good) / max(len(feasible), 1):.1%})"
+    )
+    if gaps.size:
+        p = np.percentile(gaps, [50, 90, 95, 99])
+        print(
+            f"          gap median {p[0]:+.3%}, p90 {p[1]:+.2%}, p95 {p[2]:+.2%}, "
+            f"p99 {p[3]:+.2%}, max {gaps.max():+.1%}; above 1 % {np.mean(gaps > 0.01):.1%}, "
+            f"above 5 % {np.mean(gaps > 0.05):.1%}; below -0.01 % (reference missed) "
+            f"{int(np.sum(gaps < -1e-4))}, min {gaps.min():+.3%}"
+        )
+
+
+def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[str, Any]:
+    """A path replayed by the reference's model: reached within 1 mm, every bound held."""
+    controls = np.column_stack([path.theta_dot, path.phi_dot])
+    error, over = replay(table.cfg, _goal_frame(start, goal), controls)
+    return {"good": error <= REACHED_M and over == 0.0, "cost": path.cost, "verdict": path.feasible}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("table", nargs="?", default="tables/default.h5")
-    parser.add_argument("--starts", type=int, default=200)
+    parser.add_argument("--cases", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--worst", type=int, default=0, help="list the N largest cost gaps")
+    parser.add_argument("--worst", type=int, default=0, help="list the N largest gaps")
     args = parser.parse_args()
     table = open_table(args.table)
     cfg = table.cfg
     print(
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
-        f"refine {cfg.rollout_refine}" + (f", rotations {cfg.rotations}" if cfg.relative else "")
-    )
-
-    paper = _evaluate((args.table, (0.0, 0.0, 0.0, 0.0), (1.0, 1.0) if cfg.relative else None))
-    gap = paper["cost"] / paper["optimum_cost"] - 1
-    print(
-        f"paper start (0, 0, 0, 0): terminal error {paper['error_m'] * 1e3:.4f} mm, "
-        f"cost {paper['cost']:.4f} vs optimum {paper['optimum_cost']:.4f} (gap {gap:+.2%})"
+        f"reference SLSQP from {GUESSES} cold guesses"
     )
 
     rng = np.random.default_rng(args.seed)
-    cases = [_random_case(cfg, rng) for _ in range(args.starts)]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(_evaluate, [(args.table, *c) for c in cases], chunksize=4))
-    seconds = time.perf_counter() - t0
+    paper = ((0.0, 0.0, 0.0, 0.0), (1.0, 1.0) if cfg.relative else None)
+    cases = [paper] + [_random_case(cfg, rng) for _ in range(args.cases)]
+    refs = _optima(args.table, cfg, [_goal_frame(s, g) for s, g in cases], args.seed, args.workers)
+    plan(table, *cases[0])  # compile and build the polish's program outside the timings
 
-    feasible = [r for r in rows if r["optimum_feasible"]]
-    reached = [r for r in feasible if r["reached"]]
-    gaps = np.array([r["cost"] / r["optimum_cost"] - 1 for r in reached])
-    agree = sum(bool(r["verdict"]) == bool(r["optimum_feasible"]) for r in rows)
-    false_pos = sum(bool(r["verdict"]) and not r["optimum_feasible"] for r in rows)
-    false_neg = sum(not r["verdict"] and bool(r["optimum_feasible"]) for r in rows)
-    print(f"{len(rows)} random starts (seed {args.seed}), {seconds:.0f} s:")
-    print(f"  optimiser reaches          {len(feasible)}")
-    share = len(reached) / max(len(feasible), 1)
-    print(f"  closed loop within 1 mm, in bounds {len(reached)} of those ({share:.1%})")
-    if gaps.size:
-        print(
-            f"  cost gap median / p90 / max {np.median(gaps):.2%} / "
-            f"{np.percentile(gaps, 90):.2%} / {gaps.max():.2%}"
+    rows, table_ms, served_ms = [], [], []
+    for (start, goal), ref in zip(cases, refs, strict=True):
+        t0 = time.perf_counter()
+        rule = plan(table, start, goal, refine=False)
+        t1 = time.perf_counter()
+        # what the service answers: the table's path polished (on a relative table, in the
+        # frame the plan chose: the plan again)
+        served = plan(table, start, goal) if cfg.relative else polished(table, rule)
+        t2 = time.perf_counter()
+        table_ms.append((t1 - t0) * 1e3)
+        served_ms.append(((t2 - t1) if cfg.relative else (t2 - t0)) * 1e3)
+        rows.append(
+            {
+                "start": start,
+                "goal": goal,
+                "ref": ref,
+                "served": _judged(table, start, goal, served),
+                "table": _judged(table, start, goal, rule),
+                "note": served.refine_note,
+            }
         )
-    ruled = np.array([r["cost"] / r["optimum_cost"] - 1 for r in reached if not r["deviates"]])
-    if ruled.size:
+
+    first, rows = rows[0], rows[1:]
+    gap = first["served"]["cost"] / first["ref"]["cost"] - 1
+    error, _ = replay(cfg, _goal_frame(*cases[0]), _controls_of(table, *cases[0]))
+    print(
+        f"paper start (0, 0, 0, 0): terminal error {error:.2e} m, cost "
+        f"{first['served']['cost']:.6f} vs reference {first['ref']['cost']:.6f} (gap {gap:+.4%})"
+    )
+    reachable = sum(r["ref"]["feasible"] for r in rows)
+    print(f"{len(rows)} random cases (seed {args.seed}); the reference reaches {reachable}:")
+    _gaps(rows, "served")
+    _gaps(rows, "table")
+    for label in ("served", "table"):
+        agree = sum(r[label]["verdict"] == r["ref"]["feasible"] for r in rows)
+        fp = sum(r[label]["verdict"] and not r["ref"]["feasible"] for r in rows)
+        fn = sum(not r[label]["verdict"] and r["ref"]["feasible"] for r in rows)
         print(
-            f"  of those, {len(reached) - ruled.size} left the feedback rule (rollouts: rescued "
-            f"or improved); the {ruled.size} that follow it throughout: gap median / p90 "
-            f"{np.median(ruled):.2%} / {np.percentile(ruled, 90):.2%}"
+            f"  {label:6s}: verdict agrees {agree}/{len(rows)} ({agree / len(rows):.1%}); "
+            f"false feasible {fp}, false unreachable {fn}"
         )
-    for r in sorted(reached, key=lambda r: r["optimum_cost"] / r["cost"])[: args.worst]:
-        print(
-            f"    start {tuple(round(v, 3) for v in r['start'])}: cost {r['cost']:.3f}, "
-            f"optimum {r['optimum_cost']:.3f} ({r['cost'] / r['optimum_cost'] - 1:+.1%})"
-        )
+    up = sum(r["served"]["verdict"] and not r["table"]["verdict"] for r in rows)
+    down = sum(not r["served"]["verdict"] and r["table"]["verdict"] for r in rows)
+    print(f"  verdicts the polish changed: {up} to feasible, {down} to unreachable")
+    notes: dict[str, int] = {}
     for r in rows:
-        if bool(r["verdict"]) != bool(r["optimum_feasible"]) and args.worst:
-            print(
-                f"    verdict {r['verdict']} vs optimiser {r['optimum_feasible']} at "
-                f"{tuple(round(v, 3) for v in r['start'])}, error {r['error_m']:.4f} m"
-            )
-    print(
-        f"  verdict agrees             {agree}/{len(rows)} ({agree / len(rows):.1%}); "
-        f"table feasible but optimiser not: {false_pos}, optimiser feasible but table not: "
-        f"{false_neg}"
+        if r["note"]:
+            notes[r["note"].split(" (")[0]] = notes.get(r["note"].split(" (")[0], 0) + 1
+    print(f"  polish not kept: {sum(notes.values())} ({notes})")
+    polish_ms = np.array(served_ms[1:]) - np.array(table_ms[1:])
+    timed = [("table path", table_ms[1:]), ("served path (polished)", served_ms[1:])]
+    if not cfg.relative:  # the polish alone was timed: it is the difference
+        timed.append(("polish alone", list(polish_ms)))
+    for label, times in timed:
+        p50, p90, p99 = np.percentile(times, [50, 90, 99])
+        print(f"  time, {label}: p50 {p50:.1f} ms, p90 {p90:.1f} ms, p99 {p99:.1f} ms")
+    worst = sorted(
+        (r for r in rows if r["ref"]["feasible"] and r["served"]["good"]),
+        key=lambda r: r["ref"]["cost"] / r["served"]["cost"],
     )
-    times_ms = []
-    for start, goal in cases[:PLAN_TIMED]:
-        started = time.perf_counter()
-        plan(table, start, goal)  # type: ignore[arg-type]
-        times_ms.append((time.perf_counter() - started) * 1e3)
-    print(
-        f"  time per plan ({len(times_ms)} cases, one process): median "
-        f"{np.median(times_ms):.1f} ms, p90 {np.percentile(times_ms, 90):.1f} ms"
-    )
+    for r in worst[: args.worst]:
+        print(
+            f"    {tuple(round(v, 3) for v in r['start'])} goal {r['goal']}: served "
+            f"{r['served']['cost']:.4f}, table {r['table']['cost']:.4f}, reference "
+            f"{r['ref']['cost']:.4f}"
+        )
+
+
+def _controls_of(table: Any, start: tuple[float, ...], goal: Any) -> np.ndarray:
+    path = plan(table, start, goal)
+    return np.column_stack([path.theta_dot, path.phi_dot])
 
 
 if __name__ == "__main__":

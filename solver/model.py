@@ -11,14 +11,16 @@ Stage cost ``L = dt*(theta_dot^2 + w*phi_dot^2)`` with ``w = (gear_pendulum/gear
 (eq. 14-15, 19); motor speeds ``omega = gear * rate`` (eq. 13), so the energy is
 ``gear_shaft^2 * J``.
 
-Every function here is compiled by numba and shared by the backup kernel and all rollouts:
-this is the one implementation of the dynamics (SPEC §7).
+Every function here but ``symbolic_step`` is compiled by numba and shared by the backup kernel
+and all rollouts: this is the one implementation of the dynamics (SPEC §7). ``symbolic_step``
+is the same step on CasADi expressions, for the polish's exact derivatives; a test holds the
+two together.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numba
 
@@ -162,3 +164,19 @@ def terminal_penalty(x, y, p):
     dx = x - p.goal_x_m
     dy = y - p.goal_y_m
     return p.terminal_penalty * (dx * dx + dy * dy)
+
+
+def symbolic_step(
+    x: Any, y: Any, psi: Any, phi: Any, theta_dot: Any, phi_dot: Any, p: Problem
+) -> Any:
+    """``step`` on CasADi expressions (eq. 10-11, the same lines with CasADi's cos and sin), so
+    that the polish's optimiser differentiates the model exactly; ``tests/test_model.py``
+    checks that the two agree to rounding."""
+    from casadi import cos, sin
+
+    rdt = p.radius_m * p.dt_s
+    x1 = x + rdt * (-theta_dot * cos(phi) * sin(psi) + phi_dot * cos(psi))
+    y1 = y + rdt * (theta_dot * cos(phi) * cos(psi) + phi_dot * sin(psi))
+    psi1 = psi - p.dt_s * theta_dot * sin(phi)
+    phi1 = phi + p.dt_s * phi_dot
+    return x1, y1, psi1, phi1

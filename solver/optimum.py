@@ -3,16 +3,19 @@
 Decision variables: the N controls, continuous within their bounds. Objective: eq. 19.
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly
 on the goal. For a relative table only phi is bounded: no box, a periodic heading (its goal is
-the origin of the frame the start is given in). Solved by SciPy's SLSQP from several initial
-guesses (seeded random ones, a few constant ones, and any warm starts the caller gives), best
-feasible kept. Needs SciPy (a dev dependency); used by the tests and the accuracy benchmark,
-never by builds or the service.
+the origin of the frame the start is given in). Solved as a multiple-shooting program (the
+states are variables too, the model an equality per stage) by IPOPT, from cold initial
+guesses only (constant, straight to the goal, seeded random; never from a plan under test),
+each result replayed by this module's own model and the best feasible kept. The model is
+written out again here, apart from ``solver.model``, which it checks. Used by the tests and
+the accuracy benchmark, never by builds or the service.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -74,95 +77,132 @@ def _propagate(start, u, rdt, dt_s):
     return states, sens
 
 
+def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[float, float]:
+    """A plan checked by this module's own model: the distance (m) from its last position to
+    the goal, and its largest bound violation (m or rad; the states' bounds as the optimum's,
+    the controls' too), 0 when every state and control is inside."""
+    u = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
+    states, _ = _trajectory(cfg, start, u)
+    lo, hi, bounded = _state_bounds(cfg)
+    s = states[1:, bounded]
+    (td_b, pd_b) = cfg.control_bounds
+    over = [
+        np.max(lo - s), np.max(s - hi),
+        np.max(td_b.lo - u[:, 0]), np.max(u[:, 0] - td_b.hi),
+        np.max(pd_b.lo - u[:, 1]), np.max(u[:, 1] - pd_b.hi),
+    ]  # fmt: skip
+    error = float(np.hypot(*(states[-1, :2] - np.array(cfg.goal))))
+    return error, float(max(0.0, *over))
+
+
+def _state_bounds(cfg: Config) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The bounded state axes (a relative table: only phi) and their bounds, widened by the
+    model's tolerance (``solver.model.violation``)."""
+    bounded = [3] if cfg.relative else [0, 1, 2, 3]
+    b = [cfg.state_bounds[i] for i in bounded]
+    lo = np.array([v.lo - BOUND_TOLERANCE * v.width for v in b])
+    hi = np.array([v.hi + BOUND_TOLERANCE * v.width for v in b])
+    return lo, hi, bounded
+
+
+def initial_guesses(cfg: Config, start: Sequence[float], count: int, seed: int) -> list[np.ndarray]:
+    """``count`` cold initial guesses (N, 2), none from any plan: three constant rates, the
+    straight line to the goal (each stage the control that covers an equal share of what is
+    left, by the inverse of the displacement's matrix), and seeded uniform random ones."""
+    n = cfg.stages
+    td_b, pd_b = cfg.control_bounds
+    guesses = [np.tile([td, 0.0], (n, 1)) for td in np.linspace(td_b.lo, td_b.hi, 4)[1:]]
+    straight = np.zeros((n, 2))
+    state: Any = np.asarray(start, dtype=np.float64)
+    rdt = cfg.radius_m * cfg.dt_s
+    for k in range(n):
+        x, y, psi, phi = state
+        dx, dy = (cfg.goal[0] - x) / (rdt * (n - k)), (cfg.goal[1] - y) / (rdt * (n - k))
+        td = (-np.sin(psi) * dx + np.cos(psi) * dy) / np.cos(phi)
+        pd = np.cos(psi) * dx + np.sin(psi) * dy
+        straight[k] = np.clip(td, td_b.lo, td_b.hi), np.clip(pd, pd_b.lo, pd_b.hi)
+        state = _trajectory(cfg, state, straight[k : k + 1])[0][-1]
+    guesses.append(straight)
+    rng = np.random.default_rng(seed)
+    while len(guesses) < count:
+        guesses.append(
+            np.column_stack([rng.uniform(td_b.lo, td_b.hi, n), rng.uniform(pd_b.lo, pd_b.hi, n)])
+        )
+    return guesses[:count]
+
+
 def optimum(
     cfg: Config,
     start: Sequence[float],
-    guesses: int = 8,
+    guesses: int = 16,
     seed: int = 0,
-    warm_starts: Sequence[np.ndarray] = (),
-    max_iterations: int = 300,
+    max_iterations: int = 500,
 ) -> Optimum:
-    """Best feasible solution of the nonlinear program from ``start`` (module docstring)."""
-    from scipy.optimize import minimize
+    """Best feasible solution of the nonlinear program from ``start`` (module docstring), from
+    ``guesses`` cold initial guesses (``initial_guesses``), each checked by ``replay``."""
+    solver, lbx, ubx = _multiple_shooting(cfg, max_iterations)
+    n = cfg.stages
+    best: Optimum | None = None
+    for u0 in initial_guesses(cfg, start, guesses, seed):
+        states, _ = _trajectory(cfg, start, u0)
+        found = solver(
+            x0=np.concatenate([u0.ravel(), states[1:].ravel()]), p=list(start),
+            lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0,
+        )  # fmt: skip
+        z = np.asarray(found["x"]).ravel()
+        u = np.clip(
+            z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2)
+        )
+        error, over = replay(cfg, start, u)
+        cost = float(cfg.dt_s * np.sum(u[:, 0] ** 2 + cfg.phi_dot_weight * u[:, 1] ** 2))
+        feasible = error <= FEASIBILITY_TOLERANCE and over <= FEASIBILITY_TOLERANCE
+        if feasible and (best is None or cost < best.cost):
+            best = Optimum(True, cost, u, guesses)
+    if best is None:
+        return Optimum(False, float("inf"), np.zeros((n, 2)), guesses)
+    return best
+
+
+def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """IPOPT on the multiple-shooting program: the N controls and the N states after the start
+    are the variables, the model (written out here with CasADi) an equality per stage, every
+    bound a variable bound, the last position fixed on the goal. Returns the solver and the
+    variables' bounds."""
+    import casadi as ca
 
     n = cfg.stages
-    (td_b, pd_b) = cfg.control_bounds
-    # the model's bounds hold to BOUND_TOLERANCE of their width (solver.model.violation)
-    bounded = [3] if cfg.relative else [0, 1, 2, 3]
-    lo = np.array(
-        [cfg.state_bounds[i].lo - BOUND_TOLERANCE * cfg.state_bounds[i].width for i in bounded]
-    )
-    hi = np.array(
-        [cfg.state_bounds[i].hi + BOUND_TOLERANCE * cfg.state_bounds[i].width for i in bounded]
-    )
-    goal = np.array(cfg.goal)
-    w = cfg.phi_dot_weight
-
-    def objective(z: np.ndarray) -> float:
-        u = z.reshape(n, 2)
-        return float(cfg.dt_s * np.sum(u[:, 0] ** 2 + w * u[:, 1] ** 2))
-
-    def gradient(z: np.ndarray) -> np.ndarray:
-        u = z.reshape(n, 2)
-        return (2 * cfg.dt_s * np.stack([u[:, 0], w * u[:, 1]], axis=1)).reshape(-1)
-
-    memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-    def trajectory(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = z.tobytes()
-        if key not in memo:
-            memo.clear()
-            memo[key] = _trajectory(cfg, start, z.reshape(n, 2))
-        return memo[key]
-
-    def terminal(z: np.ndarray) -> np.ndarray:
-        return trajectory(z)[0][-1, :2] - goal
-
-    def terminal_jac(z: np.ndarray) -> np.ndarray:
-        return trajectory(z)[1][-1, :2]
-
-    def inside(z: np.ndarray) -> np.ndarray:
-        s = trajectory(z)[0][1:, bounded]
-        return np.concatenate([(s - lo).ravel(), (hi - s).ravel()])
-
-    def inside_jac(z: np.ndarray) -> np.ndarray:
-        d = trajectory(z)[1][1:, bounded].reshape(-1, 2 * n)
-        return np.concatenate([d, -d])
-
-    rng = np.random.default_rng(seed)
-    initial = [np.asarray(u, dtype=float).reshape(-1) for u in warm_starts]
-    for td in np.linspace(td_b.lo, td_b.hi, 4)[1:]:
-        initial.append(np.tile([td, 0.0], n))
-    while len(initial) < guesses + len(warm_starts):
-        initial.append(
-            np.column_stack(
-                [rng.uniform(td_b.lo, td_b.hi, n), rng.uniform(pd_b.lo, pd_b.hi, n)]
-            ).reshape(-1)
+    rdt, dt, w = cfg.radius_m * cfg.dt_s, cfg.dt_s, cfg.phi_dot_weight
+    u, s, start = ca.SX.sym("u", n, 2), ca.SX.sym("s", n, 4), ca.SX.sym("start", 4)
+    cost: Any = 0
+    defects = []
+    previous = start.T
+    for k in range(n):
+        x, y, psi, phi = (previous[i] for i in range(4))
+        td, pd = u[k, 0], u[k, 1]
+        following = ca.horzcat(
+            x + rdt * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
+            y + rdt * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
+            psi - dt * td * ca.sin(phi),
+            phi + dt * pd,
         )
-    bounds = [(td_b.lo, td_b.hi), (pd_b.lo, pd_b.hi)] * n
-    constraints = [
-        {"type": "eq", "fun": terminal, "jac": terminal_jac},
-        {"type": "ineq", "fun": inside, "jac": inside_jac},
-    ]
-
-    best: Optimum | None = None
-
-    def keep(z: np.ndarray) -> None:
-        nonlocal best
-        violation = max(np.abs(terminal(z)).max(), max(0.0, -inside(z).min()))
-        if violation <= FEASIBILITY_TOLERANCE and (best is None or objective(z) < best.cost):
-            best = Optimum(True, objective(z), z.reshape(n, 2), len(initial))
-
-    lower, upper = [b[0] for b in bounds], [b[1] for b in bounds]
-    for index, z0 in enumerate(initial):
-        z0 = np.clip(z0, lower, upper)
-        if index < len(warm_starts):  # a feasible warm start is a solution in its own right
-            keep(z0)
-        result = minimize(
-            objective, z0, jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
-            options={"maxiter": max_iterations, "ftol": 1e-12},
-        )  # fmt: skip
-        keep(result.x)
-    if best is None:
-        return Optimum(False, float("inf"), np.zeros((n, 2)), len(initial))
-    return best
+        defects.append((s[k, :] - following).T)
+        cost += dt * (td**2 + w * pd**2)
+        previous = s[k, :]
+    variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1))
+    solver = ca.nlpsol(
+        "reference", "ipopt",
+        {"x": variables, "p": start, "f": cost, "g": ca.vertcat(*defects)},
+        {
+            "print_time": False, "error_on_fail": False, "ipopt.print_level": 0,
+            "ipopt.sb": "yes", "ipopt.tol": 1e-10, "ipopt.max_iter": max_iterations,
+        },
+    )  # fmt: skip
+    td_b, pd_b = cfg.control_bounds
+    lo_s = np.full((n, 4), -np.inf)
+    hi_s = np.full((n, 4), np.inf)
+    lo, hi, bounded = _state_bounds(cfg)
+    lo_s[:, bounded], hi_s[:, bounded] = lo, hi
+    lo_s[-1, :2] = hi_s[-1, :2] = cfg.goal
+    lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel()])
+    ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel()])
+    return solver, lbx, ubx

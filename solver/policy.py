@@ -38,7 +38,10 @@ from solver.model import (
 )
 from solver.table import Table
 
-METHODS = ("nearest", "interpolated", "reoptimised")
+# What ``control_at`` reads from a table; ``refined`` (the first control of the polished plan
+# from the state) is planned by ``solver.relative.control_toward``.
+TABLE_METHODS = ("nearest", "interpolated", "reoptimised")
+METHODS = (*TABLE_METHODS, "refined")
 
 
 @dataclass(frozen=True)
@@ -488,8 +491,8 @@ def control_at(
     if not 0 <= stage <= cfg.stages - 1:
         raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
     cfg.check_state(state, stage)
-    if method not in METHODS:
-        raise InputError("method", f"method={method!r} must be one of {', '.join(METHODS)}")
+    if method not in TABLE_METHODS:
+        raise InputError("method", f"method={method!r} must be one of {', '.join(TABLE_METHODS)}")
     x, y, psi, phi = state
     if method == "reoptimised":
         td, pd, cost, v = reoptimised(table, stage, state)

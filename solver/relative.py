@@ -24,7 +24,8 @@ from dataclasses import replace
 
 from solver.config import InputError
 from solver.policy import Control, control_at
-from solver.rollout import Path, State, improved, rollout
+from solver.polish import polished
+from solver.rollout import Path, State, improvable, improved, rollout
 from solver.table import Table
 
 Goal = tuple[float, float]
@@ -40,7 +41,17 @@ def rotations(table: Table, start: State) -> list[float]:
 
 def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[float, Path]:
     """The rotation ``a`` of the world into the table's frame for a request, and the table-frame
-    closed-loop path from ``start`` at ``stage`` under it.
+    closed-loop path from ``start`` at ``stage`` under it (``rotation_candidates``' first)."""
+    a, paths = rotation_candidates(table, start, goal, stage)
+    return a, paths[0]
+
+
+def rotation_candidates(
+    table: Table, start: State, goal: Goal, stage: int = 0
+) -> tuple[float, list[Path]]:
+    """The rotation ``a`` of the world into the table's frame for a request, and table-frame
+    closed-loop paths from ``start`` at ``stage`` under it: the answer first, then the
+    feedback rule's path it was improved from (the polish's candidates).
 
     The model is exactly rotation-invariant but the table's interpolation is not, so each
     candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
@@ -67,14 +78,14 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
         candidates, key=lambda c: (not c[1].good, c[1].cost if c[1].good else c[1].terminal_error)
     )
     if path.good:
-        return a, improved(table, path)
+        return a, [improved(table, path), path]
     for a_rescued, rule in candidates:
         if rule.feasible:  # the first frame whose start the table deems feasible
             rescued = improved(table, rule)
             if rescued.good:
-                return a_rescued, rescued
+                return a_rescued, [rescued, rule]
             break
-    return a, path
+    return a, [path]
 
 
 def to_table_frame(state: State, goal: Goal, a: float) -> State:
@@ -89,6 +100,14 @@ def to_world(state: State, goal: Goal, a: float) -> State:
     c, s = math.cos(a), math.sin(a)
     x, y = state[0], state[1]
     return (goal[0] + c * x + s * y, goal[1] - s * x + c * y, state[2] - a, state[3])
+
+
+def _candidates(table: Table, start: State, stage: int) -> list[Path]:
+    """A workspace table's closed loops from ``start`` at ``stage`` for the polish: the table's
+    answer (the feedback rule's path improved by rollouts where they apply) first, then the
+    rule's own path if it differs."""
+    rule = rollout(table, start, "closed_loop", stage, improve=False)
+    return [improved(table, rule), rule] if improvable(table, rule) else [rule]
 
 
 def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal | None:
@@ -123,18 +142,24 @@ def plan(
     goal: Goal | None = None,
     mode: str = "closed_loop",
     improve: bool = True,
+    refine: bool = True,
 ) -> Path:
     """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
     coordinates, with the answer's states, start and goal in world coordinates; on a workspace
     table to its fixed goal (``goal`` omitted or equal to it), without rollouts if not
-    ``improve``. ``InputError`` on bad input, a start beyond a relative table's range
-    included."""
+    ``improve``. A closed loop is polished (``solver.polish``) if ``refine``. ``InputError`` on
+    bad input, a start beyond a relative table's range included."""
     world_goal = _checked(table, start, goal, 0)
     if world_goal is None:
-        return rollout(table, start, mode, improve=improve)
-    a, path = rotation(table, start, world_goal)
+        if not (refine and mode == "closed_loop"):
+            return rollout(table, start, mode, improve=improve)
+        return polished(table, _candidates(table, start, 0))
+    a, paths = rotation_candidates(table, start, world_goal)
+    path = paths[0]
     if mode != "closed_loop":
         path = rollout(table, to_table_frame(start, world_goal, a), mode)
+    elif refine:
+        path = polished(table, paths)
     world = [
         to_world(s, world_goal, a) for s in zip(path.x, path.y, path.psi, path.phi, strict=True)
     ]
@@ -152,12 +177,20 @@ def plan(
 def control_toward(
     table: Table, state: State, stage: int, method: str, goal: Goal | None = None
 ) -> Control:
-    """The control at ``state`` and ``stage`` by ``method`` (``solver.policy.control_at``): on
-    a workspace table toward its fixed goal; on a relative table toward a world ``goal``, in
-    the frame that ``rotation`` picks from there, and for ``reoptimised`` the first control of
-    the plan from this state (with the plan's cost when it reaches; controls are the same in
-    every frame)."""
+    """The control at ``state`` and ``stage`` by ``method``: on a workspace table toward its
+    fixed goal; on a relative table toward a world ``goal``, in the frame that ``rotation``
+    picks from there, and for ``reoptimised`` the first control of the plan from this state
+    (with the plan's cost when it reaches; controls are the same in every frame). ``refined``
+    is the first control of the polished plan from this state over the remaining stages
+    (receding horizon), with its cost; the other methods are ``solver.policy.control_at``'s."""
     world_goal = _checked(table, state, goal, stage)
+    if method == "refined":
+        if world_goal is None:
+            path = polished(table, _candidates(table, state, stage))
+        else:
+            path = polished(table, rotation_candidates(table, state, world_goal, stage)[1])
+        cost = path.cost if path.good else math.inf
+        return Control(stage, path.theta_dot[0], path.phi_dot[0], cost, path.good, method)
     if world_goal is None:
         return control_at(table, state, stage, method)
     a, path = rotation(table, state, world_goal, stage)

@@ -66,7 +66,11 @@ class Path:
     reached: bool
     feasible: bool
     admissible: bool
-    deviates_at: int | None = None  # closed loop: the first stage where it left the rule
+    deviates_at: int | None = None  # closed loop: where the (table's) path first left the rule
+    refined: bool = False  # polished by solver.polish
+    table_cost: float | None = None  # the table's path's cost, where a polish was tried
+    optimality: dict[str, Any] | None = None  # the polish's convergence, where one was tried
+    refine_note: str | None = None  # why a tried polish was not kept
 
     @property
     def good(self) -> bool:
@@ -208,6 +212,15 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
             states = list(zip(best.x, best.y, best.psi, best.phi, strict=True))
             controls = list(zip(best.theta_dot, best.phi_dot, strict=True))
     return best
+
+
+def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> Path:
+    """``path`` with ``controls`` applied from its start instead, re-simulated by the model and
+    re-checked (reached, admissible)."""
+    first = table.cfg.stages - len(path.theta_dot)
+    start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
+    states = _apply(table, start, controls)
+    return _path(table, path.mode, start, first, states, controls, path.feasible, path.deviates_at)
 
 
 def _grid(

@@ -142,6 +142,8 @@ def coarse_relative_config(name: str) -> Config:
 # On ``small_exact_table`` the feedback rule alone leaves the box from here, though the table
 # says the goal is reachable: the closed loop is rescued.
 RESCUED_START = (0.76, 0.5, 0.09, 0.3)
+# On ``small_exact_table`` the table's path from here is a detour, 2.5 times the optimum's cost.
+DETOUR_START = (0.15, 0.93, -1.35, -0.39)
 
 
 @pytest.fixture(scope="session")

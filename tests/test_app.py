@@ -16,9 +16,10 @@ from app.main import RequestRoute, create_app
 from app.settings import Settings
 from solver.build import build_table
 from solver.policy import control_at
+from solver.relative import plan
 from solver.rollout import rollout
 from solver.table import Table, open_table
-from tests.conftest import RESCUED_START, small_config
+from tests.conftest import DETOUR_START, RESCUED_START, small_config
 
 MAX_BATCH = 8
 
@@ -157,7 +158,7 @@ def test_unreachable_state_is_200_infeasible(client: TestClient) -> None:
         ("x=abc&y=0&psi=0", "x", "valid number"),
         ("y=0&psi=0", "x", "Field required"),
         ("x=0&y=0&psi=0&stage=1.5", "stage", "valid integer"),
-        ("x=0&y=0&psi=0&method=best", "method", "'nearest', 'interpolated' or 'reoptimised'"),
+        ("x=0&y=0&psi=0&method=best", "method", "'interpolated', 'reoptimised' or 'refined'"),
     ],
 )
 def test_control_bad_input_is_422(client: TestClient, query: str, field: str, message: str) -> None:
@@ -214,16 +215,42 @@ def test_path_is_the_solvers_rollout(client: TestClient, table: Table, mode: str
     response = client.post("/v1/tables/small_exact/path", json={"start": start, "mode": mode})
     assert response.status_code == 200
     body = response.json()
-    expected = rollout(table, (0.1, 0.05, 0.2, 0.0), mode).to_dict("small_exact")
+    expected = plan(table, (0.1, 0.05, 0.2, 0.0), mode=mode).to_dict("small_exact")
     assert body == json.loads(json.dumps(expected))  # floats survive JSON exactly
     assert len(body["t"]) == 11 and len(body["theta_dot"]) == 10
+    assert body["refined"] is (mode == "closed_loop")
+
+
+def test_a_polished_path_says_what_it_was(client: TestClient, table: Table) -> None:
+    """By default a closed loop is the table's path polished: ``refined``, the table path's
+    cost, the polish's convergence; ``refine: false`` gives the table's path itself."""
+    start = dict(zip(["x", "y", "psi", "phi"], DETOUR_START, strict=True))
+    url = "/v1/tables/small_exact/path"
+    served = client.post(url, json={"start": start}).json()
+    table_path = client.post(url, json={"start": start, "refine": False}).json()
+    assert served["refined"] is True and served["reached"] and served["admissible"]
+    assert served["table_cost"] == pytest.approx(table_path["cost"])
+    assert served["cost"] < 0.5 * table_path["cost"]  # the detour is gone
+    assert served["optimality"]["converged"] is True
+    assert served["optimality"]["kkt_residual"] < 1e-6
+    assert served["optimality"]["max_violation"] < 1e-8
+    assert table_path["refined"] is False and table_path["optimality"] is None
+    assert table_path == json.loads(json.dumps(rollout(table, DETOUR_START).to_dict("small_exact")))
+    refined = client.get(
+        "/v1/tables/small_exact/control", params={**start, "method": "refined"}
+    ).json()
+    assert (refined["theta_dot"], refined["phi_dot"]) == (
+        served["theta_dot"][0],
+        served["phi_dot"][0],
+    )
+    assert refined["cost_to_go"] == pytest.approx(served["cost"])
 
 
 def test_a_rescued_path_is_the_solvers(client: TestClient, table: Table) -> None:
-    """The feedback rule alone does not reach from here: the service's answer is the rescued
-    rollout (computed off the event loop), not the rule's path."""
+    """The feedback rule alone does not reach from here: the service's table path is the
+    rescued rollout (computed off the event loop), not the rule's path."""
     start = dict(zip(["x", "y", "psi", "phi"], RESCUED_START, strict=True))
-    body = client.post("/v1/tables/small_exact/path", json={"start": start}).json()
+    body = client.post("/v1/tables/small_exact/path", json={"start": start, "refine": False}).json()
     expected = rollout(table, RESCUED_START)
     assert expected.deviates_at is not None and expected.reached and expected.admissible
     assert body == json.loads(json.dumps(expected.to_dict("small_exact")))

@@ -125,9 +125,9 @@ def test_the_chosen_rotation_is_the_cheapest_reaching_candidate(table: Table) ->
 
 
 def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
-    """Seeded pairs within range on the coarse test table: the closed loop reaches most of them,
-    its cost never beats the nonlinear program's (warm-started from it) and stays within a
-    factor of it; the optimum is computed in the goal's frame with no box."""
+    """Seeded pairs within range on the coarse test table: the served (polished) plan reaches
+    every pair that the cold reference reaches, at its cost (signed gap within 0.1 %); the
+    reference solves the goal's frame with no box, from cold guesses only."""
     rng = np.random.default_rng(3)
     reachable, reached, gaps = 0, 0, []
     for _ in range(5):
@@ -140,16 +140,14 @@ def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
             0.0,
         )
         path = plan(table, start, goal)  # type: ignore[arg-type]
-        warm = [np.column_stack([path.theta_dot, path.phi_dot])]
-        frame_start = to_table_frame(start, goal, 0.0)  # type: ignore[arg-type]
-        best = optimum(table.cfg, frame_start, guesses=2, warm_starts=warm, max_iterations=60)
+        frame_start = (start[0] - goal[0], start[1] - goal[1], start[2], start[3])
+        best = optimum(table.cfg, frame_start, guesses=16)
         reachable += best.feasible
-        if best.feasible and path.reached and path.admissible:
+        if best.feasible and path.good:
             reached += 1
-            assert best.cost <= path.cost + 1e-9
             gaps.append(path.cost / best.cost - 1)
-    assert reachable >= 4 and reached >= reachable - 1
-    assert float(np.median(gaps)) < 0.6
+    assert reachable >= 4 and reached == reachable
+    assert max(gaps) < 1e-3, gaps  # a negative gap: the reference missed the optimum
 
 
 def test_request_errors_name_the_field(table: Table) -> None:
@@ -182,7 +180,7 @@ def test_a_rescued_plan_gives_its_first_control(table: Table) -> None:
     """No frame's feedback rule reaches from here; the plan is rescued at stage 0, and the
     control toward the goal is the rescued plan's, not the rule's."""
     start = (-0.5, -0.87, 2.77, -0.43)
-    path = plan(table, start, GOAL)
+    path = plan(table, start, GOAL, refine=False)
     assert path.reached and path.admissible and path.deviates_at == 0
     c = control_toward(table, start, 0, "reoptimised", GOAL)
     assert (c.theta_dot, c.phi_dot) == (path.theta_dot[0], path.phi_dot[0])
@@ -254,8 +252,8 @@ def test_service_controls_toward_a_goal(client: TestClient, table: Table) -> Non
     direct = control_toward(table, START, 0, "reoptimised", GOAL)
     assert got["theta_dot"] == pytest.approx(direct.theta_dot)
     assert got["phi_dot"] == pytest.approx(direct.phi_dot)
-    # the first control of the plan from here
-    assert got["theta_dot"] == pytest.approx(plan(table, START, GOAL).theta_dot[0])
+    # the first control of the table's plan from here
+    assert got["theta_dot"] == pytest.approx(plan(table, START, GOAL, refine=False).theta_dot[0])
     batch = {"states": [list(START)] * 2, "goal": {"x": GOAL[0], "y": GOAL[1]}}
     columns = client.post("/v1/tables/rel/controls", json=batch).json()
     assert columns["theta_dot"] == pytest.approx([direct.theta_dot] * 2)
@@ -320,14 +318,19 @@ def test_planning_runs_off_the_event_loop(
         assert slow.result(timeout=10).status_code == 200
 
 
-def test_following_the_controls_does_as_well_as_the_plan(table: Table) -> None:
+@pytest.mark.parametrize("method", ["reoptimised", "refined"])
+def test_following_the_controls_does_as_well_as_the_plan(table: Table, method: str) -> None:
     """A client that asks for the control at every stage re-plans each time (README): it
-    reaches the goal at no more cost than the plan from the start."""
-    planned = plan(table, START, GOAL)
+    reaches the goal at no more cost than the table's plan from the start (``reoptimised``),
+    or at the polished plan's cost (``refined``: the optimum, whatever stage it is asked at)."""
+    planned = plan(table, START, GOAL, refine=method == "refined")
     state, cost = START, 0.0
     for k in range(table.cfg.stages):
-        c = control_toward(table, state, k, "reoptimised", GOAL)
+        c = control_toward(table, state, k, method, GOAL)
         state = reference_step(table.cfg, *state, c.theta_dot, c.phi_dot)
         cost += table.cfg.dt_s * (c.theta_dot**2 + table.cfg.phi_dot_weight * c.phi_dot**2)
     assert math.dist(state[:2], GOAL) <= table.cfg.goal_tolerance_m
-    assert cost <= planned.cost + 1e-9
+    if method == "refined":
+        assert planned.refined and cost == pytest.approx(planned.cost, rel=1e-6)
+    else:
+        assert cost <= planned.cost + 1e-9

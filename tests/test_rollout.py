@@ -216,8 +216,8 @@ def test_interpolated_control_at_a_node_is_the_stored_one(small_exact_table: Tab
 
 
 def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
-    """Seeded random starts: whatever the closed loop reaches, the optimiser reaches no dearer,
-    and on this coarse 21x21x15x9 table the median gap stays under 10 %."""
+    """Seeded random starts: whatever the table's closed loop reaches, the cold reference
+    reaches too, and on this coarse 21x21x15x9 table the median signed gap stays under 10 %."""
     cfg = small_exact_table.cfg
     rng = np.random.default_rng(7)
     gaps = []
@@ -225,13 +225,12 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
         start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
         start = (start[0] * 0.5, start[1] * 0.5, start[2] * 0.5, start[3])  # mostly reachable
         path = rollout(small_exact_table, start)
-        warm = np.column_stack([path.theta_dot, path.phi_dot])
-        best = optimum(cfg, start, guesses=4, warm_starts=[warm] if path.reached else [])
-        if path.reached:  # then the start is feasible, and the optimum is no dearer
-            assert path.feasible and best.feasible and best.cost <= path.cost * (1 + 1e-9)
+        if path.good:
+            best = optimum(cfg, start, guesses=16)
+            assert path.feasible and best.feasible
             gaps.append(path.cost / best.cost - 1)
     assert len(gaps) >= 4
-    assert float(np.median(gaps)) < 0.10
+    assert -0.01 < float(np.median(gaps)) < 0.10
 
 
 @pytest.mark.parametrize(

@@ -79,8 +79,17 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         assert page.locator("#end-point").inner_text() == "(1.0000, 1.0000)"
         assert page.locator("#status").inner_text().startswith("reached")
         assert page.locator("#start-point").inner_text().endswith("psi 0.000")
+        assert page.evaluate("document.body.dataset.refined") == "true"
+        assert page.locator("#cost").inner_text().endswith("(polished)")
+        table_cost = float(page.locator("#table-cost").inner_text())
+        assert table_cost >= float(page.locator("#cost").inner_text().split()[0])
         page.screenshot(path=str(tmp_path / "viewer.png"))
         assert (tmp_path / "viewer.png").stat().st_size > 10_000
+        page.check("#show-table-path")  # the table's path drawn too: the picture changes
+        page.screenshot(path=str(tmp_path / "with-table-path.png"))
+        assert (tmp_path / "with-table-path.png").read_bytes() != (
+            tmp_path / "viewer.png"
+        ).read_bytes()
 
         # facing away with the pendulum at its bound: unreachable, and said so
         page.fill("#phi", "0.5")
@@ -120,6 +129,10 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         )
         assert "beyond the table's range of 0.6 m" in page.locator("#status").inner_text()
         browser.close()
-    assert errors == [
-        "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
-    ]
+    assert (
+        errors
+        == [  # the polished path's request and the table path's
+            "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
+        ]
+        * 2
+    )

@@ -1,6 +1,7 @@
 // sphere-dp viewer: pick a table, press on the plane for a start, drag for its heading psi;
-// the closed-loop path (and, for paper-mode tables, the open-loop and grid paths) come from
-// POST /v1/tables/{name}/path, the cost-to-go picture from POST /v1/tables/{name}/controls.
+// the closed-loop path, polished (and, on a toggle, the table's own path before the polish; for
+// paper-mode tables the open-loop and grid paths too) come from POST /v1/tables/{name}/path,
+// the cost-to-go picture from POST /v1/tables/{name}/controls.
 // A relative table serves any goal: "click sets goal" moves it (world coordinates), the dashed
 // circle is the table's range around it.
 "use strict";
@@ -8,7 +9,7 @@
 const $ = (id) => document.getElementById(id);
 const plane = $("plane");
 const ctx = plane.getContext("2d");
-const COLORS = { closed_loop: "#1f6feb", open_loop: "#d1242f", grid: "#2da44e" };
+const COLORS = { closed_loop: "#1f6feb", table: "#8250df", open_loop: "#d1242f", grid: "#2da44e" };
 const COST_CELLS = 24;
 
 let tables = [];
@@ -98,7 +99,8 @@ function draw() {
     ctx.strokeRect(ax, ay, bx - ax, by - ay);
   }
   ctx.setLineDash([]);
-  for (const mode of ["grid", "open_loop", "closed_loop"]) {
+  const shown = ["grid", "open_loop", ...($("show-table-path").checked ? ["table"] : []), "closed_loop"];
+  for (const mode of shown) {
     if (paths[mode]) drawPath(paths[mode], COLORS[mode], mode !== "closed_loop");
   }
   drawGoal();
@@ -213,7 +215,9 @@ function report(path) {
   $("goal-point").textContent = `(${fmt(goal.x)}, ${fmt(goal.y)})`;
   $("end-point").textContent = `(${fmt(path.x.at(-1))}, ${fmt(path.y.at(-1))})`;
   $("terminal-error").textContent = `${fmt(path.terminal_error * 1000, 3)} mm`;
-  $("cost").textContent = fmt(path.cost);
+  $("cost").textContent = fmt(path.cost) + (path.refined ? " (polished)" : "");
+  $("table-cost").textContent = paths.table ? fmt(paths.table.cost) : "–";
+  document.body.dataset.refined = String(path.refined);
   $("energy").textContent = fmt(path.energy, 2);
   $("path-points").textContent = String(path.x.length);
   document.body.dataset.pathPoints = String(path.x.length);
@@ -263,12 +267,11 @@ async function requestPaths() {
   const modes = meta.mode === "paper" ? ["closed_loop", "open_loop", "grid"] : ["closed_loop"];
   setStatus("planning…", "");
   try {
-    const results = await Promise.all(
-      modes.map((mode) =>
-        post(`/v1/tables/${meta.name}/path`, meta.kind === "relative" ? { start, goal, mode } : { start, mode }),
-      ),
-    );
+    const request = (mode, refine) =>
+      post(`/v1/tables/${meta.name}/path`, { start, mode, refine, ...(meta.kind === "relative" ? { goal } : {}) });
+    const results = await Promise.all([...modes.map((mode) => request(mode, true)), request("closed_loop", false)]);
     paths = Object.fromEntries(modes.map((mode, i) => [mode, results[i]]));
+    paths.table = results.at(-1);
     document.body.dataset.paths = String(modes.length);
     await loadCostMap(start.psi);
     report(paths.closed_loop);
@@ -327,6 +330,7 @@ window.addEventListener("mouseup", () => {
 });
 
 $("table").addEventListener("change", selectTable);
+$("show-table-path").addEventListener("change", draw);
 $("show-cost").addEventListener("change", async () => {
   await loadCostMap(start ? start.psi : 0);
   draw();

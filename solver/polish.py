@@ -1,0 +1,189 @@
+"""Polish: the table's plan made locally optimal by a nonlinear program (SPEC §3.4).
+
+The table's path is a point in the right basin (which side of the box, when to swing the
+pendulum, when to turn). From its controls, the same discrete problem is solved locally:
+
+    minimise    J = sum_k dt*(theta_dot_k^2 + w*phi_dot_k^2)               (eq. 19)
+    subject to  s_{k+1} = f(s_k, u_k)                                       (eq. 10-11)
+                every state bound of the table at stages 1..N (box and heading on a workspace
+                table, the grid's extent on a relative one; the pendulum's angle on both),
+                the control bounds, and the last position equal to the goal
+
+over the continuous controls (single shooting: the states are expressions of the controls,
+``solver.model.symbolic_step``). CasADi differentiates it exactly (gradient, Jacobian and the
+Lagrangian's Hessian) and IPOPT, an interior-point method, solves it from the plan;
+``benchmarks/polish.py`` compares it with SLSQP and an SQP on the same plans. The program is
+built once per (problem, horizon), with the start as a parameter.
+
+``polished`` turns a closed-loop ``Path`` into the polished one: the result is re-simulated by
+``solver.model.step`` and re-checked exactly (goal within tolerance, every state and control in
+bounds); a polish that does not converge or fails that check leaves the table's path, with
+``refined: false`` and the reason.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from solver.model import Problem, symbolic_step
+from solver.rollout import Path, State, simulated
+
+# IPOPT's tolerance on the scaled KKT conditions and on the constraints (m, rad), its
+# iteration limit (a warm start converges in ~10-25), and the barrier parameter it restarts
+# from (small: the plan is near the optimum).
+TOLERANCE = 1e-9
+MAX_ITERATIONS = 60
+MU_INIT = 1e-3
+SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass(frozen=True)
+class Polished:
+    """A polish's result: the controls (n, 2) it ended at and how it got there."""
+
+    controls: np.ndarray
+    cost: float
+    converged: bool
+    iterations: int
+    kkt_residual: float
+    max_violation: float
+    status: str
+
+
+class _Program:
+    """The nonlinear program of one (problem, horizon), built once: IPOPT's solver and the
+    KKT residual's function of (controls, start, multipliers)."""
+
+    def __init__(self, p: Problem, n: int) -> None:
+        import casadi as ca
+
+        z, start = ca.SX.sym("u", 2 * n), ca.SX.sym("start", 4)
+        state: Any = tuple(start[i] for i in range(4))
+        bounded = [0, 1, 3] if p.psi_periodic else [0, 1, 2, 3]
+        lo = (p.x_lo, p.y_lo, p.psi_lo, p.phi_lo)
+        hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
+        cost: Any = 0
+        rows: list[Any] = []
+        self.lbg: list[float] = []
+        self.ubg: list[float] = []
+        for k in range(n):
+            td, pd = z[2 * k], z[2 * k + 1]
+            state = symbolic_step(state[0], state[1], state[2], state[3], td, pd, p)
+            cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
+            rows += [state[a] for a in bounded]
+            self.lbg += [lo[a] for a in bounded]
+            self.ubg += [hi[a] for a in bounded]
+        rows += [state[0] - p.goal_x_m, state[1] - p.goal_y_m]
+        self.lbg += [0.0, 0.0]
+        self.ubg += [0.0, 0.0]
+        g = ca.vertcat(*rows)
+        self.lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
+        self.ubx = np.tile([p.theta_dot_hi, p.phi_dot_hi], n)
+        self.nlp = {"x": z, "p": start, "f": cost, "g": g}
+        self.weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], n)  # J = weights . z^2
+        self.solver = ca.nlpsol(
+            "polish",
+            "ipopt",
+            self.nlp,
+            {
+                "print_time": False,
+                "error_on_fail": False,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.tol": TOLERANCE,
+                "ipopt.constr_viol_tol": TOLERANCE,
+                "ipopt.max_iter": MAX_ITERATIONS,
+                "ipopt.mu_init": MU_INIT,
+                "ipopt.bound_relax_factor": 0.0,  # states exactly in bounds, not 1e-8 past
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6,
+            },
+        )
+        self.constraints = ca.Function("constraints", [z, start], [g, ca.jacobian(g, z)])
+        lam_g, lam_x = ca.SX.sym("lam_g", g.shape[0]), ca.SX.sym("lam_x", 2 * n)
+        gradient = ca.gradient(cost, z)
+        stationarity = gradient + ca.mtimes(ca.jacobian(g, z).T, lam_g) + lam_x
+        self.kkt = ca.Function(
+            "kkt",
+            [z, start, lam_g, lam_x],
+            [ca.mmax(ca.fabs(stationarity)) / (1 + ca.mmax(ca.fabs(gradient)))],
+        )
+        self.lock = threading.Lock()  # one IPOPT application per program: one call at a time
+
+    def solve(self, start: State, controls: np.ndarray) -> Polished:
+        z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
+        with self.lock:
+            found = self.solver(
+                x0=z0, p=start, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg
+            )
+            stats = self.solver.stats()
+        z = np.clip(np.asarray(found["x"]).ravel(), self.lbx, self.ubx)
+        g = np.asarray(found["g"]).ravel()
+        violation = float(max(0.0, np.max(np.asarray(self.lbg) - g), np.max(g - self.ubg)))
+        kkt = float(self.kkt(z, start, found["lam_g"], found["lam_x"]))
+        return Polished(
+            controls=z.reshape(-1, 2),
+            cost=float(found["f"]),
+            converged=stats["return_status"] in SUCCESS and violation <= 10 * TOLERANCE,
+            iterations=int(stats["iter_count"]),
+            kkt_residual=kkt,
+            max_violation=violation,
+            status=str(stats["return_status"]),
+        )
+
+
+@functools.cache
+def _program(p: Problem, n: int) -> _Program:
+    return _Program(p, n)
+
+
+def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
+    """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
+    ``controls`` (module docstring), in the table's frame: its goal, its bounds."""
+    return _program(p, len(controls)).solve(start, controls)
+
+
+def polished(table: Any, candidates: list[Path]) -> Path:
+    """The cheapest of ``candidates`` (closed loops from one start in ``table``'s frame, the
+    table's answer first) polished (module docstring) that converges and passes the exact
+    re-check, with the first's cost as ``table_cost``; else the first, with the reason."""
+    first, best = candidates[0], None
+    kept = replace(first, table_cost=first.cost)
+    note = "the polish did not converge"
+    tried: list[list[float]] = []
+    for path in candidates:
+        if path.theta_dot + path.phi_dot in tried:
+            continue
+        tried.append(path.theta_dot + path.phi_dot)
+        start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
+        result = polish(table.problem, start, np.column_stack([path.theta_dot, path.phi_dot]))
+        optimality = {
+            "converged": result.converged,
+            "iterations": result.iterations,
+            "kkt_residual": result.kkt_residual,
+            "max_violation": result.max_violation,
+        }
+        if path is first:
+            kept = replace(first, table_cost=first.cost, optimality=optimality)
+        if not result.converged:
+            note = f"the polish did not converge ({result.status})"
+            continue
+        candidate = simulated(table, path, [(float(a), float(b)) for a, b in result.controls])
+        if not candidate.good:
+            note = "the polished plan failed the exact re-check"
+        elif best is None or candidate.cost < best.cost:
+            best = replace(
+                candidate, refined=True, feasible=True, table_cost=first.cost,
+                optimality=optimality,
+            )  # fmt: skip
+    if best is None:
+        return replace(kept, refined=False, refine_note=note)
+    if first.good and best.cost > first.cost:
+        return replace(kept, refine_note="the polished plan costs more than the table's")
+    return best

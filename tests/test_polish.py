@@ -1,0 +1,117 @@
+"""The polish (solver/polish.py): exact derivatives, polished paths that hold every bound and
+reach when replayed by an independent model, detours made optimal, failures that fall back."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from solver.model import step
+from solver.optimum import optimum, replay
+from solver.polish import _program, polish
+from solver.relative import control_toward, plan
+from solver.rollout import rollout
+from solver.table import Table
+from tests.conftest import DETOUR_START
+
+
+def _numeric_constraints(table: Table, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
+    """The polish's constraint rows computed by ``solver.model.step``: the bounded state
+    components at stages 1..N, then the last position less the goal."""
+    p = table.problem
+    state, rows = start, []
+    for k in range(len(z) // 2):
+        state = step(*state, z[2 * k], z[2 * k + 1], p)
+        rows += [state[0], state[1], state[2], state[3]]
+    rows += [state[0] - p.goal_x_m, state[1] - p.goal_y_m]
+    return np.array(rows)
+
+
+def test_derivatives_agree_with_finite_differences(small_exact_table: Table) -> None:
+    """The program's constraints are the numeric model's, and their Jacobian (CasADi's exact
+    derivative of ``solver.model.symbolic_step``) agrees with central differences of it."""
+    cfg = small_exact_table.cfg
+    program = _program(small_exact_table.problem, cfg.stages)
+    rng = np.random.default_rng(3)
+    start = (0.2, 0.3, 0.4, -0.1)
+    z = np.column_stack(
+        [rng.uniform(0, 1.5, cfg.stages), rng.uniform(-0.7, 0.7, cfg.stages)]
+    ).ravel()
+    values, jacobian = (np.asarray(a) for a in program.constraints(z, start))
+    assert values.ravel() == pytest.approx(
+        _numeric_constraints(small_exact_table, start, z), abs=1e-13
+    )
+    h = 1e-6
+    for j in range(z.size):
+        e = np.zeros_like(z)
+        e[j] = h
+        column = (
+            _numeric_constraints(small_exact_table, start, z + e)
+            - _numeric_constraints(small_exact_table, start, z - e)
+        ) / (2 * h)
+        assert jacobian[:, j] == pytest.approx(column, abs=1e-8)
+
+
+def test_polish_reaches_the_paper_optimum(small_exact_table: Table) -> None:
+    """From the coarse table's path at the paper's start, the polish lands on the goal and on
+    the cold reference's optimum, with a KKT point's residuals."""
+    path = rollout(small_exact_table, (0.0, 0.0, 0.0, 0.0), improve=False)
+    result = polish(
+        small_exact_table.problem,
+        (0.0, 0.0, 0.0, 0.0),
+        np.column_stack([path.theta_dot, path.phi_dot]),
+    )
+    assert result.converged and result.iterations > 0
+    assert result.kkt_residual < 1e-6 and result.max_violation < 1e-8
+    best = optimum(small_exact_table.cfg, (0.0, 0.0, 0.0, 0.0), guesses=16)
+    assert result.cost == pytest.approx(best.cost, rel=1e-6)
+    assert result.cost < path.cost
+
+
+def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Table) -> None:
+    """A start whose table path is a detour (> 5 % over the cold reference) is polished to
+    within 1 % of it, and the polished controls, replayed by the reference's own model, reach
+    the goal within 1 mm with every state and control in bounds."""
+    cfg = small_exact_table.cfg
+    table_path = plan(small_exact_table, DETOUR_START, refine=False)
+    served = plan(small_exact_table, DETOUR_START)
+    best = optimum(cfg, DETOUR_START, guesses=16)
+    assert best.feasible and table_path.good
+    assert table_path.cost > 1.05 * best.cost  # the detour this test is about
+    assert served.refined and served.good and served.feasible
+    assert served.table_cost == pytest.approx(table_path.cost)
+    assert served.cost <= 1.01 * best.cost
+    error, over = replay(cfg, DETOUR_START, np.column_stack([served.theta_dot, served.phi_dot]))
+    assert error <= 1e-3 and over == 0.0
+    assert served.optimality is not None and served.optimality["converged"]
+
+
+def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) -> None:
+    """From a start that cannot reach the goal in time, the polish does not converge: the
+    answer is the table's path, ``refined`` false, with the reason."""
+    start = (0.0, 0.95, -1.5, 0.5)  # the far corner, heading away from the goal
+    assert not optimum(small_exact_table.cfg, start, guesses=16).feasible
+    served = plan(small_exact_table, start)
+    table_path = plan(small_exact_table, start, refine=False)
+    assert not served.refined and not served.feasible
+    assert served.refine_note is not None and "did not converge" in served.refine_note
+    assert served.theta_dot == table_path.theta_dot and served.cost == table_path.cost
+
+
+def test_refined_control_is_the_first_of_the_polished_plan(small_exact_table: Table) -> None:
+    """``method=refined`` at a later stage is the first control of the polished plan over the
+    remaining stages from that state: its cost is the cold reference's optimum of that shorter
+    problem, and the plan it starts, polished again from the next state, costs the rest."""
+    cfg = small_exact_table.cfg
+    state, stage = (0.5, 0.4, 0.3, 0.1), 4
+    control = control_toward(small_exact_table, state, stage, "refined")
+    shorter = replace(cfg, stages=cfg.stages - stage, horizon_s=cfg.dt_s * (cfg.stages - stage))
+    best = optimum(shorter, state, guesses=16)
+    assert control.feasible and best.feasible
+    assert control.cost_to_go == pytest.approx(best.cost, rel=1e-4)
+    after = step(*state, control.theta_dot, control.phi_dot, small_exact_table.problem)
+    rest = control_toward(small_exact_table, tuple(float(v) for v in after), stage + 1, "refined")
+    first_cost = cfg.dt_s * (control.theta_dot**2 + cfg.phi_dot_weight * control.phi_dot**2)
+    assert rest.cost_to_go == pytest.approx(control.cost_to_go - first_cost, rel=1e-4)
