@@ -129,10 +129,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         )
         assert "beyond the table's range of 0.6 m" in page.locator("#status").inner_text()
         browser.close()
-    assert (
-        errors
-        == [  # the polished path's request and the table path's
-            "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
-        ]
-        * 2
+    refused = (
+        "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
     )
+    assert errors == [refused] * 2  # the polished path's request and the table path's
