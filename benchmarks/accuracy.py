@@ -7,9 +7,10 @@ Cases: seeded random admissible starts (uniform in the state bounds); on a relat
 (start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of the table's range
 around it, any heading, phi uniform in its bounds. For each, the service's path (``plan``:
 polished) and the table's path (``refine=False``), both replayed by the reference's own model
-(``solver.optimum.replay``), against the reference optimum (``solver.optimum``: SLSQP from 16
-cold guesses, never from a plan; a relative pair's optimum in the goal's frame, no box,
-periodic heading). Gaps are signed: a negative gap means the reference missed the optimum.
+(``solver.optimum.replay``), against the reference optimum (``solver.optimum``: IPOPT on a
+multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
+relative pair's optimum in the goal's frame, no box, periodic heading). Gaps are signed: a
+negative gap means the reference missed the optimum.
 
 The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
 seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
@@ -34,7 +35,7 @@ import numpy as np
 from solver.config import Config
 from solver.optimum import optimum, replay
 from solver.polish import polished
-from solver.relative import plan
+from solver.relative import plan, workspace_candidates
 from solver.table import open_table
 
 GUESSES = 16
@@ -128,7 +129,7 @@ def main() -> None:
     cfg = table.cfg
     print(
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
-        f"reference SLSQP from {GUESSES} cold guesses"
+        f"reference: IPOPT, multiple shooting, {GUESSES} cold guesses"
     )
 
     rng = np.random.default_rng(args.seed)
@@ -137,17 +138,22 @@ def main() -> None:
     refs = _optima(args.table, cfg, [_goal_frame(s, g) for s, g in cases], args.seed, args.workers)
     plan(table, *cases[0])  # compile and build the polish's program outside the timings
 
-    rows, table_ms, served_ms = [], [], []
+    rows, table_ms, served_ms, polish_ms = [], [], [], []
     for (start, goal), ref in zip(cases, refs, strict=True):
         t0 = time.perf_counter()
         rule = plan(table, start, goal, refine=False)
         t1 = time.perf_counter()
-        # what the service answers: the table's path polished (on a relative table, in the
-        # frame the plan chose: the plan again)
-        served = plan(table, start, goal) if cfg.relative else polished(table, rule)
-        t2 = time.perf_counter()
+        if cfg.relative:  # what the service answers: the chosen frame's paths polished
+            served = plan(table, start, goal)
+            t3 = t2 = time.perf_counter()
+        else:  # the same, with the polish alone timed
+            candidates = workspace_candidates(table, start, 0)
+            t2 = time.perf_counter()
+            served = polished(table, candidates)
+            t3 = time.perf_counter()
+            polish_ms.append((t3 - t2) * 1e3)
         table_ms.append((t1 - t0) * 1e3)
-        served_ms.append(((t2 - t1) if cfg.relative else (t2 - t0)) * 1e3)
+        served_ms.append((t3 - t1) * 1e3)
         rows.append(
             {
                 "start": start,
@@ -173,10 +179,14 @@ def main() -> None:
     for label in ("served", "table"):
         agree = sum(r[label]["verdict"] == r["ref"]["feasible"] for r in rows)
         fp = sum(r[label]["verdict"] and not r["ref"]["feasible"] for r in rows)
+        shown = sum(
+            r[label]["verdict"] and r[label]["good"] and not r["ref"]["feasible"] for r in rows
+        )
         fn = sum(not r[label]["verdict"] and r["ref"]["feasible"] for r in rows)
         print(
             f"  {label:6s}: verdict agrees {agree}/{len(rows)} ({agree / len(rows):.1%}); "
-            f"false feasible {fp}, false unreachable {fn}"
+            f"false feasible {fp} ({shown} of them reached in bounds on the reference's own "
+            f"model: the reference missed), false unreachable {fn}"
         )
     up = sum(r["served"]["verdict"] and not r["table"]["verdict"] for r in rows)
     down = sum(not r["served"]["verdict"] and r["table"]["verdict"] for r in rows)
@@ -186,10 +196,9 @@ def main() -> None:
         if r["note"]:
             notes[r["note"].split(" (")[0]] = notes.get(r["note"].split(" (")[0], 0) + 1
     print(f"  polish not kept: {sum(notes.values())} ({notes})")
-    polish_ms = np.array(served_ms[1:]) - np.array(table_ms[1:])
     timed = [("table path", table_ms[1:]), ("served path (polished)", served_ms[1:])]
-    if not cfg.relative:  # the polish alone was timed: it is the difference
-        timed.append(("polish alone", list(polish_ms)))
+    if polish_ms:
+        timed.append(("polish alone", polish_ms[1:]))
     for label, times in timed:
         p50, p90, p99 = np.percentile(times, [50, 90, 99])
         print(f"  time, {label}: p50 {p50:.1f} ms, p90 {p90:.1f} ms, p99 {p99:.1f} ms")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from solver.polish import _program
-from solver.relative import _candidates
+from solver.relative import workspace_candidates
 from solver.table import open_table
 
 FEASIBLE = 1e-8
@@ -99,7 +99,7 @@ def main() -> None:
     plans = []
     while len(plans) < args.cases:
         start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
-        path = _candidates(table, start, 0)[0]
+        path = workspace_candidates(table, start, 0)[0]
         if path.feasible:
             plans.append((start, np.column_stack([path.theta_dot, path.phi_dot])))
     results: dict[str, list[tuple[bool, float, int, float]]] = {name: [] for name in solvers}

@@ -9,6 +9,9 @@ Starts a real uvicorn process (one worker) on a free loopback port and drives it
   the table) against ``GET /healthz`` served by the same process and settings, alternated five
   times, with the median ratio of each;
 - p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
+- the latency at the client of polished and unpolished paths (``"refine": false``) and of
+  ``method=refined`` controls from 200 seeded random admissible starts of the default table,
+  one request at a time on one connection, p50/p90/p99;
 - the worker's resident memory after start and its time from process start to ready;
 - the app's own time per request, its ASGI callable driven directly in this process (no
   server, no network): ``/healthz`` and the control request with each method, medians;
@@ -180,6 +183,43 @@ async def _asgi_medians(
     return medians
 
 
+def _random_starts(url: str, file: Path, count: int = 200) -> None:
+    """Client-side latency of paths (polished and not) and refined controls from seeded random
+    admissible starts, one request at a time (the workload users send, not one easy start)."""
+    import numpy as np
+
+    from solver.table import open_table
+
+    cfg = open_table(file).cfg
+    rng = np.random.default_rng(0)
+    starts = [[float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds] for _ in range(count)]
+    timings: dict[str, list[float]] = {"path polished": [], "path refine=false": [],
+                                       "control method=refined": []}  # fmt: skip
+    path_url, control_url = "/v1/tables/default/path", "/v1/tables/default/control"
+    with httpx.Client(base_url=url, timeout=30) as client:
+        for x, y, psi, phi in starts:
+            start = {"x": x, "y": y, "psi": psi, "phi": phi}
+            requests = {
+                "path polished": client.build_request("POST", path_url, json={"start": start}),
+                "path refine=false": client.build_request(
+                    "POST", path_url, json={"start": start, "refine": False}
+                ),
+                "control method=refined": client.build_request(
+                    "GET", control_url, params={**start, "method": "refined"}
+                ),
+            }
+            for name, request in requests.items():
+                t0 = time.perf_counter()
+                client.send(request).raise_for_status()
+                timings[name].append((time.perf_counter() - t0) * 1e3)
+    for name, ms in timings.items():
+        p50, p90, p99 = np.percentile(ms, [50, 90, 99])
+        print(
+            f"{name:24} from {count} random starts: p50 {p50:.1f} ms, p90 {p90:.1f} ms, "
+            f"p99 {p99:.1f} ms (one connection, at the client)"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--tables", type=Path, default=Path("tables"))
@@ -219,6 +259,7 @@ def main() -> None:
             f"POST .../path closed loop: p50 {path['p50_ms']:.2f} ms, p99 {path['p99_ms']:.2f} "
             f"ms, {path['rate']:.0f} req/s (1 connection, latency seen by the client)"
         )
+        _random_starts(server.url, args.tables / "default.h5")
         print(f"worker after the load: {_memory(server.process.pid)}")
     finally:
         server.stop()

@@ -152,9 +152,11 @@ def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
 def polished(table: Any, candidates: list[Path]) -> Path:
     """The cheapest of ``candidates`` (closed loops from one start in ``table``'s frame, the
     table's answer first) polished (module docstring) that converges and passes the exact
-    re-check, with the first's cost as ``table_cost``; else the first, with the reason."""
+    re-check, with the first's cost as ``table_cost``; else the first, with the reason. Either
+    way ``feasible`` is what the answer shows: it reaches the goal with every state and control
+    in bounds."""
     first, best = candidates[0], None
-    kept = replace(first, table_cost=first.cost)
+    kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: what was shown
     note = "the polish did not converge"
     tried: list[list[float]] = []
     for path in candidates:

@@ -102,7 +102,7 @@ def to_world(state: State, goal: Goal, a: float) -> State:
     return (goal[0] + c * x + s * y, goal[1] - s * x + c * y, state[2] - a, state[3])
 
 
-def _candidates(table: Table, start: State, stage: int) -> list[Path]:
+def workspace_candidates(table: Table, start: State, stage: int) -> list[Path]:
     """A workspace table's closed loops from ``start`` at ``stage`` for the polish: the table's
     answer (the feedback rule's path improved by rollouts where they apply) first, then the
     rule's own path if it differs."""
@@ -153,7 +153,7 @@ def plan(
     if world_goal is None:
         if not (refine and mode == "closed_loop"):
             return rollout(table, start, mode, improve=improve)
-        return polished(table, _candidates(table, start, 0))
+        return polished(table, workspace_candidates(table, start, 0))
     a, paths = rotation_candidates(table, start, world_goal)
     path = paths[0]
     if mode != "closed_loop":
@@ -186,7 +186,7 @@ def control_toward(
     world_goal = _checked(table, state, goal, stage)
     if method == "refined":
         if world_goal is None:
-            path = polished(table, _candidates(table, state, stage))
+            path = polished(table, workspace_candidates(table, state, stage))
         else:
             path = polished(table, rotation_candidates(table, state, world_goal, stage)[1])
         cost = path.cost if path.good else math.inf
