@@ -156,7 +156,7 @@ def polished(table: Any, candidates: list[Path]) -> Path:
     way ``feasible`` is what the answer shows: it reaches the goal with every state and control
     in bounds."""
     first, best = candidates[0], None
-    kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: what was shown
+    kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     note = "the polish did not converge"
     tried: list[list[float]] = []
     for path in candidates:
@@ -172,7 +172,7 @@ def polished(table: Any, candidates: list[Path]) -> Path:
             "max_violation": result.max_violation,
         }
         if path is first:
-            kept = replace(first, table_cost=first.cost, optimality=optimality)
+            kept = replace(kept, optimality=optimality)
         if not result.converged:
             note = f"the polish did not converge ({result.status})"
             continue
