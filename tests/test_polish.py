@@ -115,3 +115,17 @@ def test_refined_control_is_the_first_of_the_polished_plan(small_exact_table: Ta
     rest = control_toward(small_exact_table, tuple(float(v) for v in after), stage + 1, "refined")
     first_cost = cfg.dt_s * (control.theta_dot**2 + cfg.phi_dot_weight * control.phi_dot**2)
     assert rest.cost_to_go == pytest.approx(control.cost_to_go - first_cost, rel=1e-4)
+
+
+def test_the_verdict_is_what_the_answer_shows(small_exact_table: Table) -> None:
+    """Over seeded random starts, a served path says ``feasible`` exactly when it reaches the
+    goal with every state and control in bounds, polished or not; some are either."""
+    cfg = small_exact_table.cfg
+    rng = np.random.default_rng(12)
+    verdicts = []
+    for _ in range(30):
+        start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
+        served = plan(small_exact_table, start)
+        assert served.feasible == served.good
+        verdicts.append(served.feasible)
+    assert 0 < sum(verdicts) < len(verdicts)
