@@ -90,8 +90,9 @@ async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
 
     Heavy is a request to a relative table (a closed-loop rollout per candidate frame, improved
-    by rollouts: median 8 ms, p90 30 ms), a batch of more than ``INLINE_BATCH`` states, or a
-    path's rollouts (a rescue: tens of milliseconds): on the loop they would stall every other
+    by rollouts: median 8 ms, p90 30 ms), a batch of more than ``INLINE_BATCH`` states, a
+    polish (``refined`` controls, polished paths: tens of milliseconds), or a path's rollouts
+    (a rescue: tens of milliseconds): on the loop they would stall every other
     request of this worker; the numba entry points release the GIL, so they also run beside
     them. The rest (a workspace control ~20 µs, a path under the feedback rule ~1 ms) stays on
     the loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under
@@ -299,7 +300,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             query = parse_control_query(request.scope["query_string"])
             c = await _compute(
-                found.cfg.relative,
+                found.cfg.relative or query.method == "refined",
                 control_toward,
                 found,
                 query.state,
@@ -408,7 +409,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         goal = None if request.goal is None else (request.goal.x, request.goal.y)
         found_controls, failed = await _compute(
-            found.cfg.relative or len(request.states) > INLINE_BATCH,
+            found.cfg.relative or request.method == "refined" or len(request.states) > INLINE_BATCH,
             _batch,
             found,
             request.states,

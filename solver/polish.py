@@ -32,6 +32,7 @@ import numpy as np
 
 from solver.model import Problem, symbolic_step
 from solver.rollout import Path, State, simulated
+from solver.table import Table
 
 # IPOPT's tolerance on the scaled KKT conditions and on the constraints (m, rad), its
 # iteration limit (a warm start converges in ~10-25), and the barrier parameter it restarts
@@ -149,7 +150,7 @@ def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
     return _program(p, len(controls)).solve(start, controls)
 
 
-def polished(table: Any, candidates: list[Path]) -> Path:
+def polished(table: Table, candidates: list[Path]) -> Path:
     """The cheapest of ``candidates`` (closed loops from one start in ``table``'s frame, the
     table's answer first) polished (module docstring) that converges and passes the exact
     re-check, with the first's cost as ``table_cost``; else the first, with the reason. Either

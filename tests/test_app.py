@@ -374,3 +374,46 @@ def test_a_request_route_refuses_dependencies() -> None:
     app = FastAPI(dependencies=[Depends(lambda: None)])
     with pytest.raises(ValueError, match="a RequestRoute takes no dependencies"):
         app.router.add_api_route("/x", endpoint, route_class_override=RequestRoute)
+
+
+@pytest.mark.parametrize(
+    ("solver_call", "method", "url", "body"),
+    [
+        ("control_toward", "GET", "/v1/tables/small_exact/control?x=0&y=0&psi=0&method=refined",
+         None),
+        ("plan", "POST", "/v1/tables/small_exact/path", {"start": {"x": 0, "y": 0, "psi": 0}}),
+        ("_batch", "POST", "/v1/tables/small_exact/controls",
+         {"states": [[0, 0, 0, 0]], "method": "refined"}),
+    ],
+)  # fmt: skip
+def test_a_polish_runs_off_the_event_loop(
+    client: TestClient,
+    monkeypatch: pytest.MonkeyPatch,
+    solver_call: str,
+    method: str,
+    url: str,
+    body: dict | None,  # type: ignore[type-arg]
+) -> None:
+    """A workspace request that polishes (held here until released) leaves the service free to
+    answer others: polished paths and refined controls run in the thread pool."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import app.main as app_main
+
+    planning, release = threading.Event(), threading.Event()
+    real = getattr(app_main, solver_call)
+
+    def held(*args: object) -> object:
+        planning.set()
+        release.wait(timeout=10)
+        return real(*args)
+
+    monkeypatch.setattr(app_main, solver_call, held)
+    with ThreadPoolExecutor(1) as pool:
+        slow = pool.submit(client.request, method, url, json=body)
+        assert planning.wait(timeout=10)
+        assert client.get("/healthz").status_code == 200
+        assert not slow.done()
+        release.set()
+        assert slow.result(timeout=10).status_code == 200
