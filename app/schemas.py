@@ -111,7 +111,11 @@ class Path(BaseModel):
     energy: float = Field(description="sum dt*(omega_shaft^2 + omega_pendulum^2)")
     terminal_error: float = Field(description="distance from the last position to the goal [m]")
     reached: bool = Field(description="terminal_error is within the table's goal tolerance")
-    feasible: bool = Field(description="the goal can be reached from the start in time")
+    feasible: bool = Field(
+        description="the goal can be reached from the start in time: for a polished request "
+        "(the default closed loop), whether this path reaches it with every state and control "
+        "in bounds; with refine false, the table's verdict at the start"
+    )
     admissible: bool = Field(description="every state and control is inside its bounds")
     deviates_at: int | None = Field(
         None,
