@@ -114,7 +114,8 @@ def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[
     """A path replayed by the reference's model: reached within 1 mm, every bound held."""
     controls = np.column_stack([path.theta_dot, path.phi_dot])
     error, over = replay(table.cfg, _goal_frame(start, goal), controls)
-    return {"good": error <= REACHED_M and over == 0.0, "cost": path.cost, "verdict": path.feasible}
+    good = error <= REACHED_M and over == 0.0
+    return {"good": good, "cost": path.cost, "verdict": path.feasible, "error_m": error}
 
 
 def main() -> None:
@@ -167,7 +168,7 @@ def main() -> None:
 
     first, rows = rows[0], rows[1:]
     gap = first["served"]["cost"] / first["ref"]["cost"] - 1
-    error, _ = replay(cfg, _goal_frame(*cases[0]), _controls_of(table, *cases[0]))
+    error = first["served"]["error_m"]
     print(
         f"paper start (0, 0, 0, 0): terminal error {error:.2e} m, cost "
         f"{first['served']['cost']:.6f} vs reference {first['ref']['cost']:.6f} (gap {gap:+.4%})"
@@ -212,11 +213,6 @@ def main() -> None:
             f"{r['served']['cost']:.4f}, table {r['table']['cost']:.4f}, reference "
             f"{r['ref']['cost']:.4f}"
         )
-
-
-def _controls_of(table: Any, start: tuple[float, ...], goal: Any) -> np.ndarray:
-    path = plan(table, start, goal)
-    return np.column_stack([path.theta_dot, path.phi_dot])
 
 
 if __name__ == "__main__":

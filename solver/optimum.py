@@ -13,6 +13,7 @@ the accuracy benchmark, never by builds or the service.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -163,6 +164,7 @@ def optimum(
     return best
 
 
+@functools.cache
 def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarray, np.ndarray]:
     """IPOPT on the multiple-shooting program: the N controls and the N states after the start
     are the variables, the model (written out here with CasADi) an equality per stage, every

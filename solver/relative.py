@@ -153,6 +153,8 @@ def plan(
     if world_goal is None:
         if not (refine and mode == "closed_loop"):
             return rollout(table, start, mode, improve=improve)
+        if not improve:
+            return polished(table, [rollout(table, start, mode, improve=False)])
         return polished(table, workspace_candidates(table, start, 0))
     a, paths = rotation_candidates(table, start, world_goal)
     path = paths[0]

@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -204,3 +205,36 @@ def uvicorn_serving(directory: Path) -> Iterator[str]:
     finally:
         process.terminate()
         process.wait(timeout=10)
+
+
+def assert_answers_while_held(
+    client: Any,
+    monkeypatch: pytest.MonkeyPatch,
+    solver_call: str,
+    method: str,
+    url: str,
+    body: Any,
+) -> None:
+    """While ``app.main.<solver_call>`` is held mid-way (until released here) by a request,
+    the service answers ``/healthz``: the request runs off the event loop."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import app.main as app_main
+
+    planning, release = threading.Event(), threading.Event()
+    real = getattr(app_main, solver_call)
+
+    def held(*args: object) -> object:
+        planning.set()
+        release.wait(timeout=10)
+        return real(*args)
+
+    monkeypatch.setattr(app_main, solver_call, held)
+    with ThreadPoolExecutor(1) as pool:
+        slow = pool.submit(client.request, method, url, json=body)
+        assert planning.wait(timeout=10)
+        assert client.get("/healthz").status_code == 200
+        assert not slow.done()  # still planning: the health check did not wait for it
+        release.set()
+        assert slow.result(timeout=10).status_code == 200

@@ -19,7 +19,12 @@ from solver.policy import control_at
 from solver.relative import plan
 from solver.rollout import rollout
 from solver.table import Table, open_table
-from tests.conftest import DETOUR_START, RESCUED_START, small_config
+from tests.conftest import (
+    DETOUR_START,
+    RESCUED_START,
+    assert_answers_while_held,
+    small_config,
+)
 
 MAX_BATCH = 8
 
@@ -396,24 +401,4 @@ def test_a_polish_runs_off_the_event_loop(
 ) -> None:
     """A workspace request that polishes (held here until released) leaves the service free to
     answer others: polished paths and refined controls run in the thread pool."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    import app.main as app_main
-
-    planning, release = threading.Event(), threading.Event()
-    real = getattr(app_main, solver_call)
-
-    def held(*args: object) -> object:
-        planning.set()
-        release.wait(timeout=10)
-        return real(*args)
-
-    monkeypatch.setattr(app_main, solver_call, held)
-    with ThreadPoolExecutor(1) as pool:
-        slow = pool.submit(client.request, method, url, json=body)
-        assert planning.wait(timeout=10)
-        assert client.get("/healthz").status_code == 200
-        assert not slow.done()
-        release.set()
-        assert slow.result(timeout=10).status_code == 200
+    assert_answers_while_held(client, monkeypatch, solver_call, method, url, body)

@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-import app.main as app_main
 from app.main import create_app
 from app.settings import Settings
 from solver.build import build_table
@@ -24,7 +21,7 @@ from solver.reference import reference_step
 from solver.relative import control_toward, plan, rotation, rotations, to_table_frame, to_world
 from solver.rollout import rollout
 from solver.table import Table
-from tests.conftest import RELATIVE_TEMPLATE, coarse_relative_config
+from tests.conftest import RELATIVE_TEMPLATE, assert_answers_while_held, coarse_relative_config
 
 GOAL = (-0.87, -1.14)
 START = (-0.9, -0.7, 3.0, 0.05)  # 0.44 m from GOAL, heading roughly at it
@@ -300,22 +297,7 @@ def test_planning_runs_off_the_event_loop(
     body: dict | None,  # type: ignore[type-arg]
 ) -> None:
     """While a request plans (held here until released), the service answers others."""
-    planning, release = threading.Event(), threading.Event()
-    real = getattr(app_main, solver_call)
-
-    def held(*args: object) -> object:
-        planning.set()
-        release.wait(timeout=10)
-        return real(*args)
-
-    monkeypatch.setattr(app_main, solver_call, held)
-    with ThreadPoolExecutor(1) as pool:
-        slow = pool.submit(client.request, method, url, json=body)
-        assert planning.wait(timeout=10)
-        assert client.get("/healthz").status_code == 200
-        assert not slow.done()  # still planning: the health check did not wait for it
-        release.set()
-        assert slow.result(timeout=10).status_code == 200
+    assert_answers_while_held(client, monkeypatch, solver_call, method, url, body)
 
 
 @pytest.mark.parametrize("method", ["reoptimised", "refined"])
