@@ -139,6 +139,11 @@ class Metrics:
         self.tables = Gauge("sphere_dp_tables_served", "tables served", registry=self.registry)
 
 
+# The request methods counted by name in /metrics; any other is "other" (a client choosing
+# labels would choose the number of series).
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
 class Guard:
     """ASGI middleware: refuses bodies over the size limit (413) and records metrics."""
 
@@ -181,12 +186,14 @@ class Guard:
             await self.app(scope, receive_limited, send_recording)
         except _BodyTooLarge:
             await _too_large(limit)(scope, receive, send_recording)
-        self._record(scope, status, started)
+        finally:  # an unhandled error (the 500 is sent outside) is counted too
+            self._record(scope, status, started)
 
     def _record(self, scope: Scope, status: int, started: float) -> None:
         route = scope.get("route")
         label = getattr(route, "path", "unmatched")
-        self.metrics.requests.labels(scope["method"], label, str(status)).inc()
+        method = scope["method"] if scope["method"] in METHODS else "other"
+        self.metrics.requests.labels(method, label, str(status)).inc()
         self.metrics.latency.labels(label).observe(time.perf_counter() - started)
 
 

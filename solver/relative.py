@@ -110,10 +110,13 @@ def workspace_candidates(table: Table, start: State, stage: int) -> list[Path]:
     return [improved(table, rule), rule] if improvable(table, rule) else [rule]
 
 
-def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal | None:
-    """The goal to plan toward in world coordinates, or None for a workspace table (whose goal
-    is fixed); ``InputError`` naming the field for a goal missing, not finite or not the fixed
-    one, a non-finite start or a stage out of range."""
+def _checked(
+    table: Table, start: State, goal: Goal | None, stage: int
+) -> tuple[State, Goal | None]:
+    """The start, its heading wrapped into [-pi, pi] on a relative table (a periodic axis: any
+    finite heading is one of these), and the goal to plan toward in world coordinates, or None
+    for a workspace table (whose goal is fixed); ``InputError`` naming the field for a goal
+    missing, not finite or not the fixed one, a non-finite start or a stage out of range."""
     cfg = table.cfg
     if not cfg.relative:
         if goal is not None and tuple(goal) != cfg.goal:
@@ -122,7 +125,7 @@ def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal 
                 f"table {cfg.name!r} is a workspace table: its goal is fixed at "
                 f"({cfg.goal[0]:g}, {cfg.goal[1]:g}); omit goal",
             )
-        return None
+        return start, None
     if goal is None:
         raise InputError("goal", f"table {cfg.name!r} is a relative table: give the goal")
     for name, value in zip(("x", "y"), goal, strict=True):
@@ -133,7 +136,8 @@ def _checked(table: Table, start: State, goal: Goal | None, stage: int) -> Goal 
             raise InputError(name, f"{name} must be a finite number, got {value!r}")
     if not 0 <= stage <= cfg.stages - 1:
         raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
-    return goal
+    x, y, psi, phi = start
+    return (x, y, math.remainder(psi, 2 * math.pi), phi), goal
 
 
 def plan(
@@ -149,7 +153,7 @@ def plan(
     table to its fixed goal (``goal`` omitted or equal to it), without rollouts if not
     ``improve``. A closed loop is polished (``solver.polish``) if ``refine``. ``InputError`` on
     bad input, a start beyond a relative table's range included."""
-    world_goal = _checked(table, start, goal, 0)
+    start, world_goal = _checked(table, start, goal, 0)
     if world_goal is None:
         if not (refine and mode == "closed_loop"):
             return rollout(table, start, mode, improve=improve)
@@ -185,7 +189,7 @@ def control_toward(
     (with the plan's cost when it reaches; controls are the same in every frame). ``refined``
     is the first control of the polished plan from this state over the remaining stages
     (receding horizon), with its cost; the other methods are ``solver.policy.control_at``'s."""
-    world_goal = _checked(table, state, goal, stage)
+    state, world_goal = _checked(table, state, goal, stage)
     if method == "refined":
         if world_goal is None:
             path = polished(table, workspace_candidates(table, state, stage))

@@ -402,3 +402,29 @@ def test_a_polish_runs_off_the_event_loop(
     """A workspace request that polishes (held here until released) leaves the service free to
     answer others: polished paths and refined controls run in the thread pool."""
     assert_answers_while_held(client, monkeypatch, solver_call, method, url, body)
+
+
+def test_an_unexpected_error_is_a_counted_500_without_a_trace(
+    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bug in a handler answers 500 with no stack trace in the body, and /metrics counts it
+    (the middleware once skipped recording when the exception passed through it); request
+    methods outside the fixed set share one label."""
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr("app.main.plan", broken)
+    with TestClient(
+        create_app(Settings(tables_dir=tables_dir)), raise_server_exceptions=False
+    ) as c:
+        answer = c.post(
+            "/v1/tables/small_exact/path", json={"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}}
+        )
+        assert answer.status_code == 500 and "a bug" not in answer.text
+        assert "Traceback" not in answer.text
+        for method in ("BREW", "WHEN"):
+            c.request(method, "/healthz")
+        metrics = c.get("/metrics").text
+    assert 'route="/v1/tables/{name}/path",status="500"' in metrics
+    assert 'method="other"' in metrics and "BREW" not in metrics

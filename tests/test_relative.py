@@ -316,3 +316,30 @@ def test_following_the_controls_does_as_well_as_the_plan(table: Table, method: s
         assert planned.refined and cost == pytest.approx(planned.cost, rel=1e-6)
     else:
         assert cost <= planned.cost + 1e-9
+
+
+@pytest.mark.parametrize("psi", [-1e19, 1e300, 4e15])
+def test_any_finite_heading_is_wrapped_before_any_index(client: TestClient, psi: float) -> None:
+    """The heading is periodic on a relative table: a huge one (which once overflowed the
+    nearest-node index: a 500) is planned and controlled exactly as its value in [-pi, pi]."""
+    wrapped = math.remainder(psi, 2 * math.pi)
+    for mode in ("grid", "closed_loop"):
+        answers = [
+            client.post(
+                "/v1/tables/rel/path",
+                json={"start": {**_START, "psi": heading}, "goal": _GOAL, "mode": mode},
+            )
+            for heading in (psi, wrapped)
+        ]
+        assert [a.status_code for a in answers] == [200, 200]
+        assert answers[0].json()["theta_dot"] == answers[1].json()["theta_dot"]
+        assert answers[0].json()["psi"][1:] == answers[1].json()["psi"][1:]
+    for method in ("nearest", "reoptimised"):
+        query = {"x": START[0], "y": START[1], "phi": START[3], "goal_x": GOAL[0]}
+        query |= {"goal_y": GOAL[1], "method": method, "stage": 2}
+        controls = [
+            client.get("/v1/tables/rel/control", params={**query, "psi": repr(heading)})
+            for heading in (psi, wrapped)
+        ]
+        assert [c.status_code for c in controls] == [200, 200]
+        assert controls[0].json()["theta_dot"] == controls[1].json()["theta_dot"]
