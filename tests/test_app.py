@@ -408,8 +408,8 @@ def test_an_unexpected_error_is_a_counted_500_without_a_trace(
     tables_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A bug in a handler answers 500 with no stack trace in the body, and /metrics counts it
-    (the middleware once skipped recording when the exception passed through it); request
-    methods outside the fixed set share one label."""
+    although the exception passes through the middleware; request methods outside the fixed
+    set share one label."""
 
     def broken(*args: object, **kwargs: object) -> None:
         raise RuntimeError("a bug")

@@ -320,8 +320,8 @@ def test_following_the_controls_does_as_well_as_the_plan(table: Table, method: s
 
 @pytest.mark.parametrize("psi", [-1e19, 1e300, 4e15])
 def test_any_finite_heading_is_wrapped_before_any_index(client: TestClient, psi: float) -> None:
-    """The heading is periodic on a relative table: a huge one (which once overflowed the
-    nearest-node index: a 500) is planned and controlled exactly as its value in [-pi, pi]."""
+    """The heading is periodic on a relative table: a huge one is planned and controlled
+    exactly as its value in [-pi, pi], before any node index is computed from it."""
     wrapped = math.remainder(psi, 2 * math.pi)
     for mode in ("grid", "closed_loop"):
         answers = [
