@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from solver.model import Problem, symbolic_step
-from solver.rollout import Path, State, simulated
+from solver.policy import reoptimised
+from solver.rollout import Path, State, alternatives, simulated
 from solver.table import Table
 
 # IPOPT's tolerance on the scaled KKT conditions and on the constraints (m, rad), its
@@ -41,6 +42,14 @@ TOLERANCE = 1e-9
 MAX_ITERATIONS = 60
 MU_INIT = 1e-3
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
+# more than SUSPECT is restarted from ALTERNATIVES other first controls and PERTURBED
+# perturbations of the table's controls (noise of PERTURBATION_SCALES of each range).
+SUSPECT = 0.05
+ALTERNATIVES = 16
+PERTURBED = 16
+PERTURBATION_SCALES = (0.1, 0.25)
+PERTURBATION_SEED = 20261216
 
 
 @dataclass(frozen=True)
@@ -155,38 +164,86 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     table's answer first) polished (module docstring) that converges and passes the exact
     re-check, with the first's cost as ``table_cost``; else the first, with the reason. Either
     way ``feasible`` is what the answer shows: it reaches the goal with every state and control
-    in bounds."""
-    first, best = candidates[0], None
+    in bounds.
+
+    Where the table deems the start feasible but the best polished plan costs more than
+    ``SUSPECT`` above the table's estimate there (or none passes), the interpolated cost-to-go
+    broke its promise and the plan may sit in the wrong basin: the polish restarts from
+    ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
+    and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest."""
+    first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
-    note = "the polish did not converge"
-    tried: list[list[float]] = []
-    for path in candidates:
-        if path.theta_dot + path.phi_dot in tried:
-            continue
-        tried.append(path.theta_dot + path.phi_dot)
-        start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
-        result = polish(table.problem, start, np.column_stack([path.theta_dot, path.phi_dot]))
-        optimality = {
-            "converged": result.converged,
-            "iterations": result.iterations,
-            "kkt_residual": result.kkt_residual,
-            "max_violation": result.max_violation,
-        }
-        if path is first:
-            kept = replace(kept, optimality=optimality)
-        if not result.converged:
-            note = f"the polish did not converge ({result.status})"
-            continue
-        candidate = simulated(table, path, [(float(a), float(b)) for a, b in result.controls])
-        if not candidate.good:
-            note = "the polished plan failed the exact re-check"
-        elif best is None or candidate.cost < best.cost:
-            best = replace(
-                candidate, refined=True, feasible=True, table_cost=first.cost,
-                optimality=optimality,
-            )  # fmt: skip
+    seeds = _distinct([_controls(path) for path in candidates])
+    best, optimality, note = _best(table, first, seeds)
+    if optimality is not None:
+        kept = replace(kept, optimality=optimality)
+    stage = table.cfg.stages - len(first.theta_dot)
+    start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
+    _, _, estimate, v = reoptimised(table, stage, start)
+    if v <= 0.0 and (best is None or best.cost > (1 + SUSPECT) * estimate):
+        restarts = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
+        restarts += _perturbed(table.problem, _controls(first))
+        again, _, _ = _best(table, first, _distinct(restarts, seeds))
+        if again is not None and (best is None or again.cost < best.cost):
+            best = again
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:
         return replace(kept, refine_note="the polished plan costs more than the table's")
     return best
+
+
+def _controls(path: Path) -> np.ndarray:
+    return np.column_stack([path.theta_dot, path.phi_dot])
+
+
+def _distinct(seeds: list[np.ndarray], tried: list[np.ndarray] = ()) -> list[np.ndarray]:  # type: ignore[assignment]
+    """``seeds`` less repeats and those in ``tried``, in order."""
+    kept: list[np.ndarray] = []
+    for u in seeds:
+        if not any(np.array_equal(u, other) for other in [*tried, *kept]):
+            kept.append(u)
+    return kept
+
+
+def _perturbed(p: Problem, controls: np.ndarray) -> list[np.ndarray]:
+    """``PERTURBED`` restarts: ``controls`` plus Gaussian noise of ``PERTURBATION_SCALES`` of
+    each control's range in turn, clipped to the bounds; seeded, so an answer is repeatable."""
+    lo, hi = np.array([p.theta_dot_lo, p.phi_dot_lo]), np.array([p.theta_dot_hi, p.phi_dot_hi])
+    rng = np.random.default_rng(PERTURBATION_SEED)
+    scales = PERTURBATION_SCALES * (PERTURBED // len(PERTURBATION_SCALES) + 1)
+    return [
+        np.clip(controls + rng.normal(0.0, scale, controls.shape) * (hi - lo), lo, hi)
+        for scale in scales[:PERTURBED]
+    ]
+
+
+def _best(
+    table: Table, first: Path, seeds: list[np.ndarray]
+) -> tuple[Path | None, dict[str, Any] | None, str]:
+    """The cheapest polish from ``seeds`` (controls from ``first``'s start) that converges and
+    passes the exact re-check, as a refined path; the first seed's optimality; the reason the
+    last one failed, for an answer with none."""
+    start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
+    best, optimality, note = None, None, "the polish did not converge"
+    for i, seed in enumerate(seeds):
+        result = polish(table.problem, start, seed)
+        report = {
+            "converged": result.converged,
+            "iterations": result.iterations,
+            "kkt_residual": result.kkt_residual,
+            "max_violation": result.max_violation,
+        }
+        if i == 0:
+            optimality = report
+        if not result.converged:
+            note = f"the polish did not converge ({result.status})"
+            continue
+        candidate = simulated(table, first, [(float(a), float(b)) for a, b in result.controls])
+        if not candidate.good:
+            note = "the polished plan failed the exact re-check"
+        elif best is None or candidate.cost < best.cost:
+            best = replace(
+                candidate, refined=True, feasible=True, table_cost=first.cost, optimality=report
+            )
+    return best, optimality, note

@@ -214,6 +214,26 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
     return best
 
 
+def alternatives(table: Table, path: Path, count: int) -> list[Path]:
+    """The feedback rule's closed loops from ``path``'s start after each of the ``count``
+    cheapest-ranked first controls there (``solver.policy.ranked``) other than the path's own:
+    the same start's other basins, as the table sees them (the polish's restarts)."""
+    first = table.cfg.stages - len(path.theta_dot)
+    start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
+    paths: list[Path] = []
+    if first == table.cfg.stages - 1:  # one control left: the closed form's, no basins
+        return paths
+    for u in ranked(table, first, start)[: count + 1]:
+        if u == (path.theta_dot[0], path.phi_dot[0]) or len(paths) == count:
+            continue
+        after = tuple(float(v) for v in step(*start, *u, table.problem))
+        states, controls, _, _ = _closed_loop(table, after, first + 1)  # type: ignore[arg-type]
+        paths.append(
+            _path(table, path.mode, start, first, [start, *states], [u, *controls], path.feasible)
+        )
+    return paths
+
+
 def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> Path:
     """``path`` with ``controls`` applied from its start instead, re-simulated by the model and
     re-checked (reached, admissible)."""
