@@ -35,7 +35,8 @@ import numpy as np
 from solver.config import Config
 from solver.optimum import optimum, replay
 from solver.polish import polished
-from solver.relative import plan, workspace_candidates
+from solver.relative import plan
+from solver.rollout import rollout
 from solver.table import open_table
 
 GUESSES = 16
@@ -148,7 +149,7 @@ def main() -> None:
             served = plan(table, start, goal)
             t3 = t2 = time.perf_counter()
         else:  # the same, with the polish alone timed
-            candidates = workspace_candidates(table, start, 0)
+            candidates = [rollout(table, start, improve=False)]
             t2 = time.perf_counter()
             served = polished(table, candidates)
             t3 = time.perf_counter()

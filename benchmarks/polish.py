@@ -4,8 +4,8 @@ plans, the same program and the same exact derivatives.
     python benchmarks/polish.py [tables/default.h5] [--cases 100] [--seed 1]
 
 For seeded random admissible starts of a workspace table, the table's path (the feedback
-rule, rollouts where they apply) is polished by each solver. Prints, per solver over the
-starts the table deems feasible: the share that converged to a point within 1e-8 of every
+rule's closed loop, as the service polishes it) is polished by each solver. Prints, per solver
+over the starts the table deems feasible: the share that converged to a point within 1e-8 of every
 constraint, the median and p90 time per polish, the median iterations, and the cost against
 the best of the three at the same start (median and p90 excess, and how often it is within
 1e-6 of the best).
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from solver.polish import _program
-from solver.relative import workspace_candidates
+from solver.rollout import rollout
 from solver.table import open_table
 
 FEASIBLE = 1e-8
@@ -99,7 +99,7 @@ def main() -> None:
     plans = []
     while len(plans) < args.cases:
         start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
-        path = workspace_candidates(table, start, 0)[0]
+        path = rollout(table, start, improve=False)
         if path.feasible:
             plans.append((start, np.column_stack([path.theta_dot, path.phi_dot])))
     results: dict[str, list[tuple[bool, float, int, float]]] = {name: [] for name in solvers}

@@ -25,7 +25,7 @@ from dataclasses import replace
 from solver.config import InputError
 from solver.policy import Control, control_at
 from solver.polish import polished
-from solver.rollout import Path, State, improvable, improved, rollout
+from solver.rollout import Path, State, improved, rollout
 from solver.table import Table
 
 Goal = tuple[float, float]
@@ -47,18 +47,19 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
 
 
 def rotation_candidates(
-    table: Table, start: State, goal: Goal, stage: int = 0
+    table: Table, start: State, goal: Goal, stage: int = 0, improve: bool = True
 ) -> tuple[float, list[Path]]:
     """The rotation ``a`` of the world into the table's frame for a request, and table-frame
-    closed-loop paths from ``start`` at ``stage`` under it: the answer first, then the
-    feedback rule's path it was improved from (the polish's candidates).
+    closed-loop paths from ``start`` at ``stage`` under it: the answer first, then (if
+    ``improve``) the feedback rule's path it was improved from.
 
     The model is exactly rotation-invariant but the table's interpolation is not, so each
     candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
     one kept reaches the goal with admissible states and controls at the least cost under the
-    feedback rule alone, and is then improved by rollouts (``solver.rollout``); if none
-    reaches, the first candidate whose start the table deems feasible is rescued, and failing
-    that the one that ends nearest to the goal is kept. Ties go to the earlier candidate.
+    feedback rule alone, and is then improved by rollouts (``solver.rollout``) if ``improve``;
+    if none reaches, the first candidate whose start the table deems feasible is kept (rescued
+    by rollouts if ``improve``: the polish rescues it otherwise), and failing that the one that
+    ends nearest to the goal. Ties go to the earlier candidate.
     """
     candidates: list[tuple[float, Path]] = []
     refused: InputError | None = None
@@ -78,9 +79,11 @@ def rotation_candidates(
         candidates, key=lambda c: (not c[1].good, c[1].cost if c[1].good else c[1].terminal_error)
     )
     if path.good:
-        return a, [improved(table, path), path]
+        return a, [improved(table, path), path] if improve else [path]
     for a_rescued, rule in candidates:
         if rule.feasible:  # the first frame whose start the table deems feasible
+            if not improve:
+                return a_rescued, [rule]
             rescued = improved(table, rule)
             if rescued.good:
                 return a_rescued, [rescued, rule]
@@ -100,14 +103,6 @@ def to_world(state: State, goal: Goal, a: float) -> State:
     c, s = math.cos(a), math.sin(a)
     x, y = state[0], state[1]
     return (goal[0] + c * x + s * y, goal[1] - s * x + c * y, state[2] - a, state[3])
-
-
-def workspace_candidates(table: Table, start: State, stage: int) -> list[Path]:
-    """A workspace table's closed loops from ``start`` at ``stage`` for the polish: the table's
-    answer (the feedback rule's path improved by rollouts where they apply) first, then the
-    rule's own path if it differs."""
-    rule = rollout(table, start, "closed_loop", stage, improve=False)
-    return [improved(table, rule), rule] if improvable(table, rule) else [rule]
 
 
 def _checked(
@@ -150,17 +145,17 @@ def plan(
 ) -> Path:
     """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
     coordinates, with the answer's states, start and goal in world coordinates; on a workspace
-    table to its fixed goal (``goal`` omitted or equal to it), without rollouts if not
-    ``improve``. A closed loop is polished (``solver.polish``) if ``refine``. ``InputError`` on
-    bad input, a start beyond a relative table's range included."""
+    table to its fixed goal (``goal`` omitted or equal to it). A closed loop is the feedback
+    rule's path polished (``solver.polish``, whose restarts make rollouts redundant) if
+    ``refine``, else the rule's path improved by rollouts if ``improve``. ``InputError`` on bad
+    input, a start beyond a relative table's range included."""
     start, world_goal = _checked(table, start, goal, 0)
+    refine = refine and mode == "closed_loop"
     if world_goal is None:
-        if not (refine and mode == "closed_loop"):
+        if not refine:
             return rollout(table, start, mode, improve=improve)
-        if not improve:
-            return polished(table, [rollout(table, start, mode, improve=False)])
-        return polished(table, workspace_candidates(table, start, 0))
-    a, paths = rotation_candidates(table, start, world_goal)
+        return polished(table, [rollout(table, start, mode, improve=False)])
+    a, paths = rotation_candidates(table, start, world_goal, improve=not refine)
     path = paths[0]
     if mode != "closed_loop":
         path = rollout(table, to_table_frame(start, world_goal, a), mode)
@@ -192,9 +187,10 @@ def control_toward(
     state, world_goal = _checked(table, state, goal, stage)
     if method == "refined":
         if world_goal is None:
-            path = polished(table, workspace_candidates(table, state, stage))
+            paths = [rollout(table, state, "closed_loop", stage, improve=False)]
         else:
-            path = polished(table, rotation_candidates(table, state, world_goal, stage)[1])
+            paths = rotation_candidates(table, state, world_goal, stage, improve=False)[1]
+        path = polished(table, paths)
         cost = path.cost if path.good else math.inf
         return Control(stage, path.theta_dot[0], path.phi_dot[0], cost, path.good, method)
     if world_goal is None:
