@@ -89,8 +89,8 @@ def _finite_or_none(value: float) -> float | None:
 async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
     """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
 
-    Heavy is a request to a relative table (a closed-loop rollout per candidate frame, improved
-    by rollouts: median 8 ms, p90 30 ms), a batch of more than ``INLINE_BATCH`` states, a
+    Heavy is a request to a relative table (a closed-loop rollout per candidate frame, then
+    rollouts or the polish: tens of milliseconds), a batch of more than ``INLINE_BATCH`` states, a
     polish (``refined`` controls, polished paths: tens of milliseconds), or a path's rollouts
     (a rescue: tens of milliseconds): on the loop they would stall every other
     request of this worker; the numba entry points release the GIL, so they also run beside
