@@ -10,9 +10,9 @@ import pytest
 
 from solver.model import step
 from solver.optimum import optimum, replay
-from solver.polish import _program, polish
+from solver.polish import SUSPECT, _program, polish
 from solver.relative import control_toward, plan
-from solver.rollout import rollout
+from solver.rollout import State, alternatives, rollout
 from solver.table import Table
 from tests.conftest import DETOUR_START
 
@@ -86,6 +86,35 @@ def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Tab
     error, over = replay(cfg, DETOUR_START, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0
     assert served.optimality is not None and served.optimality["converged"]
+
+
+@pytest.mark.parametrize(
+    "start",
+    [
+        (0.69, 0.25, -1.36, -0.32),  # the rule's path polished alone: 41 % above the optimum
+        (0.81, 0.81, 0.05, -0.22),  # the rule's path polished alone: no plan that passes
+    ],
+)
+def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) -> None:
+    """Where the rule's path polished alone is dearer than the table's estimate by more than
+    ``SUSPECT`` (or fails), the restarts find the cold reference's optimum (within 1 %), replayed
+    in bounds by its own model; the restarts' paths start where the rule's does, each with
+    another first control."""
+    table, cfg = small_exact_table, small_exact_table.cfg
+    rule = rollout(table, start, improve=False)
+    alone = polish(table.problem, start, np.column_stack([rule.theta_dot, rule.phi_dot]))
+    best = optimum(cfg, start, guesses=16)
+    assert best.feasible
+    assert not alone.converged or alone.cost > (1 + SUSPECT) * best.cost  # the case at hand
+    served = plan(table, start)
+    assert served.refined and served.good and served.cost <= 1.01 * best.cost
+    error, over = replay(cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
+    assert error <= 1e-3 and over == 0.0
+    others = alternatives(table, rule, 4)
+    firsts = {(p.theta_dot[0], p.phi_dot[0]) for p in others}
+    assert len(firsts) == 4 and (rule.theta_dot[0], rule.phi_dot[0]) not in firsts
+    assert all((p.x[0], p.y[0], p.psi[0], p.phi[0]) == start for p in others)
+    assert all(len(p.theta_dot) == cfg.stages for p in others)
 
 
 def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) -> None:
