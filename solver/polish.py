@@ -44,7 +44,8 @@ MU_INIT = 1e-3
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
 # more than SUSPECT is restarted from ALTERNATIVES other first controls and PERTURBED
-# perturbations of the table's controls (noise of PERTURBATION_SCALES of each range).
+# perturbations of the table's controls (noise of PERTURBATION_SCALES of each range), then
+# from the best one's manoeuvres moved one stage earlier.
 SUSPECT = 0.05
 ALTERNATIVES = 16
 PERTURBED = 16
@@ -170,7 +171,8 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     ``SUSPECT`` above the table's estimate there (or none passes), the interpolated cost-to-go
     broke its promise and the plan may sit in the wrong basin: the polish restarts from
     ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
-    and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest."""
+    and ``PERTURBED`` seeded perturbations of the table's controls, then from the best plan's
+    manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     seeds = _distinct([_controls(path) for path in candidates])
@@ -186,6 +188,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
         again, _, _ = _best(table, first, _distinct(restarts, seeds))
         if again is not None and (best is None or again.cost < best.cost):
             best = again
+        if best is not None:
+            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))))
+            if earlier is not None and earlier.cost < best.cost:
+                best = earlier
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:
@@ -215,6 +221,15 @@ def _perturbed(p: Problem, controls: np.ndarray) -> list[np.ndarray]:
     return [
         np.clip(controls + rng.normal(0.0, scale, controls.shape) * (hi - lo), lo, hi)
         for scale in scales[:PERTURBED]
+    ]
+
+
+def _earlier(controls: np.ndarray) -> list[np.ndarray]:
+    """``controls`` with each stage's control in turn deleted and the last one repeated: the
+    same manoeuvres from that stage on, one stage earlier (a polish moves a manoeuvre within
+    its stage, never across stages)."""
+    return [
+        np.vstack([np.delete(controls, j, axis=0), controls[-1:]]) for j in range(len(controls) - 1)
     ]
 
 
