@@ -223,22 +223,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        registry = Registry.load(settings.tables_dir)
+        registry = Registry.load(settings.tables_dir, settings.snapshot_dir)
         app.state.registry = registry
         metrics.tables.set(len(registry.tables))
         watcher = asyncio.create_task(watch(registry))
         yield
         watcher.cancel()
+        registry.close()
 
     async def watch(registry: Registry) -> None:
         """Check the checksums of the tables loaded at start, then hot reload: rescan the
-        tables directory every ``reload_interval_s``. A failed scan is logged and retried at
-        the next interval; it never stops the service."""
+        tables directory every ``reload_interval_s`` (a missing directory included: it is
+        served once it appears). A failed scan is logged and retried at the next interval; it
+        never stops the service."""
         while True:
             try:
                 if await asyncio.to_thread(registry.verify_pending):
                     metrics.tables.set(len(registry.tables))
-                if settings.reload_interval_s <= 0 or not registry.directory.is_dir():
+                if settings.reload_interval_s <= 0:
                     return
                 await asyncio.sleep(settings.reload_interval_s)
                 if await asyncio.to_thread(registry.refresh):
@@ -365,7 +367,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 n: {
                     "built_at": t.attrs.get("built_at"),
                     "build": t.attrs.get("checksums", {}).get("cost_to_go", "")[:12],
-                    "path": str(t.path),
+                    "file": registry.sources[n],
                 }
                 for n, t in registry.tables.items()
             },

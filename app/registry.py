@@ -7,16 +7,28 @@ line naming it and the reason. Checksums are checked after start, in the backgro
 (``verify_pending``), so that start does not wait to read every byte: a table whose bytes do not
 match is then withdrawn with a log line.
 
+Each table is served from a private copy (a *snapshot*, in a directory of this process's own
+in ``snapshot_dir``), never from the file in the tables directory: a ``cp`` or ``truncate`` over a
+served file rewrites that file's pages in place, and a mapping of it would then read the new
+bytes unverified or, past a shortened end, kill the process (SIGBUS). The copy is read with
+plain reads (a file cut short mid-copy gives a short copy, which validation refuses), costs
+~0.1 s per 230 MB and the disk space of the tables, and is deleted when its table is replaced or
+the registry closed.
+
 Hot reload: ``refresh`` rescans the directory and opens every file whose inode, size or mtime
-changed (a table replaced by atomic rename, as ``solver build`` writes them), checksums
-included. A sound replacement is swapped in by replacing the dict of tables, so a request that
-already holds the old ``Table`` finishes on the old mapping; a broken one is refused with a log
-line and the old build stays served. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
+changed (a table replaced by atomic rename, as ``solver build`` writes them, or rewritten in
+place), checksums included. A sound replacement is swapped in by replacing the dict of tables,
+so a request that already holds the old ``Table`` finishes on the old mapping; a broken one is
+refused with a log line and the old build stays served. A missing directory is logged and
+serves nothing until it appears. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
+import tempfile
+import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -32,33 +44,47 @@ log = logging.getLogger("app.registry")
 @dataclass
 class Registry:
     directory: Path
+    snapshot_dir: Path | None = None  # where this process's snapshots go (None: the temp dir)
     tables: dict[str, Table] = field(default_factory=dict)
     metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
+    sources: dict[str, str] = field(default_factory=dict)  # table name -> its file's name
     _stamps: dict[str, tuple[int, int, int]] = field(default_factory=dict)
     _unverified: list[str] = field(default_factory=list)
+    _missing: bool = False  # the directory was missing at the last scan (logged once)
+    _snapshots: Path | None = None  # this process's own directory in snapshot_dir, once made
 
     @classmethod
-    def load(cls, directory: Path) -> Registry:
-        registry = cls(directory)
-        if not directory.is_dir():
-            log.error("tables directory %s does not exist: serving no tables", directory)
-            return registry
+    def load(cls, directory: Path, snapshot_dir: Path | None = None) -> Registry:
+        registry = cls(directory, snapshot_dir)
         registry.refresh(verify=False)
         registry._unverified = list(registry.tables)
-        if not registry.tables:
+        if not registry.tables and not registry._missing:
             log.error("no valid table in %s", directory)
         return registry
 
+    def close(self) -> None:
+        """Delete the snapshots (the tables stay mapped until their last reader lets go)."""
+        if self._snapshots is not None:
+            shutil.rmtree(self._snapshots, ignore_errors=True)
+
     def refresh(self, verify: bool = True) -> bool:
         """Open the files that are new or changed since the last call; True if any was."""
+        if not self.directory.is_dir():
+            if not self._missing:
+                log.error("tables directory %s does not exist; retrying", self.directory)
+            self._missing = True
+            return False
+        if self._missing:
+            log.info("tables directory %s is back", self.directory)
+        self._missing = False
         changed = False
         for path in sorted(self.directory.glob("*.h5")):
             try:
                 info = path.stat()
             except OSError as exc:  # a dangling link, say: nothing to open
                 if path.name not in self.skipped:
-                    self.skipped[path.name] = f"{path}: cannot be read ({exc.strerror})"
+                    self.skipped[path.name] = f"{path.name}: cannot be read ({exc.strerror})"
                     log.error("skipping table %s: cannot be read (%s)", path, exc.strerror)
                 continue
             stamp = (info.st_ino, info.st_size, info.st_mtime_ns)
@@ -69,14 +95,6 @@ class Registry:
             self._open(path, verify)
         return changed
 
-    @staticmethod
-    def _replaced(table: Table) -> bool:
-        try:
-            info = table.path.stat()  # type: ignore[union-attr]
-        except OSError:
-            return False
-        return (info.st_dev, info.st_ino) != table.attrs["file_id"]
-
     def verify_pending(self) -> bool:
         """Check the checksums of the tables served since start unchecked; withdraw any whose
         bytes do not match. True if one was withdrawn."""
@@ -84,13 +102,13 @@ class Registry:
         while self._unverified:
             name = self._unverified.pop()
             table = self.tables.get(name)
-            if table is None or self._replaced(table):  # a replacement is checked when opened
+            if table is None:
                 continue
             try:
                 verify_checksums(table)
             except TableError as exc:
-                assert table.path is not None
-                self.skipped[table.path.name] = str(exc)
+                source = self.sources[name]
+                self.skipped[source] = str(exc).replace(str(table.path), source)
                 self.tables = {n: t for n, t in self.tables.items() if n != name}
                 self.metadata = {n: m for n, m in self.metadata.items() if n != name}
                 log.error("withdrawing table %r: %s", name, exc)
@@ -98,26 +116,42 @@ class Registry:
         return withdrawn
 
     def _open(self, path: Path, verify: bool) -> None:
+        """Copy ``path`` into the snapshots, validate the copy and serve it in place of the
+        table's last build; or log why not (naming the file, never the copy)."""
+        if self._snapshots is None:
+            self._snapshots = Path(tempfile.mkdtemp(prefix="sphere-dp-", dir=self.snapshot_dir))
+        copy = self._snapshots / f"{path.stem}-{uuid.uuid4().hex}.h5"
         try:
-            table = open_table(path, verify=verify)
+            if not path.is_file():
+                raise TableError(f"{path.name}: not a regular file")
+            shutil.copyfile(path, copy)
+            table = open_table(copy, verify=verify, name=path.stem)
             _warm_up(table)
         except (TableError, OSError) as exc:
-            self.skipped[path.name] = str(exc)
+            copy.unlink(missing_ok=True)
+            message = str(exc).replace(str(copy), path.name)
+            self.skipped[path.name] = message
             if path.stem in self.tables:
                 log.error(
                     "refusing the replacement of table %r: %s; still serving the build of %s",
                     path.stem,
-                    exc,
+                    message,
                     self.tables[path.stem].attrs.get("built_at"),
                 )
             else:
-                log.error("skipping table %s: %s", path, exc)
+                log.error("skipping table %s: %s", path, message)
             return
         self.skipped.pop(path.name, None)
         name = table.cfg.name
-        verb = "reloaded" if name in self.tables else "serving"
+        previous = self.tables.get(name)
+        verb = "reloaded" if previous is not None else "serving"
         self.metadata = {**self.metadata, name: table.metadata()}
+        self.sources = {**self.sources, name: path.name}
         self.tables = {**self.tables, name: table}  # one reference swap: readers see either
+        if previous is not None and previous.path is not None:
+            previous.path.unlink(missing_ok=True)  # its mapping lives on while requests hold it
+        if verify:
+            self._unverified = [n for n in self._unverified if n != name]
         log.info("%s table %r from %s (built %s)", verb, name, path, table.attrs.get("built_at"))
 
     @property

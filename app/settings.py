@@ -24,6 +24,12 @@ class Settings(BaseSettings):
     reload_interval_s: float = Field(
         2.0, ge=0, description="rescan the tables directory this often (0: never)"
     )
+    snapshot_dir: Path | None = Field(
+        None,
+        description="where each worker copies the tables it serves, so that a cp or truncate "
+        "over a served file cannot reach what it maps (default: a new temporary directory; "
+        "needs the tables' size in free disk space per worker)",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)

@@ -190,8 +190,9 @@ def sha256_of(array: np.ndarray) -> str:
 # ----------------------------------------------------------------------------- reading
 
 
-def open_table(path: str | Path, verify: bool = False) -> Table:
-    """Validate a table file and memory-map its datasets read-only.
+def open_table(path: str | Path, verify: bool = False, name: str | None = None) -> Table:
+    """Validate a table file and memory-map its datasets read-only; the table is named
+    ``name``, by default the file's stem.
 
     Checks the schema version, the config, every dataset's presence, dtype, shape, layout and
     extent within the file; ``verify=True`` also recomputes every checksum. Raises
@@ -199,7 +200,7 @@ def open_table(path: str | Path, verify: bool = False) -> Table:
     """
     path = Path(path)
     try:
-        cfg, attrs, offsets = _inspect(path)
+        cfg, attrs, offsets = _inspect(path, name or path.stem)
         arrays = map_datasets(path, "r", table_shape(cfg), offsets)
         info = path.stat()
         attrs = {**attrs, "offsets": offsets, "file_id": (info.st_dev, info.st_ino)}
@@ -242,7 +243,7 @@ def verify_checksums(table: Table) -> None:
                 )
 
 
-def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
+def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, int]]:
     def fail(problem: str) -> TableError:
         return TableError(f"{path}: {problem}")
 
@@ -263,7 +264,7 @@ def _inspect(path: Path) -> tuple[Config, dict[str, Any], dict[str, int]]:
                 f"schema version {int(version)} is not supported (expected {SCHEMA_VERSION})"
             )
         try:
-            cfg = parse_config(_text(f.attrs.get("config_toml", "")), name=path.stem)
+            cfg = parse_config(_text(f.attrs.get("config_toml", "")), name=name)
         except ConfigError as exc:
             raise fail(f"embedded config is invalid: {exc}") from exc
         shape = table_shape(cfg)

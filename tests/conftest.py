@@ -166,12 +166,14 @@ def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 
 @contextmanager
-def uvicorn_serving(directory: Path) -> Iterator[str]:
-    """A real uvicorn process on a free loopback port serving ``directory``; yields its URL."""
+def uvicorn_serving(directory: Path, **settings: str) -> Iterator[str]:
+    """A real uvicorn process on a free loopback port serving ``directory`` (and ``settings``,
+    e.g. ``reload_interval_s="0.2"``, as ``SPHERE_DP_`` variables); yields its URL."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
     env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(directory), "PYTHONPATH": str(ROOT)}
+    env |= {f"SPHERE_DP_{key.upper()}": value for key, value in settings.items()}
     command = [
         sys.executable,
         "-m",

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -42,3 +46,47 @@ def test_path_over_http_equals_the_solvers_plan(server: tuple[str, Path]) -> Non
         assert control.status_code == 200
         assert control.json()["theta_dot"] == rollout(table, (0.2, 0.3, -0.2, 0.1)).theta_dot[0]
         assert client.get("/v1/tables/live/control", params={**start, "x": 9}).status_code == 422
+
+
+def test_cp_and_truncate_over_a_served_table_lose_no_request(tmp_path: Path) -> None:
+    """Under load, ``cp`` of a sound build over the served file (the same inode rewritten in
+    place) and then ``truncate`` of it: the process lives on and answers every request (its
+    tables are private copies), the cut-short file is refused by name (no path in the answer)
+    and the last sound build stays served."""
+    source = build_table(small_config("live", horizon_s=8.0), tmp_path / "build.h5").path
+    served = tmp_path / "tables" / "live.h5"
+    served.parent.mkdir()
+    shutil.copyfile(source, served)
+    outcomes: list[str] = []
+    stop = threading.Event()
+
+    def load(url: str) -> None:
+        with httpx.Client(base_url=url, timeout=10) as client:
+            while not stop.is_set():
+                for method in ("nearest", "interpolated", "reoptimised"):
+                    try:
+                        got = client.get(
+                            "/v1/tables/live/control",
+                            params={"x": 0.4, "y": 0.3, "psi": 0.2, "phi": 0.0, "method": method},
+                        )
+                        outcomes.append(str(got.status_code))
+                    except httpx.TransportError as exc:
+                        outcomes.append(type(exc).__name__)
+
+    with uvicorn_serving(served.parent, reload_interval_s="0.2") as url:
+        worker = threading.Thread(target=load, args=(url,))
+        worker.start()
+        try:
+            time.sleep(0.5)
+            shutil.copyfile(source, served)  # cp: truncates and rewrites the served inode
+            time.sleep(1.0)
+            os.truncate(served, 4096)
+            time.sleep(1.0)
+        finally:
+            stop.set()
+            worker.join()
+        ready = httpx.get(f"{url}/readyz").json()
+    assert len(outcomes) > 100
+    assert set(outcomes) == {"200"}, {o: outcomes.count(o) for o in set(outcomes)}
+    assert "live" in ready["tables"] and ready["tables"]["live"]["file"] == "live.h5"
+    assert "live.h5" in ready["skipped"] and str(tmp_path) not in str(ready)

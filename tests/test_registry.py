@@ -73,6 +73,45 @@ def test_empty_and_absent_directories(tmp_path: Path, caplog: pytest.LogCaptureF
     assert any("does not exist" in m and "absent" in m for m in messages)
 
 
+def test_a_directory_missing_at_start_or_for_a_while_is_served_once_back(
+    tmp_path: Path, small_exact_table: Table, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A tables directory absent at start leaves the service unready but watching: once the
+    directory appears with a table, it is served; removed for a while, what was served stays
+    served and the rescans go on; back with a new table, that one is served too."""
+    assert small_exact_table.path is not None
+    directory = tmp_path / "mounted"
+    settings = Settings(tables_dir=directory, reload_interval_s=0.05)
+
+    def until(condition: object, what: str) -> None:
+        deadline = time.monotonic() + 10
+        while not condition():  # type: ignore[operator]
+            assert time.monotonic() < deadline, what
+            time.sleep(0.02)
+
+    with (
+        caplog.at_level(logging.INFO, logger="app.registry"),
+        TestClient(create_app(settings)) as client,
+    ):
+        assert client.get("/readyz").status_code == 503
+        staging = tmp_path / "staging"
+        staging.mkdir()
+        shutil.copy(small_exact_table.path, staging / "first.h5")
+        staging.rename(directory)  # the volume is mounted late
+        until(lambda: client.get("/readyz").status_code == 200, "the late directory was not served")
+        shutil.rmtree(directory)
+        time.sleep(0.3)  # several rescans of a missing directory
+        assert client.get("/v1/tables/first").status_code == 200
+        directory.mkdir()
+        shutil.copy(small_exact_table.path, directory / "second.h5")
+        until(
+            lambda: "second" in client.get("/readyz").json()["tables"],
+            "the directory's return was not noticed",
+        )
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("does not exist" in m for m in messages) == 2  # once per absence, not per scan
+
+
 def test_hot_reload_swaps_sound_builds_and_refuses_broken_ones(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
