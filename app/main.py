@@ -86,22 +86,41 @@ def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-async def _compute(heavy: bool, function: Callable[..., T], *args: Any) -> T:
-    """``function(*args)``, in the thread pool when ``heavy``, else on the event loop.
+class Overloaded(Exception):
+    """The worker already runs or queues its limit of heavy requests: a 503 with Retry-After."""
+
+
+class HeavyWork:
+    """``compute(heavy, function, *args)``: ``function(*args)``, in the thread pool when
+    ``heavy``, else on the event loop; at most ``limit`` heavy calls at once per worker, running
+    or waiting for a thread, and past that ``Overloaded`` at once (load shedding: a client would
+    rather retry than wait behind dozens of plans of up to a second each).
 
     Heavy is a request to a relative table (a closed-loop rollout per candidate frame, then
     rollouts or the polish: tens of milliseconds), a batch of more than ``INLINE_BATCH`` states, a
-    polish (``refined`` controls, polished paths: tens of milliseconds), or a path's rollouts
-    (a rescue: tens of milliseconds): on the loop they would stall every other
+    polish (``refined`` controls, polished paths: tens of milliseconds to a second), or a path's
+    rollouts (a rescue: tens of milliseconds): on the loop they would stall every other
     request of this worker; the numba entry points release the GIL, so they also run beside
     them. The rest (a workspace control ~20 µs, a path under the feedback rule ~1 ms) stays on
     the loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under
     load the threads' contention for the GIL cost a third of the throughput
-    (benchmarks/load.py).
+    (benchmarks/load.py). The count lives on the event loop's thread: no lock.
     """
-    if heavy:
-        return await run_in_threadpool(function, *args)
-    return function(*args)
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.running = 0
+
+    async def compute(self, heavy: bool, function: Callable[..., T], *args: Any) -> T:
+        if not heavy:
+            return function(*args)
+        if self.running >= self.limit:
+            raise Overloaded
+        self.running += 1
+        try:
+            return await run_in_threadpool(function, *args)
+        finally:
+            self.running -= 1
 
 
 def _batch(
@@ -220,6 +239,7 @@ class RequestRoute(APIRoute):
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metrics = Metrics()
+    heavy_work = HeavyWork(settings.max_heavy)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -290,6 +310,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         loc = ["body"] if exc.status_code == 400 else ["path"]  # 400: a body that is not JSON
         return _error(exc.status_code, loc, str(exc.detail), "http_error", exc.headers)
 
+    @app.exception_handler(Overloaded)
+    async def overloaded(request: Request, exc: Overloaded) -> Response:
+        return _error(
+            503,
+            [],
+            f"this worker is running its limit of {heavy_work.limit} heavy requests (relative "
+            "plans, batches, polishes); retry in a second",
+            "overloaded",
+            {"Retry-After": "1"},
+        )
+
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> Response:  # pragma: no cover
         log.exception("unexpected error on %s", request.url.path)
@@ -308,7 +339,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return found
         try:
             query = parse_control_query(request.scope["query_string"])
-            c = await _compute(
+            c = await heavy_work.compute(
                 found.cfg.relative or query.method == "refined",
                 control_toward,
                 found,
@@ -346,7 +377,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         route_class_override=RequestRoute,
         response_model=schemas.Control,
         tags=["controls"],
-        responses={404: {"model": schemas.Problem}, 422: {"model": schemas.Problem}},
+        responses={
+            404: {"model": schemas.Problem},
+            422: {"model": schemas.Problem},
+            503: {"model": schemas.Problem, "description": "overloaded: retry after Retry-After"},
+        },
         openapi_extra={"parameters": PARAMETERS},
     )
 
@@ -402,6 +437,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             404: {"model": schemas.Problem},
             413: {"model": schemas.Problem},
             422: {"model": schemas.Problem},
+            503: {"model": schemas.Problem, "description": "overloaded: retry after Retry-After"},
         },
     )
     async def controls(name: str, request: schemas.ControlsRequest) -> Response:
@@ -417,7 +453,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "too_large",
             )
         goal = None if request.goal is None else (request.goal.x, request.goal.y)
-        found_controls, failed = await _compute(
+        found_controls, failed = await heavy_work.compute(
             found.cfg.relative or request.method == "refined" or len(request.states) > INLINE_BATCH,
             _batch,
             found,
@@ -458,6 +494,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             404: {"model": schemas.Problem},
             413: {"model": schemas.Problem},
             422: {"model": schemas.Problem},
+            503: {"model": schemas.Problem, "description": "overloaded: retry after Retry-After"},
         },
     )
     async def path(name: str, request: schemas.PathRequest) -> Response:
@@ -472,13 +509,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         refine = request.refine and request.mode == "closed_loop"
         try:
             if found.cfg.relative or refine:
-                result = await run_in_threadpool(
-                    plan, found, start, goal, request.mode, True, request.refine
+                result = await heavy_work.compute(
+                    True, plan, found, start, goal, request.mode, True, request.refine
                 )
             else:  # the feedback rule on the loop (~1 ms); rollouts, where they apply, off it
                 result = plan(found, start, goal, request.mode, improve=False, refine=False)
                 if improvable(found, result):
-                    result = await run_in_threadpool(improved, found, result)
+                    result = await heavy_work.compute(True, improved, found, result)
         except InputError as exc:
             loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
             return _error(422, loc, str(exc))

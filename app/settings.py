@@ -20,6 +20,12 @@ class Settings(BaseSettings):
         description="most states in one batch on a relative table (each state is planned, in "
         "a few frames and improved by rollouts: ~50 ms)",
     )
+    max_heavy: int = Field(
+        8,
+        ge=1,
+        description="most heavy requests (relative plans, batches, polishes) a worker runs or "
+        "queues at once; past it a 503 with Retry-After",
+    )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     reload_interval_s: float = Field(
         2.0, ge=0, description="rescan the tables directory this often (0: never)"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -428,3 +429,45 @@ def test_an_unexpected_error_is_a_counted_500_without_a_trace(
         metrics = c.get("/metrics").text
     assert 'route="/v1/tables/{name}/path",status="500"' in metrics
     assert 'method="other"' in metrics and "BREW" not in metrics
+
+
+def test_heavy_requests_past_the_limit_are_shed_at_once(
+    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With ``max_heavy`` heavy requests running (held here), the next heavy one is a 503 with
+    Retry-After at once, counted in /metrics; light requests and /healthz are answered; once
+    the held ones finish, heavy requests are served again."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import app.main as app_main
+
+    started, release = threading.Semaphore(0), threading.Event()
+    real = app_main.plan
+
+    def held(*args: object) -> object:
+        started.release()
+        release.wait(timeout=10)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(app_main, "plan", held)
+    url = "/v1/tables/small_exact/path"
+    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}  # polished: heavy
+    with (
+        TestClient(create_app(Settings(tables_dir=tables_dir, max_heavy=2))) as c,
+        ThreadPoolExecutor(2) as pool,
+    ):
+        running = [pool.submit(c.post, url, json=body) for _ in range(2)]
+        assert started.acquire(timeout=10) and started.acquire(timeout=10)
+        t0 = time.perf_counter()
+        shed = c.post(url, json=body)
+        assert time.perf_counter() - t0 < 1.0
+        assert shed.status_code == 503 and shed.headers["retry-after"] == "1"
+        assert "limit of 2 heavy requests" in shed.json()["detail"][0]["msg"]
+        assert c.get("/healthz").status_code == 200
+        light = c.get("/v1/tables/small_exact/control", params={"x": 0.2, "y": 0.3, "psi": 0.1})
+        assert light.status_code == 200
+        release.set()
+        assert [f.result(timeout=10).status_code for f in running] == [200, 200]
+        assert c.post(url, json=body).status_code == 200
+        assert 'route="/v1/tables/{name}/path",status="503"' in c.get("/metrics").text
