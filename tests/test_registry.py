@@ -187,3 +187,40 @@ def test_a_flipped_byte_is_withdrawn_after_start(
         r.getMessage() for r in caplog.records if "withdrawing table 'flipped'" in r.getMessage()
     ]
     assert len(lines) == 1 and "dataset 'phi_dot' does not match its sha256 checksum" in lines[0]
+
+
+def test_a_byte_flipped_in_place_in_a_served_file_never_reaches_a_request(
+    tmp_path: Path, small_exact_table: Table, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A served file edited in place (same inode, same size): the edit is refused by its
+    checksum, named, and the requests go on being answered from the verified build, with the
+    same answers as before the edit."""
+    assert small_exact_table.path is not None
+    served = tmp_path / "live.h5"
+    shutil.copy(small_exact_table.path, served)
+    with h5py.File(served) as f:
+        offset = f["theta_dot"].id.get_offset()
+    query = {"x": 0.3, "y": 0.2, "psi": 0.1, "phi": 0.0, "method": "nearest"}
+    settings = Settings(tables_dir=tmp_path, reload_interval_s=0.05)
+    with (
+        caplog.at_level(logging.INFO, logger="app.registry"),
+        TestClient(create_app(settings)) as client,
+    ):
+        before = client.get("/v1/tables/live/control", params=query).json()
+        build = client.get("/readyz").json()["tables"]["live"]["build"]
+        with open(served, "r+b") as fh:  # every byte of theta_dot flipped, in place
+            fh.seek(offset)
+            size = small_exact_table.arrays.theta_dot.nbytes
+            fh.write(bytes(b ^ 0xFF for b in fh.read(size)))
+        deadline = time.monotonic() + 10
+        while "live.h5" not in client.get("/readyz").json()["skipped"]:
+            assert client.get("/v1/tables/live/control", params=query).json() == before
+            assert time.monotonic() < deadline, "the edit was not noticed"
+            time.sleep(0.02)
+        assert client.get("/v1/tables/live/control", params=query).json() == before
+        assert client.get("/readyz").json()["tables"]["live"]["build"] == build
+    assert any(
+        "refusing the replacement of table 'live'" in r.getMessage()
+        and "does not match its sha256 checksum" in r.getMessage()
+        for r in caplog.records
+    )
