@@ -164,7 +164,8 @@ METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
 
 
 class Guard:
-    """ASGI middleware: refuses bodies over the size limit (413) and records metrics."""
+    """ASGI middleware: refuses bodies over the size limit (413, with or without a length),
+    adds the security headers (``_headers``) and records metrics."""
 
     def __init__(self, app: Any, max_body_bytes: int, metrics: Metrics) -> None:
         self.app = app
@@ -183,6 +184,7 @@ class Guard:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
+                message["headers"] = [*message.get("headers", []), *_headers(scope["path"])]
             await send(message)
 
         for key, value in scope["headers"]:
@@ -190,21 +192,33 @@ class Guard:
                 await _too_large(limit)(scope, receive, send_recording)
                 self._record(scope, 413, started)
                 return
-        received = 0
+        received, overflow, answered = 0, False, False
 
         async def receive_limited() -> Message:
-            nonlocal received
+            nonlocal received, overflow
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > limit:
+                if received > limit:  # a body without a length (chunked) past the limit
+                    overflow = True
                     raise _BodyTooLarge
             return message
 
+        async def send_app(message: Message) -> None:
+            nonlocal answered
+            if overflow:  # the app's answer to a body cut short at the limit: the 413 instead
+                if message["type"] == "http.response.start" and not answered:
+                    answered = True
+                    await _too_large(limit)(scope, receive, send_recording)
+                return
+            answered = True
+            await send_recording(message)
+
         try:
-            await self.app(scope, receive_limited, send_recording)
+            await self.app(scope, receive_limited, send_app)
         except _BodyTooLarge:
-            await _too_large(limit)(scope, receive, send_recording)
+            if not answered:
+                await _too_large(limit)(scope, receive, send_recording)
         finally:  # an unhandled error (the 500 is sent outside) is counted too
             self._record(scope, status, started)
 
@@ -218,6 +232,26 @@ class Guard:
 
 class _BodyTooLarge(Exception):
     pass
+
+
+# Every response: no content sniffing. The viewer's pages and files: its own scripts and
+# styles only, never framed, no referrer (the API's JSON needs none of it; /docs loads
+# FastAPI's Swagger UI, which this policy would block).
+_NOSNIFF = [(b"x-content-type-options", b"nosniff")]
+_VIEWER = [
+    *_NOSNIFF,
+    (
+        b"content-security-policy",
+        b"default-src 'self'; img-src 'self' data:; base-uri 'none'; form-action 'none'; "
+        b"frame-ancestors 'none'",
+    ),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+]
+
+
+def _headers(path: str) -> list[tuple[bytes, bytes]]:
+    return _VIEWER if path == "/" or path.startswith("/static/") else _NOSNIFF
 
 
 def _too_large(limit: int) -> Response:
@@ -279,6 +313,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=__doc__,
         lifespan=lifespan,
         debug=False,
+        redirect_slashes=False,  # a redirect's Location would come from the client's Host
     )
     app.state.registry = Registry(settings.tables_dir)
     app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes, metrics=metrics)

@@ -26,6 +26,7 @@ serves nothing until it appears. The service calls it every ``SPHERE_DP_RELOAD_I
 from __future__ import annotations
 
 import logging
+import re
 import shutil
 import tempfile
 import uuid
@@ -39,6 +40,9 @@ from solver.rollout import rollout
 from solver.table import StageArrays, Table, TableError, open_table, verify_checksums
 
 log = logging.getLogger("app.registry")
+
+# A table's name is its file's stem and a part of URLs: letters, digits, '_' and '-' only.
+NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
 @dataclass
@@ -89,6 +93,14 @@ class Registry:
                 continue
             stamp = (info.st_ino, info.st_size, info.st_mtime_ns)
             if self._stamps.get(path.name) == stamp:
+                continue
+            if not NAME.fullmatch(path.stem):
+                self._stamps[path.name] = stamp
+                self.skipped[path.name] = (
+                    f"{path.name}: a table's name (the file's stem) may hold only letters, "
+                    "digits, '_' and '-'"
+                )
+                log.error("skipping table %s: %s", path, self.skipped[path.name])
                 continue
             self._stamps[path.name] = stamp
             changed = True

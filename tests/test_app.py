@@ -213,6 +213,28 @@ def test_batch_limits_and_errors(client: TestClient) -> None:
         headers={"content-type": "application/json"},
     )
     assert big.status_code == 413 and "4096 bytes" in _detail(big)["msg"]
+    chunks = (b'{"states": [' + b"[0, 0, 0, 0]," * 50 for _ in range(10))  # no length: chunked
+    for target in (url, "/v1/tables/nonesuch/controls"):
+        chunked = client.post(target, content=chunks, headers={"content-type": "application/json"})
+        assert chunked.status_code == 413 and "4096 bytes" in _detail(chunked)["msg"]
+        chunks = (b"[0, 0, 0, 0]," * 50 for _ in range(10))
+
+
+def test_security_headers_and_no_redirects(client: TestClient) -> None:
+    """Every answer forbids content sniffing; the viewer's page and files also carry a policy
+    of its own scripts only and are never framed; a trailing slash is a 404, not a redirect
+    whose Location would come from the client's Host header."""
+    for url in ("/", "/static/viewer.js"):
+        page = client.get(url)
+        assert page.status_code == 200 and page.headers["x-content-type-options"] == "nosniff"
+        assert "default-src 'self'" in page.headers["content-security-policy"]
+        assert "frame-ancestors 'none'" in page.headers["content-security-policy"]
+        assert page.headers["x-frame-options"] == "DENY"
+    api = client.get("/v1/tables")
+    assert api.headers["x-content-type-options"] == "nosniff"
+    assert "content-security-policy" not in api.headers
+    slash = client.get("/v1/tables/", headers={"host": "evil.example"}, follow_redirects=False)
+    assert slash.status_code == 404 and "location" not in slash.headers
 
 
 @pytest.mark.parametrize("mode", ["closed_loop", "open_loop", "grid"])

@@ -41,6 +41,7 @@ def test_broken_files_are_skipped_and_named(
     (tmp_path / "notes.txt").write_text("not a table, not even looked at")
     (tmp_path / "dangling.h5").symlink_to(tmp_path / "nowhere.h5")
     (tmp_path / "folder.h5").mkdir()
+    shutil.copy(small_exact_table.path, tmp_path / "a?b#c.h5")  # breaks the viewer's URLs
 
     with caplog.at_level(logging.INFO, logger="app.registry"):
         registry = Registry.load(tmp_path)
@@ -53,6 +54,7 @@ def test_broken_files_are_skipped_and_named(
         "missing.h5": "dataset 'theta_dot' is missing",
         "dangling.h5": "cannot be read (No such file or directory)",
         "folder.h5": "not a regular file",
+        "a?b#c.h5": "may hold only letters, digits, '_' and '-'",
     }
     assert set(registry.skipped) == set(reasons)
     for file, reason in reasons.items():

@@ -74,7 +74,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
 
         # a start near (0.05, 0.05), dragged straight up: heading psi = 0
         _press_and_drag(page, 0.05, 0.05, 0, -60)
-        page.wait_for_function("Number(document.body.dataset.pathPoints) > 0")
+        page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
         assert page.locator("#path-points").inner_text() == "11"
         assert page.locator("#end-point").inner_text() == "(1.0000, 1.0000)"
         assert page.locator("#status").inner_text().startswith("reached")
@@ -94,20 +94,20 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         # facing away with the pendulum at its bound: unreachable, and said so
         page.fill("#phi", "0.5")
         _press_and_drag(page, 0.02, 0.02, -60, 0)  # dragged left: psi = +pi/2
-        page.wait_for_function("document.body.dataset.reached === 'false'")
+        page.wait_for_selector("body[data-reached=false]")
         assert page.locator("#status").inner_text().startswith("unreachable")
 
         # the paper table overlays the open-loop and grid paths (Fig. 3)
         page.select_option("#table", "paper")
-        page.wait_for_function("document.getElementById('status').textContent.includes('paper')")
+        page.wait_for_selector("#status:has-text('paper')")
         page.fill("#phi", "0")
         _press_and_drag(page, 0.03, 0.03, 0, -60)
-        page.wait_for_function("document.body.dataset.paths === '3'")
+        page.wait_for_selector("body[data-paths='3']")
         page.screenshot(path=str(tmp_path / "paper.png"))
 
         # a relative table: click sets the goal, then a start 0.44 m from it heading at it
         page.select_option("#table", "relative")
-        page.wait_for_function("document.getElementById('status').textContent.includes('any goal')")
+        page.wait_for_selector("#status:has-text('any goal')")
         view = (2 * 1.6 * 0.6, -1.6 * 0.6)  # the square the page shows around the origin
         page.select_option("#role", "goal")
         _press_and_drag(page, 0.3, -0.2, 0, 0, view)
@@ -117,16 +117,14 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         page.select_option("#role", "start")
         page.evaluate("document.body.dataset.pathPoints = '0'")
         _press_and_drag(page, gx - 0.03, gy + 0.44, 0, 60, view)  # dragged down: psi = pi
-        page.wait_for_function("Number(document.body.dataset.pathPoints) > 0")
+        page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
         assert page.locator("#end-point").inner_text() == goal
         assert page.locator("#status").inner_text().startswith("reached")
         page.screenshot(path=str(tmp_path / "relative.png"))
         # beyond the range: refused, naming it (the browser logs the 422 it was answered)
         assert errors == []
         _press_and_drag(page, gx + 0.7, gy, 0, 60, view)
-        page.wait_for_function(
-            "document.getElementById('status').textContent.startsWith('refused')"
-        )
+        page.wait_for_selector("#status:text-matches('^refused')")
         assert "beyond the table's range of 0.6 m" in page.locator("#status").inner_text()
         browser.close()
     refused = (
