@@ -158,6 +158,9 @@ class Metrics:
         self.tables = Gauge("sphere_dp_tables_served", "tables served", registry=self.registry)
 
 
+# The most errors a 422 lists (a body can hold thousands of bad fields).
+MAX_ERRORS = 20
+
 # The request methods counted by name in /metrics; any other is "other" (a client choosing
 # labels would choose the number of series).
 METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
@@ -330,14 +333,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> Response:
+        errors = exc.errors()
         detail = [
             {
                 "loc": list(e.get("loc", ())),
                 "msg": e.get("msg", "invalid"),
                 "type": e.get("type", "value_error"),
             }
-            for e in exc.errors()
+            for e in errors[:MAX_ERRORS]
         ]
+        if len(errors) > MAX_ERRORS:
+            detail.append(
+                {"loc": [], "msg": f"{len(errors) - MAX_ERRORS} more errors", "type": "truncated"}
+            )
         return _json({"detail": detail}, 422)
 
     @app.exception_handler(StarletteHTTPException)

@@ -9,6 +9,7 @@ declared to OpenAPI by ``PARAMETERS``.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,12 @@ from solver.policy import METHODS
 
 _FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", False))
 _GOAL = ("goal_x", "goal_y")
+NAMES = frozenset({*(name for name, _, _ in _FLOATS), *_GOAL, "stage", "method"})
+# Numbers as plain ASCII decimals (what JSON allows, a leading '+' too); integers as digits.
+# Python's float() and int() would also take '1_0', ' 1 ', 'infinity' and non-ASCII digits.
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INTEGER = re.compile(r"-?[0-9]+")
+_NOT_FINITE = frozenset({"inf", "+inf", "-inf", "infinity", "+infinity", "-infinity", "nan"})
 
 
 @dataclass(frozen=True)
@@ -36,20 +43,26 @@ class QueryError(ValueError):
 
 
 def parse_control_query(query_string: bytes) -> ControlQuery:
-    """The state, stage, method and goal of a control request; ``QueryError`` names the field."""
+    """The state, stage, method and goal of a control request; ``QueryError`` names the field,
+    an unknown parameter too (``Phi=0.4`` is not ``phi``)."""
     query = _pairs(query_string)
+    for name in query:
+        if name not in NAMES:
+            raise QueryError(
+                name, f"Unknown query parameter; expected one of {', '.join(sorted(NAMES))}",
+                "extra_forbidden",
+            )  # fmt: skip
     values = [_number(query, name, required) for name, _, required in _FLOATS]
     goal_x, goal_y = (_number(query, name, False, None) for name in _GOAL)
     if (goal_x is None) != (goal_y is None):
         missing = "goal_y" if goal_y is None else "goal_x"
         raise QueryError(missing, "Field required with the other goal coordinate", "missing")
     stage_text = query.get("stage", "0")
-    try:
-        stage = int(stage_text)
-    except ValueError:
+    if not _INTEGER.fullmatch(stage_text):
         raise QueryError(
             "stage", f"Input should be a valid integer, got {stage_text!r}", "int_parsing"
-        ) from None
+        )
+    stage = int(stage_text)
     method = query.get("method", "reoptimised")
     if method not in METHODS:
         raise QueryError(
@@ -78,13 +91,12 @@ def _number(
         if required:
             raise QueryError(name, "Field required", "missing")
         return default
-    try:
-        value = float(text)
-    except ValueError:
-        raise QueryError(
-            name, f"Input should be a valid number, got {text!r}", "float_parsing"
-        ) from None
-    if not math.isfinite(value):
+    if text.lower() in _NOT_FINITE:
+        raise QueryError(name, f"Input should be a finite number, got {text!r}", "finite_number")
+    if not _DECIMAL.fullmatch(text):
+        raise QueryError(name, f"Input should be a valid number, got {text!r}", "float_parsing")
+    value = float(text)
+    if not math.isfinite(value):  # past the float range, 1e999
         raise QueryError(name, f"Input should be a finite number, got {text!r}", "finite_number")
     return value
 

@@ -15,8 +15,15 @@ Method = Literal["nearest", "interpolated", "reoptimised", "refined"]
 PathMode = Literal["closed_loop", "open_loop", "grid"]
 
 
+# The most states a batch may list: longer lists are refused by length before any is parsed.
+MAX_STATES = 10_000
+
+
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Unknown fields refused; numbers as JSON numbers, booleans as JSON booleans (no "0.5",
+    no true for 1)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class State(_Strict):
@@ -48,7 +55,7 @@ class Control(BaseModel):
 
 class ControlsRequest(_Strict):
     states: list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
-        description="states as [x, y, psi, phi] rows", min_length=1
+        description="states as [x, y, psi, phi] rows", min_length=1, max_length=MAX_STATES
     )
     stage: int = 0
     method: Method = "reoptimised"

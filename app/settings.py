@@ -13,7 +13,9 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SPHERE_DP_", frozen=True)
 
     tables_dir: Path = Field(Path("tables"), description="directory of NAME.h5 tables to serve")
-    max_batch: int = Field(1000, ge=1, description="most states in one batch-controls request")
+    max_batch: int = Field(
+        1000, ge=1, le=10_000, description="most states in one batch-controls request"
+    )
     max_relative_batch: int = Field(
         16,
         ge=1,

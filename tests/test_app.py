@@ -134,7 +134,7 @@ def test_default_method_is_reoptimised(client: TestClient) -> None:
 def test_control_query_is_read_as_starlette_reads_it(client: TestClient) -> None:
     """Escapes are decoded, a repeated name keeps its last value, an empty one is an error."""
     plain = client.get("/v1/tables/small_exact/control?x=0.2&y=0.1&psi=0&method=nearest").json()
-    escaped = "x=%30.2&y=0.1&psi=+0&method=near%65st&x=0.2"
+    escaped = "x=%30.2&y=0.1&psi=%2B0&method=near%65st&x=0.2"
     assert client.get(f"/v1/tables/small_exact/control?{escaped}").json() == plain
     repeated = client.get("/v1/tables/small_exact/control?x=0.9&y=0.1&psi=0&method=nearest&x=0.2")
     assert repeated.json() == plain
@@ -493,3 +493,52 @@ def test_heavy_requests_past_the_limit_are_shed_at_once(
         assert [f.result(timeout=10).status_code for f in running] == [200, 200]
         assert c.post(url, json=body).status_code == 200
         assert 'route="/v1/tables/{name}/path",status="503"' in c.get("/metrics").text
+
+
+@pytest.mark.parametrize(
+    ("query", "field", "kind"),
+    [
+        ("x=0.2&y=0.1&psi=0&Phi=0.4", "Phi", "extra_forbidden"),  # not phi: refused, not ignored
+        ("x=0.2&y=0.1&psi=0&stage=0_1", "stage", "int_parsing"),
+        ("x=1_0&y=0.1&psi=0", "x", "float_parsing"),
+        ("x=%D9%A0.2&y=0.1&psi=0", "x", "float_parsing"),  # an Arabic-Indic digit
+        ("x=%200.2&y=0.1&psi=0", "x", "float_parsing"),  # a space
+        ("x=0.2&y=0.1&psi=infinity", "psi", "finite_number"),
+        ("x=0.2&y=0.1&psi=1e999", "psi", "finite_number"),
+    ],
+)
+def test_control_query_is_parsed_strictly(
+    client: TestClient, query: str, field: str, kind: str
+) -> None:
+    """Numbers are plain ASCII decimals, stages plain integers, and an unknown parameter is
+    a 422 naming it."""
+    response = client.get(f"/v1/tables/small_exact/control?{query}")
+    assert response.status_code == 422
+    assert _detail(response)["loc"] == ["query", field] and _detail(response)["type"] == kind
+
+
+def test_bodies_are_parsed_strictly_and_their_errors_bounded(
+    client: TestClient, tables_dir: Path
+) -> None:
+    """JSON numbers must be numbers and booleans booleans (no "0.5", no true for 1); a batch
+    longer than the schema's bound is refused by its length alone, and a body full of errors
+    gets at most ``MAX_ERRORS`` of them listed and a count of the rest."""
+    from app.main import MAX_ERRORS
+    from app.schemas import MAX_STATES
+
+    url = "/v1/tables/small_exact/path"
+    for start in ({"x": "0.5", "y": 0, "psi": 0}, {"x": True, "y": 0, "psi": 0}):
+        coerced = client.post(url, json={"start": start})
+        assert coerced.status_code == 422 and _detail(coerced)["loc"] == ["body", "start", "x"]
+    flag = client.post(url, json={"start": {"x": 0.2, "y": 0.1, "psi": 0}, "refine": 1})
+    assert flag.status_code == 422 and _detail(flag)["loc"] == ["body", "refine"]
+    batch = "/v1/tables/small_exact/controls"
+    with TestClient(create_app(Settings(tables_dir=tables_dir))) as roomy:  # a 1 MB body limit
+        longest = roomy.post(batch, json={"states": [0] * (MAX_STATES + 1)})
+    assert longest.status_code == 422 and len(longest.json()["detail"]) == 1
+    assert f"at most {MAX_STATES} items" in _detail(longest)["msg"]
+    junk = {"start": {"x": 0.2, "y": 0.1, "psi": 0}, **{f"k{i}": 0 for i in range(300)}}
+    many = client.post(url, json=junk)
+    assert many.status_code == 422
+    detail = many.json()["detail"]
+    assert len(detail) == MAX_ERRORS + 1 and detail[-1]["msg"] == f"{300 - MAX_ERRORS} more errors"
