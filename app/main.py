@@ -23,6 +23,7 @@ from collections.abc import (
     MutableMapping,
 )
 from contextlib import asynccontextmanager
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -273,8 +274,36 @@ class RequestRoute(APIRoute):
         return self.endpoint
 
 
+class JsonLines(logging.Formatter):
+    """One JSON object a line: time (UTC, ISO 8601), level, logger, message (and the trace of
+    an exception, where there is one)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        line = {
+            "time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds"),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            line["exception"] = self.formatException(record.exc_info)
+        return json.dumps(line)
+
+
+def configure_logging(level: str) -> None:
+    """The ``app`` loggers write JSON lines to stderr at ``level`` (once per process; uvicorn
+    configures only its own loggers)."""
+    logger = logging.getLogger("app")
+    logger.setLevel(level.upper())
+    if not any(isinstance(h.formatter, JsonLines) for h in logger.handlers):
+        handler = logging.StreamHandler()
+        handler.setFormatter(JsonLines())
+        logger.addHandler(handler)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    configure_logging(settings.log_level)
     metrics = Metrics()
     heavy_work = HeavyWork(settings.max_heavy)
 

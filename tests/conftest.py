@@ -166,9 +166,12 @@ def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 
 @contextmanager
-def uvicorn_serving(directory: Path, **settings: str) -> Iterator[str]:
+def uvicorn_serving(
+    directory: Path, output: list[str] | None = None, **settings: str
+) -> Iterator[str]:
     """A real uvicorn process on a free loopback port serving ``directory`` (and ``settings``,
-    e.g. ``reload_interval_s="0.2"``, as ``SPHERE_DP_`` variables); yields its URL."""
+    e.g. ``reload_interval_s="0.2"``, as ``SPHERE_DP_`` variables); yields its URL. Once it
+    has stopped, its output's lines are appended to ``output``."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
@@ -207,6 +210,8 @@ def uvicorn_serving(directory: Path, **settings: str) -> Iterator[str]:
     finally:
         process.terminate()
         process.wait(timeout=10)
+        if output is not None and process.stdout is not None:
+            output.extend(process.stdout.read().decode().splitlines())
 
 
 def assert_answers_while_held(

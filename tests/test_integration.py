@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import threading
@@ -73,7 +74,8 @@ def test_cp_and_truncate_over_a_served_table_lose_no_request(tmp_path: Path) -> 
                     except httpx.TransportError as exc:
                         outcomes.append(type(exc).__name__)
 
-    with uvicorn_serving(served.parent, reload_interval_s="0.2") as url:
+    log: list[str] = []
+    with uvicorn_serving(served.parent, log, reload_interval_s="0.2") as url:
         worker = threading.Thread(target=load, args=(url,))
         worker.start()
         try:
@@ -90,3 +92,10 @@ def test_cp_and_truncate_over_a_served_table_lose_no_request(tmp_path: Path) -> 
     assert set(outcomes) == {"200"}, {o: outcomes.count(o) for o in set(outcomes)}
     assert "live" in ready["tables"] and ready["tables"]["live"]["file"] == "live.h5"
     assert "live.h5" in ready["skipped"] and str(tmp_path) not in str(ready)
+    lines = [json.loads(line) for line in log if line.startswith("{")]
+    assert all(set(line) >= {"time", "level", "logger", "message"} for line in lines)
+    said = [(line["level"], line["message"]) for line in lines]
+    assert any(level == "INFO" and "serving table 'live'" in m for level, m in said)
+    assert any(level == "INFO" and "reloaded table 'live'" in m for level, m in said)
+    refused = "refusing the replacement of table 'live'"
+    assert any(level == "ERROR" and refused in m for level, m in said)
