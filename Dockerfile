@@ -19,11 +19,11 @@ ARG BUILD_TABLES=1
 # Build the tables and compile every kernel once, so the runtime starts from numba's cache.
 RUN mkdir -p /var/cache/numba \
     && if [ "$BUILD_TABLES" = "1" ]; then python -m solver build /srv/tables/*.toml; fi \
-    && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables'))"
+    && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()"
 
 FROM python:3.11-slim AS runtime
 ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables
+    NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables SPHERE_DP_HOST=0.0.0.0
 RUN groupadd --system --gid 10001 sphere \
     && useradd --system --uid 10001 --gid 10001 --no-create-home sphere
 COPY --from=build /opt/venv /opt/venv
@@ -33,4 +33,4 @@ USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
-CMD ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
+CMD ["python", "-m", "app"]

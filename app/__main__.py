@@ -1,15 +1,6 @@
-"""``python -m app``: serve the tables with uvicorn (default 127.0.0.1:8000, see app.settings)."""
+"""``python -m app``: serve the tables (default 127.0.0.1:8000; settings in app.settings)."""
 
-import uvicorn
-
+from app.server import run
 from app.settings import Settings
 
-settings = Settings()
-uvicorn.run(
-    "app.main:app",
-    host=settings.host,
-    port=settings.port,
-    workers=settings.workers,
-    log_level=settings.log_level,
-    proxy_headers=False,
-)
+run(Settings())

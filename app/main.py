@@ -168,12 +168,15 @@ METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
 
 
 class Guard:
-    """ASGI middleware: refuses bodies over the size limit (413, with or without a length),
-    adds the security headers (``_headers``) and records metrics."""
+    """ASGI middleware: refuses bodies over the size limit (413, with or without a length) or
+    too slow to arrive (408), adds the security headers (``_headers``) and records metrics."""
 
-    def __init__(self, app: Any, max_body_bytes: int, metrics: Metrics) -> None:
+    def __init__(
+        self, app: Any, max_body_bytes: int, body_timeout_s: float, metrics: Metrics
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
         self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -196,33 +199,43 @@ class Guard:
                 await _too_large(limit)(scope, receive, send_recording)
                 self._record(scope, 413, started)
                 return
-        received, overflow, answered = 0, False, False
+        received, complete, refusal, answered = 0, False, None, False
 
         async def receive_limited() -> Message:
-            nonlocal received, overflow
-            message = await receive()
+            """The app's ``receive``: the body cut off past the size limit, or when its next
+            part is ``body_timeout_s`` late (a slow client holds a connection, not a worker)."""
+            nonlocal received, complete, refusal
+            if complete:  # the body is in: what follows (a disconnect) may take any time
+                return await receive()
+            try:
+                async with asyncio.timeout(self.body_timeout_s):
+                    message = await receive()
+            except TimeoutError:
+                refusal = _too_slow(self.body_timeout_s)
+                raise _Refused from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
+                complete = not message.get("more_body", False)
                 if received > limit:  # a body without a length (chunked) past the limit
-                    overflow = True
-                    raise _BodyTooLarge
+                    refusal = _too_large(limit)
+                    raise _Refused
             return message
 
         async def send_app(message: Message) -> None:
             nonlocal answered
-            if overflow:  # the app's answer to a body cut short at the limit: the 413 instead
+            if refusal is not None:  # the app's answer to a body it was refused: the refusal
                 if message["type"] == "http.response.start" and not answered:
                     answered = True
-                    await _too_large(limit)(scope, receive, send_recording)
+                    await refusal(scope, receive, send_recording)
                 return
             answered = True
             await send_recording(message)
 
         try:
             await self.app(scope, receive_limited, send_app)
-        except _BodyTooLarge:
-            if not answered:
-                await _too_large(limit)(scope, receive, send_recording)
+        except _Refused:
+            if not answered and refusal is not None:
+                await refusal(scope, receive, send_recording)
         finally:  # an unhandled error (the 500 is sent outside) is counted too
             self._record(scope, status, started)
 
@@ -234,8 +247,8 @@ class Guard:
         self.metrics.latency.labels(label).observe(time.perf_counter() - started)
 
 
-class _BodyTooLarge(Exception):
-    pass
+class _Refused(Exception):
+    """The body was refused (too large, too slow): the app's answer is replaced."""
 
 
 # Every response: no content sniffing. The viewer's pages and files: its own scripts and
@@ -260,6 +273,13 @@ def _headers(path: str) -> list[tuple[bytes, bytes]]:
 
 def _too_large(limit: int) -> Response:
     return _error(413, ["body"], f"request body exceeds the limit of {limit} bytes", "too_large")
+
+
+def _too_slow(timeout_s: float) -> Response:
+    return _error(
+        408, ["body"], f"request body not received within {timeout_s:g} s", "timeout",
+        {"Connection": "close"},
+    )  # fmt: skip
 
 
 class RequestRoute(APIRoute):
@@ -348,7 +368,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redirect_slashes=False,  # a redirect's Location would come from the client's Host
     )
     app.state.registry = Registry(settings.tables_dir)
-    app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes, metrics=metrics)
+    app.add_middleware(
+        Guard,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+        metrics=metrics,
+    )
 
     def table_or_404(name: str) -> Table | Response:
         registry: Registry = app.state.registry

@@ -19,8 +19,8 @@ class Settings(BaseSettings):
     max_relative_batch: int = Field(
         16,
         ge=1,
-        description="most states in one batch on a relative table (each state is planned, in "
-        "a few frames and improved by rollouts: ~50 ms)",
+        description="most states in one batch on a relative table (each state is planned in "
+        "a few frames and polished: tens of milliseconds to a second)",
     )
     max_heavy: int = Field(
         8,
@@ -29,6 +29,16 @@ class Settings(BaseSettings):
         "queues at once; past it a 503 with Retry-After",
     )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
+    body_timeout_s: float = Field(
+        10.0, gt=0, description="a request body's next part later than this: a 408"
+    )
+    head_timeout_s: float = Field(
+        10.0, gt=0, description="a request's line and headers not all in by then: closed"
+    )
+    keep_alive_s: int = Field(5, ge=1, description="an idle keep-alive connection: closed")
+    max_connections: int = Field(
+        512, ge=1, description="connections and requests at once per worker; past it a 503"
+    )
     reload_interval_s: float = Field(
         2.0, ge=0, description="rescan the tables directory this often (0: never)"
     )

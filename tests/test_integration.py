@@ -99,3 +99,35 @@ def test_cp_and_truncate_over_a_served_table_lose_no_request(tmp_path: Path) -> 
     assert any(level == "INFO" and "reloaded table 'live'" in m for level, m in said)
     refused = "refusing the replacement of table 'live'"
     assert any(level == "ERROR" and refused in m for level, m in said)
+
+
+def test_slow_clients_are_cut_off_and_the_worker_answers_meanwhile(tmp_path: Path) -> None:
+    """A client that sends part of a request's head, then nothing, is disconnected after
+    ``head_timeout_s``; one that sends its headers and part of its body gets a 408 naming the
+    timeout after ``body_timeout_s``, and the connection is closed; the service answers other
+    clients meanwhile."""
+    import socket
+
+    build_table(small_config("live", horizon_s=8.0), tmp_path / "live.h5")
+    with uvicorn_serving(tmp_path, body_timeout_s="0.5", head_timeout_s="0.5") as url:
+        port = int(url.rsplit(":", 1)[1])
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as slow:
+            slow.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+            started = time.monotonic()
+            assert httpx.get(f"{url}/healthz").status_code == 200
+            assert slow.recv(65536) == b""  # closed, without an answer
+            assert 0.4 < time.monotonic() - started < 5
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as slow:
+            slow.sendall(
+                b"POST /v1/tables/live/path HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                b"Content-Type: application/json\r\nContent-Length: 100\r\n\r\n" + b'{"start": '
+            )
+            started = time.monotonic()
+            assert httpx.get(f"{url}/healthz").status_code == 200
+            answer = b""
+            while chunk := slow.recv(65536):
+                answer += chunk
+            waited = time.monotonic() - started
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 408") and b"not received within 0.5 s" in body
+    assert 0.4 < waited < 5
