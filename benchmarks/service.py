@@ -69,25 +69,18 @@ def _memory(pid: int) -> str:
 
 
 class Server:
-    def __init__(self, tables: Path) -> None:
+    """``python -m app`` (as the Docker image runs it) on a free loopback port, serving
+    ``tables``, with ``settings`` as ``SPHERE_DP_`` variables; ready when constructed."""
+
+    def __init__(self, tables: Path, **settings: str) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(tables)}
+        env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(tables), "SPHERE_DP_LOG_LEVEL": "warning"}
+        env |= {f"SPHERE_DP_{key.upper()}": value for key, value in settings.items()}
+        env |= {"SPHERE_DP_HOST": "127.0.0.1", "SPHERE_DP_PORT": str(self.port)}
         started = time.perf_counter()
         self.process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "app.main:app",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-                "--no-access-log",
-            ],
+            [sys.executable, "-m", "app"],
             env=env,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
