@@ -27,8 +27,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
+import fastapi_offline
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, Response
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
@@ -58,6 +60,7 @@ T = TypeVar("T")
 # A workspace batch of at most this many states (~1 ms) is answered on the event loop.
 INLINE_BATCH = 16
 STATIC_DIR = Path(__file__).parent / "static"
+DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"  # Swagger UI's own files
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -366,6 +369,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         debug=False,
         redirect_slashes=False,  # a redirect's Location would come from the client's Host
+        docs_url=None,  # /docs below, without a CDN
+        redoc_url=None,
     )
     app.state.registry = Registry(settings.tables_dir)
     app.add_middleware(
@@ -483,6 +488,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    app.mount("/docs/assets", StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> Response:
+        """Swagger UI on the OpenAPI schema, its files served from here (works offline)."""
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title="sphere-dp API",
+            swagger_js_url="/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs/assets/swagger-ui.css",
+            swagger_favicon_url="/docs/assets/favicon.png",
+        )
 
     @app.get("/", include_in_schema=False)
     async def viewer() -> FileResponse:

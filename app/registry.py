@@ -120,7 +120,7 @@ class Registry:
                 verify_checksums(table)
             except TableError as exc:
                 source = self.sources[name]
-                self.skipped[source] = str(exc).replace(str(table.path), source)
+                self.skipped[source] = exc.brief.replace(str(table.path), source)
                 self.tables = {n: t for n, t in self.tables.items() if n != name}
                 self.metadata = {n: m for n, m in self.metadata.items() if n != name}
                 log.error("withdrawing table %r: %s", name, exc)
@@ -142,7 +142,8 @@ class Registry:
         except (TableError, OSError) as exc:
             copy.unlink(missing_ok=True)
             message = str(exc).replace(str(copy), path.name)
-            self.skipped[path.name] = message
+            brief = exc.brief if isinstance(exc, TableError) else f"{path.name}: cannot be read"
+            self.skipped[path.name] = brief.replace(str(copy), path.name)  # no library message
             if path.stem in self.tables:
                 log.error(
                     "refusing the replacement of table %r: %s; still serving the build of %s",

@@ -23,6 +23,7 @@ a successful light request) and the ``/healthz`` latency (p50, p99, max).
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import shutil
 import socket
@@ -32,6 +33,7 @@ import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import h5py
 import httpx
@@ -64,7 +66,6 @@ class Record:
         self.lock = threading.Lock()
         self.kinds: Counter[str] = Counter()
         self.light_ok: list[float] = []
-        self.health_ms: list[float] = []
 
     def add(self, kind: str, light: bool) -> None:
         with self.lock:
@@ -89,15 +90,17 @@ def _load(url: str, requests: list, light: bool, record: Record, stop: threading
             i += 1
 
 
-def _health(url: str, record: Record, stop: threading.Event) -> None:
+def _health(url: str, stop: Any, latencies: Any) -> None:
+    """``/healthz`` timed in a process of its own (the load's threads would otherwise hold its
+    GIL): each latency in ms, or -1 for a failure, sent on ``latencies`` at the end."""
+    times = []
     with httpx.Client(base_url=url, timeout=30) as client:
         while not stop.is_set():
             t0 = time.perf_counter()
             kind = _send(client, "GET", "/healthz", None)
-            with record.lock:
-                record.health_ms.append((time.perf_counter() - t0) * 1e3)
-            record.add(kind, False)
+            times.append((time.perf_counter() - t0) * 1e3 if kind == "200" else -1.0)
             time.sleep(0.01)
+    latencies.send(times)
 
 
 def _flip(file: Path, dataset: str) -> None:
@@ -182,8 +185,10 @@ def main() -> None:
         threads.append(
             threading.Thread(target=_load, args=(server.url, HEAVY, False, record, stop))
         )
-        threads.append(threading.Thread(target=_health, args=(server.url, record, stop)))
+        health_stop, (receiving, sending) = multiprocessing.Event(), multiprocessing.Pipe(False)
+        health = multiprocessing.Process(target=_health, args=(server.url, health_stop, sending))
         began = time.monotonic()
+        health.start()
         for thread in threads:
             thread.start()
         try:
@@ -192,8 +197,11 @@ def main() -> None:
             time.sleep(max(0.0, args.seconds - (time.monotonic() - began)))
         finally:
             stop.set()
+            health_stop.set()
             for thread in threads:
                 thread.join()
+            health_ms = np.array(receiving.recv())
+            health.join()
             alive = server.process.poll() is None
             server.stop()
     ended = time.monotonic()
@@ -203,7 +211,9 @@ def main() -> None:
     ok = kinds.pop("200", 0)
     times = [began, *sorted(record.light_ok), ended]
     outage = max(b - a for a, b in zip(times, times[1:], strict=False))
-    health = np.array(record.health_ms)
+    if np.any(health_ms < 0):
+        kinds["/healthz failed"] = int(np.sum(health_ms < 0))
+    health = health_ms[health_ms >= 0]
     print(f"{ended - began:.0f} s, server alive at the end: {alive}")
     print(
         f"requests {total}: 200 {ok}, shed (503 Retry-After) {shed}, "

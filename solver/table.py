@@ -67,7 +67,14 @@ def evaluations(cfg: Config) -> int:
 
 
 class TableError(Exception):
-    """A table file that cannot be served; the message names the file and the problem."""
+    """A table file that cannot be served; the message names the file and the problem, and
+    then the underlying library's own message where there is one (``detail``: for logs and
+    the command line, not for HTTP answers, which show ``brief``)."""
+
+    def __init__(self, brief: str, detail: str = "") -> None:
+        super().__init__(f"{brief} ({detail})" if detail else brief)
+        self.brief = brief
+        self.detail = detail
 
 
 @dataclass(frozen=True)
@@ -207,7 +214,7 @@ def open_table(path: str | Path, verify: bool = False, name: str | None = None) 
     except TableError:
         raise
     except (OSError, ValueError, KeyError) as exc:
-        raise TableError(f"{path}: {exc}") from exc
+        raise TableError(f"{path}: cannot be read", str(exc)) from exc
     table = Table(cfg, arrays, attrs, path)
     if verify:
         verify_checksums(table)
@@ -244,8 +251,8 @@ def verify_checksums(table: Table) -> None:
 
 
 def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, int]]:
-    def fail(problem: str) -> TableError:
-        return TableError(f"{path}: {problem}")
+    def fail(problem: str, detail: str = "") -> TableError:
+        return TableError(f"{path}: {problem}", detail)
 
     if not path.exists():
         raise fail("no such file")
@@ -254,7 +261,7 @@ def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, i
     try:
         f = h5py.File(path, "r", locking=False)
     except OSError as exc:
-        raise fail(f"not a readable HDF5 file ({exc})") from exc
+        raise fail("not a readable HDF5 file", str(exc)) from exc
     with f:
         version = f.attrs.get("schema_version")
         if version is None:

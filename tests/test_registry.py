@@ -61,6 +61,12 @@ def test_broken_files_are_skipped_and_named(
         lines = [r.getMessage() for r in caplog.records if file in r.getMessage()]
         assert len(lines) == 1 and reason in lines[0] and lines[0].startswith("skipping table")
     assert any("serving table 'good'" in r.getMessage() for r in caplog.records)
+    # the HDF5 library's own message goes to the log, not to /readyz; no path either
+    assert "Unable to" not in registry.skipped["truncated.h5"]
+    assert any(
+        "truncated.h5" in r.getMessage() and "Unable to" in r.getMessage() for r in caplog.records
+    )
+    assert not any(str(tmp_path) in reason for reason in registry.skipped.values())
     np.testing.assert_array_equal(
         registry.tables["good"].arrays.cost_to_go, small_exact_table.arrays.cost_to_go
     )

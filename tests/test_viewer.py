@@ -131,3 +131,18 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
     )
     assert errors == [refused] * 2  # the polished path's request and the table path's
+
+
+def test_the_api_docs_render_with_no_network(url: str) -> None:
+    """``/docs`` draws Swagger UI from files the service serves itself: every request the page
+    makes goes to the service, and the operations of the schema are listed."""
+    requested: list[str] = []
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        page = browser.new_page()
+        page.on("request", lambda r: requested.append(r.url))
+        page.goto(url + "/docs")
+        page.wait_for_selector(".opblock-summary-path:has-text('/v1/tables/{name}/path')")
+        assert "sphere-dp" in page.locator(".info .title").inner_text()
+        browser.close()
+    assert requested and all(r.startswith(url) for r in requested), requested
