@@ -66,6 +66,7 @@ class Record:
         self.lock = threading.Lock()
         self.kinds: Counter[str] = Counter()
         self.light_ok: list[float] = []
+        self.burst = (0.0, 0.0)  # when the 32 heavy requests ran (wall clock)
 
     def add(self, kind: str, light: bool) -> None:
         with self.lock:
@@ -98,7 +99,8 @@ def _health(url: str, stop: Any, latencies: Any) -> None:
         while not stop.is_set():
             t0 = time.perf_counter()
             kind = _send(client, "GET", "/healthz", None)
-            times.append((time.perf_counter() - t0) * 1e3 if kind == "200" else -1.0)
+            latency = (time.perf_counter() - t0) * 1e3 if kind == "200" else -1.0
+            times.append((time.time(), latency))
             time.sleep(0.01)
     latencies.send(times)
 
@@ -153,6 +155,7 @@ def _chaos(url: str, port: int, served: Path, source: Path, pause: float, record
     for s in sockets:
         s.close()
     event("32 heavy requests at once (relative batches of 16)")
+    record.burst = (time.time(), 0.0)
     with ThreadPoolExecutor(32) as pool, httpx.Client(base_url=url, timeout=60) as client:
         kinds = list(
             pool.map(
@@ -160,6 +163,7 @@ def _chaos(url: str, port: int, served: Path, source: Path, pause: float, record
                 range(32),
             )
         )
+    record.burst = (record.burst[0], time.time())
     for kind in kinds:
         record.add(kind, False)
     time.sleep(pause)
@@ -196,6 +200,7 @@ def main() -> None:
             _chaos(server.url, server.port, served, args.tables, pause, record)
             time.sleep(max(0.0, args.seconds - (time.monotonic() - began)))
         finally:
+            stopped = time.monotonic()
             stop.set()
             health_stop.set()
             for thread in threads:
@@ -209,20 +214,25 @@ def main() -> None:
     total = sum(kinds.values())
     shed = kinds.pop("503", 0)
     ok = kinds.pop("200", 0)
-    times = [began, *sorted(record.light_ok), ended]
-    outage = max(b - a for a, b in zip(times, times[1:], strict=False))
-    if np.any(health_ms < 0):
-        kinds["/healthz failed"] = int(np.sum(health_ms < 0))
-    health = health_ms[health_ms >= 0]
+    times = [began, *sorted(t for t in record.light_ok if t <= stopped), stopped]
+    outage, since = max((b - a, a) for a, b in zip(times, times[1:], strict=False))
+    if np.any(health_ms[:, 1] < 0):
+        kinds["/healthz failed"] = int(np.sum(health_ms[:, 1] < 0))
+    health = health_ms[health_ms[:, 1] >= 0, 1]
+    at, latency = health_ms[:, 0], health_ms[:, 1]
+    burst = latency[(at >= record.burst[0]) & (at <= record.burst[1]) & (latency >= 0)]
     print(f"{ended - began:.0f} s, server alive at the end: {alive}")
     print(
         f"requests {total}: 200 {ok}, shed (503 Retry-After) {shed}, "
         f"failures {sum(kinds.values())} {kinds}"
     )
-    print(f"longest outage (no successful light request) {outage * 1e3:.0f} ms")
+    at = time.strftime("%H:%M:%S", time.localtime(time.time() - (time.monotonic() - since)))
+    print(f"longest outage (no successful light request) {outage * 1e3:.0f} ms, from {at}")
     print(
         f"/healthz p50 {np.percentile(health, 50):.1f} ms, p99 {np.percentile(health, 99):.1f} ms, "
-        f"max {health.max():.1f} ms over {health.size} requests"
+        f"max {health.max():.1f} ms over {health.size} requests; while the 32 heavy requests "
+        f"ran ({record.burst[1] - record.burst[0]:.1f} s): p99 {np.percentile(burst, 99):.1f} ms "
+        f"over {burst.size}"
     )
 
 
