@@ -96,9 +96,11 @@ class Overloaded(Exception):
 
 class HeavyWork:
     """``compute(heavy, function, *args)``: ``function(*args)``, in the thread pool when
-    ``heavy``, else on the event loop; at most ``limit`` heavy calls at once per worker, running
-    or waiting for a thread, and past that ``Overloaded`` at once (load shedding: a client would
-    rather retry than wait behind dozens of plans of up to a second each).
+    ``heavy``, else on the event loop; at most ``limit`` heavy calls admitted at once per worker
+    and past that ``Overloaded`` at once (load shedding: a client would rather retry than wait
+    behind dozens of plans of up to a second each); of those, ``threads`` run at once and the
+    others wait their turn on the loop, not in a thread (more threads than cores add no
+    throughput, and each one holding the GIL in Python code delays the event loop).
 
     Heavy is a request to a relative table (a closed-loop rollout per candidate frame, then
     rollouts or the polish: tens of milliseconds), a batch of more than ``INLINE_BATCH`` states, a
@@ -111,20 +113,22 @@ class HeavyWork:
     (benchmarks/load.py). The count lives on the event loop's thread: no lock.
     """
 
-    def __init__(self, limit: int) -> None:
+    def __init__(self, limit: int, threads: int) -> None:
         self.limit = limit
-        self.running = 0
+        self.admitted = 0
+        self.threads = asyncio.Semaphore(threads)
 
     async def compute(self, heavy: bool, function: Callable[..., T], *args: Any) -> T:
         if not heavy:
             return function(*args)
-        if self.running >= self.limit:
+        if self.admitted >= self.limit:
             raise Overloaded
-        self.running += 1
+        self.admitted += 1
         try:
-            return await run_in_threadpool(function, *args)
+            async with self.threads:
+                return await run_in_threadpool(function, *args)
         finally:
-            self.running -= 1
+            self.admitted -= 1
 
 
 def _batch(
@@ -328,7 +332,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     configure_logging(settings.log_level)
     metrics = Metrics()
-    heavy_work = HeavyWork(settings.max_heavy)
+    heavy_work = HeavyWork(settings.max_heavy, settings.heavy_threads)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

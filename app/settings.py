@@ -28,6 +28,9 @@ class Settings(BaseSettings):
         description="most heavy requests (relative plans, batches, polishes) a worker runs or "
         "queues at once; past it a 503 with Retry-After",
     )
+    heavy_threads: int = Field(
+        2, ge=1, description="of those, how many run at once (the others wait their turn)"
+    )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     body_timeout_s: float = Field(
         10.0, gt=0, description="a request body's next part later than this: a 408"

@@ -542,3 +542,37 @@ def test_bodies_are_parsed_strictly_and_their_errors_bounded(
     assert many.status_code == 422
     detail = many.json()["detail"]
     assert len(detail) == MAX_ERRORS + 1 and detail[-1]["msg"] == f"{300 - MAX_ERRORS} more errors"
+
+
+def test_admitted_heavy_requests_beyond_the_threads_wait_their_turn(
+    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With one heavy thread, a second admitted heavy request does not start while the first
+    runs (it waits on the event loop, holding no thread); both are answered once it ends."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import app.main as app_main
+
+    started, release = threading.Semaphore(0), threading.Event()
+    real = app_main.plan
+
+    def held(*args: object) -> object:
+        started.release()
+        release.wait(timeout=10)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(app_main, "plan", held)
+    url = "/v1/tables/small_exact/path"
+    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}
+    settings = Settings(tables_dir=tables_dir, max_heavy=3, heavy_threads=1)
+    with TestClient(create_app(settings)) as c, ThreadPoolExecutor(2) as pool:
+        first = pool.submit(c.post, url, json=body)
+        assert started.acquire(timeout=10)
+        second = pool.submit(c.post, url, json=body)
+        assert not started.acquire(timeout=0.5)  # admitted, not running
+        assert c.get("/healthz").status_code == 200
+        release.set()
+        assert first.result(timeout=10).status_code == 200
+        assert second.result(timeout=10).status_code == 200
+        assert started.acquire(timeout=1)  # it ran once the first was done
