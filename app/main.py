@@ -100,7 +100,8 @@ class HeavyWork:
     and past that ``Overloaded`` at once (load shedding: a client would rather retry than wait
     behind dozens of plans of up to a second each); of those, ``threads`` run at once and the
     others wait their turn on the loop, not in a thread (more threads than cores add no
-    throughput, and each one holding the GIL in Python code delays the event loop).
+    throughput, and each one holding the GIL in Python code delays the event loop), and one
+    that has waited ``max_wait_s`` for its turn is ``Overloaded`` too.
 
     Heavy is a request to a relative table (a closed-loop rollout per candidate frame, then
     rollouts or the polish: tens of milliseconds), a batch of more than ``INLINE_BATCH`` states, a
@@ -113,8 +114,9 @@ class HeavyWork:
     (benchmarks/load.py). The count lives on the event loop's thread: no lock.
     """
 
-    def __init__(self, limit: int, threads: int) -> None:
+    def __init__(self, limit: int, threads: int, max_wait_s: float) -> None:
         self.limit = limit
+        self.max_wait_s = max_wait_s
         self.admitted = 0
         self.threads = asyncio.Semaphore(threads)
 
@@ -125,8 +127,15 @@ class HeavyWork:
             raise Overloaded
         self.admitted += 1
         try:
-            async with self.threads:
+            try:
+                async with asyncio.timeout(self.max_wait_s):
+                    await self.threads.acquire()
+            except TimeoutError:
+                raise Overloaded from None
+            try:
                 return await run_in_threadpool(function, *args)
+            finally:
+                self.threads.release()
         finally:
             self.admitted -= 1
 
@@ -332,7 +341,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     configure_logging(settings.log_level)
     metrics = Metrics()
-    heavy_work = HeavyWork(settings.max_heavy, settings.heavy_threads)
+    heavy_work = HeavyWork(settings.max_heavy, settings.heavy_threads, settings.heavy_wait_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -421,8 +430,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return _error(
             503,
             [],
-            f"this worker is running its limit of {heavy_work.limit} heavy requests (relative "
-            "plans, batches, polishes); retry in a second",
+            f"this worker is at its limit of {heavy_work.limit} heavy requests (relative plans, "
+            "batches, polishes) or could not start this one in time; retry in a second",
             "overloaded",
             {"Retry-After": "1"},
         )

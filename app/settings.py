@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     heavy_threads: int = Field(
         2, ge=1, description="of those, how many run at once (the others wait their turn)"
     )
+    heavy_wait_s: float = Field(
+        5.0, gt=0, description="a heavy request not started by then: a 503 with Retry-After"
+    )
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     body_timeout_s: float = Field(
         10.0, gt=0, description="a request body's next part later than this: a 408"

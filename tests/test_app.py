@@ -576,3 +576,36 @@ def test_admitted_heavy_requests_beyond_the_threads_wait_their_turn(
         assert first.result(timeout=10).status_code == 200
         assert second.result(timeout=10).status_code == 200
         assert started.acquire(timeout=1)  # it ran once the first was done
+
+
+def test_a_heavy_request_that_waits_too_long_for_its_turn_is_shed(
+    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With one heavy thread held, a second heavy request is a 503 with Retry-After once it
+    has waited ``heavy_wait_s``, not an answer that arrives whenever."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import app.main as app_main
+
+    started, release = threading.Event(), threading.Event()
+    real = app_main.plan
+
+    def held(*args: object) -> object:
+        started.set()
+        release.wait(timeout=10)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(app_main, "plan", held)
+    url = "/v1/tables/small_exact/path"
+    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}
+    settings = Settings(tables_dir=tables_dir, heavy_threads=1, heavy_wait_s=0.3)
+    with TestClient(create_app(settings)) as c, ThreadPoolExecutor(1) as pool:
+        first = pool.submit(c.post, url, json=body)
+        assert started.wait(timeout=10)
+        t0 = time.perf_counter()
+        late = c.post(url, json=body)
+        assert 0.25 < time.perf_counter() - t0 < 5
+        assert late.status_code == 503 and late.headers["retry-after"] == "1"
+        release.set()
+        assert first.result(timeout=10).status_code == 200
