@@ -2,8 +2,8 @@
 
     python benchmarks/service.py [--tables tables] [--seconds 10] [--big]
 
-Starts a real uvicorn process (one worker) on a free loopback port and drives it with wrk
-(Debian's ``wrk``). Prints, in one run:
+Starts the real server (``python -m app``, one worker) on a free loopback port and drives it
+with wrk (Debian's ``wrk``). Prints, in one run:
 - requests/s and p50/p99 latency of ``GET .../control`` with each method (``reoptimised``,
   the default: a search over the table's controls; ``interpolated`` and ``nearest``: reads of
   the table) against ``GET /healthz`` served by the same process and settings, alternated five
