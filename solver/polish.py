@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -203,7 +204,7 @@ def _controls(path: Path) -> np.ndarray:
     return np.column_stack([path.theta_dot, path.phi_dot])
 
 
-def _distinct(seeds: list[np.ndarray], tried: list[np.ndarray] = ()) -> list[np.ndarray]:  # type: ignore[assignment]
+def _distinct(seeds: list[np.ndarray], tried: Sequence[np.ndarray] = ()) -> list[np.ndarray]:
     """``seeds`` less repeats and those in ``tried``, in order."""
     kept: list[np.ndarray] = []
     for u in seeds:

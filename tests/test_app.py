@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -453,28 +456,43 @@ def test_an_unexpected_error_is_a_counted_500_without_a_trace(
     assert 'method="other"' in metrics and "BREW" not in metrics
 
 
+@dataclass
+class HeldPlans:
+    """``app.main.plan`` held mid-way: each call releases ``started`` once, then waits for
+    ``release``."""
+
+    started: threading.Semaphore
+    release: threading.Event
+
+
+@pytest.fixture
+def held_plans(monkeypatch: pytest.MonkeyPatch) -> HeldPlans:
+    import app.main as app_main
+
+    held = HeldPlans(threading.Semaphore(0), threading.Event())
+    real = app_main.plan
+
+    def plan_held(*args: object) -> object:
+        held.started.release()
+        held.release.wait(timeout=10)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(app_main, "plan", plan_held)
+    return held
+
+
+HEAVY_URL = "/v1/tables/small_exact/path"
+HEAVY_BODY = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}  # polished: heavy
+
+
 def test_heavy_requests_past_the_limit_are_shed_at_once(
-    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+    tables_dir: Path, held_plans: HeldPlans
 ) -> None:
     """With ``max_heavy`` heavy requests running (held here), the next heavy one is a 503 with
     Retry-After at once, counted in /metrics; light requests and /healthz are answered; once
     the held ones finish, heavy requests are served again."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    import app.main as app_main
-
-    started, release = threading.Semaphore(0), threading.Event()
-    real = app_main.plan
-
-    def held(*args: object) -> object:
-        started.release()
-        release.wait(timeout=10)
-        return real(*args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(app_main, "plan", held)
-    url = "/v1/tables/small_exact/path"
-    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}  # polished: heavy
+    started, release = held_plans.started, held_plans.release
+    url, body = HEAVY_URL, HEAVY_BODY
     with (
         TestClient(create_app(Settings(tables_dir=tables_dir, max_heavy=2))) as c,
         ThreadPoolExecutor(2) as pool,
@@ -545,26 +563,12 @@ def test_bodies_are_parsed_strictly_and_their_errors_bounded(
 
 
 def test_admitted_heavy_requests_beyond_the_threads_wait_their_turn(
-    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+    tables_dir: Path, held_plans: HeldPlans
 ) -> None:
     """With one heavy thread, a second admitted heavy request does not start while the first
     runs (it waits on the event loop, holding no thread); both are answered once it ends."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    import app.main as app_main
-
-    started, release = threading.Semaphore(0), threading.Event()
-    real = app_main.plan
-
-    def held(*args: object) -> object:
-        started.release()
-        release.wait(timeout=10)
-        return real(*args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(app_main, "plan", held)
-    url = "/v1/tables/small_exact/path"
-    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}
+    started, release = held_plans.started, held_plans.release
+    url, body = HEAVY_URL, HEAVY_BODY
     settings = Settings(tables_dir=tables_dir, max_heavy=3, heavy_threads=1)
     with TestClient(create_app(settings)) as c, ThreadPoolExecutor(2) as pool:
         first = pool.submit(c.post, url, json=body)
@@ -579,30 +583,16 @@ def test_admitted_heavy_requests_beyond_the_threads_wait_their_turn(
 
 
 def test_a_heavy_request_that_waits_too_long_for_its_turn_is_shed(
-    tables_dir: Path, monkeypatch: pytest.MonkeyPatch
+    tables_dir: Path, held_plans: HeldPlans
 ) -> None:
     """With one heavy thread held, a second heavy request is a 503 with Retry-After once it
     has waited ``heavy_wait_s``, not an answer that arrives whenever."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    import app.main as app_main
-
-    started, release = threading.Event(), threading.Event()
-    real = app_main.plan
-
-    def held(*args: object) -> object:
-        started.set()
-        release.wait(timeout=10)
-        return real(*args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(app_main, "plan", held)
-    url = "/v1/tables/small_exact/path"
-    body = {"start": {"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0.0}}
+    started, release = held_plans.started, held_plans.release
+    url, body = HEAVY_URL, HEAVY_BODY
     settings = Settings(tables_dir=tables_dir, heavy_threads=1, heavy_wait_s=0.3)
     with TestClient(create_app(settings)) as c, ThreadPoolExecutor(1) as pool:
         first = pool.submit(c.post, url, json=body)
-        assert started.wait(timeout=10)
+        assert started.acquire(timeout=10)
         t0 = time.perf_counter()
         late = c.post(url, json=body)
         assert 0.25 < time.perf_counter() - t0 < 5
