@@ -11,9 +11,12 @@ pendulum, when to turn). From its controls, the same discrete problem is solved 
 
 over the continuous controls (single shooting: the states are expressions of the controls,
 ``solver.model.symbolic_step``). CasADi differentiates it exactly (gradient, Jacobian and the
-Lagrangian's Hessian) and IPOPT, an interior-point method, solves it from the plan;
-``benchmarks/polish.py`` compares it with SLSQP and an SQP on the same plans. The program is
-built once per (problem, horizon), with the start as a parameter.
+Lagrangian's Hessian) and an SQP (``_Program._sqp``: exact Hessian, qpOASES on each step's
+QP, an l1-merit line search) solves it from the plan, in ~3-6 iterations. The SQP needs
+consistent linearised constraints; from a start the table deems feasible, and from the
+restarts, where it fails IPOPT (an interior-point method, with a feasibility restoration)
+solves it instead. ``benchmarks/polish.py`` compares the two, SLSQP and CasADi's own SQP on the
+same plans. The program is built once per (problem, horizon), with the start as a parameter.
 
 ``polished`` turns a closed-loop ``Path`` into the polished one: the result is re-simulated by
 ``solver.model.step`` and re-checked exactly (goal within tolerance, every state and control in
@@ -23,9 +26,13 @@ bounds); a polish that does not converge or fails that check leaves the table's 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import functools
+import io
+import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -36,13 +43,32 @@ from solver.policy import reoptimised
 from solver.rollout import Path, State, alternatives, simulated
 from solver.table import Table
 
-# IPOPT's tolerance on the scaled KKT conditions and on the constraints (m, rad), its
-# iteration limit (a warm start converges in ~10-25), and the barrier parameter it restarts
-# from (small: the plan is near the optimum).
+# The SQP's tolerance on the KKT conditions (stationarity relative to the gradient) and on the
+# constraints (m, rad); its iteration limit (from a table's plan it converges in ~3-6); the
+# shortest step its line search tries; the merit values its non-monotone line search recalls.
 TOLERANCE = 1e-9
-MAX_ITERATIONS = 60
-MU_INIT = 1e-3
-SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+MAX_ITERATIONS = 30
+MIN_STEP = 1e-6
+MERIT_MEMORY = 4
+ARMIJO = 1e-4
+QP_OPTIONS: dict[str, Any] = {"printLevel": "none", "error_on_fail": False}
+# IPOPT (interior point, MUMPS), where the SQP fails from a restart (``polished``): slower from a
+# plan, surer from a point far from feasible; its barrier parameter starts small.
+IPOPT_OPTIONS: dict[str, Any] = {
+    "print_time": False,
+    "error_on_fail": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.tol": TOLERANCE,
+    "ipopt.constr_viol_tol": TOLERANCE,
+    "ipopt.max_iter": 60,
+    "ipopt.mu_init": 1e-3,
+    "ipopt.bound_relax_factor": 0.0,  # states exactly in bounds, not 1e-8 past
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+}
+IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
 # more than SUSPECT is restarted from ALTERNATIVES other first controls and PERTURBED
 # perturbations of the table's controls (noise of PERTURBATION_SCALES of each range), then
@@ -68,8 +94,9 @@ class Polished:
 
 
 class _Program:
-    """The nonlinear program of one (problem, horizon), built once: IPOPT's solver and the
-    KKT residual's function of (controls, start, multipliers)."""
+    """The nonlinear program of one (problem, horizon), built once: the functions an SQP
+    iteration evaluates (cost, constraints, their derivatives, the Lagrangian's Hessian) with
+    the start as a parameter, and the QP's sparsity."""
 
     def __init__(self, p: Problem, n: int) -> None:
         import casadi as ca
@@ -81,73 +108,161 @@ class _Program:
         hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
         cost: Any = 0
         rows: list[Any] = []
-        self.lbg: list[float] = []
-        self.ubg: list[float] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
         for k in range(n):
             td, pd = z[2 * k], z[2 * k + 1]
             state = symbolic_step(state[0], state[1], state[2], state[3], td, pd, p)
             cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
             rows += [state[a] for a in bounded]
-            self.lbg += [lo[a] for a in bounded]
-            self.ubg += [hi[a] for a in bounded]
+            lbg += [lo[a] for a in bounded]
+            ubg += [hi[a] for a in bounded]
         rows += [state[0] - p.goal_x_m, state[1] - p.goal_y_m]
-        self.lbg += [0.0, 0.0]
-        self.ubg += [0.0, 0.0]
+        self.lbg = np.array([*lbg, 0.0, 0.0])
+        self.ubg = np.array([*ubg, 0.0, 0.0])
         g = ca.vertcat(*rows)
         self.lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
         self.ubx = np.tile([p.theta_dot_hi, p.phi_dot_hi], n)
         self.nlp = {"x": z, "p": start, "f": cost, "g": g}
-        self.weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], n)  # J = weights . z^2
-        self.solver = ca.nlpsol(
-            "polish",
-            "ipopt",
-            self.nlp,
-            {
-                "print_time": False,
-                "error_on_fail": False,
-                "ipopt.print_level": 0,
-                "ipopt.sb": "yes",
-                "ipopt.tol": TOLERANCE,
-                "ipopt.constr_viol_tol": TOLERANCE,
-                "ipopt.max_iter": MAX_ITERATIONS,
-                "ipopt.mu_init": MU_INIT,
-                "ipopt.bound_relax_factor": 0.0,  # states exactly in bounds, not 1e-8 past
-                "ipopt.warm_start_init_point": "yes",
-                "ipopt.warm_start_bound_push": 1e-6,
-                "ipopt.warm_start_mult_bound_push": 1e-6,
-            },
-        )
-        self.constraints = ca.Function("constraints", [z, start], [g, ca.jacobian(g, z)])
+        jacobian = ca.jacobian(g, z)
         lam_g, lam_x = ca.SX.sym("lam_g", g.shape[0]), ca.SX.sym("lam_x", 2 * n)
+        hessian, _ = ca.hessian(cost + ca.dot(lam_g, g), z)
         gradient = ca.gradient(cost, z)
-        stationarity = gradient + ca.mtimes(ca.jacobian(g, z).T, lam_g) + lam_x
-        self.kkt = ca.Function(
-            "kkt",
-            [z, start, lam_g, lam_x],
-            [ca.mmax(ca.fabs(stationarity)) / (1 + ca.mmax(ca.fabs(gradient)))],
+        stationarity = gradient + ca.mtimes(jacobian.T, lam_g) + lam_x
+        kkt = ca.mmax(ca.fabs(stationarity)) / (1 + ca.mmax(ca.fabs(gradient)))
+        self.constraints = ca.Function("constraints", [z, start], [g, jacobian])
+        self.iterate = ca.Function(
+            "iterate", [z, start, lam_g, lam_x], [cost, gradient, g, jacobian, hessian, kkt]
         )
-        self.lock = threading.Lock()  # one IPOPT application per program: one call at a time
+        self.qp_shape = {"h": hessian.sparsity(), "a": jacobian.sparsity()}
+        self.ipopt = ca.nlpsol("polish_ipopt", "ipopt", self.nlp, IPOPT_OPTIONS)
+        self.lock = threading.Lock()  # one IPOPT application: one solve at a time
 
-    def solve(self, start: State, controls: np.ndarray) -> Polished:
-        z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
+    def solve(self, start: State, controls: np.ndarray, fallback: bool) -> Polished:
+        """The SQP from ``controls`` (``_sqp``); where it fails and ``fallback``, IPOPT."""
         with self.lock:
-            found = self.solver(
-                x0=z0, p=start, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg
-            )
-            stats = self.solver.stats()
-        z = np.clip(np.asarray(found["x"]).ravel(), self.lbx, self.ubx)
-        g = np.asarray(found["g"]).ravel()
-        violation = float(max(0.0, np.max(np.asarray(self.lbg) - g), np.max(g - self.ubg)))
-        kkt = float(self.kkt(z, start, found["lam_g"], found["lam_x"]))
+            result = self._sqp(start, controls)
+            if not result.converged and fallback:
+                z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
+                result = self._ipopt(start, z0)
+        return result
+
+    def _sqp(self, start: State, controls: np.ndarray) -> Polished:
+        """SQP from ``controls``: at each iterate, the QP of the Lagrangian's exact Hessian and
+        the linearised constraints (qpOASES, an active-set method, hot-started along this
+        solve's iterations); a step along its solution cut back (halving) until the l1 merit
+        f + mu*|violation|_1 is below the highest of its last MERIT_MEMORY values by the
+        Armijo margin; mu above 1.1 times the largest multiplier, so that the merit is exact.
+        It fails where a QP does (linearised constraints inconsistent: far from feasible)."""
+        z = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
+        lam_g, lam_x = np.zeros(len(self.lbg)), np.zeros(len(z))
+        penalty, qp = 1.0, _qp_solver(self.qp_shape)
+        recalled: list[float] = []
+        at = self._at(z, start, lam_g, lam_x)
+        for iteration in range(MAX_ITERATIONS + 1):
+            f, gradient, g, jacobian, hessian, kkt, excess = at
+            violation = float(np.max(excess))
+            if violation <= TOLERANCE and kkt <= TOLERANCE:
+                return Polished(z.reshape(-1, 2), f, True, iteration, kkt, violation, "converged")
+            if iteration == MAX_ITERATIONS:
+                break
+            step = _step(qp, hessian, gradient, jacobian, z, g, self)
+            if step is None:
+                status = "the QP failed"
+                return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
+            d, qp_lam_g, qp_lam_x = step
+            penalty = max(penalty, 1.1 * float(np.max(np.abs(qp_lam_g), initial=0.0)))
+            merit = f + penalty * float(np.sum(excess))
+            slope = min(float(gradient @ d) - penalty * float(np.sum(excess)), 0.0)
+            recalled = [*recalled[-(MERIT_MEMORY - 1) :], merit]
+            t = 1.0
+            while True:
+                trial = np.clip(z + t * d, self.lbx, self.ubx)
+                trial_lam_g = lam_g + t * (qp_lam_g - lam_g)
+                trial_lam_x = lam_x + t * (qp_lam_x - lam_x)
+                at = self._at(trial, start, trial_lam_g, trial_lam_x)
+                if at[0] + penalty * float(np.sum(at[6])) <= max(recalled) + ARMIJO * t * slope:
+                    break
+                t *= 0.5
+                if t < MIN_STEP:
+                    status = "the line search failed"
+                    return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
+            z, lam_g, lam_x = trial, trial_lam_g, trial_lam_x
+        status = "the iteration limit was reached"
+        return Polished(z.reshape(-1, 2), f, False, MAX_ITERATIONS, kkt, violation, status)
+
+    def _at(
+        self, z: np.ndarray, start: State, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> tuple[Any, ...]:
+        """At ``z`` with multipliers ``lam_g``, ``lam_x``: the cost, its gradient, the
+        constraints, their Jacobian and the Lagrangian's Hessian (CasADi matrices, for the
+        QP), the KKT residual and each constraint's excess over its bounds."""
+        f, gradient, g, jacobian, hessian, kkt = self.iterate(z, start, lam_g, lam_x)
+        g = np.array(g.nonzeros())
+        excess = np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
+        return float(f), np.array(gradient.nonzeros()), g, jacobian, hessian, float(kkt), excess
+
+    def _ipopt(self, start: State, z0: np.ndarray) -> Polished:
+        """IPOPT from ``z0``: its feasibility restoration gets far from feasible points."""
+        found = self.ipopt(x0=z0, p=start, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        stats = self.ipopt.stats()
+        z = np.clip(np.array(found["x"].nonzeros()), self.lbx, self.ubx)
+        g = np.array(found["g"].nonzeros())
+        violation = float(max(0.0, np.max(self.lbg - g), np.max(g - self.ubg)))
+        kkt = float(self.iterate(z, start, found["lam_g"], found["lam_x"])[5])
+        converged = stats["return_status"] in IPOPT_SUCCESS and violation <= 10 * TOLERANCE
+        status = f"IPOPT: {stats['return_status']}"
         return Polished(
-            controls=z.reshape(-1, 2),
-            cost=float(found["f"]),
-            converged=stats["return_status"] in SUCCESS and violation <= 10 * TOLERANCE,
-            iterations=int(stats["iter_count"]),
-            kkt_residual=kkt,
-            max_violation=violation,
-            status=str(stats["return_status"]),
-        )
+            z.reshape(-1, 2), float(found["f"]), converged, int(stats["iter_count"]), kkt,
+            violation, status,
+        )  # fmt: skip
+
+
+def _step(
+    qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray, program: _Program
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The step's QP (min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z, lbg - g <= a d <= ubg - g
+    with ``program``'s bounds) by ``qp``: the step and its multipliers; None where it fails."""
+    with _stdout_silenced():  # qpOASES prints its errors to stdout, whatever its options
+        found = qp(
+            h=h, g=q, a=a, lbx=program.lbx - z, ubx=program.ubx - z, lba=program.lbg - g,
+            uba=program.ubg - g,
+        )  # fmt: skip
+    if not qp.stats()["success"]:
+        return None
+    return tuple(np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))  # type: ignore[return-value]
+
+
+def _qp_solver(shape: dict[str, Any]) -> Any:
+    """A new qpOASES QP solver (CasADi's ``conic``) of ``shape``: one per solve, since CasADi
+    hot-starts qpOASES from the QP it solved last, a failed one or another solve's (an answer
+    would depend on the ones before it)."""
+    import casadi as ca
+
+    with _stdout_silenced():  # qpOASES prints its licence to stdout for every solver it makes
+        return ca.conic("step", "qpoases", shape, QP_OPTIONS)
+
+
+@contextlib.contextmanager
+def _stdout_silenced() -> Iterator[None]:
+    """The process's stdout, Python's ``sys.stdout`` and file descriptor 1 (where C libraries
+    print), sent nowhere, one thread at a time; the service writes nothing there (its logs go
+    to stderr)."""
+    with _SILENCE, contextlib.redirect_stdout(io.StringIO()):  # CasADi prints through Python
+        _LIBC.fflush(None)
+        saved = os.dup(1)
+        try:
+            os.dup2(_NULL, 1)
+            yield
+        finally:
+            _LIBC.fflush(None)  # what C's stdio buffered meanwhile goes to the null device too
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+_SILENCE = threading.Lock()
+_NULL = os.open(os.devnull, os.O_WRONLY)
+_LIBC = ctypes.CDLL(None)
 
 
 @functools.cache
@@ -155,10 +270,11 @@ def _program(p: Problem, n: int) -> _Program:
     return _Program(p, n)
 
 
-def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
+def polish(p: Problem, start: State, controls: np.ndarray, fallback: bool = False) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
-    ``controls`` (module docstring), in the table's frame: its goal, its bounds."""
-    return _program(p, len(controls)).solve(start, controls)
+    ``controls`` (module docstring), in the table's frame: its goal, its bounds; by the SQP,
+    and where it fails and ``fallback``, by IPOPT."""
+    return _program(p, len(controls)).solve(start, controls, fallback)
 
 
 def polished(table: Table, candidates: list[Path]) -> Path:
@@ -176,21 +292,21 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
-    seeds = _distinct([_controls(path) for path in candidates])
-    best, optimality, note = _best(table, first, seeds)
-    if optimality is not None:
-        kept = replace(kept, optimality=optimality)
     stage = table.cfg.stages - len(first.theta_dot)
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     _, _, estimate, v = reoptimised(table, stage, start)
+    seeds = _distinct([_controls(path) for path in candidates])
+    best, optimality, note = _best(table, first, seeds, fallback=True)
+    if optimality is not None:
+        kept = replace(kept, optimality=optimality)
     if v <= 0.0 and (best is None or best.cost > (1 + SUSPECT) * estimate):
         restarts = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
         restarts += _perturbed(table.problem, _controls(first))
-        again, _, _ = _best(table, first, _distinct(restarts, seeds))
+        again, _, _ = _best(table, first, _distinct(restarts, seeds), fallback=True)
         if again is not None and (best is None or again.cost < best.cost):
             best = again
         if best is not None:
-            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))))
+            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), fallback=True)
             if earlier is not None and earlier.cost < best.cost:
                 best = earlier
     if best is None:
@@ -235,7 +351,7 @@ def _earlier(controls: np.ndarray) -> list[np.ndarray]:
 
 
 def _best(
-    table: Table, first: Path, seeds: list[np.ndarray]
+    table: Table, first: Path, seeds: list[np.ndarray], fallback: bool
 ) -> tuple[Path | None, dict[str, Any] | None, str]:
     """The cheapest polish from ``seeds`` (controls from ``first``'s start) that converges and
     passes the exact re-check, as a refined path; the first seed's optimality; the reason the
@@ -243,7 +359,7 @@ def _best(
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
     for i, seed in enumerate(seeds):
-        result = polish(table.problem, start, seed)
+        result = polish(table.problem, start, seed, fallback)
         report = {
             "converged": result.converged,
             "iterations": result.iterations,

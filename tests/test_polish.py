@@ -10,7 +10,7 @@ import pytest
 
 from solver.model import step
 from solver.optimum import optimum, replay
-from solver.polish import SUSPECT, _program, polish
+from solver.polish import SUSPECT, _Program, _program, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.table import Table
@@ -158,3 +158,50 @@ def test_the_verdict_is_what_the_answer_shows(small_exact_table: Table) -> None:
         assert served.feasible == served.good
         verdicts.append(served.feasible)
     assert 0 < sum(verdicts) < len(verdicts)
+
+
+def test_the_sqp_and_ipopt_land_on_the_same_optimum(small_exact_table: Table) -> None:
+    """The two algorithms of the polish, the SQP (active-set QPs) and IPOPT (interior point),
+    converge from the same table plans to the same controls: neither stops short."""
+    program = _program(small_exact_table.problem, small_exact_table.cfg.stages)
+    for start in [(0.0, 0.0, 0.0, 0.0), (0.3, 0.2, 0.5, 0.1), (0.6, 0.1, 1.0, -0.3)]:
+        path = rollout(small_exact_table, start, improve=False)
+        assert path.good
+        u = np.column_stack([path.theta_dot, path.phi_dot])
+        sqp, ipopt = program._sqp(start, u), program._ipopt(start, u.ravel())
+        assert sqp.converged and ipopt.converged
+        assert sqp.cost == pytest.approx(ipopt.cost, rel=1e-8)
+        assert sqp.controls == pytest.approx(ipopt.controls, abs=1e-5)
+
+
+def test_a_polish_does_not_depend_on_the_ones_before(small_exact_table: Table) -> None:
+    """The same polish gives the same answer, bit for bit, before and after polishes that fail
+    (CasADi hot-starts a qpOASES solver from its last QP, even a failed one)."""
+    program = _program(small_exact_table.problem, small_exact_table.cfg.stages)
+    start = (0.0, 0.0, 0.0, 0.0)
+    path = rollout(small_exact_table, start, improve=False)
+    u = np.column_stack([path.theta_dot, path.phi_dot])
+    before = program._sqp(start, u)
+    rng = np.random.default_rng(5)
+    failed = 0
+    for _ in range(20):
+        far = (0.0, 0.95, float(rng.uniform(-1.5, -1.0)), 0.5)  # cannot reach the goal in time
+        failed += not program._sqp(far, rng.uniform(0.0, 1.5, u.shape)).converged
+    after = program._sqp(start, u)
+    assert failed == 20
+    assert before.converged and np.array_equal(before.controls, after.controls)
+    assert before.cost == after.cost and before.iterations == after.iterations
+
+
+def test_the_polish_prints_nothing(
+    small_exact_table: Table, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """qpOASES prints its licence and its errors to the process's stdout; the polish keeps them
+    off it (the service's stdout stays empty, its logs are JSON lines on stderr)."""
+    program = _Program(small_exact_table.problem, small_exact_table.cfg.stages)
+    far = program._sqp((0.0, 0.95, -1.5, 0.5), np.full((small_exact_table.cfg.stages, 2), 0.7))
+    assert not far.converged and far.status == "the QP failed"
+    path = rollout(small_exact_table, (0.0, 0.0, 0.0, 0.0), improve=False)
+    u = np.column_stack([path.theta_dot, path.phi_dot])
+    assert program._sqp((0.0, 0.0, 0.0, 0.0), u).converged
+    assert capfd.readouterr().out == ""
