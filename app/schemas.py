@@ -90,7 +90,8 @@ class PathRequest(_Strict):
 
 
 class Optimality(BaseModel):
-    """How a polish ended (IPOPT on the discrete problem from the table's path)."""
+    """How a polish ended (the SQP, or IPOPT where it failed, on the discrete problem from the
+    table's path)."""
 
     converged: bool
     iterations: int

@@ -1,5 +1,6 @@
-"""Which solver polishes: IPOPT (the product's), SciPy's SLSQP and CasADi's SQP on the same
-plans, the same program and the same exact derivatives.
+"""Which solver polishes: the product's SQP, IPOPT (its fallback), SciPy's SLSQP and CasADi's
+own SQP (``sqpmethod``, with qpOASES and with qrqp) on the same plans, the same program and
+the same exact derivatives.
 
     python benchmarks/polish.py [tables/default.h5] [--cases 100] [--seed 1]
 
@@ -7,8 +8,9 @@ For seeded random admissible starts of a workspace table, the table's path (the 
 rule's closed loop, as the service polishes it) is polished by each solver. Prints, per solver
 over the starts the table deems feasible: the share that converged to a point within 1e-8 of every
 constraint, the median and p90 time per polish, the median iterations, and the cost against
-the best of the three at the same start (median and p90 excess, and how often it is within
-1e-6 of the best).
+the best of them at the same start (median and p90 excess, and how often it is within 1e-6 of
+the best). Each solver runs over all the plans in turn, as the service calls it: CasADi's
+``sqpmethod`` keeps qpOASES's state from one call to the next, a failed one's included.
 """
 
 from __future__ import annotations
@@ -19,17 +21,18 @@ from typing import Any
 
 import numpy as np
 
-from solver.polish import _program
+from solver.polish import _program, _stdout_silenced
 from solver.rollout import rollout
 from solver.table import open_table
 
 FEASIBLE = 1e-8
 
 
-def _slsqp(program: Any, start: tuple[float, ...], u0: np.ndarray) -> tuple[bool, float, int]:
+def _slsqp(
+    program: Any, weights: np.ndarray, start: tuple[float, ...], u0: np.ndarray
+) -> tuple[bool, float, int]:
     from scipy.optimize import minimize
 
-    weights = np.asarray(program.weights)
     lbg, ubg = np.asarray(program.lbg), np.asarray(program.ubg)
     eq = lbg == ubg
 
@@ -62,10 +65,11 @@ def _slsqp(program: Any, start: tuple[float, ...], u0: np.ndarray) -> tuple[bool
 
 
 def _sqp(solver: Any, program: Any, start: tuple[float, ...], u0: np.ndarray):  # type: ignore[no-untyped-def]
-    found = solver(
-        x0=np.clip(u0.ravel(), program.lbx, program.ubx), p=start, lbx=program.lbx,
-        ubx=program.ubx, lbg=program.lbg, ubg=program.ubg,
-    )  # fmt: skip
+    with _stdout_silenced():  # qpOASES prints its errors
+        found = solver(
+            x0=np.clip(u0.ravel(), program.lbx, program.ubx), p=start, lbx=program.lbx,
+            ubx=program.ubx, lbg=program.lbg, ubg=program.ubg,
+        )  # fmt: skip
     g = np.asarray(found["g"]).ravel()
     violation = max(0.0, float(np.max(np.asarray(program.lbg) - g)), float(np.max(g - program.ubg)))
     stats = solver.stats()
@@ -84,16 +88,31 @@ def main() -> None:
     table = open_table(args.table)
     cfg = table.cfg
     program = _program(table.problem, cfg.stages)
-    sqp = ca.nlpsol(
+    p = table.problem
+    weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], cfg.stages)  # J = weights . z^2
+    common = {"print_time": False, "print_header": False, "print_iteration": False,
+              "print_status": False, "error_on_fail": False, "max_iter": 100}  # fmt: skip
+    with _stdout_silenced():
+        casadi_qpoases = ca.nlpsol(
+            "sqp", "sqpmethod", program.nlp,
+            {**common, "qpsol": "qpoases",
+             "qpsol_options": {"printLevel": "none", "error_on_fail": False}},
+        )  # fmt: skip
+    casadi_qrqp = ca.nlpsol(
         "sqp", "sqpmethod", program.nlp,
-        {"qpsol": "qrqp", "print_time": False, "print_header": False, "print_iteration": False,
-         "print_status": False, "error_on_fail": False, "max_iter": 100,
+        {**common, "qpsol": "qrqp",
          "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False}},
     )  # fmt: skip
+
+    def result(r: Any) -> tuple[bool, float, int]:
+        return r.converged, r.cost, r.iterations
+
     solvers = {
-        "IPOPT": lambda s, u: (lambda r: (r.converged, r.cost, r.iterations))(program.solve(s, u)),
-        "SLSQP": lambda s, u: _slsqp(program, s, u),
-        "SQP (qrqp)": lambda s, u: _sqp(sqp, program, s, u),
+        "SQP (ours)": lambda s, u: result(program._sqp(s, u)),
+        "IPOPT": lambda s, u: result(program._ipopt(s, u.ravel())),
+        "SLSQP": lambda s, u: _slsqp(program, weights, s, u),
+        "sqpmethod+qpOASES": lambda s, u: _sqp(casadi_qpoases, program, s, u),
+        "sqpmethod+qrqp": lambda s, u: _sqp(casadi_qrqp, program, s, u),
     }
     rng = np.random.default_rng(args.seed)
     plans = []
@@ -119,7 +138,7 @@ def main() -> None:
         ms = np.array([r[3] for r in rows]) * 1e3
         excess = np.array([rows[i][1] / best[i] - 1 for i in ok])
         print(
-            f"  {name:11s} converged {len(ok)}/{len(rows)}; time p50 {np.median(ms):.2f} ms, "
+            f"  {name:17s} converged {len(ok)}/{len(rows)}; time p50 {np.median(ms):.2f} ms, "
             f"p90 {np.percentile(ms, 90):.2f} ms; iterations p50 "
             f"{np.median([r[2] for r in rows]):.0f}; cost over the best: median "
             f"{np.median(excess):+.4%}, p90 {np.percentile(excess, 90):+.3%}, at the best "
