@@ -13,10 +13,11 @@ over the continuous controls (single shooting: the states are expressions of the
 ``solver.model.symbolic_step``). CasADi differentiates it exactly (gradient, Jacobian and the
 Lagrangian's Hessian) and an SQP (``_Program._sqp``: exact Hessian, qpOASES on each step's
 QP, an l1-merit line search) solves it from the plan, in ~3-6 iterations. The SQP needs
-consistent linearised constraints; from a start the table deems feasible, and from the
-restarts, where it fails IPOPT (an interior-point method, with a feasibility restoration)
-solves it instead. ``benchmarks/polish.py`` compares the two, SLSQP and CasADi's own SQP on the
-same plans. The program is built once per (problem, horizon), with the start as a parameter.
+consistent linearised constraints; where it fails, from a start the table deems feasible and
+from the restarts IPOPT (an interior-point method, with a feasibility restoration) solves it
+instead, and from a start the table calls unreachable the elastic SQP (``_Program._sqp``).
+``benchmarks/polish.py`` compares the SQP, IPOPT, SLSQP and CasADi's own SQP on the same
+plans. The program is built once per (problem, horizon), with the start as a parameter.
 
 ``polished`` turns a closed-loop ``Path`` into the polished one: the result is re-simulated by
 ``solver.model.step`` and re-checked exactly (goal within tolerance, every state and control in
@@ -51,6 +52,10 @@ MAX_ITERATIONS = 30
 MIN_STEP = 1e-6
 MERIT_MEMORY = 4
 ARMIJO = 1e-4
+# The elastic SQP (``_Program._sqp``): the slack's price, and the relative decrease of the
+# violation below which a step is taken as none (a point of least violation).
+ELASTIC_PENALTY = 100.0
+STATIONARY = 1e-6
 QP_OPTIONS: dict[str, Any] = {"printLevel": "none", "error_on_fail": False}
 # IPOPT (interior point, MUMPS), where the SQP fails from a restart (``polished``): slower from a
 # plan, surer from a point far from feasible; its barrier parameter starts small.
@@ -135,28 +140,45 @@ class _Program:
             "iterate", [z, start, lam_g, lam_x], [cost, gradient, g, jacobian, hessian, kkt]
         )
         self.qp_shape = {"h": hessian.sparsity(), "a": jacobian.sparsity()}
+        m, column = g.shape[0], ca.Sparsity.dense(g.shape[0], 1)
+        self.elastic_shape = {
+            "h": ca.diagcat(hessian.sparsity(), ca.Sparsity(1, 1)),
+            "a": ca.vertcat(
+                ca.horzcat(jacobian.sparsity(), column), ca.horzcat(jacobian.sparsity(), column)
+            ),
+        }
+        self.slack_columns = (ca.DM.ones(m, 1), -ca.DM.ones(m, 1))
         self.ipopt = ca.nlpsol("polish_ipopt", "ipopt", self.nlp, IPOPT_OPTIONS)
         self.lock = threading.Lock()  # one IPOPT application: one solve at a time
 
     def solve(self, start: State, controls: np.ndarray, fallback: bool) -> Polished:
-        """The SQP from ``controls`` (``_sqp``); where it fails and ``fallback``, IPOPT."""
+        """The SQP from ``controls`` (``_sqp``); where it fails and ``fallback``, IPOPT. Without
+        ``fallback``, the elastic SQP where the plain one fails."""
         with self.lock:
             result = self._sqp(start, controls)
+            if not result.converged and not fallback:
+                result = self._sqp(start, controls, elastic=True)
             if not result.converged and fallback:
                 z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
                 result = self._ipopt(start, z0)
         return result
 
-    def _sqp(self, start: State, controls: np.ndarray) -> Polished:
+    def _sqp(self, start: State, controls: np.ndarray, elastic: bool = False) -> Polished:
         """SQP from ``controls``: at each iterate, the QP of the Lagrangian's exact Hessian and
         the linearised constraints (qpOASES, an active-set method, hot-started along this
         solve's iterations); a step along its solution cut back (halving) until the l1 merit
         f + mu*|violation|_1 is below the highest of its last MERIT_MEMORY values by the
         Armijo margin; mu above 1.1 times the largest multiplier, so that the merit is exact.
-        It fails where a QP does (linearised constraints inconsistent: far from feasible)."""
+        It fails where a QP does (linearised constraints inconsistent: far from feasible).
+
+        ``elastic``: each QP's constraints relaxed by one slack priced at ELASTIC_PENALTY
+        (``_elastic``: feasible from any point) and the l-infinity merit f + mu*max(violation)
+        (mu above 1.1 times the multipliers' sum); it stops at a point of least violation."""
         z = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
         lam_g, lam_x = np.zeros(len(self.lbg)), np.zeros(len(z))
-        penalty, qp = 1.0, _qp_solver(self.qp_shape)
+        qp = _qp_solver(self.elastic_shape if elastic else self.qp_shape)
+        penalty = ELASTIC_PENALTY if elastic else 1.0
+        measure = np.max if elastic else np.sum
         recalled: list[float] = []
         at = self._at(z, start, lam_g, lam_x)
         for iteration in range(MAX_ITERATIONS + 1):
@@ -166,14 +188,21 @@ class _Program:
                 return Polished(z.reshape(-1, 2), f, True, iteration, kkt, violation, "converged")
             if iteration == MAX_ITERATIONS:
                 break
-            step = _step(qp, hessian, gradient, jacobian, z, g, self)
+            if elastic:
+                step = self._elastic(qp, hessian, gradient, jacobian, z, g, penalty)
+                if step is not None and step[3] >= (1.0 - STATIONARY) * violation > 0.0:
+                    status = "a least violation: no step reduces it"
+                    return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
+            else:
+                step = _step(qp, hessian, gradient, jacobian, z, g, self)
             if step is None:
                 status = "the QP failed"
                 return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
-            d, qp_lam_g, qp_lam_x = step
-            penalty = max(penalty, 1.1 * float(np.max(np.abs(qp_lam_g), initial=0.0)))
-            merit = f + penalty * float(np.sum(excess))
-            slope = min(float(gradient @ d) - penalty * float(np.sum(excess)), 0.0)
+            d, qp_lam_g, qp_lam_x, _ = step
+            dual = np.sum if elastic else np.max  # the dual norm of the merit's
+            penalty = max(penalty, 1.1 * float(dual(np.abs(qp_lam_g))))
+            merit = f + penalty * float(measure(excess))
+            slope = min(float(gradient @ d) - penalty * float(measure(excess)), 0.0)
             recalled = [*recalled[-(MERIT_MEMORY - 1) :], merit]
             t = 1.0
             while True:
@@ -181,7 +210,7 @@ class _Program:
                 trial_lam_g = lam_g + t * (qp_lam_g - lam_g)
                 trial_lam_x = lam_x + t * (qp_lam_x - lam_x)
                 at = self._at(trial, start, trial_lam_g, trial_lam_x)
-                if at[0] + penalty * float(np.sum(at[6])) <= max(recalled) + ARMIJO * t * slope:
+                if at[0] + penalty * float(measure(at[6])) <= max(recalled) + ARMIJO * t * slope:
                     break
                 t *= 0.5
                 if t < MIN_STEP:
@@ -202,6 +231,29 @@ class _Program:
         excess = np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
         return float(f), np.array(gradient.nonzeros()), g, jacobian, hessian, float(kkt), excess
 
+    def _elastic(
+        self, qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray, penalty: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """The step's QP with its linearised constraints relaxed by one slack s >= 0 priced at
+        ``penalty`` (lbg - g <= a d + s, a d - s <= ubg - g): feasible from any point, its step
+        a descent direction of the l-infinity merit. The step, its multipliers and the slack
+        (the violation it leaves, to first order); None where qpOASES fails."""
+        import casadi as ca
+
+        n, m = len(z), len(g)
+        lower, upper = (ca.horzcat(a, column) for column in self.slack_columns)
+        with _stdout_silenced():  # qpOASES prints its errors to stdout, whatever its options
+            found = qp(
+                h=ca.diagcat(h, ca.DM(1, 1)), g=np.append(q, penalty), a=ca.vertcat(lower, upper),
+                lbx=np.append(self.lbx - z, 0.0), ubx=np.append(self.ubx - z, np.inf),
+                lba=np.concatenate([self.lbg - g, np.full(m, -np.inf)]),
+                uba=np.concatenate([np.full(m, np.inf), self.ubg - g]),
+            )  # fmt: skip
+        if not qp.stats()["success"]:
+            return None
+        x, lam_a, lam_x = (np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))
+        return x[:n], lam_a[:m] + lam_a[m:], lam_x[:n], float(x[n])
+
     def _ipopt(self, start: State, z0: np.ndarray) -> Polished:
         """IPOPT from ``z0``: its feasibility restoration gets far from feasible points."""
         found = self.ipopt(x0=z0, p=start, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
@@ -220,7 +272,7 @@ class _Program:
 
 def _step(
     qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray, program: _Program
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
     """The step's QP (min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z, lbg - g <= a d <= ubg - g
     with ``program``'s bounds) by ``qp``: the step and its multipliers; None where it fails."""
     with _stdout_silenced():  # qpOASES prints its errors to stdout, whatever its options
@@ -230,7 +282,8 @@ def _step(
         )  # fmt: skip
     if not qp.stats()["success"]:
         return None
-    return tuple(np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))  # type: ignore[return-value]
+    x, lam_a, lam_x = (np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))
+    return x, lam_a, lam_x, 0.0
 
 
 def _qp_solver(shape: dict[str, Any]) -> Any:
@@ -296,7 +349,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     _, _, estimate, v = reoptimised(table, stage, start)
     seeds = _distinct([_controls(path) for path in candidates])
-    best, optimality, note = _best(table, first, seeds, fallback=True)
+    best, optimality, note = _best(table, first, seeds, fallback=v <= 0.0)
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
     if v <= 0.0 and (best is None or best.cost > (1 + SUSPECT) * estimate):

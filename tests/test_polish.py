@@ -8,13 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from solver.build import build_table
 from solver.model import step
 from solver.optimum import optimum, replay
+from solver.policy import reoptimised
 from solver.polish import SUSPECT, _Program, _program, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
-from solver.table import Table
-from tests.conftest import DETOUR_START
+from solver.table import Table, open_table
+from tests.conftest import DETOUR_START, small_config
 
 
 def _numeric_constraints(table: Table, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
@@ -205,3 +207,25 @@ def test_the_polish_prints_nothing(
     u = np.column_stack([path.theta_dot, path.phi_dot])
     assert program._sqp((0.0, 0.0, 0.0, 0.0), u).converged
     assert capfd.readouterr().out == ""
+
+
+def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """On a coarse table that calls this start unreachable, the plain SQP cannot step from the
+    rule's path (its first QP is infeasible); the elastic SQP can, and the served path reaches
+    the goal with every state and control in bounds on the reference's own model."""
+    file = tmp_path_factory.mktemp("coarse") / "coarse.h5"
+    build_table(small_config("coarse", horizon_s=8.0), file)
+    table = open_table(file)
+    start = (0.2, 0.3, -0.2, 0.1)
+    assert reoptimised(table, 0, start)[3] > 0.0  # unreachable, says the table
+    rule = rollout(table, start, improve=False)
+    u = np.column_stack([rule.theta_dot, rule.phi_dot])
+    program = _program(table.problem, table.cfg.stages)
+    assert program._sqp(start, u).status == "the QP failed"
+    assert program._sqp(start, u, elastic=True).converged
+    served = plan(table, start)
+    assert served.refined and served.feasible and not rule.good
+    error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
+    assert error <= 1e-3 and over == 0.0
