@@ -109,7 +109,7 @@ def main() -> None:
 
     solvers = {
         "SQP (ours)": lambda s, u: result(program._sqp(s, u)),
-        "IPOPT": lambda s, u: result(program._ipopt(s, u.ravel())),
+        "IPOPT": lambda s, u: result(program._ipopt(s, u)),
         "SLSQP": lambda s, u: _slsqp(program, weights, s, u),
         "sqpmethod+qpOASES": lambda s, u: _sqp(casadi_qpoases, program, s, u),
         "sqpmethod+qrqp": lambda s, u: _sqp(casadi_qrqp, program, s, u),

@@ -159,8 +159,7 @@ class _Program:
             if not result.converged and not fallback:
                 result = self._sqp(start, controls, elastic=True)
             if not result.converged and fallback:
-                z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
-                result = self._ipopt(start, z0)
+                result = self._ipopt(start, controls)
         return result
 
     def _sqp(self, start: State, controls: np.ndarray, elastic: bool = False) -> Polished:
@@ -194,7 +193,7 @@ class _Program:
                     status = "a least violation: no step reduces it"
                     return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
             else:
-                step = _step(qp, hessian, gradient, jacobian, z, g, self)
+                step = self._plain(qp, hessian, gradient, jacobian, z, g)
             if step is None:
                 status = "the QP failed"
                 return Polished(z.reshape(-1, 2), f, False, iteration, kkt, violation, status)
@@ -231,6 +230,21 @@ class _Program:
         excess = np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
         return float(f), np.array(gradient.nonzeros()), g, jacobian, hessian, float(kkt), excess
 
+    def _plain(
+        self, qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """The step's QP (min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z, lbg - g <= a d <=
+        ubg - g) by ``qp``: the step, its multipliers and no slack; None where it fails."""
+        with _stdout_silenced():  # qpOASES prints its errors to stdout, whatever its options
+            found = qp(
+                h=h, g=q, a=a, lbx=self.lbx - z, ubx=self.ubx - z, lba=self.lbg - g,
+                uba=self.ubg - g,
+            )  # fmt: skip
+        if not qp.stats()["success"]:
+            return None
+        x, lam_a, lam_x = (np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))
+        return x, lam_a, lam_x, 0.0
+
     def _elastic(
         self, qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray, penalty: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
@@ -254,8 +268,9 @@ class _Program:
         x, lam_a, lam_x = (np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))
         return x[:n], lam_a[:m] + lam_a[m:], lam_x[:n], float(x[n])
 
-    def _ipopt(self, start: State, z0: np.ndarray) -> Polished:
-        """IPOPT from ``z0``: its feasibility restoration gets far from feasible points."""
+    def _ipopt(self, start: State, controls: np.ndarray) -> Polished:
+        """IPOPT from ``controls``: its feasibility restoration gets far from feasible points."""
+        z0 = np.clip(np.asarray(controls, dtype=np.float64).reshape(-1), self.lbx, self.ubx)
         found = self.ipopt(x0=z0, p=start, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         stats = self.ipopt.stats()
         z = np.clip(np.array(found["x"].nonzeros()), self.lbx, self.ubx)
@@ -268,22 +283,6 @@ class _Program:
             z.reshape(-1, 2), float(found["f"]), converged, int(stats["iter_count"]), kkt,
             violation, status,
         )  # fmt: skip
-
-
-def _step(
-    qp: Any, h: Any, q: np.ndarray, a: Any, z: np.ndarray, g: np.ndarray, program: _Program
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
-    """The step's QP (min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z, lbg - g <= a d <= ubg - g
-    with ``program``'s bounds) by ``qp``: the step and its multipliers; None where it fails."""
-    with _stdout_silenced():  # qpOASES prints its errors to stdout, whatever its options
-        found = qp(
-            h=h, g=q, a=a, lbx=program.lbx - z, ubx=program.ubx - z, lba=program.lbg - g,
-            uba=program.ubg - g,
-        )  # fmt: skip
-    if not qp.stats()["success"]:
-        return None
-    x, lam_a, lam_x = (np.array(found[k].nonzeros()) for k in ("x", "lam_a", "lam_x"))
-    return x, lam_a, lam_x, 0.0
 
 
 def _qp_solver(shape: dict[str, Any]) -> Any:

@@ -170,7 +170,7 @@ def test_the_sqp_and_ipopt_land_on_the_same_optimum(small_exact_table: Table) ->
         path = rollout(small_exact_table, start, improve=False)
         assert path.good
         u = np.column_stack([path.theta_dot, path.phi_dot])
-        sqp, ipopt = program._sqp(start, u), program._ipopt(start, u.ravel())
+        sqp, ipopt = program._sqp(start, u), program._ipopt(start, u)
         assert sqp.converged and ipopt.converged
         assert sqp.cost == pytest.approx(ipopt.cost, rel=1e-8)
         assert sqp.controls == pytest.approx(ipopt.controls, abs=1e-5)
