@@ -4,7 +4,8 @@
 
 Prints, in one run:
 - evaluations/s of the numba kernel on the config (median of repeats; one evaluation per
-  state, per control, per stage);
+  state, per control, per stage), and under the other dynamics (``euler``, ``zoh``) on the
+  same grid, with the ratio of the two;
 - evaluations/s of the plain vectorised-NumPy backup (``solver.reference``) on a grid small
   enough to finish in seconds, and the ratio of the two;
 - JIT compile time with an empty numba cache, and the load time from a warm cache;
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from solver.backup import solve
@@ -75,6 +77,16 @@ def main() -> None:
     print(
         f"kernel: median {statistics.median(seconds):.3f} s per backup "
         f"({', '.join(f'{s:.3f}' for s in seconds)}), {kernel_rate:.3g} evaluations/s"
+    )
+
+    other = replace(cfg, dynamics="zoh" if cfg.dynamics == "euler" else "euler")
+    other_seconds = [solve(other, arrays) for _ in range(args.repeats)]
+    times = {cfg.dynamics: seconds, other.dynamics: other_seconds}
+    print(
+        f"kernel under {other.dynamics} dynamics, same grid: median "
+        f"{statistics.median(other_seconds):.3f} s "
+        f"({', '.join(f'{s:.3f}' for s in other_seconds)}); zoh / euler "
+        f"{statistics.median(times['zoh']) / statistics.median(times['euler']):.2f}x"
     )
 
     small = parse_config(_small_config(cfg.source_toml), name="small")

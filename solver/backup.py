@@ -13,12 +13,15 @@ For every stage k = N-1, ..., 0, every node s and every control u of the grid (p
 - ``paper``: ``J_N`` is the terminal penalty at the nodes, ``V_N = -1`` (no terminal
   constraint), next-state lookup nearest-node or linear as configured;
 - ``exact``: stage N-1 is solved in closed form at every node (``solver.model.last_stage``),
-  and stage N-2 evaluates that closed form at the true next state instead of interpolating it.
+  and, under Euler dynamics, stage N-2 evaluates that closed form at the true next state
+  instead of interpolating it (under ``zoh`` the landing is a Newton iteration, ~80 times an
+  Euler landing's cost: too dear for every node and control; stage N-1 is interpolated).
 
 The model does not depend on x and y, so for one (psi, phi, u) the next state's offset and the
 (psi', phi') interpolation weights are the same over the whole x-y plane. Per cell (psi, phi) and
-theta_dot the kernel blends the two psi' neighbour planes once (for every phi'); per phi_dot the
-x-y shift is uniform, so each output row is a weighted sum of 8 contiguous, shifted source rows
+theta_dot the kernel blends the two psi' neighbour planes once (for every phi'; under ``zoh``,
+where psi' depends on phi_dot too, per control, for the two phi' planes it reads); per phi_dot
+the x-y shift is uniform, so each output row is a weighted sum of 8 contiguous, shifted source rows
 with weights constant along y: vectorised passes over the rows compute V, then (only in rows with
 a feasible node) the feasible weight and masked cost. These stages compute in float32, the tables'
 type; a float32 V too close to 0 to trust its sign is recomputed by the float64 lookup, so the
@@ -75,27 +78,29 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
             out.theta_dot[n - 1],
             out.phi_dot[n - 1],
         )
-        first_interpolated = n - 3
         if progress:
             progress(1, n)
-        blank = np.zeros((1, 1, 1, 1), TABLE_DTYPE)
-        backup_stage(
-            blank,
-            blank,
-            blank,
-            g,
-            p,
-            td,
-            pd,
-            False,
-            True,
-            out.feasibility[n - 2],
-            out.cost_to_go[n - 2],
-            out.theta_dot[n - 2],
-            out.phi_dot[n - 2],
-        )
-        if progress:
-            progress(2, n)
+        first_interpolated = n - 2
+        if cfg.dynamics != "zoh":  # stage N-2 with the closed form at the true next state
+            first_interpolated = n - 3
+            blank = np.zeros((1, 1, 1, 1), TABLE_DTYPE)
+            backup_stage(
+                blank,
+                blank,
+                blank,
+                g,
+                p,
+                td,
+                pd,
+                False,
+                True,
+                out.feasibility[n - 2],
+                out.cost_to_go[n - 2],
+                out.theta_dot[n - 2],
+                out.phi_dot[n - 2],
+            )
+            if progress:
+                progress(2, n)
     else:
         first_interpolated = n - 1
     for k in range(first_interpolated, -1, -1):
@@ -350,7 +355,7 @@ def _backup_interpolated(
         for itd in range(td_values.size):
             td = td_values[itd]
             _, _, psi1, _ = step(0.0, 0.0, psi, phi, td, pd_values[0], p)
-            jp0, jp1, wp = locate_psi(psi1, g, nearest)
+            jp0, jp1, wp = locate_psi(psi1, g, nearest)  # psi' of every phi_dot under Euler
             # the edge columns this theta_dot's y shifts read
             oy_lo, oy_hi = 0, -1
             for ipd in range(npd):
@@ -359,16 +364,18 @@ def _backup_interpolated(
                 oy_lo, oy_hi = min(oy_lo, oy), max(oy_hi, oy)
             left = min(-oy_lo, pad)
             right = min(oy_hi + 1, nyp - pad - ny)
-            _blend_psi(v_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 0)
-            _blend_psi(feasible_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, volume)
-            _blend_psi(
-                masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 2 * volume
-            )
+            if not p.zoh:
+                _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad,
+                       nyp, left, right, q, volume)  # fmt: skip
             for ipd in range(npd):
                 pd = pd_values[ipd]
                 dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
                 v_angles = angle_violation(psi1, phi1, p)
                 jq, wq = jq_of[ipd], wq_of[ipd]
+                if p.zoh:  # this control's psi', for the two phi' planes it reads
+                    jp0, jp1, wp = locate_psi(psi1, g, nearest)
+                    _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, jq + 1,
+                           pad, nyp, left, right, q, volume)  # fmt: skip
                 # the y shift as one offset and weight for the whole row, checked against
                 # the per-node lookup (clamped at the edges, where the padding repeats them)
                 s = dy / g.hy
@@ -422,6 +429,15 @@ def _backup_interpolated(
             best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
             out_v, out_cost, out_td, out_pd,
         )  # fmt: skip
+
+
+@numba.njit(cache=True, inline="always")
+def _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left,
+           right, q, volume):  # fmt: skip
+    """``_blend_psi`` of the next stage's three arrays into their thirds of ``q``."""
+    _blend_psi(v_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 0)
+    _blend_psi(feasible_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, volume)
+    _blend_psi(masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 2 * volume)
 
 
 @numba.njit(cache=True, fastmath={"contract"})

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 MODES = ("paper", "exact")
+DYNAMICS = ("euler", "zoh")  # solver.model: forward Euler (eq. 10-11), the zero-order hold
 KINDS = ("workspace", "relative")
 LOOKUPS = ("nearest", "linear")
 STATE_AXES = ("x", "y", "psi", "phi")
@@ -101,6 +102,7 @@ class Config:
     range_m: float | None = None  # relative tables: the largest start-goal distance served
     rotations: int = 1  # relative tables: frames tried per request (solver.relative)
     rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.rollout)
+    dynamics: str = "euler"  # the stage map (solver.model): "euler" (eq. 10-11) or "zoh"
 
     @property
     def dt_s(self) -> float:
@@ -153,7 +155,7 @@ class Config:
 
 
 _SCHEMA: dict[str, set[str]] = {
-    "": {"kind", "mode", "robot", "task", "bounds", "grid", "solver"},
+    "": {"kind", "mode", "dynamics", "robot", "task", "bounds", "grid", "solver"},
     "robot": {"radius_m", "gear_shaft", "gear_pendulum"},
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
     "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
@@ -185,6 +187,7 @@ def parse_config(text: str, name: str) -> Config:
 
     kind = _choice(raw, "kind", KINDS, default="workspace")
     mode = _choice(raw, "mode", MODES, default="exact")
+    dynamics = _choice(raw, "dynamics", DYNAMICS, default="euler")
     robot, task, bounds, grid = (raw[t] for t in _REQUIRED_TABLES)
     solver = raw.get("solver", {})
 
@@ -247,6 +250,7 @@ def parse_config(text: str, name: str) -> Config:
         range_m=range_m,
         rotations=rotations,
         rollout_candidates=rollout_candidates,
+        dynamics=dynamics,
     )
 
 

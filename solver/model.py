@@ -1,28 +1,44 @@
-"""The spherical robot's discrete model (paper eq. 10-11), stage cost (eq. 19) and exact last stage.
+"""The spherical robot's model over one stage (paper eq. 2, 10-11), stage cost (eq. 19) and
+exact last stage.
 
-State ``(x, y, psi, phi)``, control ``(theta_dot, phi_dot)``; forward Euler over ``dt = T/N``:
+State ``(x, y, psi, phi)``, control ``(theta_dot, phi_dot)`` held over a stage of ``dt = T/N``.
+The continuous kinematics (eq. 2):
 
-    x'   = x   + rho*dt*(-theta_dot*cos(phi)*sin(psi) + phi_dot*cos(psi))
-    y'   = y   + rho*dt*( theta_dot*cos(phi)*cos(psi) + phi_dot*sin(psi))
-    psi' = psi - dt*theta_dot*sin(phi)
-    phi' = phi + dt*phi_dot
+    x_dot   = rho*(-theta_dot*cos(phi)*sin(psi) + phi_dot*cos(psi))
+    y_dot   = rho*( theta_dot*cos(phi)*cos(psi) + phi_dot*sin(psi))
+    psi_dot = -theta_dot*sin(phi)
+    phi_dot = phi_dot
+
+A table's ``dynamics`` chooses the stage map:
+
+- ``euler`` (the paper's, eq. 10-11): one forward-Euler step, ``s' = s + dt*s_dot(s, u)``;
+- ``zoh`` (zero-order hold): the exact flow of eq. 2 with the control held. ``phi`` is linear
+  in time, ``psi`` a closed-form integral (``psi(t) = psi - theta_dot*t*sin(phi + phi_dot*t/2)
+  *sinc(phi_dot*t/2)``), and ``x``, ``y`` integrals of smooth functions that a Gauss-Legendre
+  rule of ``ZOH_NODES`` nodes on each of ``zoh_pieces`` pieces of the stage evaluates
+  within ~1e-11 m (``tests/test_model.py`` holds it to an ODE integrator within 1e-9 m).
+
+Both are independent of ``x``, ``y`` and turn with ``psi``: the kernel's plane shifts and the
+relative tables' frames hold for either.
 
 Stage cost ``L = dt*(theta_dot^2 + w*phi_dot^2)`` with ``w = (gear_pendulum/gear_shaft)^2``
 (eq. 14-15, 19); motor speeds ``omega = gear * rate`` (eq. 13), so the energy is
 ``gear_shaft^2 * J``.
 
-Every function here but ``symbolic_step`` is compiled by numba and shared by the backup kernel
-and all rollouts: this is the one implementation of the dynamics (SPEC §7). ``symbolic_step``
-is the same step on CasADi expressions, for the polish's exact derivatives; a test holds the
-two together.
+Every function here is compiled by numba and shared by the backup kernel and all rollouts:
+this is the one implementation of the dynamics (SPEC §7). ``symbolic_step`` runs the same
+Python source of ``step`` on CasADi expressions, for the polish's exact derivatives (``step``
+calls numpy's ``sin`` and ``cos``, which both numba and CasADi provide).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, NamedTuple
 
 import numba
+import numpy as np
 
 from solver.config import Config
 
@@ -49,6 +65,8 @@ class Problem(NamedTuple):
     phi_dot_hi: float
     terminal_penalty: float
     psi_periodic: bool  # a relative table: the heading is not bounded
+    zoh: bool  # the zero-order hold's exact flow, else forward Euler
+    zoh_pieces: int  # the stage's pieces, each integrated by ZOH_NODES Gauss-Legendre nodes
 
 
 def problem_of(cfg: Config) -> Problem:
@@ -73,20 +91,72 @@ def problem_of(cfg: Config) -> Problem:
         pd.hi,
         cfg.terminal_penalty,
         cfg.relative,
+        cfg.dynamics == "zoh",
+        zoh_pieces(cfg.dt_s, max(abs(td.lo), abs(td.hi)) + max(abs(pd.lo), abs(pd.hi))),
     )
+
+
+# The zero-order hold's quadrature: ZOH_NODES Gauss-Legendre nodes (as fractions of a piece)
+# and weights on each piece of a stage, the pieces short enough that neither angle turns by
+# more than ZOH_SPAN_RAD over one (both rates at their bounds): then the rule's error is below
+# 1e-11 m per metre of path (tests/test_model.py), and the heading's sinc polynomial is exact
+# to rounding (|phi_dot*t/2| <= ZOH_SPAN_RAD/2).
+ZOH_NODES = 6
+ZOH_SPAN_RAD = 2.5
+_LEGENDRE_X, _LEGENDRE_W = np.polynomial.legendre.leggauss(ZOH_NODES)
+ZOH_FRACTIONS = np.append((_LEGENDRE_X + 1.0) / 2.0, 1.0)  # and the piece's end
+ZOH_WEIGHTS = _LEGENDRE_W / 2.0
+# sin(u)/u = sum_k (-1)^k u^(2k) / (2k+1)!, to k = 10: below 2e-18 for |u| <= 1.25
+SINC_COEFFICIENTS = np.array([(-1.0) ** k / math.factorial(2 * k + 1) for k in range(11)])
+
+
+def zoh_pieces(dt_s: float, fastest_rad_s: float) -> int:
+    """The pieces a zoh stage of ``dt_s`` is integrated in, given the largest ``|theta_dot| +
+    |phi_dot|`` its controls reach (``ZOH_SPAN_RAD`` per piece at most)."""
+    return max(1, math.ceil(dt_s * fastest_rad_s / ZOH_SPAN_RAD))
 
 
 @numba.njit(cache=True, inline="always")
 def step(x, y, psi, phi, theta_dot, phi_dot, p):
-    """One forward-Euler stage of eq. 10-11: the next state."""
-    rdt = p.radius_m * p.dt_s
-    c_phi = math.cos(phi)
-    s_psi = math.sin(psi)
-    c_psi = math.cos(psi)
-    x1 = x + rdt * (-theta_dot * c_phi * s_psi + phi_dot * c_psi)
-    y1 = y + rdt * (theta_dot * c_phi * c_psi + phi_dot * s_psi)
-    psi1 = psi - p.dt_s * theta_dot * math.sin(phi)
-    phi1 = phi + p.dt_s * phi_dot
+    """One stage of the table's dynamics (module docstring): the next state. The same source
+    runs on floats (compiled) and on CasADi expressions (``symbolic_step``): numpy's sin and
+    cos, no call and no branch on the values."""
+    if not p.zoh:  # eq. 10-11
+        rdt = p.radius_m * p.dt_s
+        c_phi = np.cos(phi)
+        s_psi = np.sin(psi)
+        c_psi = np.cos(psi)
+        x1 = x + rdt * (-theta_dot * c_phi * s_psi + phi_dot * c_psi)
+        y1 = y + rdt * (theta_dot * c_phi * c_psi + phi_dot * s_psi)
+        psi1 = psi - p.dt_s * theta_dot * np.sin(phi)
+        phi1 = phi + p.dt_s * phi_dot
+        return x1, y1, psi1, phi1
+    # the zero-order hold, piece by piece: on a piece of length h from (psi_m, phi_m),
+    # psi(t) = psi_m - theta_dot*t*sin(phi_m + phi_dot*t/2)*sinc(phi_dot*t/2), t in [0, h],
+    # at the quadrature's nodes and at the piece's end
+    h = p.dt_s / p.zoh_pieces
+    x1, y1, psi1, phi1 = x, y, psi, phi
+    for _ in range(p.zoh_pieces):
+        dx = 0.0
+        dy = 0.0
+        psi_t, phi_t = psi1, phi1
+        for i in range(ZOH_FRACTIONS.size):
+            t = ZOH_FRACTIONS[i] * h
+            u = 0.5 * phi_dot * t
+            sinc = SINC_COEFFICIENTS[-1]  # Horner in u^2: no branch at u = 0
+            for k in range(SINC_COEFFICIENTS.size - 2, -1, -1):
+                sinc = sinc * (u * u) + SINC_COEFFICIENTS[k]
+            psi_t = psi1 - theta_dot * t * np.sin(phi1 + u) * sinc
+            phi_t = phi1 + phi_dot * t
+            if i < ZOH_NODES:  # a node of the rule (the last point is the piece's end)
+                speed = theta_dot * np.cos(phi_t)
+                c_psi = np.cos(psi_t)
+                s_psi = np.sin(psi_t)
+                dx = dx + ZOH_WEIGHTS[i] * (-speed * s_psi + phi_dot * c_psi)
+                dy = dy + ZOH_WEIGHTS[i] * (speed * c_psi + phi_dot * s_psi)
+        x1 = x1 + p.radius_m * h * dx
+        y1 = y1 + p.radius_m * h * dy
+        psi1, phi1 = psi_t, phi_t
     return x1, y1, psi1, phi1
 
 
@@ -129,20 +199,93 @@ def control_violation(theta_dot, phi_dot, p):
 
 @numba.njit(cache=True, inline="always")
 def exact_last_control(x, y, psi, phi, p):
-    """The control that lands the last stage exactly on the goal (SPEC §3.1).
+    """The control that lands the last stage exactly on the goal (SPEC §3.1), and whether it
+    was found: ``(theta_dot, phi_dot, landed)``.
 
-    The displacement is linear in the control, ``[dx, dy] = rho*dt*M(psi, phi)*u`` with
-    ``M = [[-cos(phi)*sin(psi), cos(psi)], [cos(phi)*cos(psi), sin(psi)]]`` and
-    ``det M = -cos(phi)``, so ``u = M^-1 [dx, dy] / (rho*dt)``.
+    Under ``euler`` the displacement is linear in the control, ``[dx, dy] = rho*dt*M(psi, phi)
+    *u`` with ``M = [[-cos(phi)*sin(psi), cos(psi)], [cos(phi)*cos(psi), sin(psi)]]`` and
+    ``det M = -cos(phi)``, so ``u = M^-1 [dx, dy] / (rho*dt)``. Under ``zoh`` it is not:
+    Newton's method on the landing error (``_land``) from that closed form, taken
+    ``MIDPOINT_PASSES`` times at the angles it gives at the stage's mid-point.
     """
     rdt = p.radius_m * p.dt_s
     dx = (p.goal_x_m - x) / rdt
     dy = (p.goal_y_m - y) / rdt
+    theta_dot, phi_dot = _euler_landing(dx, dy, psi, phi)
+    if not p.zoh:
+        return theta_dot, phi_dot, True
+    for _ in range(MIDPOINT_PASSES):  # the same at the stage's mid-point angles: a closer start
+        psi_mid = psi - 0.5 * p.dt_s * theta_dot * math.sin(phi + 0.25 * p.dt_s * phi_dot)
+        theta_dot, phi_dot = _euler_landing(dx, dy, psi_mid, phi + 0.5 * p.dt_s * phi_dot)
+    return _land(x, y, psi, phi, theta_dot, phi_dot, p)
+
+
+@numba.njit(cache=True, inline="always")
+def _euler_landing(dx, dy, psi, phi):
+    """``M(psi, phi)^-1 [dx, dy]`` (``exact_last_control``)."""
     s_psi = math.sin(psi)
     c_psi = math.cos(psi)
-    theta_dot = (-s_psi * dx + c_psi * dy) / math.cos(phi)
-    phi_dot = c_psi * dx + s_psi * dy
-    return theta_dot, phi_dot
+    return (-s_psi * dx + c_psi * dy) / math.cos(phi), c_psi * dx + s_psi * dy
+
+
+# Newton's method for the zoh landing (``_land``): its start's mid-point passes, the landing
+# error it stops at (m), its iteration limit, the halvings its step may take before it is
+# given up, and the control violation (in widths) beyond which it gives up the landing as
+# inadmissible (a feasible landing's Euler start is within 0.16 of a width on relative.toml).
+MIDPOINT_PASSES = 2
+LANDING_TOLERANCE = 1e-12
+LANDING_ITERATIONS = 30
+LANDING_HALVINGS = 30
+HOPELESS = 0.5
+# A zoh landing's violation at most, and that of one Newton's method did not find: beyond a
+# quarter of a width the root it lands on depends on the path it took (there may be several).
+UNLANDED = 0.25
+# The forward difference of the landing's Jacobian (rad/s): its error, ~1e-7 relative, only
+# slows Newton's quadratic convergence to a rate of ~1e-7 per iteration.
+JACOBIAN_STEP = 1e-7
+
+
+@numba.njit(cache=True)
+def _land(x, y, psi, phi, theta_dot, phi_dot, p):
+    """Newton's method on ``step``'s landing error (goal - position after the stage) in
+    ``(theta_dot, phi_dot)`` from the given control: the 2 x 2 Jacobian by forward
+    differences of ``step``, each step halved until the error's norm decreases.
+    ``(theta_dot, phi_dot, landed)``; ``landed`` is False where it stalls, runs out or
+    wanders ``HOPELESS`` widths outside the control bounds."""
+    ex, ey = _landing_error(x, y, psi, phi, theta_dot, phi_dot, p)
+    error = math.hypot(ex, ey)
+    for _ in range(LANDING_ITERATIONS):
+        if control_violation(theta_dot, phi_dot, p) > HOPELESS:
+            return theta_dot, phi_dot, False
+        if error <= LANDING_TOLERANCE:
+            return theta_dot, phi_dot, True
+        ex_td, ey_td = _landing_error(x, y, psi, phi, theta_dot + JACOBIAN_STEP, phi_dot, p)
+        ex_pd, ey_pd = _landing_error(x, y, psi, phi, theta_dot, phi_dot + JACOBIAN_STEP, p)
+        a, b = (ex - ex_td) / JACOBIAN_STEP, (ex - ex_pd) / JACOBIAN_STEP  # d position / d u
+        c, d = (ey - ey_td) / JACOBIAN_STEP, (ey - ey_pd) / JACOBIAN_STEP
+        det = a * d - b * c
+        if det == 0.0 or not math.isfinite(det):
+            return theta_dot, phi_dot, False
+        d_td = (d * ex - b * ey) / det  # J d = error: the step that cancels it to first order
+        d_pd = (a * ey - c * ex) / det
+        t = 1.0
+        for _ in range(LANDING_HALVINGS):
+            ex1, ey1 = _landing_error(x, y, psi, phi, theta_dot + t * d_td, phi_dot + t * d_pd, p)
+            if math.hypot(ex1, ey1) < error:
+                break
+            t *= 0.5
+        else:
+            return theta_dot, phi_dot, False
+        theta_dot, phi_dot = theta_dot + t * d_td, phi_dot + t * d_pd
+        ex, ey, error = ex1, ey1, math.hypot(ex1, ey1)
+    hopeful = control_violation(theta_dot, phi_dot, p) <= HOPELESS
+    return theta_dot, phi_dot, error <= LANDING_TOLERANCE and hopeful
+
+
+@numba.njit(cache=True, inline="always")
+def _landing_error(x, y, psi, phi, theta_dot, phi_dot, p):
+    x1, y1, _, _ = step(x, y, psi, phi, theta_dot, phi_dot, p)
+    return p.goal_x_m - x1, p.goal_y_m - y1
 
 
 @numba.njit(cache=True, inline="always")
@@ -150,11 +293,15 @@ def last_stage(x, y, psi, phi, p):
     """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value (SPEC §3.2).
 
     V is the largest normalised violation of the control bounds and of the landing angles'
-    bounds; V <= 0 means the goal is reached exactly by an admissible control.
+    bounds (under ``zoh``, at most ``UNLANDED``, and that where Newton's method found no
+    landing: the same wherever a landing is found); V <= 0 means the goal is reached exactly
+    by an admissible control.
     """
-    theta_dot, phi_dot = exact_last_control(x, y, psi, phi, p)
+    theta_dot, phi_dot, landed = exact_last_control(x, y, psi, phi, p)
     _, _, psi1, phi1 = step(x, y, psi, phi, theta_dot, phi_dot, p)
     v = max(control_violation(theta_dot, phi_dot, p), angle_violation(psi1, phi1, p))
+    if p.zoh:  # at most UNLANDED, and that where Newton's method found no landing
+        v = min(v, UNLANDED) if landed else UNLANDED
     return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v
 
 
@@ -169,14 +316,13 @@ def terminal_penalty(x, y, p):
 def symbolic_step(
     x: Any, y: Any, psi: Any, phi: Any, theta_dot: Any, phi_dot: Any, p: Problem
 ) -> Any:
-    """``step`` on CasADi expressions (eq. 10-11, the same lines with CasADi's cos and sin), so
-    that the polish's optimiser differentiates the model exactly; ``tests/test_model.py``
-    checks that the two agree to rounding."""
-    from casadi import cos, sin
+    """``step`` on CasADi expressions: the same Python source (``step.py_func``), so that the
+    polish's optimiser differentiates the model exactly; ``tests/test_model.py`` checks that
+    the two agree to rounding."""
+    import casadi
 
-    rdt = p.radius_m * p.dt_s
-    x1 = x + rdt * (-theta_dot * cos(phi) * sin(psi) + phi_dot * cos(psi))
-    y1 = y + rdt * (theta_dot * cos(phi) * cos(psi) + phi_dot * sin(psi))
-    psi1 = psi - p.dt_s * theta_dot * sin(phi)
-    phi1 = phi + p.dt_s * phi_dot
-    return x1, y1, psi1, phi1
+    # numpy's sin and cos on CasADi expressions give CasADi expressions; say so silently (a
+    # CasADi before numpy modes does that anyway)
+    with contextlib.suppress(AttributeError):
+        casadi.GlobalOptions.setNumpyMode(-1)
+    return step.py_func(x, y, psi, phi, theta_dot, phi_dot, p)

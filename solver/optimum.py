@@ -3,8 +3,10 @@
 Decision variables: the N controls, continuous within their bounds. Objective: eq. 19.
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly
 on the goal. For a relative table only phi is bounded: no box, a periodic heading (its goal is
-the origin of the frame the start is given in). Solved as a multiple-shooting program (the
-states are variables too, the model an equality per stage) by IPOPT, from cold initial
+the origin of the frame the start is given in). Under ``zoh`` dynamics the stage is eq. 2
+integrated by classical Runge-Kutta steps (the model's is a closed form and a quadrature).
+Solved as a multiple-shooting program (the states are variables too, the model an equality
+per stage) by IPOPT, from cold initial
 guesses only (constant, straight to the goal, seeded random; never from a plan under test),
 each result replayed by this module's own model and the best feasible kept. The model is
 written out again here, apart from ``solver.model``, which it checks. Used by the tests and
@@ -25,6 +27,10 @@ from solver.config import Config
 from solver.model import BOUND_TOLERANCE
 
 FEASIBILITY_TOLERANCE = 1e-7
+# Under ``zoh`` dynamics: RK4 steps per stage in the program (its error ~1e-9 m per stage) and
+# in ``replay`` (~1e-11 m), in place of the model's closed form and quadrature.
+PROGRAM_RK4_STEPS = 32
+REPLAY_RK4_STEPS = 128
 
 
 @dataclass(frozen=True)
@@ -35,47 +41,44 @@ class Optimum:
     tries: int
 
 
-def _trajectory(
-    cfg: Config, start: Sequence[float], u: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """States (N+1, 4) under controls u (N, 2) and their sensitivities d state_k / d u,
-    shape (N+1, 4, 2N), by forward propagation of eq. 10-11 written out again here."""
+def _trajectory(cfg: Config, start: Sequence[float], u: np.ndarray) -> np.ndarray:
+    """States (N+1, 4) under controls u (N, 2): eq. 10-11 (``euler``) or eq. 2 integrated by
+    ``REPLAY_RK4_STEPS`` classical Runge-Kutta steps per stage (``zoh``), written out again
+    here."""
     return _propagate(
         np.asarray(start, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64),
-        cfg.radius_m * cfg.dt_s, cfg.dt_s,
+        cfg.radius_m, cfg.dt_s, REPLAY_RK4_STEPS if cfg.dynamics == "zoh" else 0,
     )  # fmt: skip
 
 
 @numba.njit(cache=True)
-def _propagate(start, u, rdt, dt_s):
+def _propagate(start, u, rho, dt_s, rk4_steps):
+    """Forward Euler where ``rk4_steps`` is 0, else that many RK4 steps per stage."""
     n = u.shape[0]
     states = np.empty((n + 1, 4))
-    sens = np.zeros((n + 1, 4, 2 * n))
     states[0] = start
     for k in range(n):
-        x, y, psi, phi = states[k]
+        s = states[k].copy()
         td, pd = u[k, 0], u[k, 1]
-        cf, sf, cp, sp = np.cos(phi), np.sin(phi), np.cos(psi), np.sin(psi)
-        states[k + 1, 0] = x + rdt * (-td * cf * sp + pd * cp)
-        states[k + 1, 1] = y + rdt * (td * cf * cp + pd * sp)
-        states[k + 1, 2] = psi - dt_s * td * sf
-        states[k + 1, 3] = phi + dt_s * pd
-        # d f / d (x, y, psi, phi) applied to the sensitivities so far
-        d_x_psi, d_x_phi = rdt * (-td * cf * cp - pd * sp), rdt * td * sf * sp
-        d_y_psi, d_y_phi = rdt * (-td * cf * sp + pd * cp), -rdt * td * sf * cp
-        d_psi_phi = -dt_s * td * cf
-        for j in range(2 * k):
-            s_psi, s_phi = sens[k, 2, j], sens[k, 3, j]
-            sens[k + 1, 0, j] = sens[k, 0, j] + d_x_psi * s_psi + d_x_phi * s_phi
-            sens[k + 1, 1, j] = sens[k, 1, j] + d_y_psi * s_psi + d_y_phi * s_phi
-            sens[k + 1, 2, j] = s_psi + d_psi_phi * s_phi
-            sens[k + 1, 3, j] = s_phi
-        # d f / d (theta_dot, phi_dot) of this stage
-        sens[k + 1, 0, 2 * k], sens[k + 1, 0, 2 * k + 1] = -rdt * cf * sp, rdt * cp
-        sens[k + 1, 1, 2 * k], sens[k + 1, 1, 2 * k + 1] = rdt * cf * cp, rdt * sp
-        sens[k + 1, 2, 2 * k] = -dt_s * sf
-        sens[k + 1, 3, 2 * k + 1] = dt_s
-    return states, sens
+        if rk4_steps == 0:
+            states[k + 1] = s + dt_s * _rates(s, td, pd, rho)
+            continue
+        h = dt_s / rk4_steps
+        for _ in range(rk4_steps):
+            k1 = _rates(s, td, pd, rho)
+            k2 = _rates(s + 0.5 * h * k1, td, pd, rho)
+            k3 = _rates(s + 0.5 * h * k2, td, pd, rho)
+            k4 = _rates(s + h * k3, td, pd, rho)
+            s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        states[k + 1] = s
+    return states
+
+
+@numba.njit(cache=True)
+def _rates(s, td, pd, rho):
+    """Eq. 2: the state's time derivative."""
+    cf, sf, cp, sp = np.cos(s[3]), np.sin(s[3]), np.cos(s[2]), np.sin(s[2])
+    return np.array([rho * (-td * cf * sp + pd * cp), rho * (td * cf * cp + pd * sp), -td * sf, pd])
 
 
 def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[float, float]:
@@ -83,7 +86,7 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
     the goal, and its largest bound violation (m or rad; the states' bounds as the optimum's,
     the controls' too), 0 when every state and control is inside."""
     u = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
-    states, _ = _trajectory(cfg, start, u)
+    states = _trajectory(cfg, start, u)
     lo, hi, bounded = _state_bounds(cfg)
     s = states[1:, bounded]
     (td_b, pd_b) = cfg.control_bounds
@@ -122,7 +125,7 @@ def initial_guesses(cfg: Config, start: Sequence[float], count: int, seed: int) 
         td = (-np.sin(psi) * dx + np.cos(psi) * dy) / np.cos(phi)
         pd = np.cos(psi) * dx + np.sin(psi) * dy
         straight[k] = np.clip(td, td_b.lo, td_b.hi), np.clip(pd, pd_b.lo, pd_b.hi)
-        state = _trajectory(cfg, state, straight[k : k + 1])[0][-1]
+        state = _trajectory(cfg, state, straight[k : k + 1])[-1]
     guesses.append(straight)
     rng = np.random.default_rng(seed)
     while len(guesses) < count:
@@ -145,7 +148,7 @@ def optimum(
     n = cfg.stages
     best: Optimum | None = None
     for u0 in initial_guesses(cfg, start, guesses, seed):
-        states, _ = _trajectory(cfg, start, u0)
+        states = _trajectory(cfg, start, u0)
         found = solver(
             x0=np.concatenate([u0.ravel(), states[1:].ravel()]), p=list(start),
             lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0,
@@ -181,12 +184,15 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
     for k in range(n):
         x, y, psi, phi = (previous[i] for i in range(4))
         td, pd = u[k, 0], u[k, 1]
-        following = ca.horzcat(
-            x + rdt * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
-            y + rdt * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
-            psi - dt * td * ca.sin(phi),
-            phi + dt * pd,
-        )
+        if cfg.dynamics == "euler":
+            following = ca.horzcat(
+                x + rdt * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
+                y + rdt * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
+                psi - dt * td * ca.sin(phi),
+                phi + dt * pd,
+            )
+        else:
+            following = _rk4_stage(cfg, previous, td, pd)
         defects.append((s[k, :] - following).T)
         cost += dt * (td**2 + w * pd**2)
         previous = s[k, :]
@@ -208,3 +214,26 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
     lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel()])
     ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel()])
     return solver, lbx, ubx
+
+
+def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> Any:
+    """Eq. 2 over one stage by ``PROGRAM_RK4_STEPS`` RK4 steps, on CasADi expressions."""
+    import casadi as ca
+
+    def rates(s: Any) -> Any:
+        psi, phi = s[2], s[3]
+        return ca.horzcat(
+            cfg.radius_m * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
+            cfg.radius_m * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
+            -td * ca.sin(phi),
+            pd,
+        )
+
+    h = cfg.dt_s / PROGRAM_RK4_STEPS
+    for _ in range(PROGRAM_RK4_STEPS):
+        k1 = rates(state)
+        k2 = rates(state + h / 2 * k1)
+        k3 = rates(state + h / 2 * k2)
+        k4 = rates(state + h * k3)
+        state = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return state

@@ -9,8 +9,10 @@
   feasible), and, with ``rollout_refine > 1``, a patch around the winner at
   ``1/rollout_refine`` of the grid step and the controls that land the next state exactly on
   a bound;
-  in ``exact`` mode the last stage is solved in closed form and the stage before it evaluates
-  that closed form at the true next state. This is what the closed-loop rollout applies.
+  in ``exact`` mode the last stage is solved in closed form and, under Euler dynamics, the
+  stage before it evaluates that closed form at the true next state (under ``zoh`` the
+  closed form is a Newton iteration, too dear per control: stage N-1's table is read).
+  This is what the closed-loop rollout applies.
 
 A state from which no control is feasible gets the least-violating control and
 ``feasible = False``; its cost-to-go is infinite.
@@ -62,13 +64,22 @@ def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arr
     if k == n_stages - 1:  # paper mode: terminal penalty, no terminal constraint
         v_tail = -1.0
         cost_next = terminal_penalty(x1, y1, p)
-    elif exact and k == n_stages - 2:
+    elif exact and k == n_stages - 2 and not p.zoh:
         _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
     else:
         v_tail, cost_next = lookup(
             arrays_v[k + 1], arrays_cost[k + 1], g, x1, y1, psi1, phi1, nearest
         )
     return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
+
+
+@numba.njit(cache=True, inline="always")
+def _per_axis(k, n_stages, exact, p):
+    """Whether ``_evaluate``'s successor at stage k is interpolated from terms of one control
+    axis each (``_axis_terms``): under Euler dynamics, where the tail is interpolated, since
+    the next heading depends on theta_dot alone and the displacement is a sum of a theta_dot
+    and a phi_dot term; not under zoh (``_evaluate`` scores each control)."""
+    return not (k == n_stages - 1 or exact and k == n_stages - 2 or p.zoh)
 
 
 @numba.njit(cache=True, inline="always")
@@ -137,7 +148,7 @@ def _pair_scores(
     n = td_of.size
     v_of = np.empty(n)
     total_of = np.full(n, np.inf)
-    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+    if not _per_axis(k, n_stages, exact, p):
         for i in range(n):
             v, total = _evaluate(
                 k, x, y, psi, phi, td_of[i], pd_of[i], n_stages, exact, nearest, arrays_v,
@@ -164,7 +175,7 @@ def _scores(
     total is inf where V > 0. Where the successor is interpolated, what depends on one control
     axis is computed once per value (``_axis_terms``)."""
     n_td, n_pd = td_values.size, pd_values.size
-    if k == n_stages - 1 or exact and k == n_stages - 2:  # the tail is not interpolated
+    if not _per_axis(k, n_stages, exact, p):
         every = np.arange(n_td * n_pd)  # the grid's controls, row-major
         v, total = _pair_scores(
             k, x, y, psi, phi, n_stages, exact, nearest, arrays_v, arrays_cost, g, p,
@@ -207,14 +218,14 @@ def _descend(
     over the 3 x 3 neighbouring grid controls until none is cheaper. The best of all controls
     evaluated (the first in grid order among equals) is returned: the grid's argmin where the
     total cost is unimodal around the seeds (``benchmarks/search.py`` measures how often).
-    Controls are scored as ``_scores`` scores them (``_grid_control``, or ``_evaluate`` where
-    the tail is not interpolated). Multilinear lookups only: a nearest-node lookup makes the
+    Controls are scored as ``_scores`` scores them (``_grid_control`` where ``_per_axis``, else
+    ``_evaluate``). Multilinear lookups only: a nearest-node lookup makes the
     cost flat over runs of controls, where a descent stalls."""
     n_td, n_pd = td_values.size, pd_values.size
-    interpolated = not (k == n_stages - 1 or exact and k == n_stages - 2)
+    per_axis = _per_axis(k, n_stages, exact, p)
     v_next, cost_next = arrays_v[min(k + 1, n_stages - 1)], arrays_cost[min(k + 1, n_stages - 1)]
-    # the per-axis terms serve interpolated tails only: none are computed for the others
-    n_td_terms, n_pd_terms = (n_td, n_pd) if interpolated else (0, 0)
+    # the per-axis terms serve ``_per_axis`` tails only: none are computed for the others
+    n_td_terms, n_pd_terms = (n_td, n_pd) if per_axis else (0, 0)
     td_terms, pd_terms = _axis_terms(
         x, y, psi, phi, nearest, g, p, td_values[:n_td_terms], pd_values[:n_pd_terms]
     )
@@ -246,7 +257,7 @@ def _descend(
                 for j in range(max(b - 1, 0), min(b + 2, n_pd)):
                     total = total_of[i, j]
                     if total != total:
-                        if interpolated:
+                        if per_axis:
                             v, total = _grid_control(
                                 i, j, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms
                             )
@@ -300,7 +311,9 @@ def _bound_controls(x, y, psi, phi, p, td_values, pd_values):
     bounds (for each grid phi_dot). Only those within the control bounds; as (td, pd) arrays.
 
     Optimal paths ride the bounds they press against (the pendulum's angle, the box's sides
-    near a corner goal); a grid of controls lands on a bound by accident only."""
+    near a corner goal); a grid of controls lands on a bound by accident only. The box and
+    heading controls solve Euler's step (eq. 10-11): under ``zoh`` they are candidates near the
+    bound, scored like any other (phi is linear in time under both: its controls are exact)."""
     n_td, n_pd = td_values.size, pd_values.size
     out_td = np.empty(6 * n_td + 2 * n_pd)
     out_pd = np.empty(6 * n_td + 2 * n_pd)

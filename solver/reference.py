@@ -4,6 +4,10 @@ It writes the recursion of ``solver.backup`` (paper eq. 3-4, 10-11, 19; SPEC §3
 the equations, over all nodes and controls of a stage at once, with none of the kernel's
 structure (no plane blending, no numba, no shared dynamics code), so that tests can compare
 the two on tiny grids and benchmarks can measure the kernel against it. Not used by builds.
+
+Under ``zoh`` dynamics its stage is classical Runge-Kutta on eq. 2 (``RK4_STEPS`` steps; the
+model's is a closed form and Gauss-Legendre quadrature), its landing Newton's method on that
+with a central-difference Jacobian, and stage N-2 interpolates stage N-1 as the kernel does.
 """
 
 from __future__ import annotations
@@ -16,6 +20,12 @@ from solver.config import Bounds, Config
 from solver.model import BOUND_TOLERANCE
 
 Arrays = dict[str, np.ndarray]
+
+RK4_STEPS = 64  # per zoh stage: an error below 1e-10 m on the test grids
+NEWTON_ITERATIONS = 40
+NEWTON_DIFFERENCE = 1e-6
+NEWTON_STEP = 0.5  # rad/s: the largest change of either rate per Newton step
+UNLANDED = 0.25  # a zoh landing's violation at most, and that where none is found
 
 
 def reference_solve(cfg: Config) -> Arrays:
@@ -48,7 +58,7 @@ def reference_solve(cfg: Config) -> Arrays:
         if cfg.relative:  # the heading is periodic, not bounded
             bounded = zip((x1, y1, phi1), cfg.state_bounds[:2] + cfg.state_bounds[3:], strict=True)
         v_bound = np.maximum.reduce([_violation(v, b) for v, b in bounded])
-        if cfg.mode == "exact" and k == n - 2:
+        if cfg.mode == "exact" and k == n - 2 and cfg.dynamics == "euler":
             _, _, cost_next, v_next = reference_last_stage(cfg, x1, y1, psi1, phi1)
         elif k == n - 1:  # paper mode: grid-sampled terminal penalty, no terminal constraint
             penalty = cfg.terminal_penalty * ((X - cfg.goal[0]) ** 2 + (Y - cfg.goal[1]) ** 2)
@@ -72,18 +82,40 @@ def reference_solve(cfg: Config) -> Arrays:
 
 
 def reference_step(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd: Any) -> Any:
-    """Eq. 10-11 in NumPy."""
-    rdt = cfg.radius_m * cfg.dt_s
+    """Eq. 10-11 in NumPy, or under ``zoh`` eq. 2 integrated over the stage by RK4."""
+    if cfg.dynamics == "euler":
+        return _moved(cfg, cfg.dt_s, (x, y, psi, phi), _rates(cfg, (x, y, psi, phi), td, pd))
+    state, h = (x, y, psi, phi), cfg.dt_s / RK4_STEPS
+    for _ in range(RK4_STEPS):
+        k1 = _rates(cfg, state, td, pd)
+        k2 = _rates(cfg, _moved(cfg, h / 2, state, k1), td, pd)
+        k3 = _rates(cfg, _moved(cfg, h / 2, state, k2), td, pd)
+        k4 = _rates(cfg, _moved(cfg, h, state, k3), td, pd)
+        state = tuple(
+            s + h / 6 * (a + 2 * b + 2 * c + d)
+            for s, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)
+        )
+    return state
+
+
+def _rates(cfg: Config, state: Any, td: Any, pd: Any) -> Any:
+    """Eq. 2: the state's time derivative."""
+    _, _, psi, phi = state
     return (
-        x + rdt * (-td * np.cos(phi) * np.sin(psi) + pd * np.cos(psi)),
-        y + rdt * (td * np.cos(phi) * np.cos(psi) + pd * np.sin(psi)),
-        psi - cfg.dt_s * td * np.sin(phi),
-        phi + cfg.dt_s * pd,
+        cfg.radius_m * (-td * np.cos(phi) * np.sin(psi) + pd * np.cos(psi)),
+        cfg.radius_m * (td * np.cos(phi) * np.cos(psi) + pd * np.sin(psi)),
+        -td * np.sin(phi),
+        pd + 0 * phi,
     )
 
 
+def _moved(cfg: Config, h: float, state: Any, rates: Any) -> Any:
+    return tuple(s + h * r for s, r in zip(state, rates, strict=True))
+
+
 def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any:
-    """The exact last control by solving the 2x2 system numerically; (td, pd, cost, V)."""
+    """The exact last control by solving the 2x2 system numerically (under ``zoh``, then
+    Newton's method on the RK4 stage); (td, pd, cost, V)."""
     rdt = cfg.radius_m * cfg.dt_s
     m = np.stack(
         [
@@ -95,6 +127,15 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
     rhs = np.stack([cfg.goal[0] - x, cfg.goal[1] - y], axis=-1)[..., None] / rdt
     u = np.linalg.solve(m, rhs)[..., 0]
     td, pd = u[..., 0], u[..., 1]
+    landed = np.ones(np.shape(td), bool)
+    if cfg.dynamics == "zoh":
+        for _ in range(2):  # the same system at the stage's mid-point angles: a closer start
+            psi_mid = psi - cfg.dt_s / 2 * td * np.sin(phi + cfg.dt_s / 4 * pd)
+            phi_mid = phi + cfg.dt_s / 2 * pd
+            c, s = np.cos(psi_mid), np.sin(psi_mid)
+            dx, dy = rhs[..., 0, 0], rhs[..., 1, 0]
+            td, pd = (-s * dx + c * dy) / np.cos(phi_mid), c * dx + s * dy
+        td, pd, landed = _newton_landing(cfg, x, y, psi, phi, td, pd)
     _, _, psi1, phi1 = reference_step(cfg, x, y, psi, phi, td, pd)
     violations = [
         _violation(td, cfg.control_bounds[0]),
@@ -104,7 +145,35 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
     if not cfg.relative:
         violations.append(_violation(psi1, cfg.state_bounds[2]))
     v = np.maximum.reduce(violations)
+    if cfg.dynamics == "zoh":
+        v = np.where(landed, np.minimum(v, UNLANDED), UNLANDED)
     return td, pd, cfg.dt_s * (td**2 + cfg.phi_dot_weight * pd**2), v
+
+
+def _newton_landing(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd: Any) -> Any:
+    """Newton's method on the RK4 stage's landing error, every node at once, each step cut to
+    ``NEWTON_STEP``: (td, pd, landed), landed where the error is below 1e-9 m."""
+    x, y, psi, phi, td, pd = np.broadcast_arrays(x, y, psi, phi, td, pd)
+    td, pd = td.astype(float), pd.astype(float)
+
+    def error(a: Any, b: Any) -> Any:
+        x1, y1, _, _ = reference_step(cfg, x, y, psi, phi, a, b)
+        return np.stack([x1 - cfg.goal[0], y1 - cfg.goal[1]], axis=-1)
+
+    h = NEWTON_DIFFERENCE
+    with np.errstate(all="ignore"):
+        for _ in range(NEWTON_ITERATIONS):
+            jacobian = np.stack(
+                [(error(td + h, pd) - error(td - h, pd)) / (2 * h),
+                 (error(td, pd + h) - error(td, pd - h)) / (2 * h)], axis=-1,
+            )  # fmt: skip
+            ok = np.abs(np.linalg.det(jacobian)) > 1e-12
+            jacobian[~ok] = np.eye(2)
+            delta = np.linalg.solve(jacobian, error(td, pd)[..., None])[..., 0]
+            delta *= np.minimum(1.0, NEWTON_STEP / np.abs(delta).max(axis=-1))[..., None]
+            td, pd = td - np.where(ok, delta[..., 0], 0), pd - np.where(ok, delta[..., 1], 0)
+        landed = np.linalg.norm(error(td, pd), axis=-1) <= 1e-9
+    return td, pd, landed & np.isfinite(td) & np.isfinite(pd)
 
 
 def _violation(value: np.ndarray, bounds: Bounds) -> np.ndarray:

@@ -108,6 +108,7 @@ class Table:
             "name": cfg.name,
             "kind": cfg.kind,
             "mode": cfg.mode,
+            "dynamics": cfg.dynamics,
             "model": {
                 "radius_m": cfg.radius_m,
                 "gear_shaft": cfg.gear_shaft,

@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TEMPLATE = """
 kind = "workspace"
 mode = "{mode}"
+dynamics = "{dynamics}"
 
 [robot]
 radius_m = 0.2
@@ -70,6 +71,7 @@ def config_text(
     ntd: int = 5,
     npd: int = 4,
     solver: str = "",
+    dynamics: str = "euler",
 ) -> str:
     return TEMPLATE.format(**locals())
 
@@ -81,6 +83,7 @@ def small_config(name: str = "small", **kwargs: object) -> Config:
 RELATIVE_TEMPLATE = """
 kind = "relative"
 mode = "{mode}"
+dynamics = "{dynamics}"
 
 [robot]
 radius_m = 0.2
@@ -125,6 +128,7 @@ def relative_config(
     ntd: int = 5,
     npd: int = 4,
     solver: str = "",
+    dynamics: str = "euler",
 ) -> Config:
     """A goal-relative config (SPEC §3 "Any goal, any start"): periodic heading, no box."""
     fields = {k: v for k, v in locals().items() if k != "name"}

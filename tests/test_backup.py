@@ -19,6 +19,13 @@ CASES = {
     "exact-long": dict(mode="exact", stages=6, horizon_s=8.0, gx=0.6, gy=0.8, nphi=5, npd=5),
     "relative-exact": dict(kind="relative", stages=5, horizon_s=5.0),
     "relative-paper": dict(kind="relative", mode="paper", solver="terminal_penalty = 50.0"),
+    # zoh: 1 s stages, as on the served tables (with 2 s stages the landing's Newton
+    # iteration may pick another root than the reference's where one is near the bounds)
+    "exact-zoh": dict(mode="exact", horizon_s=4.0, dynamics="zoh"),
+    "exact-long-zoh": dict(
+        mode="exact", stages=6, horizon_s=6.0, gx=0.6, gy=0.8, nphi=5, npd=5, dynamics="zoh"
+    ),
+    "relative-exact-zoh": dict(kind="relative", stages=5, horizon_s=5.0, dynamics="zoh"),
 }
 
 

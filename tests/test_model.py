@@ -1,4 +1,5 @@
-"""The model against analytic cases (eq. 10-11, 13-15, 19)."""
+"""The model against analytic cases (eq. 10-11, 13-15, 19) and, under ``zoh``, against a
+general-purpose ODE integrator on eq. 2."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from solver.model import (
+    Problem,
     exact_last_control,
     last_stage,
     problem_of,
@@ -19,6 +21,27 @@ from tests.conftest import small_config
 
 CFG = small_config(stages=10, horizon_s=10.0)
 P = problem_of(CFG)
+ZOH = problem_of(small_config(stages=10, horizon_s=10.0, dynamics="zoh"))
+LONG_ZOH = problem_of(small_config(stages=2, horizon_s=5.0, dynamics="zoh"))  # 2.5 s stages
+
+
+def continuous_flow(p: Problem, state: np.ndarray, control: np.ndarray) -> np.ndarray:
+    """Eq. 2 with the control held for one stage, by SciPy's DOP853 at tight tolerances."""
+    from scipy.integrate import solve_ivp
+
+    td, pd = control
+
+    def rates(_: float, s: np.ndarray) -> list[float]:
+        c_phi = math.cos(s[3])
+        return [
+            p.radius_m * (-td * c_phi * math.sin(s[2]) + pd * math.cos(s[2])),
+            p.radius_m * (td * c_phi * math.cos(s[2]) + pd * math.sin(s[2])),
+            -td * math.sin(s[3]),
+            pd,
+        ]
+
+    solution = solve_ivp(rates, (0.0, p.dt_s), state, method="DOP853", rtol=1e-13, atol=1e-14)
+    return solution.y[:, -1]
 
 
 def test_rolling_straight_ahead_moves_rho_theta_dt_along_heading() -> None:
@@ -47,39 +70,63 @@ def test_stage_cost_and_energy_follow_the_gears() -> None:
     assert energy == pytest.approx(64 * cost)
 
 
-def test_exact_last_control_lands_on_the_goal() -> None:
+@pytest.mark.parametrize("p", [ZOH, LONG_ZOH], ids=["1 s stages", "2.5 s stages"])
+def test_the_zoh_step_is_the_continuous_flow(p: Problem) -> None:
+    """The zero-order hold's closed form and quadrature against an ODE integrator on eq. 2:
+    within 1e-9 m and rad, every rate up to its bounds, phi_dot = 0 included."""
+    assert p.zoh_pieces == (1 if p.dt_s == 1.0 else 3)
+    rng = np.random.default_rng(11)
+    for i in range(40):
+        state = rng.uniform([-1, -1, -3, -0.6], [2, 2, 3, 0.6])
+        control = rng.uniform([0, -0.8], [1.6, 0.8]) if i else np.array([1.6, 0.0])
+        expected = continuous_flow(p, state, control)
+        assert step(*state, *control, p) == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize("p", [P, ZOH], ids=["euler", "zoh"])
+def test_exact_last_control_lands_on_the_goal(p: Problem) -> None:
     rng = np.random.default_rng(3)
+    landed = 0
     for _ in range(100):
-        x, y = rng.uniform(0, 1, 2)
+        x, y = rng.uniform(0.75, 1, 2)  # within a stage's reach of the goal
         psi, phi = rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5)
-        td, pd = exact_last_control(x, y, psi, phi, P)
-        x1, y1, _, _ = step(x, y, psi, phi, td, pd, P)
+        td, pd, found = exact_last_control(x, y, psi, phi, p)
+        if not found:  # only under zoh, and only far outside the control bounds
+            assert p.zoh and last_stage(x, y, psi, phi, p)[3] > 0
+            continue
+        landed += 1
+        x1, y1, _, _ = step(x, y, psi, phi, td, pd, p)
         assert (x1, y1) == pytest.approx(CFG.goal, abs=1e-12)
+        if p.zoh and last_stage(x, y, psi, phi, p)[3] <= 0:  # admissible: on eq. 2 too
+            end = continuous_flow(p, np.array([x, y, psi, phi]), np.array([td, pd]))
+            assert end[:2] == pytest.approx(CFG.goal, abs=1e-9)
+    assert landed >= 60
 
 
 def test_last_stage_feasibility_sign() -> None:
     # from 0.1 m straight behind the goal at psi = 0: roll forward slowly, admissible
     td, pd, cost, v = last_stage(1.0, 0.9, 0.0, 0.0, P)
     assert (td, pd) == pytest.approx((0.5, 0.0)) and cost == pytest.approx(0.25) and v < 0
-    # from beyond the goal the shaft would have to turn backwards: theta_dot < 0, infeasible
+    # from beyond the goal, facing away: the shaft would have to turn backwards, infeasible
     td, _, _, v = last_stage(1.0, 0.95, math.pi, 0.0, P)
-    assert td > 0 or v > 0
+    assert td < 0 and v > 0
     _, _, _, v = last_stage(1.0, 0.0, 0.0, 0.0, P)  # 1 m in one second: theta_dot = 5 > pi/2
     assert v == pytest.approx((5.0 - math.pi / 2) / (math.pi / 2))
 
 
-def test_the_symbolic_step_is_the_numeric_one() -> None:
+@pytest.mark.parametrize("p", [P, ZOH, LONG_ZOH], ids=["euler", "zoh", "zoh 3 pieces"])
+def test_the_symbolic_step_is_the_numeric_one(p: Problem) -> None:
     """``symbolic_step`` (CasADi, for the polish's derivatives) evaluates to ``step`` on random
     states and controls, to rounding."""
     import casadi as ca
 
     s, u = ca.SX.sym("s", 4), ca.SX.sym("u", 2)
     symbolic = ca.Function(
-        "f", [s, u], [ca.vertcat(*symbolic_step(*ca.vertsplit(s), u[0], u[1], P))]
+        "f", [s, u], [ca.vertcat(*symbolic_step(*ca.vertsplit(s), u[0], u[1], p))]
     )
     rng = np.random.default_rng(5)
     for _ in range(200):
         state = rng.uniform([-1, -1, -3, -0.6], [2, 2, 3, 0.6])
         control = rng.uniform([0, -0.8], [1.6, 0.8])
-        expected = step(*state, *control, P)
-        assert np.asarray(symbolic(state, control)).ravel() == pytest.approx(expected, abs=1e-15)
+        expected = step(*state, *control, p)
+        assert np.asarray(symbolic(state, control)).ravel() == pytest.approx(expected, abs=1e-14)

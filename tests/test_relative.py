@@ -35,7 +35,9 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 def _text(**replace: str) -> str:
     fields = dict(mode="exact", horizon_s=4.0, stages=4, range_m=0.5, half=0.6, nx=7, ny=6)
-    text = RELATIVE_TEMPLATE.format(**fields, npsi=6, nphi=4, ntd=5, npd=4, solver="")
+    text = RELATIVE_TEMPLATE.format(
+        **fields, npsi=6, nphi=4, ntd=5, npd=4, solver="", dynamics="euler"
+    )
     for old, new in replace.items():
         text = text.replace(old, new)
     return text

@@ -297,7 +297,8 @@ async function selectTable() {
   $("goal-point").textContent = `(${fmt(goal.x)}, ${fmt(goal.y)})`;
   await loadCostMap(0);
   const range = relative ? `, any goal, starts within ${meta.range_m} m of it` : "";
-  setStatus(`table ${meta.name}: ${meta.kind}, ${meta.mode} mode, N = ${meta.N}, T = ${meta.T} s${range} — pick a start`, "");
+  const dynamics = meta.dynamics === "zoh" ? "zoh dynamics (eq. 2, exact)" : "Euler dynamics (eq. 10-11)";
+  setStatus(`table ${meta.name}: ${meta.kind}, ${meta.mode} mode, ${dynamics}, N = ${meta.N}, T = ${meta.T} s${range} — pick a start`, "");
   draw();
 }
 
