@@ -132,19 +132,19 @@ def main() -> None:
     _, error, _ = landing(table, (0.0, 0.0, 0.0, 0.0), paper_goal)
     print(
         f"table {args.table}: dynamics {cfg.dynamics}, dt {cfg.dt_s:g} s; paper start "
-        f"(0, 0, 0, 0) to (1, 1) on eq. 2: terminal error {error * 1e3:.3f} mm"
+        f"(0, 0, 0, 0) to (1, 1) on eq. 2: terminal error {error:.2e} m"
     )
     rng = np.random.default_rng(args.seed)
     rows = [landing(table, *_random_case(cfg, rng)) for _ in range(args.cases)]
     served = [(e, x) for feasible, e, x in rows if feasible]
-    errors = np.array([e for e, _ in served]) * 1e3
+    errors = np.array([e for e, _ in served])
     within = sum(e <= REACHED_M for e, _ in served)
     held = sum(e <= REACHED_M and x == 0.0 for e, x in served)
     p50, p90 = np.percentile(errors, [50, 90])
     print(
         f"{args.cases} random cases (seed {args.seed}), {len(served)} served as feasible; on "
-        f"eq. 2: terminal error median {p50:.3f} mm, p90 {p90:.3f} mm, max {errors.max():.3f} "
-        f"mm; within 1 mm {within}/{len(served)} ({within / len(served):.1%}); within 1 mm "
+        f"eq. 2: terminal error median {p50:.2e} m, p90 {p90:.2e} m, max {errors.max():.2e} m; "
+        f"within 1 mm {within}/{len(served)} ({within / len(served):.1%}); within 1 mm "
         f"with every bound held along the trajectory {held}/{len(served)} "
         f"({held / len(served):.1%})"
     )

@@ -135,12 +135,12 @@ def relative_config(
     return parse_config(RELATIVE_TEMPLATE.format(**fields), name=name)
 
 
-def coarse_relative_config(name: str) -> Config:
+def coarse_relative_config(name: str, dynamics: str = "euler") -> Config:
     """A coarse relative table of the paper's robot, T = 10 s, N = 10, starts up to 0.6 m
     from the goal: builds in about a second."""
     return relative_config(
         name, stages=10, horizon_s=10.0, range_m=0.6, half=0.8, nx=21, ny=21, npsi=24, nphi=13,
-        ntd=12, npd=13, solver="rollout_refine = 2\nrotations = 6",
+        ntd=12, npd=13, solver="rollout_refine = 2\nrotations = 6", dynamics=dynamics,
     )  # fmt: skip
 
 

@@ -20,12 +20,18 @@ def test_shipped_configs_load() -> None:
     assert paper.dt_s == 1.0 and paper.phi_dot_weight == 4.0
     default = load_config(ROOT / "tables" / "default.toml")
     assert default.mode == "exact" and default.goal == (1.0, 1.0) and default.stages == 10
+    assert paper.dynamics == default.dynamics == "euler"  # the paper's problem and benchmark
+    assert load_config(ROOT / "tables" / "relative.toml").dynamics == "zoh"  # a robot's
 
 
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
         (lambda t: "colour = 1\n" + t, "unknown key 'colour'"),
+        (
+            lambda t: t.replace('dynamics = "euler"', 'dynamics = "rk4"'),
+            "dynamics: must be one of euler, zoh, got 'rk4'",
+        ),
         (lambda t: t.replace("radius_m = 0.2", "radius_m = 0.2\nwheels = 3"), "robot.wheels"),
         (
             lambda t: t.replace("x_m = [0.0, 1.0]", "x_m = [1.0, 0.0]"),

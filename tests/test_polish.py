@@ -16,7 +16,7 @@ from solver.polish import SUSPECT, _Program, _program, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.table import Table, open_table
-from tests.conftest import DETOUR_START, small_config
+from tests.conftest import DETOUR_START, coarse_relative_config, small_config
 
 
 def _numeric_constraints(table: Table, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
@@ -229,3 +229,42 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     assert served.refined and served.feasible and not rule.good
     error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0
+
+
+def test_zoh_plans_land_on_the_continuous_model(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """On a coarse relative table of each dynamics, served plans between random positions:
+    under ``zoh`` their controls, held over each stage on eq. 2 (the reference's RK4, no code
+    shared with the model), land within 1e-6 m with phi in bounds, and the one from the paper's
+    start costs what the cold zoh reference does; the Euler table's plans miss by centimetres."""
+    folder = tmp_path_factory.mktemp("dynamics")
+    rng = np.random.default_rng(4)
+    cases = []
+    for _ in range(6):
+        goal = tuple(rng.uniform(-1, 1, 2))
+        r, bearing = 0.6 * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+        start = (goal[0] + r * np.cos(bearing), goal[1] + r * np.sin(bearing),
+                 rng.uniform(-np.pi, np.pi), rng.uniform(-0.5, 0.5))  # fmt: skip
+        cases.append((start, goal))
+    misses = {}
+    for dynamics in ("euler", "zoh"):
+        table = build_table(
+            coarse_relative_config(f"coarse_{dynamics}", dynamics), folder / f"{dynamics}.h5"
+        )
+        misses[dynamics] = []
+        for start, goal in cases:
+            served = plan(table, start, goal)
+            if not served.feasible:
+                continue
+            in_frame = (start[0] - goal[0], start[1] - goal[1], start[2], start[3])
+            controls = np.column_stack([served.theta_dot, served.phi_dot])
+            error, over = replay(table.cfg, in_frame, controls)  # under the table's dynamics
+            assert error <= 1e-6 and over == 0.0
+            zoh = replace(table.cfg, dynamics="zoh")  # the continuous model, either table
+            misses[dynamics].append(replay(zoh, in_frame, controls)[0])
+    assert len(misses["zoh"]) >= 4 and max(misses["zoh"]) <= 1e-6
+    assert len(misses["euler"]) >= 4 and np.median(misses["euler"]) >= 0.01
+    start, goal = (0.0, 0.0, 0.0, 0.0), (0.4, 0.3)
+    served = plan(table, start, goal)
+    best = optimum(table.cfg, (-0.4, -0.3, 0.0, 0.0), guesses=16)
+    assert served.refined and best.feasible
+    assert served.cost == pytest.approx(best.cost, rel=1e-4)

@@ -39,6 +39,7 @@ def test_round_trip_equals_an_in_memory_solve(built: Path) -> None:
         assert np.array_equal(mapped, getattr(expected, name))
     meta = loaded.metadata()
     assert meta["name"] == "tiny" and meta["kind"] == "workspace" and meta["mode"] == "exact"
+    assert meta["dynamics"] == "euler"
     assert meta["state_shape"] == [6, 7, 5, 4] and meta["control_shape"] == [5, 4]
     assert meta["N"] == 4 and meta["T"] == 8.0 and meta["schema_version"] == SCHEMA_VERSION
     assert meta["size_bytes"] == built.stat().st_size

@@ -34,7 +34,7 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
         "paper", mode="paper", stages=10, horizon_s=10.0, solver='lookup = "nearest"'
     )
     build_table(paper, directory / "paper.h5")
-    relative = coarse_relative_config("relative")
+    relative = coarse_relative_config("relative", dynamics="zoh")  # as tables/relative.toml
     build_table(relative, directory / "relative.h5")
     with uvicorn_serving(directory) as served:
         yield served
@@ -100,6 +100,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         # the paper table overlays the open-loop and grid paths (Fig. 3)
         page.select_option("#table", "paper")
         page.wait_for_selector("#status:has-text('paper')")
+        assert "Euler dynamics" in page.locator("#status").inner_text()
         page.fill("#phi", "0")
         _press_and_drag(page, 0.03, 0.03, 0, -60)
         page.wait_for_selector("body[data-paths='3']")
@@ -108,6 +109,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         # a relative table: click sets the goal, then a start 0.44 m from it heading at it
         page.select_option("#table", "relative")
         page.wait_for_selector("#status:has-text('any goal')")
+        assert "zoh dynamics" in page.locator("#status").inner_text()
         view = (2 * 1.6 * 0.6, -1.6 * 0.6)  # the square the page shows around the origin
         page.select_option("#role", "goal")
         _press_and_drag(page, 0.3, -0.2, 0, 0, view)
