@@ -347,6 +347,7 @@ def _backup_interpolated(
         row_weights = np.empty((nx, 8), SCALAR)
         row_v = np.empty(nx, SCALAR)
         row_tol = np.empty(nx, SCALAR)
+        blended = np.full((nphi, nx), -1.0, SCALAR)  # zoh: the control whose rows q holds
         best_v = np.full((nx, nyv), np.inf, SCALAR)
         best_cost = np.full((nx, nyv), np.inf, SCALAR)
         best_u = np.full((nx, nyv), -1.0, SCALAR)
@@ -372,10 +373,10 @@ def _backup_interpolated(
                 dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
                 v_angles = angle_violation(psi1, phi1, p)
                 jq, wq = jq_of[ipd], wq_of[ipd]
-                if p.zoh:  # this control's psi', for the two phi' planes it reads
+                if p.zoh:  # this control's psi', for the two phi' planes it reads: V's
+                    # rows now, the others' as ``_accumulate`` needs them (``blended``)
                     jp0, jp1, wp = locate_psi(psi1, g, nearest)
-                    _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, jq + 1,
-                           pad, nyp, left, right, q, volume)  # fmt: skip
+                    _blend_psi(v_next, jp0, jp1, wp, jq, jq + 1, pad, nyp, left, right, q, 0)
                 # the y shift as one offset and weight for the whole row, checked against
                 # the per-node lookup (clamped at the edges, where the padding repeats them)
                 s = dy / g.hy
@@ -418,6 +419,7 @@ def _backup_interpolated(
                         q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy,
                         SCALAR(cost_here), u, best_v, best_cost, best_u, least_u, v_row,
                         v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
+                        (feasible_next, masked_cost_next, pad, left, right, blended, p.zoh),
                     )  # fmt: skip
                 else:
                     _accumulate_general(
@@ -445,31 +447,37 @@ def _blend_psi(next_stage, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, o
     """q[offset + (jq*nx + i)*nyp + pad + j] = next_stage at heading psi' (between nodes jp0
     and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], in float32;
     each row extended with its edge values by ``left`` and ``right`` columns."""
+    for jq in range(q_lo, q_hi + 1):
+        for i in range(next_stage.shape[2]):
+            _blend_row(next_stage, jp0, jp1, wp, jq, i, pad, nyp, left, right, q, offset)
+
+
+@numba.njit(cache=True, fastmath={"contract"}, inline="always")
+def _blend_row(next_stage, jp0, jp1, wp, jq, i, pad, nyp, left, right, q, offset):
+    """Row (jq, i) of ``_blend_psi``."""
     nx, ny = next_stage.shape[2], next_stage.shape[3]
     w0 = SCALAR(1.0 - wp)
     w1 = SCALAR(wp)
-    for jq in range(q_lo, q_hi + 1):
-        for i in range(nx):
-            start = np.uint64(offset + (jq * nx + i) * nyp + pad)
-            row0 = next_stage[jp0, jq, i]
-            row1 = next_stage[jp1, jq, i]
-            for j in range(ny):
-                q[start + np.uint64(j)] = w0 * row0[j] + w1 * row1[j]
-            first = q[start]
-            before = start - np.uint64(left)
-            for k in range(left):
-                q[before + np.uint64(k)] = first
-            last = q[start + np.uint64(ny - 1)]
-            end = start + np.uint64(ny)
-            for k in range(right):
-                q[end + np.uint64(k)] = last
+    start = np.uint64(offset + (jq * nx + i) * nyp + pad)
+    row0 = next_stage[jp0, jq, i]
+    row1 = next_stage[jp1, jq, i]
+    for j in range(ny):
+        q[start + np.uint64(j)] = w0 * row0[j] + w1 * row1[j]
+    first = q[start]
+    before = start - np.uint64(left)
+    for k in range(left):
+        q[before + np.uint64(k)] = first
+    last = q[start + np.uint64(ny - 1)]
+    end = start + np.uint64(ny)
+    for k in range(right):
+        q[end + np.uint64(k)] = last
 
 
 @numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _accumulate(
     q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy, cost_here, u,
     best_v, best_cost, best_u, least_u, v_row,
-    v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
+    v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy, lazy,
 ):  # fmt: skip
     """One control at every node of a cell: output row i is read from rows i0, i0 + 1 of
     phi' planes jq, jq + 1 (from ``row_start[i]``, shifted by ``oy`` columns) with the 8
@@ -478,8 +486,11 @@ def _accumulate(
     A first pass per row computes V (``_settle`` redoes in float64 any within ``row_tol``
     of 0), a second keeps the least-violating control; only a row with a feasible node takes
     the third, the feasible weight and the masked cost, and keeps the cheapest feasible
-    control.
+    control. Under ``zoh`` (``lazy``: the next stage's feasibility and masked cost, the
+    blend's layout, the rows' stamps, the flag) the rows that third pass reads are blended
+    into ``q`` here, once per control (``blended[jq, i] == u``).
     Unsigned offsets: no negative-index wrap-around in the loops."""
+    feasible_next, masked_cost_next, pad, left, right, blended, zoh = lazy
     one = np.uint64(1)
     u_plane = np.uint64(plane)
     u_row = np.uint64(nyp)
@@ -522,6 +533,15 @@ def _accumulate(
             feasible |= v <= 0.0
         if not feasible:
             continue
+        if zoh:
+            for plane_q in (jq, jq + 1):
+                for r in (row_i0[i], row_i0[i] + 1):
+                    if blended[plane_q, r] != u:
+                        blended[plane_q, r] = u
+                        _blend_row(feasible_next, jp0, jp1, wp, plane_q, r, pad, nyp, left,
+                                   right, q, volume)  # fmt: skip
+                        _blend_row(masked_cost_next, jp0, jp1, wp, plane_q, r, pad, nyp, left,
+                                   right, q, 2 * volume)  # fmt: skip
         f0 = r0 + u_volume
         f1 = r1 + u_volume
         f2 = r2 + u_volume
