@@ -176,21 +176,15 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
     import casadi as ca
 
     n = cfg.stages
-    rdt, dt, w = cfg.radius_m * cfg.dt_s, cfg.dt_s, cfg.phi_dot_weight
+    dt, w = cfg.dt_s, cfg.phi_dot_weight
     u, s, start = ca.SX.sym("u", n, 2), ca.SX.sym("s", n, 4), ca.SX.sym("start", 4)
     cost: Any = 0
     defects = []
     previous = start.T
     for k in range(n):
-        x, y, psi, phi = (previous[i] for i in range(4))
         td, pd = u[k, 0], u[k, 1]
         if cfg.dynamics == "euler":
-            following = ca.horzcat(
-                x + rdt * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
-                y + rdt * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
-                psi - dt * td * ca.sin(phi),
-                phi + dt * pd,
-            )
+            following = previous + dt * _symbolic_rates(cfg, previous, td, pd)
         else:
             following = _rk4_stage(cfg, previous, td, pd)
         defects.append((s[k, :] - following).T)
@@ -218,22 +212,24 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
 
 def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> Any:
     """Eq. 2 over one stage by ``PROGRAM_RK4_STEPS`` RK4 steps, on CasADi expressions."""
-    import casadi as ca
-
-    def rates(s: Any) -> Any:
-        psi, phi = s[2], s[3]
-        return ca.horzcat(
-            cfg.radius_m * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
-            cfg.radius_m * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
-            -td * ca.sin(phi),
-            pd,
-        )
-
     h = cfg.dt_s / PROGRAM_RK4_STEPS
     for _ in range(PROGRAM_RK4_STEPS):
-        k1 = rates(state)
-        k2 = rates(state + h / 2 * k1)
-        k3 = rates(state + h / 2 * k2)
-        k4 = rates(state + h * k3)
+        k1 = _symbolic_rates(cfg, state, td, pd)
+        k2 = _symbolic_rates(cfg, state + h / 2 * k1, td, pd)
+        k3 = _symbolic_rates(cfg, state + h / 2 * k2, td, pd)
+        k4 = _symbolic_rates(cfg, state + h * k3, td, pd)
         state = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return state
+
+
+def _symbolic_rates(cfg: Config, state: Any, td: Any, pd: Any) -> Any:
+    """Eq. 2, the state's time derivative, on a CasADi row (x, y, psi, phi)."""
+    import casadi as ca
+
+    psi, phi = state[2], state[3]
+    return ca.horzcat(
+        cfg.radius_m * (pd * ca.cos(psi) - td * ca.cos(phi) * ca.sin(psi)),
+        cfg.radius_m * (pd * ca.sin(psi) + td * ca.cos(phi) * ca.cos(psi)),
+        -td * ca.sin(phi),
+        pd,
+    )
