@@ -1,84 +1,69 @@
-"""Which solver polishes: the product's SQP, IPOPT (its fallback), SciPy's SLSQP and CasADi's
-own SQP (``sqpmethod``, with qpOASES and with qrqp) on the same plans, the same program and
-the same exact derivatives.
+"""Which solver polishes: the product's SQP (``solver.polish``), IPOPT (CasADi's, an interior
+point method with exact derivatives of its own) and SciPy's SLSQP (with the product's
+derivatives) on the same plans and the same program.
 
     python benchmarks/polish.py [tables/default.h5] [--cases 100] [--seed 1]
 
 For seeded random admissible starts of a workspace table, the table's path (the feedback
 rule's closed loop, as the service polishes it) is polished by each solver. Prints, per solver
-over the starts the table deems feasible: the share that converged to a point within 1e-8 of every
-constraint, the median and p90 time per polish, the median iterations, and the cost against
-the best of them at the same start (median and p90 excess, and how often it is within 1e-6 of
-the best). Each solver runs over all the plans in turn, as the service calls it: CasADi's
-``sqpmethod`` keeps qpOASES's state from one call to the next, a failed one's included.
+over the starts the table deems feasible: the share that converged to a point within 1e-8 of
+every constraint, the median and p90 time per polish, the median iterations, and the cost
+against the best of them at the same start (median and p90 excess, and how often it is within
+1e-6 of the best). IPOPT's program is CasADi's own expressions of ``solver.model.step``'s
+Python source (numpy's sin and cos on CasADi symbols), differentiated by CasADi.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from typing import Any
 
 import numpy as np
 
-from solver.polish import _program, _stdout_silenced
+from solver.model import Problem, step
+from solver.polish import polish
 from solver.rollout import rollout
+from solver.shooting import bounds, derivatives, evaluate
 from solver.table import open_table
 
 FEASIBLE = 1e-8
+IPOPT_OPTIONS = {
+    "print_time": False, "error_on_fail": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+    "ipopt.tol": 1e-9, "ipopt.constr_viol_tol": 1e-9, "ipopt.max_iter": 100,
+    "ipopt.mu_init": 1e-3, "ipopt.bound_relax_factor": 0.0,
+    "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+}  # fmt: skip
 
 
-def _slsqp(
-    program: Any, weights: np.ndarray, start: tuple[float, ...], u0: np.ndarray
-) -> tuple[bool, float, int]:
-    from scipy.optimize import minimize
+def _ipopt(p: Problem, n: int) -> Any:
+    """IPOPT on the polish's program, built by CasADi from ``step``'s Python source."""
+    import casadi as ca
 
-    lbg, ubg = np.asarray(program.lbg), np.asarray(program.ubg)
-    eq = lbg == ubg
-
-    def constraints(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        g, jac = program.constraints(z, start)
-        return np.asarray(g).ravel(), np.asarray(jac)
-
-    def inequality(z: np.ndarray) -> np.ndarray:
-        g = constraints(z)[0][~eq]
-        return np.concatenate([g - lbg[~eq], ubg[~eq] - g])
-
-    def inequality_jac(z: np.ndarray) -> np.ndarray:
-        jac = constraints(z)[1][~eq]
-        return np.vstack([jac, -jac])
-
-    result = minimize(
-        lambda z: float(weights @ (z * z)), np.clip(u0.ravel(), program.lbx, program.ubx),
-        jac=lambda z: 2 * weights * z, method="SLSQP",
-        bounds=list(zip(program.lbx, program.ubx, strict=True)),
-        constraints=[
-            {"type": "eq", "fun": lambda z: constraints(z)[0][eq] - lbg[eq],
-             "jac": lambda z: constraints(z)[1][eq]},
-            {"type": "ineq", "fun": inequality, "jac": inequality_jac},
-        ],
-        options={"maxiter": 100, "ftol": 1e-10},
-    )  # fmt: skip
-    g = constraints(result.x)[0]
-    violation = max(0.0, float(np.max(lbg - g)), float(np.max(g - ubg)))
-    return bool(result.success) and violation <= FEASIBLE, float(result.fun), int(result.nit)
+    with contextlib.suppress(AttributeError):  # numpy's sin and cos on CasADi symbols
+        ca.GlobalOptions.setNumpyMode(-1)
+    z, start = ca.SX.sym("u", 2 * n), ca.SX.sym("start", 4)
+    state: Any = tuple(start[i] for i in range(4))
+    rows: list[Any] = []
+    cost: Any = 0
+    for k in range(n):
+        td, pd = z[2 * k], z[2 * k + 1]
+        state = step.py_func(*state, td, pd, p)
+        cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
+        rows += [state[a] for a in ((0, 1, 3) if p.psi_periodic else (0, 1, 2, 3))]
+    rows += [state[0] - p.goal_x_m, state[1] - p.goal_y_m]
+    program = {"x": z, "p": start, "f": cost, "g": ca.vertcat(*rows)}
+    return ca.nlpsol("polish_ipopt", "ipopt", program, IPOPT_OPTIONS)
 
 
-def _sqp(solver: Any, program: Any, start: tuple[float, ...], u0: np.ndarray):  # type: ignore[no-untyped-def]
-    with _stdout_silenced():  # qpOASES prints its errors
-        found = solver(
-            x0=np.clip(u0.ravel(), program.lbx, program.ubx), p=start, lbx=program.lbx,
-            ubx=program.ubx, lbg=program.lbg, ubg=program.ubg,
-        )  # fmt: skip
-    g = np.asarray(found["g"]).ravel()
-    violation = max(0.0, float(np.max(np.asarray(program.lbg) - g)), float(np.max(g - program.ubg)))
-    stats = solver.stats()
-    converged = stats["success"] and violation <= FEASIBLE
-    return converged, float(found["f"]), int(stats["iter_count"])
+def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> float:
+    return max(0.0, float(np.max(lbg - g)), float(np.max(g - ubg)))
 
 
 def main() -> None:
-    import casadi as ca
+    from scipy.optimize import minimize
 
     parser = argparse.ArgumentParser()
     parser.add_argument("table", nargs="?", default="tables/default.h5")
@@ -86,41 +71,54 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     table = open_table(args.table)
-    cfg = table.cfg
-    program = _program(table.problem, cfg.stages)
-    p = table.problem
-    weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], cfg.stages)  # J = weights . z^2
-    common = {"print_time": False, "print_header": False, "print_iteration": False,
-              "print_status": False, "error_on_fail": False, "max_iter": 100}  # fmt: skip
-    with _stdout_silenced():
-        casadi_qpoases = ca.nlpsol(
-            "sqp", "sqpmethod", program.nlp,
-            {**common, "qpsol": "qpoases",
-             "qpsol_options": {"printLevel": "none", "error_on_fail": False}},
-        )  # fmt: skip
-    casadi_qrqp = ca.nlpsol(
-        "sqp", "sqpmethod", program.nlp,
-        {**common, "qpsol": "qrqp",
-         "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False}},
-    )  # fmt: skip
+    cfg, p = table.cfg, table.problem
+    lbg, ubg, lbx, ubx = bounds(p, cfg.stages)
+    ipopt = _ipopt(p, cfg.stages)
+    no_multipliers = np.zeros(len(lbg))
 
-    def result(r: Any) -> tuple[bool, float, int]:
+    def ours(start: np.ndarray, u: np.ndarray) -> tuple[bool, float, int]:
+        r = polish(p, tuple(start), u)
         return r.converged, r.cost, r.iterations
 
-    solvers = {
-        "SQP (ours)": lambda s, u: result(program._sqp(s, u)),
-        "IPOPT": lambda s, u: result(program._ipopt(s, u)),
-        "SLSQP": lambda s, u: _slsqp(program, weights, s, u),
-        "sqpmethod+qpOASES": lambda s, u: _sqp(casadi_qpoases, program, s, u),
-        "sqpmethod+qrqp": lambda s, u: _sqp(casadi_qrqp, program, s, u),
-    }
+    def interior(start: np.ndarray, u: np.ndarray) -> tuple[bool, float, int]:
+        found = ipopt(x0=np.clip(u.ravel(), lbx, ubx), p=start, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        stats = ipopt.stats()
+        g = np.asarray(found["g"]).ravel()
+        converged = stats["success"] and _violation(g, lbg, ubg) <= FEASIBLE
+        return converged, float(found["f"]), int(stats["iter_count"])
+
+    def slsqp(start: np.ndarray, u: np.ndarray) -> tuple[bool, float, int]:
+        equal = lbg == ubg
+
+        def jacobian(z: np.ndarray) -> np.ndarray:
+            return derivatives(z, start, no_multipliers, p)[3]
+
+        result = minimize(
+            lambda z: evaluate(z, start, p)[0], np.clip(u.ravel(), lbx, ubx),
+            jac=lambda z: derivatives(z, start, no_multipliers, p)[1], method="SLSQP",
+            bounds=list(zip(lbx, ubx, strict=True)),
+            constraints=[
+                {"type": "eq", "fun": lambda z: evaluate(z, start, p)[1][equal],
+                 "jac": lambda z: jacobian(z)[equal]},
+                {"type": "ineq",
+                 "fun": lambda z: np.concatenate([evaluate(z, start, p)[1][~equal] - lbg[~equal],
+                                                  ubg[~equal] - evaluate(z, start, p)[1][~equal]]),
+                 "jac": lambda z: np.vstack([jacobian(z)[~equal], -jacobian(z)[~equal]])},
+            ],
+            options={"maxiter": 100, "ftol": 1e-10},
+        )  # fmt: skip
+        g = evaluate(result.x, start, p)[1]
+        converged = bool(result.success) and _violation(g, lbg, ubg) <= FEASIBLE
+        return converged, float(result.fun), int(result.nit)
+
+    solvers = {"SQP (ours)": ours, "IPOPT": interior, "SLSQP": slsqp}
     rng = np.random.default_rng(args.seed)
     plans = []
     while len(plans) < args.cases:
         start = tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds)
         path = rollout(table, start, improve=False)
         if path.feasible:
-            plans.append((start, np.column_stack([path.theta_dot, path.phi_dot])))
+            plans.append((np.array(start), np.column_stack([path.theta_dot, path.phi_dot])))
     results: dict[str, list[tuple[bool, float, int, float]]] = {name: [] for name in solvers}
     for name, solve in solvers.items():
         solve(*plans[0])  # warm-up
@@ -138,7 +136,7 @@ def main() -> None:
         ms = np.array([r[3] for r in rows]) * 1e3
         excess = np.array([rows[i][1] / best[i] - 1 for i in ok])
         print(
-            f"  {name:17s} converged {len(ok)}/{len(rows)}; time p50 {np.median(ms):.2f} ms, "
+            f"  {name:10s} converged {len(ok)}/{len(rows)}; time p50 {np.median(ms):.2f} ms, "
             f"p90 {np.percentile(ms, 90):.2f} ms; iterations p50 "
             f"{np.median([r[2] for r in rows]):.0f}; cost over the best: median "
             f"{np.median(excess):+.4%}, p90 {np.percentile(excess, 90):+.3%}, at the best "

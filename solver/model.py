@@ -25,17 +25,16 @@ Stage cost ``L = dt*(theta_dot^2 + w*phi_dot^2)`` with ``w = (gear_pendulum/gear
 (eq. 14-15, 19); motor speeds ``omega = gear * rate`` (eq. 13), so the energy is
 ``gear_shaft^2 * J``.
 
-Every function here is compiled by numba and shared by the backup kernel and all rollouts:
-this is the one implementation of the dynamics (SPEC §7). ``symbolic_step`` runs the same
-Python source of ``step`` on CasADi expressions, for the polish's exact derivatives (``step``
-calls numpy's ``sin`` and ``cos``, which both numba and CasADi provide).
+Every function here is compiled by numba and shared by the backup kernel, all rollouts and
+the polish: this is the one implementation of the dynamics. ``step`` is analytic in its
+arguments and has no branch on their values, so the polish differentiates it exactly by
+complex steps (``solver.shooting``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -311,18 +310,3 @@ def terminal_penalty(x, y, p):
     dx = x - p.goal_x_m
     dy = y - p.goal_y_m
     return p.terminal_penalty * (dx * dx + dy * dy)
-
-
-def symbolic_step(
-    x: Any, y: Any, psi: Any, phi: Any, theta_dot: Any, phi_dot: Any, p: Problem
-) -> Any:
-    """``step`` on CasADi expressions: the same Python source (``step.py_func``), so that the
-    polish's optimiser differentiates the model exactly; ``tests/test_model.py`` checks that
-    the two agree to rounding."""
-    import casadi
-
-    # numpy's sin and cos on CasADi expressions give CasADi expressions; say so silently (a
-    # CasADi before numpy modes does that anyway)
-    with contextlib.suppress(AttributeError):
-        casadi.GlobalOptions.setNumpyMode(-1)
-    return step.py_func(x, y, psi, phi, theta_dot, phi_dot, p)

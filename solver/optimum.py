@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numba
@@ -144,27 +144,35 @@ def optimum(
 ) -> Optimum:
     """Best feasible solution of the nonlinear program from ``start`` (module docstring), from
     ``guesses`` cold initial guesses (``initial_guesses``), each checked by ``replay``."""
-    solver, lbx, ubx = _multiple_shooting(cfg, max_iterations)
-    n = cfg.stages
     best: Optimum | None = None
     for u0 in initial_guesses(cfg, start, guesses, seed):
-        states = _trajectory(cfg, start, u0)
-        found = solver(
-            x0=np.concatenate([u0.ravel(), states[1:].ravel()]), p=list(start),
-            lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0,
-        )  # fmt: skip
-        z = np.asarray(found["x"]).ravel()
-        u = np.clip(
-            z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2)
-        )
-        error, over = replay(cfg, start, u)
-        cost = float(cfg.dt_s * np.sum(u[:, 0] ** 2 + cfg.phi_dot_weight * u[:, 1] ** 2))
-        feasible = error <= FEASIBILITY_TOLERANCE and over <= FEASIBILITY_TOLERANCE
-        if feasible and (best is None or cost < best.cost):
-            best = Optimum(True, cost, u, guesses)
+        found = local_optimum(cfg, start, u0, max_iterations)
+        if found.feasible and (best is None or found.cost < best.cost):
+            best = replace(found, tries=guesses)
     if best is None:
-        return Optimum(False, float("inf"), np.zeros((n, 2)), guesses)
+        return Optimum(False, float("inf"), np.zeros((cfg.stages, 2)), guesses)
     return best
+
+
+def local_optimum(
+    cfg: Config, start: Sequence[float], u0: np.ndarray, max_iterations: int = 500
+) -> Optimum:
+    """IPOPT's solution of the program from the one initial guess ``u0`` (N, 2), checked by
+    ``replay``: a local optimum, for tests of another solver's local convergence from the same
+    point (a benchmark's reference is ``optimum``, from cold guesses only)."""
+    solver, lbx, ubx = _multiple_shooting(cfg, max_iterations)
+    n = cfg.stages
+    states = _trajectory(cfg, start, u0)
+    found = solver(
+        x0=np.concatenate([u0.ravel(), states[1:].ravel()]), p=list(start),
+        lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0,
+    )  # fmt: skip
+    z = np.asarray(found["x"]).ravel()
+    u = np.clip(z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2))
+    error, over = replay(cfg, start, u)
+    cost = float(cfg.dt_s * np.sum(u[:, 0] ** 2 + cfg.phi_dot_weight * u[:, 1] ** 2))
+    feasible = error <= FEASIBILITY_TOLERANCE and over <= FEASIBILITY_TOLERANCE
+    return Optimum(feasible, cost if feasible else float("inf"), u, 1)
 
 
 @functools.cache

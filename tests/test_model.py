@@ -15,7 +15,6 @@ from solver.model import (
     problem_of,
     stage_cost,
     step,
-    symbolic_step,
 )
 from tests.conftest import small_config
 
@@ -112,21 +111,3 @@ def test_last_stage_feasibility_sign() -> None:
     assert td < 0 and v > 0
     _, _, _, v = last_stage(1.0, 0.0, 0.0, 0.0, P)  # 1 m in one second: theta_dot = 5 > pi/2
     assert v == pytest.approx((5.0 - math.pi / 2) / (math.pi / 2))
-
-
-@pytest.mark.parametrize("p", [P, ZOH, LONG_ZOH], ids=["euler", "zoh", "zoh 3 pieces"])
-def test_the_symbolic_step_is_the_numeric_one(p: Problem) -> None:
-    """``symbolic_step`` (CasADi, for the polish's derivatives) evaluates to ``step`` on random
-    states and controls, to rounding."""
-    import casadi as ca
-
-    s, u = ca.SX.sym("s", 4), ca.SX.sym("u", 2)
-    symbolic = ca.Function(
-        "f", [s, u], [ca.vertcat(*symbolic_step(*ca.vertsplit(s), u[0], u[1], p))]
-    )
-    rng = np.random.default_rng(5)
-    for _ in range(200):
-        state = rng.uniform([-1, -1, -3, -0.6], [2, 2, 3, 0.6])
-        control = rng.uniform([0, -0.8], [1.6, 0.8])
-        expected = step(*state, *control, p)
-        assert np.asarray(symbolic(state, control)).ravel() == pytest.approx(expected, abs=1e-14)

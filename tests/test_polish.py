@@ -9,20 +9,34 @@ import numpy as np
 import pytest
 
 from solver.build import build_table
-from solver.model import step
-from solver.optimum import optimum, replay
+from solver.model import Problem, step
+from solver.optimum import local_optimum, optimum, replay
 from solver.policy import reoptimised
-from solver.polish import SUSPECT, _Program, _program, polish
+from solver.polish import SUSPECT, Polished, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
+from solver.shooting import bounds, derivatives, evaluate
+from solver.sqp import CONVERGED, STATUS
+from solver.sqp import _sqp as compiled_sqp
 from solver.table import Table, open_table
 from tests.conftest import DETOUR_START, coarse_relative_config, small_config
 
 
-def _numeric_constraints(table: Table, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
-    """The polish's constraint rows computed by ``solver.model.step``: the bounded state
+def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) -> Polished:
+    """The SQP alone (``solver.sqp``: plain or elastic), without the restoration and fallback
+    that ``polish`` adds."""
+    limits = bounds(p, len(controls))
+    z, cost, status, iterations, kkt, violation = compiled_sqp(
+        np.ravel(controls).astype(float), np.array(start, float), p, limits, elastic
+    )
+    return Polished(
+        z.reshape(-1, 2), cost, status == CONVERGED, iterations, kkt, violation, STATUS[status]
+    )
+
+
+def _numeric_constraints(p: Problem, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
+    """The polish's constraint rows computed by ``solver.model.step`` alone: the bounded state
     components at stages 1..N, then the last position less the goal."""
-    p = table.problem
     state, rows = start, []
     for k in range(len(z) // 2):
         state = step(*state, z[2 * k], z[2 * k + 1], p)
@@ -31,29 +45,54 @@ def _numeric_constraints(table: Table, start: tuple[float, ...], z: np.ndarray) 
     return np.array(rows)
 
 
-def test_derivatives_agree_with_finite_differences(small_exact_table: Table) -> None:
-    """The program's constraints are the numeric model's, and their Jacobian (CasADi's exact
-    derivative of ``solver.model.symbolic_step``) agrees with central differences of it."""
+def _lagrangian_gradient(
+    p: Problem, start: tuple[float, ...], z: np.ndarray, lam: np.ndarray
+) -> np.ndarray:
+    """The gradient of J + lam'g by central differences of ``_numeric_constraints``."""
+    h = 1e-6
+    weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], len(z) // 2)
+    gradient = 2.0 * weights * z
+    for j in range(z.size):
+        e = np.zeros_like(z)
+        e[j] = h
+        difference = _numeric_constraints(p, start, z + e) - _numeric_constraints(p, start, z - e)
+        gradient[j] += lam @ difference / (2 * h)
+    return gradient
+
+
+@pytest.mark.parametrize("dynamics", ["euler", "zoh"])
+def test_derivatives_agree_with_finite_differences(small_exact_table: Table, dynamics: str) -> None:
+    """The program's cost and constraints are the numeric model's; their gradient and Jacobian
+    (complex steps) agree with central differences of it, and the Lagrangian's Hessian with
+    central differences of its gradient (itself by central differences of the model)."""
     cfg = small_exact_table.cfg
-    program = _program(small_exact_table.problem, cfg.stages)
+    p = small_exact_table.problem._replace(zoh=dynamics == "zoh")
     rng = np.random.default_rng(3)
-    start = (0.2, 0.3, 0.4, -0.1)
+    start = np.array([0.2, 0.3, 0.4, -0.1])
     z = np.column_stack(
         [rng.uniform(0, 1.5, cfg.stages), rng.uniform(-0.7, 0.7, cfg.stages)]
     ).ravel()
-    values, jacobian = (np.asarray(a) for a in program.constraints(z, start))
-    assert values.ravel() == pytest.approx(
-        _numeric_constraints(small_exact_table, start, z), abs=1e-13
-    )
+    lam = rng.normal(size=4 * cfg.stages + 2)
+    cost, gradient, values, jacobian, hessian = derivatives(z, start, lam, p)
+    numeric = _numeric_constraints(p, tuple(start), z)
+    assert values == pytest.approx(numeric, abs=1e-13)
+    assert cost == pytest.approx(evaluate(z, start, p)[0], rel=1e-15)
     h = 1e-6
     for j in range(z.size):
         e = np.zeros_like(z)
         e[j] = h
         column = (
-            _numeric_constraints(small_exact_table, start, z + e)
-            - _numeric_constraints(small_exact_table, start, z - e)
+            _numeric_constraints(p, tuple(start), z + e)
+            - _numeric_constraints(p, tuple(start), z - e)
         ) / (2 * h)
         assert jacobian[:, j] == pytest.approx(column, abs=1e-8)
+        second = (
+            _lagrangian_gradient(p, tuple(start), z + 1e3 * e, lam)
+            - _lagrangian_gradient(p, tuple(start), z - 1e3 * e, lam)
+        ) / (2e3 * h)
+        assert hessian[:, j] == pytest.approx(second, abs=1e-4 * (1 + np.abs(hessian).max()))
+    weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], cfg.stages)
+    assert gradient == pytest.approx(2.0 * weights * z, rel=1e-15)
 
 
 def test_polish_reaches_the_paper_optimum(small_exact_table: Table) -> None:
@@ -93,8 +132,8 @@ def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Tab
 @pytest.mark.parametrize(
     "start",
     [
-        (0.69, 0.25, -1.36, -0.32),  # the rule's path polished alone: 41 % above the optimum
-        (0.81, 0.81, 0.05, -0.22),  # the rule's path polished alone: no plan that passes
+        (0.81, 0.66, 0.35, -0.32),  # the rule's path polished alone: 35 % above the optimum
+        (1.0, 0.79, 0.38, 0.51),  # the rule's path polished alone: no plan that converges
     ],
 )
 def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) -> None:
@@ -162,51 +201,21 @@ def test_the_verdict_is_what_the_answer_shows(small_exact_table: Table) -> None:
     assert 0 < sum(verdicts) < len(verdicts)
 
 
-def test_the_sqp_and_ipopt_land_on_the_same_optimum(small_exact_table: Table) -> None:
-    """The two algorithms of the polish, the SQP (active-set QPs) and IPOPT (interior point),
-    converge from the same table plans to the same controls: neither stops short."""
-    program = _program(small_exact_table.problem, small_exact_table.cfg.stages)
+def test_ipopt_cannot_improve_the_sqp_locally(small_exact_table: Table) -> None:
+    """From table plans the SQP converges to a KKT point that IPOPT (an interior-point method,
+    on the reference's multiple-shooting program with its own model: ``solver.optimum``),
+    started there, cannot improve: the SQP does not stop short of a local optimum."""
+    p = small_exact_table.problem
     for start in [(0.0, 0.0, 0.0, 0.0), (0.3, 0.2, 0.5, 0.1), (0.6, 0.1, 1.0, -0.3)]:
         path = rollout(small_exact_table, start, improve=False)
         assert path.good
-        u = np.column_stack([path.theta_dot, path.phi_dot])
-        sqp, ipopt = program._sqp(start, u), program._ipopt(start, u)
-        assert sqp.converged and ipopt.converged
-        assert sqp.cost == pytest.approx(ipopt.cost, rel=1e-8)
-        assert sqp.controls == pytest.approx(ipopt.controls, abs=1e-5)
-
-
-def test_a_polish_does_not_depend_on_the_ones_before(small_exact_table: Table) -> None:
-    """The same polish gives the same answer, bit for bit, before and after polishes that fail
-    (CasADi hot-starts a qpOASES solver from its last QP, even a failed one)."""
-    program = _program(small_exact_table.problem, small_exact_table.cfg.stages)
-    start = (0.0, 0.0, 0.0, 0.0)
-    path = rollout(small_exact_table, start, improve=False)
-    u = np.column_stack([path.theta_dot, path.phi_dot])
-    before = program._sqp(start, u)
-    rng = np.random.default_rng(5)
-    failed = 0
-    for _ in range(20):
-        far = (0.0, 0.95, float(rng.uniform(-1.5, -1.0)), 0.5)  # cannot reach the goal in time
-        failed += not program._sqp(far, rng.uniform(0.0, 1.5, u.shape)).converged
-    after = program._sqp(start, u)
-    assert failed == 20
-    assert before.converged and np.array_equal(before.controls, after.controls)
-    assert before.cost == after.cost and before.iterations == after.iterations
-
-
-def test_the_polish_prints_nothing(
-    small_exact_table: Table, capfd: pytest.CaptureFixture[str]
-) -> None:
-    """qpOASES prints its licence and its errors to the process's stdout; the polish keeps them
-    off it (the service's stdout stays empty, its logs are JSON lines on stderr)."""
-    program = _Program(small_exact_table.problem, small_exact_table.cfg.stages)
-    far = program._sqp((0.0, 0.95, -1.5, 0.5), np.full((small_exact_table.cfg.stages, 2), 0.7))
-    assert not far.converged and far.status == "the QP failed"
-    path = rollout(small_exact_table, (0.0, 0.0, 0.0, 0.0), improve=False)
-    u = np.column_stack([path.theta_dot, path.phi_dot])
-    assert program._sqp((0.0, 0.0, 0.0, 0.0), u).converged
-    assert capfd.readouterr().out == ""
+        sqp = _sqp(p, start, np.column_stack([path.theta_dot, path.phi_dot]))
+        assert sqp.converged and sqp.max_violation < 1e-9 and sqp.kkt_residual < 1e-9
+        ipopt = local_optimum(small_exact_table.cfg, start, sqp.controls)
+        assert ipopt.feasible
+        # the reference's state bounds are wider by the model's tolerance (1e-6 of a width)
+        assert ipopt.cost == pytest.approx(sqp.cost, rel=1e-5)
+        assert ipopt.controls == pytest.approx(sqp.controls, abs=1e-3)
 
 
 def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
@@ -222,9 +231,8 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     assert reoptimised(table, 0, start)[3] > 0.0  # unreachable, says the table
     rule = rollout(table, start, improve=False)
     u = np.column_stack([rule.theta_dot, rule.phi_dot])
-    program = _program(table.problem, table.cfg.stages)
-    assert program._sqp(start, u).status == "the QP failed"
-    assert program._sqp(start, u, elastic=True).converged
+    assert _sqp(table.problem, start, u).status == "the QP failed"
+    assert _sqp(table.problem, start, u, elastic=True).converged
     served = plan(table, start)
     assert served.refined and served.feasible and not rule.good
     error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))

@@ -1,0 +1,202 @@
+"""A small dense strictly convex QP, by Goldfarb and Idnani's dual active-set method
+(Math. Programming 27, 1983): the polish's step (``solver.polish``).
+
+    minimise    1/2 d'Hd + q'd
+    subject to  a_i'd  = b_i   (i < equalities)
+                a_i'd >= b_i   (the others; b_i = -inf for none)
+
+The method starts at the unconstrained minimum and adds the most violated constraint at a
+time, dropping those whose multiplier would turn negative: it needs no feasible point to start
+from, and every iterate is dual feasible. The factors of the active set are recomputed at each
+change (Cholesky of H once, a QR of the active normals): with some 20 variables that is a few
+microseconds, and simpler than updating them.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+SOLVED, INFEASIBLE, NOT_CONVEX, STEP_LIMIT = 0, 1, 2, 3
+# a constraint within this (in units of its normal's length) of its bound holds; a direction
+# this short (relative) is none: the new normal depends on the active ones
+FEASIBILITY = 1e-12
+DEPENDENT = 1e-12
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky(h):
+    """The lower Cholesky factor of ``h`` and whether it is positive definite."""
+    n = h.shape[0]
+    factor = np.zeros((n, n))
+    for j in range(n):
+        d = h[j, j]
+        for k in range(j):
+            d -= factor[j, k] * factor[j, k]
+        if not d > 0.0:
+            return factor, False
+        factor[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            total = h[i, j]
+            for k in range(j):
+                total -= factor[i, k] * factor[j, k]
+            factor[i, j] = total / factor[j, j]
+    return factor, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _lower_solve(factor, b):
+    """factor^-1 b (factor lower triangular)."""
+    x = b.copy()
+    for i in range(x.size):
+        total = x[i]
+        for k in range(i):
+            total -= factor[i, k] * x[k]
+        x[i] = total / factor[i, i]
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def _lower_transposed_solve(factor, b):
+    """factor^-T b (factor lower triangular)."""
+    x = b.copy()
+    for i in range(x.size - 1, -1, -1):
+        total = x[i]
+        for k in range(i + 1, x.size):
+            total -= factor[k, i] * x[k]
+        x[i] = total / factor[i, i]
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def _dot(a, b):
+    total = 0.0
+    for i in range(a.size):
+        total += a[i] * b[i]
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _orthogonal_part(basis, count, w):
+    """``w`` less its projection on the first ``count`` orthonormal rows of ``basis``
+    (Gram-Schmidt, twice for rounding) and the projection's coefficients."""
+    c = np.zeros(count)
+    r = w.copy()
+    n = w.size
+    for _ in range(2):
+        for j in range(count):
+            cj = 0.0
+            for i in range(n):
+                cj += basis[j, i] * r[i]
+            c[j] += cj
+            for i in range(n):
+                r[i] -= cj * basis[j, i]
+    return r, c
+
+
+@numba.njit(cache=True, nogil=True)
+def _factorised(scaled, active, count, basis, upper):
+    """``basis`` (rows) and ``upper`` rewritten as the QR factors of the active normals in H's
+    metric (``scaled[active[j]]``, j < ``count``)."""
+    for j in range(count):
+        r, c = _orthogonal_part(basis, j, scaled[active[j]])
+        for i in range(j):
+            upper[i, j] = c[i]
+        upper[j, j] = np.sqrt(_dot(r, r))
+        basis[j] = r / upper[j, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def solve_qp(h, q, normals, b, equalities):
+    """The QP of the module docstring (``normals`` m x n, its rows the a_i): the minimiser, the
+    constraints' multipliers (>= 0 on inequalities, of either sign on equalities: at the
+    solution H d + q = sum_i u_i a_i) and the status (``SOLVED``, ``INFEASIBLE``,
+    ``NOT_CONVEX``: H not positive definite, ``STEP_LIMIT``)."""
+    n, m = q.size, b.size
+    u = np.zeros(m)
+    factor, convex = cholesky(h)
+    if not convex:
+        return np.zeros(n), u, NOT_CONVEX
+    d = -_lower_transposed_solve(factor, _lower_solve(factor, q))
+    sign = np.ones(m)  # an equality's normal turned so that it is approached from below
+    scaled = np.empty((m, n))  # factor^-1 a_i: the normals in H's metric
+    length = np.empty(m)
+    for i in range(m):
+        total = 0.0
+        for j in range(n):
+            value = normals[i, j]
+            total += value * value
+            for k in range(j):
+                value -= factor[j, k] * scaled[i, k]
+            scaled[i, j] = value / factor[j, j]
+        length[i] = max(np.sqrt(total), 1e-300)
+    active = np.empty(n + 1, np.int64)
+    multiplier = np.zeros(n + 1)
+    basis = np.zeros((n + 1, n))
+    upper = np.zeros((n + 1, n + 1))
+    count = 0
+    is_active = np.zeros(m, np.bool_)
+    for _ in range(10 * (n + m)):
+        p = -1  # the next constraint: an equality not yet active, else the most violated
+        if count < equalities:
+            p = count
+            if _dot(normals[p], d) > b[p]:
+                sign[p] = -1.0
+                scaled[p] = -scaled[p]
+        else:
+            worst = -FEASIBILITY
+            for i in range(equalities, m):
+                if not is_active[i] and b[i] > -np.inf:
+                    s = (_dot(normals[i], d) - b[i]) / length[i]
+                    if s < worst:
+                        worst, p = s, i
+        if p < 0:
+            for j in range(count):
+                u[active[j]] = sign[active[j]] * multiplier[j]
+            return d, u, SOLVED
+        entering = 0.0
+        while True:  # steps toward p's bound, dropping constraints on the way
+            w = scaled[p]
+            residual, c = _orthogonal_part(basis, count, w)
+            rate = c.copy()  # the active multipliers' rate: upper^-1 c
+            for i in range(count - 1, -1, -1):
+                total = c[i]
+                for k in range(i + 1, count):
+                    total -= upper[i, k] * rate[k]
+                rate[i] = total / upper[i, i]
+            full = np.inf
+            z_dot = _dot(residual, residual)  # z'a_p, z = factor^-T residual
+            if z_dot > DEPENDENT * _dot(w, w):
+                full = -sign[p] * (_dot(normals[p], d) - b[p]) / z_dot
+            partial, k = np.inf, -1
+            for j in range(count):
+                if active[j] >= equalities and rate[j] > 0.0:
+                    ratio = multiplier[j] / rate[j]
+                    if ratio < partial:
+                        partial, k = ratio, j
+            t = min(full, partial)
+            if t == np.inf:
+                return d, u, INFEASIBLE
+            if full < np.inf:
+                d = d + t * _lower_transposed_solve(factor, residual)
+            for j in range(count):
+                multiplier[j] -= t * rate[j]
+            entering += t
+            if full <= partial:  # p joins the active set
+                norm = np.sqrt(z_dot)
+                for i in range(count):
+                    upper[i, count] = c[i]
+                upper[count, count] = norm
+                basis[count] = residual / norm
+                active[count] = p
+                multiplier[count] = entering
+                is_active[p] = True
+                count += 1
+                break
+            is_active[active[k]] = False  # k leaves it
+            for j in range(k, count - 1):
+                active[j] = active[j + 1]
+                multiplier[j] = multiplier[j + 1]
+            count -= 1
+            _factorised(scaled, active, count, basis, upper)
+    return d, u, STEP_LIMIT

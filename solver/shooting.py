@@ -1,0 +1,187 @@
+"""The polish's nonlinear program by single shooting, with exact derivatives from
+``solver.model.step`` itself (docs/algorithm.md, "Polish").
+
+The variables are a plan's N controls ``z = (theta_dot_0, phi_dot_0, theta_dot_1, ...)``;
+the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``s_0``:
+
+    J(z)  = sum_k dt*(theta_dot_k^2 + w*phi_dot_k^2)                        (eq. 19)
+    g(z)  = (the bounded components of s_1, ..., s_N; x_N - goal_x, y_N - goal_y)
+
+The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) on a relative
+one (periodic heading): ``bounds`` gives their limits. ``derivatives`` returns J's gradient,
+g's Jacobian and the Hessian of the Lagrangian J + lam'g:
+
+- first derivatives of a stage by complex steps, ``Im step(w + i*h*e_j) / h``: exact to
+  rounding, because ``step`` is analytic and has no branch on its values; the Jacobian by
+  forward sensitivities ``S_{k+1} = A_k S_k + B_k``;
+- the Hessian by the second-order adjoint: ``sum_k W_k' (d^2/dw^2 mu_{k+1}'step)(w_k) W_k``
+  with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
+  ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
+  each stage's 4 x 4 block by forward differences of complex steps (~1e-8 relative).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from solver.model import Problem, step
+
+COMPLEX_STEP = 1e-30
+# the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
+# and rounding errors meet (~1e-8 relative)
+SECOND_STEP = 1.5e-8
+
+
+def bounds(p: Problem, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The limits of g (``lbg``, ``ubg``: the terminal rows equal 0) and of z (``lbx``,
+    ``ubx``) for ``n`` stages."""
+    lo = (p.x_lo, p.y_lo, p.psi_lo, p.phi_lo)
+    hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
+    rows = (0, 1, 3) if p.psi_periodic else (0, 1, 2, 3)
+    lbg = np.array([*[lo[a] for a in rows] * n, 0.0, 0.0])
+    ubg = np.array([*[hi[a] for a in rows] * n, 0.0, 0.0])
+    lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
+    ubx = np.tile([p.theta_dot_hi, p.phi_dot_hi], n)
+    return lbg, ubg, lbx, ubx
+
+
+@numba.njit(cache=True, inline="always")
+def _rows(p):
+    return (0, 1, 3, 3) if p.psi_periodic else (0, 1, 2, 3)
+
+
+@numba.njit(cache=True, nogil=True)
+def evaluate(z, start, p):
+    """J(z) and g(z) (module docstring)."""
+    n = z.size // 2
+    rows = _rows(p)
+    per = 3 if p.psi_periodic else 4
+    g = np.empty(n * per + 2)
+    x, y, psi, phi = start[0], start[1], start[2], start[3]
+    cost = 0.0
+    for k in range(n):
+        td, pd = z[2 * k], z[2 * k + 1]
+        cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
+        x, y, psi, phi = step(x, y, psi, phi, td, pd, p)
+        s = (x, y, psi, phi)
+        for r in range(per):
+            g[k * per + r] = s[rows[r]]
+    g[n * per] = x - p.goal_x_m
+    g[n * per + 1] = y - p.goal_y_m
+    return cost, g
+
+
+@numba.njit(cache=True, inline="always")
+def _imaginary(x, y, w0, w1, w2, w3, j, p):
+    """The stage's derivative along w_j (w = psi, phi, theta_dot, phi_dot) at (x, y, w) by a
+    complex step: its four components."""
+    h = COMPLEX_STEP
+    s1 = step(
+        complex(x, 0.0), complex(y, 0.0), complex(w0, h if j == 0 else 0.0),
+        complex(w1, h if j == 1 else 0.0), complex(w2, h if j == 2 else 0.0),
+        complex(w3, h if j == 3 else 0.0), p,
+    )  # fmt: skip
+    return s1[0].imag / h, s1[1].imag / h, s1[2].imag / h, s1[3].imag / h
+
+
+@numba.njit(cache=True, nogil=True)
+def _stage_jacobian(x, y, w, p):
+    """d step / d(psi, phi, theta_dot, phi_dot) at (x, y, w): 4 x 4."""
+    jac = np.empty((4, 4))
+    for j in range(4):
+        jac[:, j] = _imaginary(x, y, w[0], w[1], w[2], w[3], j, p)
+    return jac
+
+
+@numba.njit(cache=True, nogil=True)
+def _stage_hessian(x, y, w, mu, jac, p):
+    """d^2 (mu'step) / d(psi, phi, theta_dot, phi_dot)^2 at (x, y, w), 4 x 4: column j by a
+    forward difference along w_j of the complex-step gradient (rows i <= j; ``jac`` is the
+    stage's Jacobian at w)."""
+    hess = np.empty((4, 4))
+    for j in range(4):
+        delta = SECOND_STEP * max(1.0, abs(w[j]))
+        w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+        if j == 0:
+            w0 += delta
+        elif j == 1:
+            w1 += delta
+        elif j == 2:
+            w2 += delta
+        else:
+            w3 += delta
+        for i in range(j + 1):
+            moved = _imaginary(x, y, w0, w1, w2, w3, i, p)
+            value = 0.0
+            for c in range(4):
+                value += mu[c] * (moved[c] - jac[c, i])
+            hess[i, j] = hess[j, i] = value / delta
+    return hess
+
+
+@numba.njit(cache=True, nogil=True)
+def derivatives(z, start, lam_g, p):
+    """At controls ``z`` from ``start``, with multipliers ``lam_g`` on g: J, its gradient, g,
+    g's Jacobian (rows of g by z) and the Hessian of J + lam_g'g (module docstring)."""
+    n = z.size // 2
+    rows = _rows(p)
+    per = 3 if p.psi_periodic else 4
+    m = n * per + 2
+    states = np.empty((n + 1, 4))
+    states[0] = start[:4]
+    sens = np.zeros((n + 1, 4, 2 * n))  # d s_k / d z
+    jacobians = np.empty((n, 4, 4))
+    g = np.empty(m)
+    jac = np.zeros((m, 2 * n))
+    gradient = np.empty(2 * n)
+    hessian = np.zeros((2 * n, 2 * n))
+    cost = 0.0
+    for k in range(n):
+        td, pd = z[2 * k], z[2 * k + 1]
+        cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
+        gradient[2 * k] = 2.0 * p.dt_s * td
+        gradient[2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight * pd
+        hessian[2 * k, 2 * k] = 2.0 * p.dt_s
+        hessian[2 * k + 1, 2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight
+        s = states[k]
+        w = np.array([s[2], s[3], td, pd])
+        a = _stage_jacobian(s[0], s[1], w, p)
+        jacobians[k] = a
+        states[k + 1] = step(s[0], s[1], s[2], s[3], td, pd, p)
+        for c in range(4):  # x and y carry over; every component moves with psi and phi
+            carried = sens[k, c] if c < 2 else np.zeros(2 * n)
+            sens[k + 1, c] = carried + a[c, 0] * sens[k, 2] + a[c, 1] * sens[k, 3]
+            sens[k + 1, c, 2 * k] += a[c, 2]
+            sens[k + 1, c, 2 * k + 1] += a[c, 3]
+        for r in range(per):
+            g[k * per + r] = states[k + 1, rows[r]]
+            jac[k * per + r] = sens[k + 1, rows[r]]
+    g[n * per] = states[n, 0] - p.goal_x_m
+    g[n * per + 1] = states[n, 1] - p.goal_y_m
+    jac[n * per] = sens[n, 0]
+    jac[n * per + 1] = sens[n, 1]
+    mu = np.zeros(4)  # the Lagrangian's weight on s_{k+1}, from the last stage back
+    for k in range(n - 1, -1, -1):
+        if k < n - 1:  # carried back through stage k+1: mu <- A_{k+1}' mu
+            a = jacobians[k + 1]
+            back = np.array([mu[0], mu[1], 0.0, 0.0])
+            for c in range(4):
+                back[2] += a[c, 0] * mu[c]
+                back[3] += a[c, 1] * mu[c]
+            mu = back
+        for r in range(per):
+            mu[rows[r]] += lam_g[k * per + r]
+        if k == n - 1:
+            mu[0] += lam_g[n * per]
+            mu[1] += lam_g[n * per + 1]
+        s = states[k]
+        w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
+        block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)
+        sensitivity = np.zeros((4, 2 * n))  # d w_k / d z
+        sensitivity[0] = sens[k, 2]
+        sensitivity[1] = sens[k, 3]
+        sensitivity[2, 2 * k] = 1.0
+        sensitivity[3, 2 * k + 1] = 1.0
+        hessian += sensitivity.T @ (block @ sensitivity)
+    return cost, gradient, g, jac, hessian

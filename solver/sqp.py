@@ -1,0 +1,364 @@
+"""The polish's solver, compiled: an SQP on the single-shooting program of ``solver.shooting``
+(docs/algorithm.md, "Polish"), one numba call per polish that releases the GIL.
+
+``solve`` runs the SQP (``_sqp``) from a plan's controls; where a step's QP is inconsistent
+(far from feasible) it restores feasibility (``_restored``) and runs it again from there, and
+where that fails too the elastic SQP (each QP's violated rows relaxed by priced slacks).
+
+Each iterate's QP has the Lagrangian's exact Hessian, made positive definite where it is not
+(``_step``), the linearised constraints and the control bounds (``solver.qp``); the step is cut
+back (halving) until the l1 merit f + mu*|violation|_1 falls below the highest of its last
+MERIT_MEMORY values by the Armijo margin, mu above 1.1 times the largest multiplier (an exact
+penalty).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from solver.qp import SOLVED, cholesky, solve_qp
+from solver.shooting import derivatives, evaluate
+
+# The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
+# constraints (m, rad); the iteration limit (from a table's plan it converges in ~3-6); the
+# shortest step of the line search; the merit values its non-monotone test recalls.
+TOLERANCE = 1e-9
+MAX_ITERATIONS = 30
+MIN_STEP = 1e-6
+MERIT_MEMORY = 4
+ARMIJO = 1e-4
+# The elastic SQP: the slacks' first price, and the relative decrease of the violation below
+# which a step is taken as none (a point of least violation).
+ELASTIC_PENALTY = 100.0
+STATIONARY = 1e-6
+# The feasibility restoration (``_restored``): its iteration limit and proximity weight.
+RESTORATION_ITERATIONS = 30
+PROXIMITY = 1e-3
+# A QP's Hessian made positive definite (``_step``): the largest augmentation tried (relative
+# to its scale); the fraction of its largest eigenvalue kept as its least where eigenvalues are
+# flipped; constraints within NEAR of a bound count as active there.
+AUGMENTATION_LIMIT = 1e6
+CURVATURE = 1e-4
+NEAR = 1e-8
+
+CONVERGED, QP_FAILED, LINE_SEARCH_FAILED, ITERATION_LIMIT, LEAST_VIOLATION = range(5)
+STATUS = (
+    "converged",
+    "the QP failed",
+    "the line search failed",
+    "the iteration limit was reached",
+    "a least violation: no step reduces it",
+)
+
+
+@numba.njit(cache=True, nogil=True)
+def _excess(g, lbg, ubg):
+    """Each constraint's excess over its bounds (0 within them)."""
+    out = np.zeros(g.size)
+    for i in range(g.size):
+        out[i] = max(lbg[i] - g[i], 0.0) + max(g[i] - ubg[i], 0.0)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip(z, lo, hi):
+    out = np.empty(z.size)
+    for i in range(z.size):
+        out[i] = min(max(z[i], lo[i]), hi[i])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _qp(h, q, a, z, g, limits, penalty, elastic):
+    """The step's QP, ``h`` positive definite: min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z,
+    lbg - g <= a d <= ubg - g (``limits`` = (lbg, ubg, lbx, ubx)). ``elastic``: the rows
+    violated at z and the equalities relaxed by a slack each, s_i >= 0 priced at ``penalty``
+    (a_i d + s_i >= lbg_i - g_i, a_i d - s_i <= ubg_i - g_i; the other rows hold at d = 0):
+    feasible from any point, its step a descent direction of the l1 merit.
+
+    Whether it was solved; the step; the multipliers of the constraints and of the bounds (at
+    the solution h d + q + a'lam_g + lam_x = 0); the slacks' sum (the l1 violation left to first
+    order, 0 unless elastic); the largest multiplier of a row without slack (the least exact
+    penalty)."""
+    lbg, ubg, lbx, ubx = limits
+    n, m = z.size, g.size
+    soft = np.zeros(m, np.bool_)
+    k = 0
+    if elastic:
+        for i in range(m):
+            soft[i] = lbg[i] == ubg[i] or g[i] < lbg[i] or g[i] > ubg[i]
+            k += soft[i]
+    equalities = 0
+    if not elastic:
+        for i in range(m):
+            equalities += lbg[i] == ubg[i]
+    width = n + k
+    hk = np.zeros((width, width))
+    hk[:n, :n] = h
+    qk = np.empty(width)
+    qk[:n] = q
+    curvature = CURVATURE * max(np.max(np.abs(np.diag(h))), 1.0)
+    for j in range(n, width):
+        hk[j, j] = curvature
+        qk[j] = penalty
+    rows = 2 * m - equalities + 2 * n + k
+    normals = np.zeros((rows, width))
+    b = np.empty(rows)
+    lower = np.empty(m, np.int64)  # each row's place among the normals (-1: none)
+    upper = np.empty(m, np.int64)
+    r = 0
+    for i in range(m):  # the equalities first (the QP's convention), then the rows' two sides
+        if not elastic and lbg[i] == ubg[i]:
+            normals[r, :n] = a[i]
+            b[r] = lbg[i] - g[i]
+            lower[i], upper[i] = r, -1
+            r += 1
+    column = n
+    slack_of = np.full(m, -1)
+    for i in range(m):
+        if elastic or lbg[i] != ubg[i]:
+            if soft[i]:
+                slack_of[i] = column
+                column += 1
+            normals[r, :n] = a[i]
+            b[r] = lbg[i] - g[i]
+            normals[r + 1, :n] = -a[i]
+            b[r + 1] = g[i] - ubg[i]
+            if slack_of[i] >= 0:
+                normals[r, slack_of[i]] = 1.0
+                normals[r + 1, slack_of[i]] = 1.0
+            lower[i], upper[i] = r, r + 1
+            r += 2
+    for j in range(n):
+        normals[r + j, j] = 1.0
+        b[r + j] = lbx[j] - z[j]
+        normals[r + n + j, j] = -1.0
+        b[r + n + j] = z[j] - ubx[j]
+    for j in range(k):
+        normals[r + 2 * n + j, n + j] = 1.0
+        b[r + 2 * n + j] = 0.0
+    d, u, status = solve_qp(hk, qk, normals, b, equalities)
+    lam_g = np.zeros(m)
+    lam_x = np.zeros(n)
+    if status != SOLVED:
+        return False, d[:n], lam_g, lam_x, 0.0, 0.0
+    price, slack = 0.0, 0.0
+    for i in range(m):
+        if upper[i] < 0:  # an equality: u is the multiplier of a'd = b
+            lam_g[i] = -u[lower[i]]
+        else:
+            lam_g[i] = u[upper[i]] - u[lower[i]]
+        relaxed = slack_of[i] >= 0 and d[slack_of[i]] > 0.0
+        if slack_of[i] >= 0:
+            slack += d[slack_of[i]]
+        if not relaxed:  # a row whose slack is used is priced at the penalty
+            price = max(price, abs(lam_g[i]))
+    for j in range(n):
+        lam_x[j] = u[r + n + j] - u[r + j]
+    return True, d[:n].copy(), lam_g, lam_x, slack, price
+
+
+@numba.njit(cache=True, nogil=True)
+def _augmentation(h, active):
+    """The least rho of the ladder scale*10^k (k = -2, ..., log10 AUGMENTATION_LIMIT) for
+    which h + rho*active'active is positive definite; -1 if none is."""
+    scale = max(np.max(np.abs(np.diag(h))), 1.0)
+    outer = active.T @ active
+    rho = 1e-2 * scale
+    while rho <= AUGMENTATION_LIMIT * scale:
+        if cholesky(h + rho * outer)[1]:
+            return rho
+        rho *= 10.0
+    return -1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _active_normals(a, rows, bound):
+    """The normals of the rows and bounds taken as active, as rows."""
+    n = a.shape[1]
+    out = np.zeros((np.sum(rows) + np.sum(bound), n))
+    r = 0
+    for i in range(a.shape[0]):
+        if rows[i]:
+            out[r] = a[i]
+            r += 1
+    for j in range(n):
+        if bound[j]:
+            out[r, j] = 1.0
+            r += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
+    """The step's QP (``_qp``) with the Lagrangian's Hessian ``h`` made positive definite
+    where it is not. First by adding rho*A'A over a set S of constraints taken as active
+    (equalities, those on or past a bound, and the rows and bounds active in the last step's
+    QP, ``guess_*``), rho the least of a ladder that makes it so: where S is active the QP is
+    unchanged, so near a solution that meets the second-order conditions the step is still
+    Newton's. Members of S its solution leaves inactive are dropped and it is solved again
+    (twice at most); the multipliers are corrected back to ``h``'s. Where no rho up to
+    AUGMENTATION_LIMIT does, the QP is solved with ``h``'s negative eigenvalues flipped (and
+    none below CURVATURE of the largest), the constraints active there join S, and the
+    augmentation is tried again; else the flipped step it is."""
+    if cholesky(h)[1]:
+        return _qp(h, q, a, z, g, limits, penalty, elastic)
+    lbg, ubg, lbx, ubx = limits
+    equal = lbg == ubg
+    rows = equal | guess_rows | (g <= lbg + NEAR) | (g >= ubg - NEAR)
+    bound = guess_bound | (z <= lbx + NEAR) | (z >= ubx - NEAR)
+    flipped = (False, z, g, z, 0.0, 0.0)
+    for attempt in range(3):
+        active = _active_normals(a, rows, bound)
+        rho = _augmentation(h, active)
+        if rho < 0.0:
+            if flipped[0]:
+                return flipped
+            eigenvalues, vectors = np.linalg.eigh(h)
+            floor = CURVATURE * max(np.max(np.abs(eigenvalues)), 1.0)
+            modified = (vectors * np.maximum(np.abs(eigenvalues), floor)) @ vectors.T
+            flipped = _qp(modified, q, a, z, g, limits, penalty, elastic)
+            if not flipped[0]:
+                return flipped
+            rows = rows | (flipped[2] != 0.0)
+            bound = bound | (flipped[3] != 0.0)
+            continue
+        found = _qp(h + rho * (active.T @ active), q, a, z, g, limits, penalty, elastic)
+        solved, d, lam_g, lam_x, slack, price = found
+        if not solved:
+            return found
+        kept_rows = rows & ((lam_g != 0.0) | equal)
+        kept_bound = bound & (lam_x != 0.0)
+        if attempt < 2 and (np.any(kept_rows != rows) or np.any(kept_bound != bound)):
+            rows, bound = kept_rows, kept_bound
+            continue
+        for i in range(a.shape[0]):
+            if kept_rows[i]:
+                lam_g[i] += rho * np.dot(a[i], d)
+        for j in range(z.size):
+            if kept_bound[j]:
+                lam_x[j] += rho * d[j]
+        return True, d, lam_g, lam_x, slack, price
+    return flipped
+
+
+@numba.njit(cache=True, nogil=True)
+def _sqp(z0, start, p, limits, elastic):
+    """The SQP (module docstring) from controls ``z0``: the controls it ended at, their cost,
+    the status, the iterations, the KKT residual and the largest constraint violation.
+    ``elastic``: the QPs' violated rows relaxed (``_qp``), priced from ELASTIC_PENALTY; it
+    stops at a point of least violation (no step reduces it)."""
+    lbg, ubg, lbx, ubx = limits
+    z = _clip(z0, lbx, ubx)
+    m = lbg.size
+    lam_g, lam_x = np.zeros(m), np.zeros(z.size)
+    guess_rows, guess_bound = np.zeros(m, np.bool_), np.zeros(z.size, np.bool_)
+    penalty = ELASTIC_PENALTY if elastic else 1.0
+    recalled = np.full(MERIT_MEMORY, -np.inf)
+    f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
+    kkt, violation = np.inf, np.inf
+    for iteration in range(MAX_ITERATIONS + 1):
+        excess = _excess(g, lbg, ubg)
+        violation = np.max(excess)
+        total = np.sum(excess)
+        stationarity = gradient + jacobian.T @ lam_g + lam_x
+        kkt = np.max(np.abs(stationarity)) / (1.0 + np.max(np.abs(gradient)))
+        if violation <= TOLERANCE and kkt <= TOLERANCE:
+            return z, f, CONVERGED, iteration, kkt, violation
+        if iteration == MAX_ITERATIONS:
+            break
+        solved, d, qp_lam_g, qp_lam_x, slack, price = _step(
+            hessian, gradient, jacobian, z, g, guess_rows, guess_bound, limits, penalty, elastic
+        )
+        if not solved:
+            return z, f, QP_FAILED, iteration, kkt, violation
+        guess_rows, guess_bound = qp_lam_g != 0.0, qp_lam_x != 0.0
+        if elastic and slack >= (1.0 - STATIONARY) * total > 0.0:
+            return z, f, LEAST_VIOLATION, iteration, kkt, violation
+        penalty = max(penalty, 1.1 * price)
+        recalled[iteration % MERIT_MEMORY] = f + penalty * total
+        # the merit's first-order change along d: the linearised constraints hold at d, less
+        # the slacks (elastic)
+        slope = min(np.dot(gradient, d) - penalty * (total - slack), 0.0)
+        t = 1.0
+        while True:
+            trial = _clip(z + t * d, lbx, ubx)
+            f_trial, g_trial = evaluate(trial, start, p)
+            merit = f_trial + penalty * np.sum(_excess(g_trial, lbg, ubg))
+            if merit <= np.max(recalled) + ARMIJO * t * slope:
+                break
+            t *= 0.5
+            if t < MIN_STEP:
+                return z, f, LINE_SEARCH_FAILED, iteration, kkt, violation
+        z = trial
+        lam_g = lam_g + t * (qp_lam_g - lam_g)
+        lam_x = lam_x + t * (qp_lam_x - lam_x)
+        f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
+    return z, f, ITERATION_LIMIT, MAX_ITERATIONS, kkt, violation
+
+
+@numba.njit(cache=True, nogil=True)
+def _restored(z0, start, p, limits):
+    """Controls near ``z0`` at which every constraint holds (within TOLERANCE), and whether
+    they were found: Gauss-Newton steps on the violated constraints' distances to their bounds
+    (their squares summed, plus a proximity term), the satisfied ones kept satisfied to first
+    order and the controls in bounds, each step halved until the l1 violation falls."""
+    lbg, ubg, lbx, ubx = limits
+    z = _clip(z0, lbx, ubx)
+    m, n = lbg.size, z.size
+    none = np.zeros(m)
+    g = evaluate(z, start, p)[1]
+    for _ in range(RESTORATION_ITERATIONS):
+        excess = _excess(g, lbg, ubg)
+        if np.max(excess) <= TOLERANCE:
+            return z, True
+        jacobian = derivatives(z, start, none, p)[3]
+        violated = excess > 0.0
+        count = np.sum(violated)
+        a = np.empty((count, n))
+        distance = np.empty(count)
+        kept = np.empty((m - count, n))
+        kept_g = np.empty(m - count)
+        kept_lbg = np.empty(m - count)
+        kept_ubg = np.empty(m - count)
+        v, s = 0, 0
+        for i in range(m):
+            if violated[i]:
+                a[v] = jacobian[i]
+                distance[v] = g[i] - (lbg[i] if g[i] < lbg[i] else ubg[i])
+                v += 1
+            else:
+                kept[s] = jacobian[i]
+                kept_g[s], kept_lbg[s], kept_ubg[s] = g[i], lbg[i], ubg[i]
+                s += 1
+        h = a.T @ a + PROXIMITY * np.eye(n)
+        found = _qp(h, a.T @ distance, kept, z, kept_g, (kept_lbg, kept_ubg, lbx, ubx), 0.0, False)
+        if not found[0]:
+            return z, False
+        d, t, total = found[1], 1.0, np.sum(excess)
+        while True:
+            trial = _clip(z + t * d, lbx, ubx)
+            g_trial = evaluate(trial, start, p)[1]
+            if np.sum(_excess(g_trial, lbg, ubg)) <= (1.0 - ARMIJO * t) * total:
+                break
+            t *= 0.5
+            if t < MIN_STEP:
+                return z, False
+        z, g = trial, g_trial
+    return z, False
+
+
+@numba.njit(cache=True, nogil=True)
+def solve(z0, start, p, limits):
+    """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
+    again from a restored feasible point; where it still fails, the elastic SQP from ``z0``.
+    The controls, cost, status, iterations, KKT residual and violation of the last one run."""
+    result = _sqp(z0, start, p, limits, False)
+    if result[2] == QP_FAILED:
+        restored, found = _restored(z0, start, p, limits)
+        if found:
+            result = _sqp(restored, start, p, limits, False)
+    if result[2] != CONVERGED:
+        result = _sqp(z0, start, p, limits, True)
+    return result
