@@ -34,8 +34,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from solver.config import Axis
 from solver.policy import TABLE_METHODS, control_at
+from solver.polish import polish
 from solver.rollout import rollout
 from solver.table import StageArrays, Table, TableError, open_table, verify_checksums
 
@@ -173,9 +176,10 @@ class Registry:
 
 
 def _warm_up(table: Table) -> None:
-    """A control by each method and a path on a 2x2x2x2 stand-in with the table's config and
-    array types (read-only float32), so numba's compiled code is loaded (or compiled) before
-    the first request, without touching the table's own pages."""
+    """A control by each method, a path and a polish on a 2x2x2x2 stand-in with the table's
+    config and array types (read-only float32), so numba's compiled code is loaded (or
+    compiled: the polish's takes ~2 minutes on an empty cache) before the first request,
+    without touching the table's own pages."""
     x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in table.cfg.state_grid)
     cfg = replace(table.cfg, state_grid=(x, y, psi, phi))
     arrays = StageArrays.allocate(cfg)
@@ -189,3 +193,4 @@ def _warm_up(table: Table) -> None:
     for method in TABLE_METHODS:
         control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
     rollout(stand_in, state)  # type: ignore[arg-type]
+    polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]

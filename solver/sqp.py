@@ -31,10 +31,12 @@ ARMIJO = 1e-4
 # The elastic SQP: the slacks' first price, and the relative decrease of the violation below
 # which a step is taken as none (a point of least violation).
 ELASTIC_PENALTY = 100.0
-STATIONARY = 1e-6
-# The feasibility restoration (``_restored``): its iteration limit and proximity weight.
+STATIONARY = 1e-2
+# The feasibility restoration (``_restored``): its iteration limit, its proximity weight and
+# the least relative decrease of the violation per step before it gives up.
 RESTORATION_ITERATIONS = 30
 PROXIMITY = 1e-3
+RESTORATION_PROGRESS = 1e-2
 # A QP's Hessian made positive definite (``_step``): the largest augmentation tried (relative
 # to its scale); the fraction of its largest eigenvalue kept as its least where eigenvalues are
 # flipped; constraints within NEAR of a bound count as active there.
@@ -303,7 +305,8 @@ def _restored(z0, start, p, limits):
     """Controls near ``z0`` at which every constraint holds (within TOLERANCE), and whether
     they were found: Gauss-Newton steps on the violated constraints' distances to their bounds
     (their squares summed, plus a proximity term), the satisfied ones kept satisfied to first
-    order and the controls in bounds, each step halved until the l1 violation falls."""
+    order and the controls in bounds, each step halved until the l1 violation falls; it gives
+    up where a step reduces it by less than RESTORATION_PROGRESS."""
     lbg, ubg, lbx, ubx = limits
     z = _clip(z0, lbx, ubx)
     m, n = lbg.size, z.size
@@ -345,6 +348,8 @@ def _restored(z0, start, p, limits):
             t *= 0.5
             if t < MIN_STEP:
                 return z, False
+        if np.sum(_excess(g_trial, lbg, ubg)) > (1.0 - RESTORATION_PROGRESS) * total:
+            return trial, False  # stalled: a local least violation
         z, g = trial, g_trial
     return z, False
 
