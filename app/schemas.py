@@ -90,8 +90,8 @@ class PathRequest(_Strict):
 
 
 class Optimality(BaseModel):
-    """How a polish ended (the SQP, or IPOPT where it failed, on the discrete problem from the
-    table's path)."""
+    """How a polish ended (the SQP on the discrete problem from the table's path, and where its
+    QP failed the restoration or the elastic SQP: solver/sqp.py)."""
 
     converged: bool
     iterations: int
