@@ -17,7 +17,7 @@ from urllib.parse import parse_qsl
 
 from solver.policy import METHODS
 
-_FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", False))
+_FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", True))
 _GOAL = ("goal_x", "goal_y")
 NAMES = frozenset({*(name for name, _, _ in _FLOATS), *_GOAL, "stage", "method"})
 # Numbers as plain ASCII decimals (what JSON allows, a leading '+' too); integers as digits.

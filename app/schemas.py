@@ -30,7 +30,7 @@ class State(_Strict):
     x: Finite = Field(description="contact point x [m]")
     y: Finite = Field(description="contact point y [m]")
     psi: Finite = Field(description="holonomy (heading) angle [rad]")
-    phi: Finite = Field(0.0, description="pendulum side angle [rad]")
+    phi: Finite = Field(description="pendulum side angle [rad]")
 
 
 class Goal(_Strict):

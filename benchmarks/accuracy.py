@@ -27,6 +27,7 @@ import hashlib
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path as FilePath
 from typing import Any
 
@@ -126,12 +127,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--worst", type=int, default=0, help="list the N largest gaps")
+    parser.add_argument(
+        "--rotations", type=int, help="a relative table's frames per request (default: its own)"
+    )
     args = parser.parse_args()
     table = open_table(args.table)
+    if args.rotations is not None:
+        table = replace(table, cfg=replace(table.cfg, rotations=args.rotations))
     cfg = table.cfg
     print(
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
-        f"reference: IPOPT, multiple shooting, {GUESSES} cold guesses"
+        f"{cfg.rotations} frame(s) per request, reference: IPOPT, multiple shooting, "
+        f"{GUESSES} cold guesses"
     )
 
     rng = np.random.default_rng(args.seed)
@@ -211,7 +218,8 @@ def main() -> None:
     for r in worst[: args.worst]:
         print(
             f"    {tuple(round(v, 3) for v in r['start'])} goal {r['goal']}: served "
-            f"{r['served']['cost']:.4f}, table {r['table']['cost']:.4f}, reference "
+            f"{r['served']['cost']:.4f}, table {r['table']['cost']:.4f} "
+            f"({'reached' if r['table']['good'] else 'not reached'}), reference "
             f"{r['ref']['cost']:.4f}"
         )
 

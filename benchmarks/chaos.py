@@ -42,15 +42,19 @@ from service import Server
 
 LIGHT = [
     ("GET", "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05", None),
-    ("GET", "/v1/tables/paper/control?x=0.4&y=0.3&psi=0.2&method=nearest", None),
-    ("POST", "/v1/tables/default/path", {"start": {"x": 0.2, "y": 0.1, "psi": 0}, "refine": False}),
+    ("GET", "/v1/tables/paper/control?x=0.4&y=0.3&psi=0.2&phi=0&method=nearest", None),
+    (
+        "POST",
+        "/v1/tables/default/path",
+        {"start": {"x": 0.2, "y": 0.1, "psi": 0, "phi": 0}, "refine": False},
+    ),
 ]
 HEAVY = [
-    ("POST", "/v1/tables/default/path", {"start": {"x": 0.3, "y": 0.2, "psi": 0.1}}),
+    ("POST", "/v1/tables/default/path", {"start": {"x": 0.3, "y": 0.2, "psi": 0.1, "phi": 0}}),
     (
         "POST",
         "/v1/tables/relative/path",
-        {"start": {"x": 0, "y": 0, "psi": 0}, "goal": {"x": 0.8, "y": 0.5}},
+        {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}, "goal": {"x": 0.8, "y": 0.5}},
     ),
 ]
 RELATIVE_BATCH = {

@@ -19,7 +19,7 @@ from solver.config import ConfigError, InputError, load_config
 from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
-from solver.table import TableError, evaluations, open_table
+from solver.table import TableError, build_digest, evaluations, open_table
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -61,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument(
         "--if-missing",
         action="store_true",
-        help="skip a table whose file is sound and was built from the same config text",
+        help="skip a table whose file is sound and was built from the same config text by "
+        "the same code (its build_digest)",
     )
     build.set_defaults(run=_build)
 
@@ -131,10 +132,14 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _is_current(file: Path, config_text: str) -> bool:
+    """Whether ``file`` is a valid table of this config text built by this code (the same
+    ``build_digest``): what ``--if-missing`` keeps."""
     try:
-        return open_table(file).cfg.source_toml == config_text
+        table = open_table(file)
     except TableError:
         return False
+    same_code = table.attrs.get("build_digest") == build_digest()
+    return table.cfg.source_toml == config_text and same_code
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -7,9 +7,10 @@ Datasets, each float32, native-endian, contiguous, uncompressed, allocated early
 - ``feasibility`` V_k, the level-set value (<= 0: the goal is reachable from the node);
 - ``theta_dot``, ``phi_dot``: the optimal control (the least-violating one where V_k > 0).
 
-Root attributes hold the provenance: ``schema_version``, ``solver_version``, ``config_toml``
-(the full config text), ``built_at`` (UTC), ``build_seconds`` (the backup's wall time),
-``evaluations``; each dataset carries the ``sha256`` of its bytes.
+Root attributes hold the provenance: ``schema_version``, ``solver_version``, ``build_digest``
+(``build_digest()``: of the code that computes a table's contents), ``config_toml`` (the full
+config text), ``built_at`` (UTC), ``build_seconds`` (the backup's wall time), ``evaluations``;
+each dataset carries the ``sha256`` of its bytes.
 
 Files are written atomically: built in a temporary file in the same directory, fsynced, then
 renamed over the final name. Readers open with h5py only to validate and find each dataset's
@@ -144,6 +145,7 @@ class Table:
             "rollout_candidates": cfg.rollout_candidates,
             "schema_version": self.attrs.get("schema_version", SCHEMA_VERSION),
             "solver_version": self.attrs.get("solver_version", __version__),
+            "build_digest": self.attrs.get("build_digest"),
             "built_at": self.attrs.get("built_at"),
             "build_seconds": self.attrs.get("build_seconds"),
             "evaluations": self.attrs.get("evaluations", evaluations(cfg)),
@@ -156,6 +158,18 @@ class Table:
 # (``solver.build`` solves into these; the reader below never needs the solver)
 
 
+# The modules whose code decides what a table holds: a file built by other code is stale.
+BUILD_SOURCES = ("backup.py", "build.py", "config.py", "grid.py", "model.py", "table.py")
+
+
+def build_digest() -> str:
+    """The first 16 hex digits of the SHA-256 of ``BUILD_SOURCES`` (this package's files)."""
+    digest = hashlib.sha256()
+    for name in BUILD_SOURCES:
+        digest.update((Path(__file__).parent / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
     """Create the file with its datasets allocated (uninitialised); return their offsets."""
     shape = table_shape(cfg)
@@ -165,6 +179,7 @@ def create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
     with h5py.File(tmp, "w", libver="latest") as f:
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["solver_version"] = __version__
+        f.attrs["build_digest"] = build_digest()
         f.attrs["config_toml"] = cfg.source_toml
         f.attrs["name"] = cfg.name
         f.attrs["evaluations"] = evaluations(cfg)
@@ -299,6 +314,7 @@ def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, i
         attrs = {
             "schema_version": int(version),
             "solver_version": _text(f.attrs.get("solver_version", "")),
+            "build_digest": _text(f.attrs.get("build_digest", "")),
             "built_at": _text(f.attrs.get("built_at", "")) or None,
             "build_seconds": _float_or_none(f.attrs.get("build_seconds")),
             "evaluations": int(f.attrs.get("evaluations", evaluations(cfg))),

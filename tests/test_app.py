@@ -101,7 +101,7 @@ def test_unknown_table_is_404(client: TestClient, method: str, url: str) -> None
     body = (
         {"states": [[0, 0, 0, 0]]}
         if url.endswith("controls")
-        else {"start": {"x": 0, "y": 0, "psi": 0}}
+        else {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}}
     )
     response = client.request(method, url, json=body if method == "POST" else None)
     assert response.status_code == 404
@@ -130,18 +130,22 @@ def test_control_is_the_solvers(client: TestClient, table: Table, method: str) -
 
 
 def test_default_method_is_reoptimised(client: TestClient) -> None:
-    body = client.get("/v1/tables/small_exact/control?x=0&y=0&psi=0").json()
+    body = client.get("/v1/tables/small_exact/control?x=0&y=0&psi=0&phi=0").json()
     assert body["method"] == "reoptimised" and body["stage"] == 0 and body["state"]["phi"] == 0.0
 
 
 def test_control_query_is_read_as_starlette_reads_it(client: TestClient) -> None:
     """Escapes are decoded, a repeated name keeps its last value, an empty one is an error."""
-    plain = client.get("/v1/tables/small_exact/control?x=0.2&y=0.1&psi=0&method=nearest").json()
+    plain = client.get(
+        "/v1/tables/small_exact/control?x=0.2&y=0.1&psi=0&phi=0&method=nearest"
+    ).json()
     escaped = "x=%30.2&y=0.1&psi=%2B0&method=near%65st&x=0.2"
     assert client.get(f"/v1/tables/small_exact/control?{escaped}").json() == plain
-    repeated = client.get("/v1/tables/small_exact/control?x=0.9&y=0.1&psi=0&method=nearest&x=0.2")
+    repeated = client.get(
+        "/v1/tables/small_exact/control?x=0.9&y=0.1&psi=0&phi=0&method=nearest&x=0.2"
+    )
     assert repeated.json() == plain
-    empty = client.get("/v1/tables/small_exact/control?x=&y=0.1&psi=0")
+    empty = client.get("/v1/tables/small_exact/control?x=&y=0.1&psi=0&phi=0")
     assert empty.status_code == 422 and _detail(empty)["loc"] == ["query", "x"]
 
 
@@ -156,18 +160,19 @@ def test_unreachable_state_is_200_infeasible(client: TestClient) -> None:
 @pytest.mark.parametrize(
     ("query", "field", "message"),
     [
-        ("x=1.5&y=0&psi=0", "x", "x=1.5 is outside the admissible range [0, 1]"),
-        ("x=0&y=-0.1&psi=0", "y", "y=-0.1 is outside the admissible range [0, 1]"),
+        ("x=1.5&y=0&psi=0&phi=0", "x", "x=1.5 is outside the admissible range [0, 1]"),
+        ("x=0&y=-0.1&psi=0&phi=0", "y", "y=-0.1 is outside the admissible range [0, 1]"),
         ("x=0&y=0&psi=0&phi=0.6", "phi", "phi=0.6 is outside the admissible range [-0.523599"),
-        ("x=0&y=0&psi=0&stage=10", "stage", "stage=10 is out of range [0, 9]"),
-        ("x=0&y=0&psi=0&stage=-1", "stage", "stage=-1 is out of range [0, 9]"),
-        ("x=nan&y=0&psi=0", "x", "finite"),
-        ("x=0&y=inf&psi=0", "y", "finite"),
-        ("x=0&y=0&psi=-Infinity", "psi", "finite"),
-        ("x=abc&y=0&psi=0", "x", "valid number"),
-        ("y=0&psi=0", "x", "Field required"),
-        ("x=0&y=0&psi=0&stage=1.5", "stage", "valid integer"),
-        ("x=0&y=0&psi=0&method=best", "method", "'interpolated', 'reoptimised' or 'refined'"),
+        ("x=0&y=0&psi=0&phi=0&stage=10", "stage", "stage=10 is out of range [0, 9]"),
+        ("x=0&y=0&psi=0&phi=0&stage=-1", "stage", "stage=-1 is out of range [0, 9]"),
+        ("x=nan&y=0&psi=0&phi=0", "x", "finite"),
+        ("x=0&y=inf&psi=0&phi=0", "y", "finite"),
+        ("x=0&y=0&psi=-Infinity&phi=0", "psi", "finite"),
+        ("x=abc&y=0&psi=0&phi=0", "x", "valid number"),
+        ("y=0&psi=0&phi=0", "x", "Field required"),
+        ("x=0&y=0&psi=0", "phi", "Field required"),  # the pendulum's angle is part of the state
+        ("x=0&y=0&psi=0&phi=0&stage=1.5", "stage", "valid integer"),
+        ("x=0&y=0&psi=0&phi=0&method=best", "method", "'interpolated', 'reoptimised' or 'refined'"),
     ],
 )
 def test_control_bad_input_is_422(client: TestClient, query: str, field: str, message: str) -> None:
@@ -289,7 +294,7 @@ def test_a_rescued_path_is_the_solvers(client: TestClient, table: Table) -> None
 
 def test_default_path_is_closed_loop_and_reaches(client: TestClient) -> None:
     body = client.post(
-        "/v1/tables/small_exact/path", json={"start": {"x": 0, "y": 0, "psi": 0}}
+        "/v1/tables/small_exact/path", json={"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}}
     ).json()
     assert (
         body["mode"] == "closed_loop" and body["reached"] is True and body["terminal_error"] < 1e-9
@@ -300,16 +305,25 @@ def test_default_path_is_closed_loop_and_reaches(client: TestClient) -> None:
 @pytest.mark.parametrize(
     ("body", "loc", "message"),
     [
-        ({"start": {"x": 3, "y": 0, "psi": 0}}, ["body", "start", "x"], "x=3 is outside"),
+        ({"start": {"x": 3, "y": 0, "psi": 0, "phi": 0}}, ["body", "start", "x"], "x=3 is outside"),
+        ({"start": {"x": 0, "y": 0, "psi": 0}}, ["body", "start", "phi"], "Field required"),
         ({"start": {"x": 0, "y": 0}}, ["body", "start", "psi"], "Field required"),
-        ({"start": {"x": 0, "y": 0, "psi": 0}, "mode": "fast"}, ["body", "mode"], "closed_loop"),
         (
-            {"start": {"x": 0, "y": 0, "psi": 0}, "goal": {"x": 0.5, "y": 0.5}},
+            {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}, "mode": "fast"},
+            ["body", "mode"],
+            "closed_loop",
+        ),
+        (
+            {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}, "goal": {"x": 0.5, "y": 0.5}},
             ["body", "goal"],
             "goal is fixed at (1, 1)",
         ),
         ({"start": {"x": 0, "y": 0, "psi": 0, "theta": 1}}, ["body", "start", "theta"], "Extra"),
-        ({"start": {"x": "zero", "y": 0, "psi": 0}}, ["body", "start", "x"], "valid number"),
+        (
+            {"start": {"x": "zero", "y": 0, "psi": 0, "phi": 0}},
+            ["body", "start", "x"],
+            "valid number",
+        ),
     ],
 )
 def test_path_bad_input_is_422(client: TestClient, body: dict, loc: list, message: str) -> None:  # type: ignore[type-arg]
@@ -322,7 +336,7 @@ def test_path_non_finite_literals_are_422(client: TestClient) -> None:
     for literal in (b"NaN", b"Infinity", b"-Infinity"):
         response = client.post(
             "/v1/tables/small_exact/path",
-            content=b'{"start": {"x": ' + literal + b', "y": 0, "psi": 0}}',
+            content=b'{"start": {"x": ' + literal + b', "y": 0, "psi": 0, "phi": 0}}',
             headers={"content-type": "application/json"},
         )
         assert response.status_code == 422 and _detail(response)["loc"] == ["body", "start", "x"]
@@ -338,7 +352,7 @@ def test_malformed_json_is_422(client: TestClient) -> None:
 
 
 def test_matching_goal_is_accepted(client: TestClient) -> None:
-    body = {"start": {"x": 0, "y": 0, "psi": 0}, "goal": {"x": 1.0, "y": 1.0}}
+    body = {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}, "goal": {"x": 1.0, "y": 1.0}}
     assert client.post("/v1/tables/small_exact/path", json=body).status_code == 200
 
 
@@ -410,9 +424,10 @@ def test_a_request_route_refuses_dependencies() -> None:
 @pytest.mark.parametrize(
     ("solver_call", "method", "url", "body"),
     [
-        ("control_toward", "GET", "/v1/tables/small_exact/control?x=0&y=0&psi=0&method=refined",
-         None),
-        ("plan", "POST", "/v1/tables/small_exact/path", {"start": {"x": 0, "y": 0, "psi": 0}}),
+        ("control_toward", "GET",
+         "/v1/tables/small_exact/control?x=0&y=0&psi=0&phi=0&method=refined", None),
+        ("plan", "POST", "/v1/tables/small_exact/path",
+         {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}}),
         ("_batch", "POST", "/v1/tables/small_exact/controls",
          {"states": [[0, 0, 0, 0]], "method": "refined"}),
     ],
@@ -505,7 +520,9 @@ def test_heavy_requests_past_the_limit_are_shed_at_once(
         assert shed.status_code == 503 and shed.headers["retry-after"] == "1"
         assert "limit of 2 heavy requests" in shed.json()["detail"][0]["msg"]
         assert c.get("/healthz").status_code == 200
-        light = c.get("/v1/tables/small_exact/control", params={"x": 0.2, "y": 0.3, "psi": 0.1})
+        light = c.get(
+            "/v1/tables/small_exact/control", params={"x": 0.2, "y": 0.3, "psi": 0.1, "phi": 0}
+        )
         assert light.status_code == 200
         release.set()
         assert [f.result(timeout=10).status_code for f in running] == [200, 200]
@@ -516,13 +533,17 @@ def test_heavy_requests_past_the_limit_are_shed_at_once(
 @pytest.mark.parametrize(
     ("query", "field", "kind"),
     [
-        ("x=0.2&y=0.1&psi=0&Phi=0.4", "Phi", "extra_forbidden"),  # not phi: refused, not ignored
-        ("x=0.2&y=0.1&psi=0&stage=0_1", "stage", "int_parsing"),
-        ("x=1_0&y=0.1&psi=0", "x", "float_parsing"),
-        ("x=%D9%A0.2&y=0.1&psi=0", "x", "float_parsing"),  # an Arabic-Indic digit
-        ("x=%200.2&y=0.1&psi=0", "x", "float_parsing"),  # a space
+        (
+            "x=0.2&y=0.1&psi=0&phi=0&Phi=0.4",
+            "Phi",
+            "extra_forbidden",
+        ),  # not phi: refused, not ignored
+        ("x=0.2&y=0.1&psi=0&phi=0&stage=0_1", "stage", "int_parsing"),
+        ("x=1_0&y=0.1&psi=0&phi=0", "x", "float_parsing"),
+        ("x=%D9%A0.2&y=0.1&psi=0&phi=0", "x", "float_parsing"),  # an Arabic-Indic digit
+        ("x=%200.2&y=0.1&psi=0&phi=0", "x", "float_parsing"),  # a space
         ("x=0.2&y=0.1&psi=infinity", "psi", "finite_number"),
-        ("x=0.2&y=0.1&psi=1e999", "psi", "finite_number"),
+        ("x=0.2&y=0.1&psi=1e999&phi=0", "psi", "finite_number"),
     ],
 )
 def test_control_query_is_parsed_strictly(
@@ -545,17 +566,20 @@ def test_bodies_are_parsed_strictly_and_their_errors_bounded(
     from app.schemas import MAX_STATES
 
     url = "/v1/tables/small_exact/path"
-    for start in ({"x": "0.5", "y": 0, "psi": 0}, {"x": True, "y": 0, "psi": 0}):
+    for start in (
+        {"x": "0.5", "y": 0, "psi": 0, "phi": 0},
+        {"x": True, "y": 0, "psi": 0, "phi": 0},
+    ):
         coerced = client.post(url, json={"start": start})
         assert coerced.status_code == 422 and _detail(coerced)["loc"] == ["body", "start", "x"]
-    flag = client.post(url, json={"start": {"x": 0.2, "y": 0.1, "psi": 0}, "refine": 1})
+    flag = client.post(url, json={"start": {"x": 0.2, "y": 0.1, "psi": 0, "phi": 0}, "refine": 1})
     assert flag.status_code == 422 and _detail(flag)["loc"] == ["body", "refine"]
     batch = "/v1/tables/small_exact/controls"
     with TestClient(create_app(Settings(tables_dir=tables_dir))) as roomy:  # a 1 MB body limit
         longest = roomy.post(batch, json={"states": [0] * (MAX_STATES + 1)})
     assert longest.status_code == 422 and len(longest.json()["detail"]) == 1
     assert f"at most {MAX_STATES} items" in _detail(longest)["msg"]
-    junk = {"start": {"x": 0.2, "y": 0.1, "psi": 0}, **{f"k{i}": 0 for i in range(300)}}
+    junk = {"start": {"x": 0.2, "y": 0.1, "psi": 0, "phi": 0}, **{f"k{i}": 0 for i in range(300)}}
     many = client.post(url, json=junk)
     assert many.status_code == 422
     detail = many.json()["detail"]

@@ -49,6 +49,27 @@ def test_build_to_out_dir(workdir: Path, tmp_path: Path) -> None:
     assert result.returncode == 0 and (tmp_path / "a.h5").is_file()
 
 
+def test_if_missing_rebuilds_what_other_code_or_another_config_built(tmp_path: Path) -> None:
+    """``build --if-missing`` keeps a table built from the same config text by the same code
+    (``build_digest``) and rebuilds one built by other code or from another config (another
+    grid)."""
+    (tmp_path / "tables").mkdir()
+    config = tmp_path / "tables" / "a.toml"
+    config.write_text(config_text(horizon_s=8.0))
+    assert run("build", cwd=tmp_path).returncode == 0
+    kept = run("build", "--if-missing", cwd=tmp_path)
+    assert kept.returncode == 0 and "is current, not rebuilt" in kept.stdout
+    with h5py.File(tmp_path / "tables" / "a.h5", "r+") as f:
+        assert len(f.attrs["build_digest"]) == 16
+        f.attrs["build_digest"] = "0123456789abcdef"  # as an older solver would have left it
+    older = run("build", "--if-missing", cwd=tmp_path)
+    assert older.returncode == 0 and "a: 840 states" in older.stdout
+    config.write_text(config_text(horizon_s=8.0, nx=7))
+    regridded = run("build", "--if-missing", cwd=tmp_path)
+    assert regridded.returncode == 0 and "a: 980 states" in regridded.stdout
+    assert "is current" in run("build", "--if-missing", cwd=tmp_path).stdout
+
+
 def test_info_json_has_the_contract_fields(workdir: Path) -> None:
     result = run("info", "tables/a.h5", "--json", cwd=workdir)
     assert result.returncode == 0

@@ -138,7 +138,9 @@ def test_hot_reload_swaps_sound_builds_and_refuses_broken_ones(
         build_table(small_config("live", horizon_s=8.0, nx=9), live)  # tmp file, then rename
         deadline = time.monotonic() + 10
         while client.get("/v1/tables/live").json()["state_shape"][0] != 9:
-            response = client.get("/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0})
+            response = client.get(
+                "/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0, "phi": 0}
+            )
             assert response.status_code == 200  # served throughout, old build or new
             assert time.monotonic() < deadline, "the new build was not picked up"
             time.sleep(0.02)
@@ -155,7 +157,9 @@ def test_hot_reload_swaps_sound_builds_and_refuses_broken_ones(
         ready = client.get("/readyz").json()
         assert ready["tables"]["live"]["build"] == second and ready["ready"] is True
         assert (
-            client.get("/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0}).status_code
+            client.get(
+                "/v1/tables/live/control", params={"x": 0.3, "y": 0.2, "psi": 0, "phi": 0}
+            ).status_code
             == 200
         )
     refusals = [

@@ -268,9 +268,9 @@ def test_service_errors_for_relative_requests(client: TestClient) -> None:
     assert "beyond the table's range of 0.6 m" in far.json()["detail"][0]["msg"]
     no_goal = client.post("/v1/tables/rel/path", json={"start": start})
     assert no_goal.status_code == 422 and no_goal.json()["detail"][0]["loc"] == ["body", "goal"]
-    half = client.get("/v1/tables/rel/control?x=0&y=0&psi=0&goal_x=1")
+    half = client.get("/v1/tables/rel/control?x=0&y=0&psi=0&phi=0&goal_x=1")
     assert half.status_code == 422 and half.json()["detail"][0]["loc"] == ["query", "goal_y"]
-    no_goal_query = client.get("/v1/tables/rel/control?x=0&y=0&psi=0")
+    no_goal_query = client.get("/v1/tables/rel/control?x=0&y=0&psi=0&phi=0")
     assert no_goal_query.status_code == 422
     assert no_goal_query.json()["detail"][0]["loc"] == ["query", "goal_x"]
     too_many = {"states": [list(START)] * 4, "goal": {"x": GOAL[0], "y": GOAL[1]}}
@@ -285,7 +285,12 @@ _START = dict(zip(["x", "y", "psi", "phi"], START, strict=True))
 @pytest.mark.parametrize(
     ("solver_call", "method", "url", "body"),
     [
-        ("control_toward", "GET", "/v1/tables/rel/control?x=0&y=0&psi=0&goal_x=0&goal_y=0", None),
+        (
+            "control_toward",
+            "GET",
+            "/v1/tables/rel/control?x=0&y=0&psi=0&phi=0&goal_x=0&goal_y=0",
+            None,
+        ),
         ("plan", "POST", "/v1/tables/rel/path", {"start": _START, "goal": _GOAL}),
         ("_batch", "POST", "/v1/tables/rel/controls", {"states": [list(START)], "goal": _GOAL}),
     ],
