@@ -1,1 +1,1 @@
-"""sphere-dp service: serves the solver's tables over HTTP (SPEC §5)."""
+"""sphere-dp service: serves the solver's tables over HTTP (docs/http-api.md)."""

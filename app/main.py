@@ -1,4 +1,4 @@
-"""The HTTP service (SPEC §5): memory-maps the tables at start and serves controls and paths.
+"""The HTTP service (docs/http-api.md): maps the tables at start, serves controls and paths.
 
 ``uvicorn app.main:app`` serves every valid table in ``SPHERE_DP_TABLES_DIR``. The rollouts
 and lookups are the solver's own (``solver.policy``, ``solver.rollout``); nothing here builds

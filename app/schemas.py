@@ -1,4 +1,5 @@
-"""Request and response bodies of the HTTP contract (SPEC §5). Units are SI: m, rad, s, rad/s.
+"""Request and response bodies of the HTTP contract (docs/http-api.md). Units are SI: m, rad,
+s, rad/s.
 
 Numbers must be finite: JSON's ``NaN`` and ``Infinity`` literals are refused with a 422.
 A cost-to-go of ``null`` means the goal cannot be reached in time from that state.
@@ -100,7 +101,7 @@ class Optimality(BaseModel):
 
 
 class Path(BaseModel):
-    """A rolled-out path: N+1 states, N controls (SPEC §5)."""
+    """A rolled-out path: N+1 states, N controls (docs/http-api.md)."""
 
     table: str
     mode: PathMode

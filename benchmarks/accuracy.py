@@ -1,4 +1,4 @@
-"""Accuracy of the served paths against an independent, cold reference optimum (SPEC §6).
+"""Accuracy of the served paths against an independent, cold reference optimum (docs/benchmarks.md).
 
     python benchmarks/accuracy.py [tables/default.h5] [--cases 500] [--seed 0]
     python benchmarks/accuracy.py tables/relative.h5

@@ -1,4 +1,4 @@
-"""Backup kernel throughput and the cost of a build (SPEC §6, first row).
+"""Backup kernel throughput and the cost of a build (docs/benchmarks.md, Build).
 
     python benchmarks/build.py [--config tables/default.toml] [--repeats 3]
 

@@ -1,4 +1,4 @@
-"""The service under load, over loopback (SPEC §6 rows 4-6).
+"""The service under load, over loopback (docs/benchmarks.md, Service).
 
     python benchmarks/service.py [--tables tables] [--seconds 10] [--big]
 

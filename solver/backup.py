@@ -3,7 +3,7 @@
 For every stage k = N-1, ..., 0, every node s and every control u of the grid (paper eq. 3-4):
 
     s'        = f(s, u)                                   (eq. 10-11, ``solver.model.step``)
-    v(s, u)   = max(bound violation of s', V_{k+1}(s'))   (level-set feasibility, SPEC §3.2)
+    v(s, u)   = max(bound violation of s', V_{k+1}(s'))   (level-set feasibility)
     V_k(s)    = min_u v(s, u)
     J_k(s)    = min over u with v(s, u) <= 0 of  L(u) + J_{k+1}(s')     (eq. 3-4, 19)
 

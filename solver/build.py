@@ -1,4 +1,4 @@
-"""``build_table``: solve a config straight into a new table file, atomically (SPEC §4).
+"""``build_table``: solve a config straight into a new table file, atomically (docs/tables.md).
 
 The arrays are computed in place in the file's memory-mapped datasets (``solver.table``
 writes the empty file and maps it), so a build holds one copy of the table; the file is built

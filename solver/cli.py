@@ -1,4 +1,4 @@
-"""``python -m solver``: build, inspect, verify and roll out tables (SPEC §5).
+"""``python -m solver``: build, inspect, verify and roll out tables (docs/http-api.md).
 
 Exit status: 0 success, 1 failure (a table that is not sound, a build that failed),
 2 bad usage or a bad config.
@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="print a table's metadata")
     info.add_argument("file", type=Path)
-    info.add_argument("--json", action="store_true", help="the metadata as JSON (SPEC §5)")
+    info.add_argument("--json", action="store_true", help="the metadata as JSON (docs/http-api.md)")
     info.set_defaults(run=_info)
 
     verify = sub.add_parser("verify", help="check a table file, checksums included")

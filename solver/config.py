@@ -1,8 +1,8 @@
 """Table configuration: a frozen, validated description of the robot, the task and the grids.
 
 Built from TOML (``tomllib``) and passed explicitly; every error names the offending key.
-The quantities are those of the paper's section IV (SPEC §2): sphere radius rho, horizon T,
-N stages, gear ratios of eq. 13, the state and control bounds, and the quantization.
+The quantities are those of the paper's section IV (docs/algorithm.md): sphere radius rho,
+horizon T, N stages, gear ratios of eq. 13, the state and control bounds, and the quantization.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ LOOKUPS = ("nearest", "linear")
 STATE_AXES = ("x", "y", "psi", "phi")
 CONTROL_AXES = ("theta_dot", "phi_dot")
 
-# Bounds are given under these keys, units in the name (SPEC §7).
+# Bounds are given under these keys, units in the name.
 STATE_BOUND_KEYS = ("x_m", "y_m", "psi_rad", "phi_rad")
 CONTROL_BOUND_KEYS = ("theta_dot_rad_s", "phi_dot_rad_s")
 
@@ -74,11 +74,12 @@ class Bounds:
 
 @dataclass(frozen=True)
 class Config:
-    """Everything a table is built from. ``name`` is the config file's stem (SPEC §5).
+    """Everything a table is built from. ``name`` is the config file's stem (docs/http-api.md).
 
-    A ``relative`` table (SPEC §3 "Any goal, any start") lives in the goal's frame: its goal is
-    the origin, x and y are positions relative to it, bounded only by the grid's extent, which
-    covers a disc of radius ``range_m``; its heading axis is periodic on [-pi, pi).
+    A ``relative`` table (docs/algorithm.md, "Any start, any goal") lives in the goal's frame:
+    its goal is the origin, x and y are positions relative to it, bounded only by the grid's
+    extent, which covers a disc of radius ``range_m``; its heading axis is periodic on
+    [-pi, pi).
     """
 
     name: str

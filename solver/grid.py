@@ -4,9 +4,9 @@ Arrays of one stage are laid out ``[psi, phi, x, y]`` (the x-y plane innermost a
 since the model does not depend on x and y). A relative table's heading axis is periodic:
 ``locate_psi`` wraps it, so the cell after the last node is the first. Lookups are multilinear
 over the 16 surrounding nodes or, in the paper's nearest-node variant, snapped to the nearest
-node. The cost-to-go is interpolated from feasible nodes only (SPEC §3.2): weights of nodes
-whose feasibility value V > 0 are dropped and the rest renormalised, so an unreachable
-neighbour never leaks a penalty.
+node. The cost-to-go is interpolated from feasible nodes only (docs/algorithm.md, "exact
+mode"): weights of nodes whose feasibility value V > 0 are dropped and the rest renormalised,
+so an unreachable neighbour never leaks a penalty.
 """
 
 from __future__ import annotations

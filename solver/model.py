@@ -198,8 +198,8 @@ def control_violation(theta_dot, phi_dot, p):
 
 @numba.njit(cache=True, inline="always")
 def exact_last_control(x, y, psi, phi, p):
-    """The control that lands the last stage exactly on the goal (SPEC §3.1), and whether it
-    was found: ``(theta_dot, phi_dot, landed)``.
+    """The control that lands the last stage exactly on the goal (docs/algorithm.md, "exact
+    mode"), and whether it was found: ``(theta_dot, phi_dot, landed)``.
 
     Under ``euler`` the displacement is linear in the control, ``[dx, dy] = rho*dt*M(psi, phi)
     *u`` with ``M = [[-cos(phi)*sin(psi), cos(psi)], [cos(phi)*cos(psi), sin(psi)]]`` and
@@ -289,7 +289,8 @@ def _landing_error(x, y, psi, phi, theta_dot, phi_dot, p):
 
 @numba.njit(cache=True, inline="always")
 def last_stage(x, y, psi, phi, p):
-    """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value (SPEC §3.2).
+    """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value
+    (docs/algorithm.md, "exact mode").
 
     V is the largest normalised violation of the control bounds and of the landing angles'
     bounds (under ``zoh``, at most ``UNLANDED``, and that where Newton's method found no

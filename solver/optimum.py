@@ -1,4 +1,4 @@
-"""The true optimum of the discrete problem, by a nonlinear program: the yardstick of SPEC §3.
+"""The true optimum of the discrete problem, by a nonlinear program: the accuracy yardstick.
 
 Decision variables: the N controls, continuous within their bounds. Objective: eq. 19.
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly

@@ -1,4 +1,4 @@
-"""The optimal control at a state, read from a table three ways (SPEC §5 ``method``).
+"""The optimal control at a state, read from a table three ways (docs/http-api.md, ``method``).
 
 - ``nearest``: the control stored at the nearest node;
 - ``interpolated``: the stored controls interpolated multilinearly from the feasible
@@ -58,7 +58,8 @@ class Control:
 
 @numba.njit(cache=True)
 def _evaluate(k, x, y, psi, phi, td, pd, n_stages, exact, nearest, arrays_v, arrays_cost, g, p):
-    """(v, total cost) of control (td, pd) at the true state at stage k (eq. 3, SPEC §3.2)."""
+    """(v, total cost) of control (td, pd) at the true state at stage k (eq. 3;
+    docs/algorithm.md, "exact mode")."""
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
     v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
     if k == n_stages - 1:  # paper mode: terminal penalty, no terminal constraint

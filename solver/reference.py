@@ -1,7 +1,7 @@
 """A plain vectorised-NumPy backup: the independent reference for ``solver.backup``.
 
-It writes the recursion of ``solver.backup`` (paper eq. 3-4, 10-11, 19; SPEC §3) again from
-the equations, over all nodes and controls of a stage at once, with none of the kernel's
+It writes the recursion of ``solver.backup`` (paper eq. 3-4, 10-11, 19; docs/algorithm.md)
+again from the equations, over all nodes and controls of a stage at once, with none of the kernel's
 structure (no plane blending, no numba, no shared dynamics code), so that tests can compare
 the two on tiny grids and benchmarks can measure the kernel against it. Not used by builds.
 

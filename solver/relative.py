@@ -1,4 +1,5 @@
-"""Plans between world positions through a relative table (SPEC §3 "Any goal, any start").
+"""Plans between world positions through a relative table (docs/algorithm.md, "Any start,
+any goal").
 
 ``plan`` and ``control_toward`` are the entry points for a request to any table: a workspace
 table has its goal fixed and is planned as is.

@@ -1,7 +1,8 @@
-"""Paths from a start through a table, in the three modes of SPEC §5.
+"""Paths from a start through a table, in the three modes of docs/http-api.md.
 
 - ``closed_loop``: feedback; at every stage the control is re-chosen at the true state
-  (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (SPEC §3.3);
+  (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (docs/algorithm.md,
+  "Closed loop");
   ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0 is
   <= 0), or the path itself proves it (it reaches the goal with admissible controls and
   states: a certificate, whatever the interpolated V said). That feedback rule is improved by

@@ -1,4 +1,4 @@
-"""Table files (SPEC §4): one HDF5 file per table, memory-mapped by its readers.
+"""Table files (docs/tables.md): one HDF5 file per table, memory-mapped by its readers.
 
 Datasets, each float32, native-endian, contiguous, uncompressed, allocated early, of shape
 ``(N, npsi, nphi, nx, ny)`` (stage, then the x-y plane innermost):
@@ -101,7 +101,8 @@ class Table:
         return control_values(self.cfg)
 
     def metadata(self) -> dict[str, Any]:
-        """The table's description (SPEC §5: ``info --json`` and ``GET /v1/tables/{name}``)."""
+        """The table's description (``info --json`` and ``GET /v1/tables/{name}``:
+        docs/http-api.md)."""
         cfg = self.cfg
         state_names = ("x_m", "y_m", "psi_rad", "phi_rad")
         control_names = ("theta_dot_rad_s", "phi_dot_rad_s")

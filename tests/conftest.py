@@ -130,7 +130,8 @@ def relative_config(
     solver: str = "",
     dynamics: str = "euler",
 ) -> Config:
-    """A goal-relative config (SPEC §3 "Any goal, any start"): periodic heading, no box."""
+    """A goal-relative config (docs/algorithm.md, "Any start, any goal"): periodic heading, no
+    box."""
     fields = {k: v for k, v in locals().items() if k != "name"}
     return parse_config(RELATIVE_TEMPLATE.format(**fields), name=name)
 

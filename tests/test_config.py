@@ -13,7 +13,7 @@ def test_shipped_configs_load() -> None:
     assert paper.name == "paper" and paper.mode == "paper" and paper.lookup == "nearest"
     assert paper.state_shape == (11, 11, 11, 6)
     assert paper.control_shape == (16, 15)
-    # the paper's quantization (SPEC §2): psi -1.57, -1.27, ..., 1.43; phi -0.52, ..., 0.48
+    # the paper's quantization: psi -1.57, -1.27, ..., 1.43; phi -0.52, ..., 0.48
     assert paper.state_grid[2].values()[1] == pytest.approx(-1.27)
     assert paper.state_grid[3].values()[-1] == pytest.approx(0.48)
     assert paper.control_grid[1].values()[0] == pytest.approx(-0.7)

@@ -1,4 +1,5 @@
-"""Goal-relative tables (SPEC §3 "Any goal, any start"): config, frames, plans, service."""
+"""Goal-relative tables (docs/algorithm.md, "Any start, any goal"): config, frames, plans,
+service."""
 
 from __future__ import annotations
 

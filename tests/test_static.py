@@ -1,4 +1,4 @@
-"""ruff (lint and format), mypy and hadolint over the code, as part of the test run (SPEC §7)."""
+"""ruff (lint and format), mypy and hadolint over the code, as part of the test run."""
 
 from __future__ import annotations
 

@@ -46,7 +46,7 @@ def test_round_trip_equals_an_in_memory_solve(built: Path) -> None:
     assert meta["build_seconds"] > 0 and meta["built_at"].endswith("+00:00")
     assert set(meta["checksums"]) == set(DATASETS)
     assert loaded.cfg.source_toml == CFG.source_toml
-    with h5py.File(built) as f:  # SPEC §4: contiguous, uncompressed, allocated
+    with h5py.File(built) as f:  # docs/tables.md: contiguous, uncompressed, allocated
         for name in DATASETS:
             assert f[name].chunks is None and f[name].compression is None
             assert f[name].id.get_offset() is not None
@@ -185,7 +185,7 @@ def test_verifying_checksums_does_not_make_the_table_resident(
     small_exact_table: Table, tmp_path: Path
 ) -> None:
     """A worker verifies its tables in the background; that must not pull them into its
-    resident memory (SPEC §6: RSS does not grow with table size)."""
+    resident memory (docs/benchmarks.md: RSS does not grow with table size)."""
     assert small_exact_table.path is not None
     copy = tmp_path / "copy.h5"
     shutil.copy(small_exact_table.path, copy)
