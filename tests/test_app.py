@@ -361,6 +361,9 @@ def test_unknown_route_and_method_are_json(client: TestClient) -> None:
     assert missing.status_code == 404 and missing.json()["detail"]
     wrong = client.delete("/v1/tables")
     assert wrong.status_code == 405 and wrong.json()["detail"]
+    assert wrong.headers["allow"] == "GET"  # RFC 9110: a 405 lists the methods the route has
+    post_only = client.get("/v1/tables/small_exact/path")
+    assert post_only.status_code == 405 and post_only.headers["allow"] == "POST"
 
 
 def test_empty_directory_is_not_ready(tmp_path: Path) -> None:

@@ -1,5 +1,8 @@
 """Schemathesis against the app's own OpenAPI schema: generated requests, valid and not, never
-yield a 5xx, and responses conform to the schema. 25 examples per operation keep the suite fast;
+yield a 5xx, and responses conform to the schema. A table's name is a free string in the
+schema (tables come and go with the directory), so most generated names would be 404s before
+any solver code runs: every case asks the served table, ``fuzzed``, and what is generated is
+the rest (queries, bodies, headers). 150 examples per operation (over 1,000 per run);
 ``SPHERE_DP_FUZZ_EXAMPLES=1000 pytest tests/test_fuzz.py`` is the longer run."""
 
 from __future__ import annotations
@@ -12,7 +15,8 @@ from pathlib import Path
 
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, settings
+from hypothesis import settings
+from schemathesis.checks import positive_data_acceptance
 
 from app.main import create_app
 from app.settings import Settings
@@ -32,12 +36,12 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 
 
 @schema.parametrize()
-@settings(
-    max_examples=int(os.environ.get("SPHERE_DP_FUZZ_EXAMPLES", "25")),
-    deadline=None,
-    suppress_health_check=list(HealthCheck),
-)
+@settings(max_examples=int(os.environ.get("SPHERE_DP_FUZZ_EXAMPLES", "150")), deadline=None)
 def test_no_server_error_and_conforming_responses(case) -> None:  # type: ignore[no-untyped-def]
+    if "name" in (case.path_parameters or {}):
+        case.path_parameters["name"] = "fuzzed"
     response = case.call()
     assert response.status_code < 500, response.text
-    case.validate_response(response)
+    # a schema-valid request may still be a 422: the schema cannot state a table's bounds (a
+    # start outside the box, a goal on a workspace table), which the answer then names
+    case.validate_response(response, excluded_checks=[positive_data_acceptance])
