@@ -220,7 +220,8 @@ def parse_config(text: str, name: str) -> Config:
         raise ConfigError("solver.terminal_penalty: only paper mode uses a terminal penalty")
     rollout_refine = _integer(solver, "solver.rollout_refine", minimum=1, default=1)
     rollout_candidates = _integer(solver, "solver.rollout_candidates", minimum=0, default=0)
-    default_rotations = min(8, state_grid[2].n) if kind == "relative" else 1
+    # two frames: on a square grid, a quarter turn apart repeat (solver.relative.rotations)
+    default_rotations = min(2, state_grid[2].n) if kind == "relative" else 1
     rotations = _integer(solver, "solver.rotations", minimum=1, default=default_rotations)
     if kind != "relative" and rotations != 1:
         raise ConfigError("solver.rotations: only a relative table plans in rotated frames")

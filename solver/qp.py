@@ -1,5 +1,8 @@
 """A small dense strictly convex QP, by Goldfarb and Idnani's dual active-set method
-(Math. Programming 27, 1983): the polish's step (``solver.polish``).
+(Math. Programming 27, 1983): the polish's step (``solver.sqp``); and the little dense linear
+algebra the polish needs, as loops (numba's ``@``, ``np.dot`` and ``np.linalg`` call BLAS and
+LAPACK through SciPy, which the service does not install; for matrices this small loops are as
+fast).
 
     minimise    1/2 d'Hd + q'd
     subject to  a_i'd  = b_i   (i < equalities)
@@ -69,11 +72,83 @@ def _lower_transposed_solve(factor, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def _dot(a, b):
+def dot(a, b):
+    """a'b of two vectors."""
     total = 0.0
     for i in range(a.size):
         total += a[i] * b[i]
     return total
+
+
+@numba.njit(cache=True, nogil=True)
+def matvec(a, x):
+    """a x."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[i] += a[i, j] * x[j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def matmul(a, b):
+    """a b."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            aik = a[i, k]
+            if aik != 0.0:
+                for j in range(b.shape[1]):
+                    out[i, j] += aik * b[k, j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def gram(a):
+    """a'a."""
+    return matmul(a.T, a)
+
+
+@numba.njit(cache=True, nogil=True)
+def symmetric_eigen(h):
+    """The eigenvalues (ascending) and eigenvectors (columns) of the symmetric ``h``, by
+    cyclic Jacobi rotations until the off-diagonal part is below 1e-15 of the whole."""
+    n = h.shape[0]
+    a = h.copy()
+    v = np.eye(n)
+    scale = 0.0
+    for i in range(n):
+        for j in range(n):
+            scale += a[i, j] * a[i, j]
+    for _ in range(100):
+        off = 0.0
+        for i in range(n):
+            for j in range(i + 1, n):
+                off += a[i, j] * a[i, j]
+        if off <= 1e-30 * scale:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if a[p, q] == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    akp, akq = a[k, p], a[k, q]
+                    a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(n):
+                    apk, aqk = a[p, k], a[q, k]
+                    a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(n):
+                    vkp, vkq = v[k, p], v[k, q]
+                    v[k, p], v[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    values = np.diag(a).copy()
+    order = np.argsort(values)
+    return values[order], v[:, order].copy()
 
 
 @numba.njit(cache=True, nogil=True)
@@ -102,7 +177,7 @@ def _factorised(scaled, active, count, basis, upper):
         r, c = _orthogonal_part(basis, j, scaled[active[j]])
         for i in range(j):
             upper[i, j] = c[i]
-        upper[j, j] = np.sqrt(_dot(r, r))
+        upper[j, j] = np.sqrt(dot(r, r))
         basis[j] = r / upper[j, j]
 
 
@@ -140,14 +215,14 @@ def solve_qp(h, q, normals, b, equalities):
         p = -1  # the next constraint: an equality not yet active, else the most violated
         if count < equalities:
             p = count
-            if _dot(normals[p], d) > b[p]:
+            if dot(normals[p], d) > b[p]:
                 sign[p] = -1.0
                 scaled[p] = -scaled[p]
         else:
             worst = -FEASIBILITY
             for i in range(equalities, m):
                 if not is_active[i] and b[i] > -np.inf:
-                    s = (_dot(normals[i], d) - b[i]) / length[i]
+                    s = (dot(normals[i], d) - b[i]) / length[i]
                     if s < worst:
                         worst, p = s, i
         if p < 0:
@@ -165,9 +240,9 @@ def solve_qp(h, q, normals, b, equalities):
                     total -= upper[i, k] * rate[k]
                 rate[i] = total / upper[i, i]
             full = np.inf
-            z_dot = _dot(residual, residual)  # z'a_p, z = factor^-T residual
-            if z_dot > DEPENDENT * _dot(w, w):
-                full = -sign[p] * (_dot(normals[p], d) - b[p]) / z_dot
+            z_dot = dot(residual, residual)  # z'a_p, z = factor^-T residual
+            if z_dot > DEPENDENT * dot(w, w):
+                full = -sign[p] * (dot(normals[p], d) - b[p]) / z_dot
             partial, k = np.inf, -1
             for j in range(count):
                 if active[j] >= equalities and rate[j] > 0.0:

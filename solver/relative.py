@@ -34,9 +34,16 @@ Goal = tuple[float, float]
 
 def rotations(table: Table, start: State) -> list[float]:
     """The candidate rotations of a request: ``cfg.rotations`` of them, each putting the start's
-    heading on one of evenly spaced heading nodes (no heading interpolation at the start)."""
+    heading on one of evenly spaced heading nodes (no heading interpolation at the start).
+
+    A quarter turn maps a square grid centred on the goal onto itself, node for node, when a
+    quarter turn is a whole number of heading steps: frames a quarter turn apart then give the
+    same plan, so on such a grid the frames are spread over a quarter turn, not a whole one."""
     g, count = table.grid, table.cfg.rotations
-    nodes = [round(j * g.npsi / count) for j in range(count)]
+    square = g.nx == g.ny and math.isclose(g.hx, g.hy) and math.isclose(g.x0, g.y0)
+    centred = math.isclose(g.x0 + (g.nx - 1) * g.hx, -g.x0, abs_tol=1e-12)
+    span = g.npsi // 4 if square and centred and g.npsi % 4 == 0 else g.npsi
+    nodes = [round(j * span / count) for j in range(count)]
     return [math.remainder(g.psi0 + i * g.hpsi - start[2], 2 * math.pi) for i in nodes]
 
 

@@ -26,6 +26,7 @@ import numba
 import numpy as np
 
 from solver.model import Problem, step
+from solver.qp import matmul
 
 COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
@@ -183,5 +184,5 @@ def derivatives(z, start, lam_g, p):
         sensitivity[1] = sens[k, 3]
         sensitivity[2, 2 * k] = 1.0
         sensitivity[3, 2 * k + 1] = 1.0
-        hessian += sensitivity.T @ (block @ sensitivity)
+        hessian += matmul(sensitivity.T, matmul(block, sensitivity))
     return cost, gradient, g, jac, hessian

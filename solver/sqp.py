@@ -17,7 +17,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.qp import SOLVED, cholesky, solve_qp
+from solver.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, symmetric_eigen
 from solver.shooting import derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
@@ -166,7 +166,7 @@ def _augmentation(h, active):
     """The least rho of the ladder scale*10^k (k = -2, ..., log10 AUGMENTATION_LIMIT) for
     which h + rho*active'active is positive definite; -1 if none is."""
     scale = max(np.max(np.abs(np.diag(h))), 1.0)
-    outer = active.T @ active
+    outer = gram(active)
     rho = 1e-2 * scale
     while rho <= AUGMENTATION_LIMIT * scale:
         if cholesky(h + rho * outer)[1]:
@@ -217,16 +217,16 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
         if rho < 0.0:
             if flipped[0]:
                 return flipped
-            eigenvalues, vectors = np.linalg.eigh(h)
+            eigenvalues, vectors = symmetric_eigen(h)
             floor = CURVATURE * max(np.max(np.abs(eigenvalues)), 1.0)
-            modified = (vectors * np.maximum(np.abs(eigenvalues), floor)) @ vectors.T
+            modified = matmul(vectors * np.maximum(np.abs(eigenvalues), floor), vectors.T)
             flipped = _qp(modified, q, a, z, g, limits, penalty, elastic)
             if not flipped[0]:
                 return flipped
             rows = rows | (flipped[2] != 0.0)
             bound = bound | (flipped[3] != 0.0)
             continue
-        found = _qp(h + rho * (active.T @ active), q, a, z, g, limits, penalty, elastic)
+        found = _qp(h + rho * gram(active), q, a, z, g, limits, penalty, elastic)
         solved, d, lam_g, lam_x, slack, price = found
         if not solved:
             return found
@@ -237,7 +237,7 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
             continue
         for i in range(a.shape[0]):
             if kept_rows[i]:
-                lam_g[i] += rho * np.dot(a[i], d)
+                lam_g[i] += rho * dot(a[i], d)
         for j in range(z.size):
             if kept_bound[j]:
                 lam_x[j] += rho * d[j]
@@ -264,7 +264,7 @@ def _sqp(z0, start, p, limits, elastic):
         excess = _excess(g, lbg, ubg)
         violation = np.max(excess)
         total = np.sum(excess)
-        stationarity = gradient + jacobian.T @ lam_g + lam_x
+        stationarity = gradient + matvec(jacobian.T, lam_g) + lam_x
         kkt = np.max(np.abs(stationarity)) / (1.0 + np.max(np.abs(gradient)))
         if violation <= TOLERANCE and kkt <= TOLERANCE:
             return z, f, CONVERGED, iteration, kkt, violation
@@ -282,7 +282,7 @@ def _sqp(z0, start, p, limits, elastic):
         recalled[iteration % MERIT_MEMORY] = f + penalty * total
         # the merit's first-order change along d: the linearised constraints hold at d, less
         # the slacks (elastic)
-        slope = min(np.dot(gradient, d) - penalty * (total - slack), 0.0)
+        slope = min(dot(gradient, d) - penalty * (total - slack), 0.0)
         t = 1.0
         while True:
             trial = _clip(z + t * d, lbx, ubx)
@@ -335,8 +335,10 @@ def _restored(z0, start, p, limits):
                 kept[s] = jacobian[i]
                 kept_g[s], kept_lbg[s], kept_ubg[s] = g[i], lbg[i], ubg[i]
                 s += 1
-        h = a.T @ a + PROXIMITY * np.eye(n)
-        found = _qp(h, a.T @ distance, kept, z, kept_g, (kept_lbg, kept_ubg, lbx, ubx), 0.0, False)
+        h = gram(a) + PROXIMITY * np.eye(n)
+        found = _qp(
+            h, matvec(a.T, distance), kept, z, kept_g, (kept_lbg, kept_ubg, lbx, ubx), 0.0, False
+        )
         if not found[0]:
             return z, False
         d, t, total = found[1], 1.0, np.sum(excess)

@@ -139,7 +139,7 @@ def test_control_query_is_read_as_starlette_reads_it(client: TestClient) -> None
     plain = client.get(
         "/v1/tables/small_exact/control?x=0.2&y=0.1&psi=0&phi=0&method=nearest"
     ).json()
-    escaped = "x=%30.2&y=0.1&psi=%2B0&method=near%65st&x=0.2"
+    escaped = "x=%30.2&y=0.1&psi=%2B0&ph%69=0&method=near%65st&x=0.2"
     assert client.get(f"/v1/tables/small_exact/control?{escaped}").json() == plain
     repeated = client.get(
         "/v1/tables/small_exact/control?x=0.9&y=0.1&psi=0&phi=0&method=nearest&x=0.2"
@@ -318,7 +318,11 @@ def test_default_path_is_closed_loop_and_reaches(client: TestClient) -> None:
             ["body", "goal"],
             "goal is fixed at (1, 1)",
         ),
-        ({"start": {"x": 0, "y": 0, "psi": 0, "theta": 1}}, ["body", "start", "theta"], "Extra"),
+        (
+            {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0, "theta": 1}},
+            ["body", "start", "theta"],
+            "Extra",
+        ),
         (
             {"start": {"x": "zero", "y": 0, "psi": 0, "phi": 0}},
             ["body", "start", "x"],

@@ -50,7 +50,7 @@ def test_config_has_its_goal_at_the_origin_and_a_periodic_heading() -> None:
     psi = cfg.state_grid[2]
     assert psi.periodic and psi.n == 6 and psi.step == pytest.approx(2 * math.pi / 6)
     assert psi.values()[-1] == pytest.approx(math.pi - 2 * math.pi / 6)
-    assert cfg.rotations == 6  # at most one per heading node
+    assert cfg.rotations == 2  # the default: two frames
 
 
 @pytest.mark.parametrize(
@@ -122,6 +122,26 @@ def test_the_chosen_rotation_is_the_cheapest_reaching_candidate(table: Table) ->
             costs.append(path.cost)
     assert len(costs) >= 2 and best.cost == min(costs)
     assert a in rotations(table, START)
+
+
+def test_frames_a_quarter_turn_apart_give_the_same_plan(table: Table) -> None:
+    """On a square grid centred on the goal with a whole number of heading steps per quarter
+    turn, a quarter turn maps the grid onto itself: the plans of two frames a quarter turn
+    apart are the same (so the candidate frames are spread over a quarter turn, distinct)."""
+    g = table.grid
+    assert g.nx == g.ny and g.npsi % 4 == 0
+    a = rotations(table, START)[0]
+    plans = [
+        rollout(table, to_table_frame(START, GOAL, a + q * math.pi / 2), improve=False)
+        for q in range(4)
+    ]
+    for other in plans[1:]:
+        assert other.theta_dot == pytest.approx(plans[0].theta_dot, abs=1e-9)
+        assert other.cost == pytest.approx(plans[0].cost, rel=1e-9)
+    frames = rotations(table, START)
+    assert len(frames) == table.cfg.rotations
+    offsets = sorted(math.remainder(f - frames[0], 2 * math.pi) % (2 * math.pi) for f in frames)
+    assert offsets[-1] < math.pi / 2  # all within a quarter turn of the first
 
 
 def test_plans_against_the_optimum_of_the_same_problem(table: Table) -> None:
@@ -311,8 +331,10 @@ def test_planning_runs_off_the_event_loop(
 @pytest.mark.parametrize("method", ["reoptimised", "refined"])
 def test_following_the_controls_does_as_well_as_the_plan(table: Table, method: str) -> None:
     """A client that asks for the control at every stage re-plans each time (README): it
-    reaches the goal at no more cost than the table's plan from the start (``reoptimised``),
-    or at the polished plan's cost (``refined``: the optimum, whatever stage it is asked at)."""
+    reaches the goal, at the polished plan's cost (``refined``: the optimum, whatever stage it
+    is asked at) or near the table's plan from the start (``reoptimised``: each stage's plan is
+    chosen among the frames of that stage's state, so the plan from the start is not
+    necessarily among them; 1.7 % dearer here)."""
     planned = plan(table, START, GOAL, refine=method == "refined")
     state, cost = START, 0.0
     for k in range(table.cfg.stages):
@@ -323,7 +345,7 @@ def test_following_the_controls_does_as_well_as_the_plan(table: Table, method: s
     if method == "refined":
         assert planned.refined and cost == pytest.approx(planned.cost, rel=1e-6)
     else:
-        assert cost <= planned.cost + 1e-9
+        assert cost <= 1.05 * planned.cost
 
 
 @pytest.mark.parametrize("psi", [-1e19, 1e300, 4e15])

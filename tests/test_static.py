@@ -43,3 +43,23 @@ def test_the_app_never_imports_what_builds_tables() -> None:
     )
     result = _run(sys.executable, "-c", code)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_compiled_code_needs_no_scipy() -> None:
+    """The service and the image install no SciPy, and numba compiles ``@``, ``np.dot`` and
+    ``np.linalg`` into calls to BLAS and LAPACK that it finds through SciPy (the image's build
+    failed on it once): the modules of compiled code use none of them (``solver.qp`` has the
+    loops they need)."""
+    import ast
+
+    for name in ("backup", "grid", "model", "policy", "qp", "rollout", "shooting", "sqp"):
+        tree = ast.parse((ROOT / "solver" / f"{name}.py").read_text())
+        for node in ast.walk(tree):
+            assert not isinstance(node, ast.BinOp | ast.AugAssign) or not isinstance(
+                node.op, ast.MatMult
+            ), f"solver/{name}.py:{node.lineno}: '@'"
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+                used = f"{node.value.id}.{node.attr}"
+                assert used not in ("np.dot", "np.linalg"), (
+                    f"solver/{name}.py:{node.lineno}: {used}"
+                )
