@@ -27,8 +27,13 @@ ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
 RUN groupadd --system --gid 10001 sphere \
     && useradd --system --uid 10001 --gid 10001 --no-create-home sphere
 COPY --from=build /opt/venv /opt/venv
-COPY --from=build --chown=10001:10001 /var/cache/numba /var/cache/numba
+COPY --from=build /var/cache/numba /var/cache/numba
 COPY --from=build /srv/tables /srv/tables
+# Load (or compile) the serving code once more against this stage's own files: with the build
+# stage's cache alone the container took 164 s to be ready (numba checks each source file's
+# modification time before using its cache).
+RUN python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
+    && chown -R 10001:10001 /var/cache/numba
 USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
