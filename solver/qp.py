@@ -10,9 +10,10 @@ fast).
 
 The method starts at the unconstrained minimum and adds the most violated constraint at a
 time, dropping those whose multiplier would turn negative: it needs no feasible point to start
-from, and every iterate is dual feasible. The factors of the active set are recomputed at each
-change (Cholesky of H once, a QR of the active normals): with some 20 variables that is a few
-microseconds, and simpler than updating them.
+from, and every iterate is dual feasible. H is factorised once (Cholesky); the QR factors of
+the active normals in its metric are updated at each change: a Gram-Schmidt column where a
+constraint joins, Givens rotations where one leaves (an elastic QP's solution is a vertex of
+some 40 active constraints, reached after ~30 of them left on the way).
 """
 
 from __future__ import annotations
@@ -170,15 +171,27 @@ def _orthogonal_part(basis, count, w):
 
 
 @numba.njit(cache=True, nogil=True)
-def _factorised(scaled, active, count, basis, upper):
-    """``basis`` (rows) and ``upper`` rewritten as the QR factors of the active normals in H's
-    metric (``scaled[active[j]]``, j < ``count``)."""
-    for j in range(count):
-        r, c = _orthogonal_part(basis, j, scaled[active[j]])
-        for i in range(j):
-            upper[i, j] = c[i]
-        upper[j, j] = np.sqrt(dot(r, r))
-        basis[j] = r / upper[j, j]
+def _dropped(basis, upper, count, k):
+    """The QR factors (``basis`` rows, ``upper``) of the first ``count`` active normals
+    rewritten for them less the k-th: ``upper``'s columns after k move left, and Givens
+    rotations of rows k.., of ``upper`` and ``basis`` alike, clear its subdiagonal."""
+    n = basis.shape[1]
+    for j in range(k, count - 1):
+        for i in range(j + 2):
+            upper[i, j] = upper[i, j + 1]
+    for i in range(count):
+        upper[i, count - 1] = 0.0
+    for i in range(k, count - 1):
+        a, b = upper[i, i], upper[i + 1, i]
+        r = np.hypot(a, b)
+        c, s = a / r, b / r
+        for j in range(i, count - 1):
+            top, bottom = upper[i, j], upper[i + 1, j]
+            upper[i, j], upper[i + 1, j] = c * top + s * bottom, c * bottom - s * top
+        for j in range(n):
+            top, bottom = basis[i, j], basis[i + 1, j]
+            basis[i, j], basis[i + 1, j] = c * top + s * bottom, c * bottom - s * top
+        upper[i + 1, i] = 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -272,6 +285,6 @@ def solve_qp(h, q, normals, b, equalities):
             for j in range(k, count - 1):
                 active[j] = active[j + 1]
                 multiplier[j] = multiplier[j + 1]
+            _dropped(basis, upper, count, k)
             count -= 1
-            _factorised(scaled, active, count, basis, upper)
     return d, u, STEP_LIMIT
