@@ -155,10 +155,12 @@ def symmetric_eigen(h):
 @numba.njit(cache=True, nogil=True)
 def _orthogonal_part(basis, count, w):
     """``w`` less its projection on the first ``count`` orthonormal rows of ``basis``
-    (Gram-Schmidt, twice for rounding) and the projection's coefficients."""
+    (Gram-Schmidt; a second pass where the first cancelled more than half of ``w``'s length,
+    "twice is enough") and the projection's coefficients."""
     c = np.zeros(count)
     r = w.copy()
     n = w.size
+    before = dot(w, w)
     for _ in range(2):
         for j in range(count):
             cj = 0.0
@@ -167,6 +169,10 @@ def _orthogonal_part(basis, count, w):
             c[j] += cj
             for i in range(n):
                 r[i] -= cj * basis[j, i]
+        after = dot(r, r)
+        if after > 0.25 * before:
+            break
+        before = after
     return r, c
 
 
