@@ -19,7 +19,7 @@ from solver.config import ConfigError, InputError, load_config
 from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
-from solver.table import TableError, build_digest, evaluations, open_table
+from solver.table import TableError, build_digest, open_table, stage_evaluations
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -116,9 +116,8 @@ def _build(args: argparse.Namespace) -> int:
         if args.if_missing and _is_current(out, cfg.source_toml):
             print(f"{cfg.name}: {out} is current, not rebuilt")
             continue
-        per_stage = evaluations(cfg) // cfg.stages
         started = time.perf_counter()
-        table = build_table(cfg, out, StageProgress(cfg.name, per_stage))
+        table = build_table(cfg, out, StageProgress(cfg.name, stage_evaluations(cfg)))
         wall = time.perf_counter() - started
         meta = table.metadata()
         states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)

@@ -8,7 +8,9 @@ from typing import TextIO
 
 
 class StageProgress:
-    """Callable ``(done, total)`` for ``solver.backup.solve``; silent for builds under a moment.
+    """Callable ``(done, total)`` for ``solver.backup.solve``, given each stage's evaluations in
+    the order they are solved (``solver.table.stage_evaluations``); silent for builds under a
+    moment.
 
     On a terminal the bar redraws in place; elsewhere (logs, CI) each update is one line.
     """
@@ -16,13 +18,13 @@ class StageProgress:
     def __init__(
         self,
         label: str,
-        evaluations_per_stage: int,
+        stage_evaluations: list[int],
         stream: TextIO = sys.stderr,
         delay_s: float = 0.5,
         width: int = 24,
     ) -> None:
         self.label = label
-        self.evaluations_per_stage = evaluations_per_stage
+        self.stage_evaluations = stage_evaluations
         self.stream = stream
         self.delay_s = delay_s
         self.width = width
@@ -34,7 +36,7 @@ class StageProgress:
         if elapsed < self.delay_s and not self.shown:
             return
         self.shown = True
-        rate = done * self.evaluations_per_stage / elapsed
+        rate = sum(self.stage_evaluations[:done]) / elapsed
         eta = elapsed / done * (total - done)
         filled = round(self.width * done / total)
         bar = "#" * filled + "." * (self.width - filled)

@@ -62,9 +62,18 @@ def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
     return cfg.stages, npsi, nphi, nx, ny
 
 
+def stage_evaluations(cfg: Config) -> list[int]:
+    """The state-control evaluations a build performs per stage, in the order it solves them
+    (N-1 first): one per state and control, except exact mode's last stage, solved in closed
+    form once per state (``solver.backup``)."""
+    states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
+    last = states if cfg.mode == "exact" else states * controls
+    return [last] + [states * controls] * (cfg.stages - 1)
+
+
 def evaluations(cfg: Config) -> int:
-    """State-control evaluations of a build: one per state, per control, per stage."""
-    return cfg.stages * math.prod(cfg.state_shape) * math.prod(cfg.control_shape)
+    """State-control evaluations of a build (``stage_evaluations``, summed)."""
+    return sum(stage_evaluations(cfg))
 
 
 class TableError(Exception):
