@@ -118,8 +118,9 @@ def zoh_pieces(dt_s: float, fastest_rad_s: float) -> int:
 @numba.njit(cache=True, inline="always")
 def step(x, y, psi, phi, theta_dot, phi_dot, p):
     """One stage of the table's dynamics (module docstring): the next state. The same source
-    runs on floats (compiled) and on CasADi expressions (``symbolic_step``): numpy's sin and
-    cos, no call and no branch on the values."""
+    runs compiled on floats and on complex numbers (the polish's derivatives by complex steps,
+    ``solver.shooting``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
+    numpy's sin and cos, no call and no branch on the values."""
     if not p.zoh:  # eq. 10-11
         rdt = p.radius_m * p.dt_s
         c_phi = np.cos(phi)
