@@ -4,7 +4,7 @@ uvicorn times out only idle keep-alive connections; a client that sends a reques
 byte at a time holds its socket (and a file descriptor) for as long as it likes.
 ``HeadTimeout`` is uvicorn's h11 protocol with a deadline on every request's head (request
 line and headers): ``head_timeout_s`` from the connection or from the previous response. A
-request body's pace is the app's (``app.main.Guard``: a 408); the number of connections and
+request body's pace is the app's (``app.middleware.Guard``: a 408); the number of connections and
 requests at once is uvicorn's ``limit_concurrency`` (a 503 past it).
 """
 

@@ -16,7 +16,8 @@ import pytest
 from fastapi import Depends, FastAPI
 from fastapi.testclient import TestClient
 
-from app.main import RequestRoute, create_app
+from app.main import create_app
+from app.routes.controls import RequestRoute
 from app.settings import Settings
 from solver.build import build_table
 from solver.policy import control_at
@@ -569,7 +570,7 @@ def test_bodies_are_parsed_strictly_and_their_errors_bounded(
     """JSON numbers must be numbers and booleans booleans (no "0.5", no true for 1); a batch
     longer than the schema's bound is refused by its length alone, and a body full of errors
     gets at most ``MAX_ERRORS`` of them listed and a count of the rest."""
-    from app.main import MAX_ERRORS
+    from app.errors import MAX_ERRORS
     from app.schemas import MAX_STATES
 
     url = "/v1/tables/small_exact/path"
