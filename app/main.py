@@ -9,9 +9,7 @@ that cannot reach the goal in time is a 200 with ``feasible: false``.
 
 from __future__ import annotations
 
-import sys
 from importlib import metadata
-from typing import cast
 
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
@@ -21,33 +19,10 @@ from app.heavy import HeavyWork
 from app.middleware import Guard, Metrics, configure_logging
 from app.registry import Registry
 from app.routes import controls, operations, paths, tables
-from app.service import Service, Solver, lifespan
+from app.service import Service, lifespan
 from app.settings import Settings
-from solver.config import InputError
-from solver.policy import Control
-from solver.relative import Goal, control_toward, plan
-from solver.rollout import improvable, improved
-from solver.table import Table
-
-__all__ = ["VERSION", "app", "control_toward", "create_app", "improvable", "improved", "plan"]
 
 VERSION = metadata.version("sphere-dp")  # pyproject.toml's, as installed
-
-
-# The solver calls the routes make (``Service.solver``) are this module's names, read at each
-# call: a test holds or breaks one here (``monkeypatch.setattr(app.main, "plan", ...)``).
-def _batch(
-    table: Table, states: list[list[float]], stage: int, method: str, goal: Goal | None
-) -> tuple[list[Control], tuple[int, InputError] | None]:
-    """``control_toward`` for each state in order, up to the first bad one: the controls, and
-    that state's index and error (None if all were good)."""
-    found = []
-    for i, row in enumerate(states):
-        try:
-            found.append(control_toward(table, tuple(row), stage, method, goal))  # type: ignore[arg-type]
-        except InputError as exc:
-            return found, (i, exc)
-    return found, None
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -70,7 +45,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         registry=Registry(settings.tables_dir),
         heavy_work=HeavyWork(settings.max_heavy, settings.heavy_threads, settings.heavy_wait_s),
         metrics=metrics,
-        solver=cast(Solver, sys.modules[__name__]),
     )
     app.add_middleware(
         Guard,

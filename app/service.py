@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
-from typing import Protocol
 
 from fastapi import FastAPI, Request
 
@@ -17,22 +16,9 @@ from app.heavy import HeavyWork
 from app.middleware import Metrics
 from app.registry import Registry
 from app.settings import Settings
-from solver.config import InputError
-from solver.policy import Control
-from solver.rollout import Path
 from solver.table import Table
 
 log = logging.getLogger("app")
-
-
-class Solver(Protocol):
-    """The solver calls the routes make (``app.main``'s names, read at each call)."""
-
-    control_toward: Callable[..., Control]
-    plan: Callable[..., Path]
-    improvable: Callable[..., bool]
-    improved: Callable[..., Path]
-    _batch: Callable[..., tuple[list[Control], tuple[int, InputError] | None]]
 
 
 @dataclass
@@ -43,7 +29,6 @@ class Service:
     registry: Registry  # replaced by the one the lifespan loads (empty until then)
     heavy_work: HeavyWork
     metrics: Metrics
-    solver: Solver
 
     def table(self, name: str) -> Table:
         """The table ``name``, or ``TableNotFound`` (a 404). Called by the handlers, not a

@@ -212,27 +212,28 @@ def uvicorn_serving(
 def assert_answers_while_held(
     client: Any,
     monkeypatch: pytest.MonkeyPatch,
-    solver_call: str,
+    target: str,
     method: str,
     url: str,
     body: Any,
 ) -> None:
-    """While ``app.main.<solver_call>`` is held mid-way (until released here) by a request,
-    the service answers ``/healthz``: the request runs off the event loop."""
+    """While ``target`` (a solver call a route makes, e.g. ``app.routes.paths.plan``) is held
+    mid-way (until released here) by a request, the service answers ``/healthz``: the request
+    runs off the event loop."""
+    import importlib
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    import app.main as app_main
-
     planning, release = threading.Event(), threading.Event()
-    real = getattr(app_main, solver_call)
+    module, name = target.rsplit(".", 1)
+    real = getattr(importlib.import_module(module), name)
 
     def held(*args: object) -> object:
         planning.set()
         release.wait(timeout=10)
         return real(*args)
 
-    monkeypatch.setattr(app_main, solver_call, held)
+    monkeypatch.setattr(target, held)
     with ThreadPoolExecutor(1) as pool:
         slow = pool.submit(client.request, method, url, json=body)
         assert planning.wait(timeout=10)

@@ -411,7 +411,7 @@ def test_an_unexpected_failure_is_a_json_500_without_a_trace(
     def broken(*args: object) -> None:
         raise RuntimeError("secret internals")
 
-    monkeypatch.setattr("app.main.control_toward", broken)
+    monkeypatch.setattr("app.routes.controls.control_toward", broken)
     settings = Settings(tables_dir=tables_dir)
     with TestClient(create_app(settings), raise_server_exceptions=False) as client:
         response = client.get("/v1/tables/small_exact/control?x=0.1&y=0.1&psi=0&phi=0")
@@ -430,27 +430,27 @@ def test_a_request_route_refuses_dependencies() -> None:
 
 
 @pytest.mark.parametrize(
-    ("solver_call", "method", "url", "body"),
+    ("target", "method", "url", "body"),
     [
-        ("control_toward", "GET",
+        ("app.routes.controls.control_toward", "GET",
          "/v1/tables/small_exact/control?x=0&y=0&psi=0&phi=0&method=refined", None),
-        ("plan", "POST", "/v1/tables/small_exact/path",
+        ("app.routes.paths.plan", "POST", "/v1/tables/small_exact/path",
          {"start": {"x": 0, "y": 0, "psi": 0, "phi": 0}}),
-        ("_batch", "POST", "/v1/tables/small_exact/controls",
+        ("app.routes.controls.control_batch", "POST", "/v1/tables/small_exact/controls",
          {"states": [[0, 0, 0, 0]], "method": "refined"}),
     ],
 )  # fmt: skip
 def test_a_polish_runs_off_the_event_loop(
     client: TestClient,
     monkeypatch: pytest.MonkeyPatch,
-    solver_call: str,
+    target: str,
     method: str,
     url: str,
     body: dict | None,  # type: ignore[type-arg]
 ) -> None:
     """A workspace request that polishes (held here until released) leaves the service free to
     answer others: polished paths and refined controls run in the thread pool."""
-    assert_answers_while_held(client, monkeypatch, solver_call, method, url, body)
+    assert_answers_while_held(client, monkeypatch, target, method, url, body)
 
 
 def test_an_unexpected_error_is_a_counted_500_without_a_trace(
@@ -463,7 +463,7 @@ def test_an_unexpected_error_is_a_counted_500_without_a_trace(
     def broken(*args: object, **kwargs: object) -> None:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr("app.main.plan", broken)
+    monkeypatch.setattr("app.routes.paths.plan", broken)
     with TestClient(
         create_app(Settings(tables_dir=tables_dir)), raise_server_exceptions=False
     ) as c:
@@ -481,8 +481,8 @@ def test_an_unexpected_error_is_a_counted_500_without_a_trace(
 
 @dataclass
 class HeldPlans:
-    """``app.main.plan`` held mid-way: each call releases ``started`` once, then waits for
-    ``release``."""
+    """``plan``, as the path route calls it, held mid-way: each call releases ``started``
+    once, then waits for ``release``."""
 
     started: threading.Semaphore
     release: threading.Event
@@ -490,17 +490,17 @@ class HeldPlans:
 
 @pytest.fixture
 def held_plans(monkeypatch: pytest.MonkeyPatch) -> HeldPlans:
-    import app.main as app_main
+    import app.routes.paths
 
     held = HeldPlans(threading.Semaphore(0), threading.Event())
-    real = app_main.plan
+    real = app.routes.paths.plan
 
     def plan_held(*args: object) -> object:
         held.started.release()
         held.release.wait(timeout=10)
         return real(*args)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(app_main, "plan", plan_held)
+    monkeypatch.setattr(app.routes.paths, "plan", plan_held)
     return held
 
 

@@ -304,28 +304,33 @@ _START = dict(zip(["x", "y", "psi", "phi"], START, strict=True))
 
 
 @pytest.mark.parametrize(
-    ("solver_call", "method", "url", "body"),
+    ("target", "method", "url", "body"),
     [
         (
-            "control_toward",
+            "app.routes.controls.control_toward",
             "GET",
             "/v1/tables/rel/control?x=0&y=0&psi=0&phi=0&goal_x=0&goal_y=0",
             None,
         ),
-        ("plan", "POST", "/v1/tables/rel/path", {"start": _START, "goal": _GOAL}),
-        ("_batch", "POST", "/v1/tables/rel/controls", {"states": [list(START)], "goal": _GOAL}),
+        ("app.routes.paths.plan", "POST", "/v1/tables/rel/path", {"start": _START, "goal": _GOAL}),
+        (
+            "app.routes.controls.control_batch",
+            "POST",
+            "/v1/tables/rel/controls",
+            {"states": [list(START)], "goal": _GOAL},
+        ),
     ],
 )
 def test_planning_runs_off_the_event_loop(
     client: TestClient,
     monkeypatch: pytest.MonkeyPatch,
-    solver_call: str,
+    target: str,
     method: str,
     url: str,
     body: dict | None,  # type: ignore[type-arg]
 ) -> None:
     """While a request plans (held here until released), the service answers others."""
-    assert_answers_while_held(client, monkeypatch, solver_call, method, url, body)
+    assert_answers_while_held(client, monkeypatch, target, method, url, body)
 
 
 @pytest.mark.parametrize("method", ["reoptimised", "refined"])

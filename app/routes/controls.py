@@ -19,6 +19,9 @@ from app.routes import OVERLOADED, problems
 from app.service import service_of
 from app.settings import Settings
 from solver.config import STATE_AXES, InputError
+from solver.policy import Control
+from solver.relative import Goal, control_toward
+from solver.table import Table
 
 
 class RequestRoute(APIRoute):
@@ -31,6 +34,20 @@ class RequestRoute(APIRoute):
         if self.dependant.dependencies:  # they would be documented but never run
             raise ValueError(f"{self.path}: a RequestRoute takes no dependencies")
         return self.endpoint
+
+
+def control_batch(
+    table: Table, states: list[list[float]], stage: int, method: str, goal: Goal | None
+) -> tuple[list[Control], tuple[int, InputError] | None]:
+    """``control_toward`` for each state in order, up to the first bad one: the controls, and
+    that state's index and error (None if all were good)."""
+    found = []
+    for i, row in enumerate(states):
+        try:
+            found.append(control_toward(table, tuple(row), stage, method, goal))  # type: ignore[arg-type]
+        except InputError as exc:
+            return found, (i, exc)
+    return found, None
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -46,7 +63,7 @@ async def control(request: Request) -> Response:
         query = parse_control_query(request.scope["query_string"])
         c = await service.heavy_work.compute(
             table.cfg.relative or query.method == "refined",
-            service.solver.control_toward,
+            control_toward,
             table,
             query.state,
             query.stage,
@@ -91,7 +108,7 @@ async def controls(name: str, body: schemas.ControlsRequest, request: Request) -
     goal = None if body.goal is None else (body.goal.x, body.goal.y)
     found, failed = await service.heavy_work.compute(
         table.cfg.relative or body.method == "refined" or len(body.states) > INLINE_BATCH,
-        service.solver._batch,
+        control_batch,
         table,
         body.states,
         body.stage,

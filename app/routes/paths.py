@@ -10,6 +10,8 @@ from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
 from solver.config import InputError
+from solver.relative import plan
+from solver.rollout import improvable, improved
 
 
 async def path(name: str, body: schemas.PathRequest, request: Request) -> Response:
@@ -17,7 +19,7 @@ async def path(name: str, body: schemas.PathRequest, request: Request) -> Respon
     table to ``goal``, both in world coordinates (and the path in world coordinates)."""
     service = service_of(request)
     table = service.table(name)
-    solver, heavy_work = service.solver, service.heavy_work
+    heavy_work = service.heavy_work
     s, g = body.start, body.goal
     goal = None if g is None else (g.x, g.y)
     start = (s.x, s.y, s.psi, s.phi)
@@ -25,12 +27,12 @@ async def path(name: str, body: schemas.PathRequest, request: Request) -> Respon
     try:
         if table.cfg.relative or refine:
             result = await heavy_work.compute(
-                True, solver.plan, table, start, goal, body.mode, True, body.refine
+                True, plan, table, start, goal, body.mode, True, body.refine
             )
         else:  # the feedback rule on the loop (~1 ms); rollouts, where they apply, off it
-            result = solver.plan(table, start, goal, body.mode, improve=False, refine=False)
-            if solver.improvable(table, result):
-                result = await heavy_work.compute(True, solver.improved, table, result)
+            result = plan(table, start, goal, body.mode, improve=False, refine=False)
+            if improvable(table, result):
+                result = await heavy_work.compute(True, improved, table, result)
     except InputError as exc:
         loc = ["body", "goal"] if exc.field == "goal" else ["body", "start", exc.field]
         return problem(422, loc, str(exc))
