@@ -12,6 +12,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# solver.policy.METHODS and solver.rollout.MODES, spelled out for the type checker (a test
+# checks that they agree)
 Method = Literal["nearest", "interpolated", "reoptimised", "refined"]
 PathMode = Literal["closed_loop", "open_loop", "grid"]
 

@@ -127,13 +127,17 @@ class Config:
     def relative(self) -> bool:
         return self.kind == "relative"
 
+    def check_stage(self, stage: int) -> None:
+        """Raise ``InputError`` for a stage outside [0, N-1]."""
+        if not 0 <= stage <= self.stages - 1:
+            raise InputError("stage", f"stage={stage} is out of range [0, {self.stages - 1}]")
+
     def check_state(self, state: tuple[float, float, float, float], stage: int = 0) -> None:
         """Raise ``InputError`` naming the first state component outside its bound. A relative
         table's state is in its frame, any heading: at stage 0 (a start) within ``range_m`` of
         the goal; later (a path under way may swing wider) within the grid's extent."""
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
-            if not math.isfinite(value):
-                raise InputError(name, f"{name} must be a finite number, got {value!r}")
+            check_finite(name, value)
             if self.relative and (name == "psi" or name in ("x", "y") and stage == 0):
                 continue
             if not bounds.contains(value):
@@ -150,6 +154,12 @@ class Config:
                     f"the position is {distance:g} m from the goal, beyond the table's range "
                     f"of {self.range_m:g} m",
                 )
+
+
+def check_finite(name: str, value: float) -> None:
+    """Raise ``InputError`` naming ``name`` unless ``value`` is a finite number."""
+    if not math.isfinite(value):
+        raise InputError(name, f"{name} must be a finite number, got {value!r}")
 
 
 # ----------------------------------------------------------------------------- loading

@@ -502,8 +502,7 @@ def control_at(
     non-finite component, a stage out of range or an unknown method.
     """
     cfg, arrays, g = table.cfg, table.arrays, table.grid
-    if not 0 <= stage <= cfg.stages - 1:
-        raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
+    cfg.check_stage(stage)
     cfg.check_state(state, stage)
     if method not in TABLE_METHODS:
         raise InputError("method", f"method={method!r} must be one of {', '.join(TABLE_METHODS)}")

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from solver.config import InputError
+from solver.config import STATE_AXES, InputError, check_finite
 from solver.policy import Control, control_at
 from solver.polish import polished
 from solver.rollout import Path, State, improved, rollout
@@ -134,11 +134,9 @@ def _checked(
     for name, value in zip(("x", "y"), goal, strict=True):
         if not math.isfinite(value):
             raise InputError("goal", f"goal {name} must be a finite number, got {value!r}")
-    for name, value in zip(("x", "y", "psi", "phi"), start, strict=True):
-        if not math.isfinite(value):
-            raise InputError(name, f"{name} must be a finite number, got {value!r}")
-    if not 0 <= stage <= cfg.stages - 1:
-        raise InputError("stage", f"stage={stage} is out of range [0, {cfg.stages - 1}]")
+    for name, value in zip(STATE_AXES, start, strict=True):
+        check_finite(name, value)
+    cfg.check_stage(stage)
     x, y, psi, phi = start
     return (x, y, math.remainder(psi, 2 * math.pi), phi), goal
 
@@ -174,7 +172,7 @@ def plan(
     ]
     return replace(
         path,
-        start=dict(zip(("x", "y", "psi", "phi"), start, strict=True)),
+        start=dict(zip(STATE_AXES, start, strict=True)),
         goal={"x": world_goal[0], "y": world_goal[1]},
         x=[s[0] for s in world],
         y=[s[1] for s in world],

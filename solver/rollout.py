@@ -30,7 +30,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-from solver.config import InputError
+from solver.config import STATE_AXES, InputError
 from solver.grid import node_values
 from solver.model import (
     angle_violation,
@@ -91,8 +91,7 @@ def rollout(
     """The path from ``start`` at ``stage`` (N - stage controls) in ``mode``; a closed loop is
     rescued or improved by rollouts (module docstring) unless ``improve`` is False.
     ``InputError`` on bad input."""
-    if not 0 <= stage <= table.cfg.stages - 1:
-        raise InputError("stage", f"stage={stage} is out of range [0, {table.cfg.stages - 1}]")
+    table.cfg.check_stage(stage)
     table.cfg.check_state(start, stage)
     if mode == "closed_loop":
         states, controls, feasible, estimate = _closed_loop(table, start, stage)
@@ -300,7 +299,7 @@ def _path(
     error = math.hypot(end_x - cfg.goal[0], end_y - cfg.goal[1])
     return Path(
         mode=mode,
-        start=dict(zip(("x", "y", "psi", "phi"), start, strict=True)),
+        start=dict(zip(STATE_AXES, start, strict=True)),
         goal={"x": cfg.goal[0], "y": cfg.goal[1]},
         t=[k * cfg.dt_s for k in range(first, cfg.stages + 1)],
         x=[s[0] for s in states],

@@ -31,7 +31,7 @@ import h5py
 import numpy as np
 
 from solver import __version__
-from solver.config import Config, ConfigError, parse_config
+from solver.config import STATE_AXES, Config, ConfigError, parse_config
 from solver.grid import Grid, control_values, grid_of
 from solver.model import Problem, problem_of
 
@@ -139,7 +139,7 @@ class Table:
             },
             "state_grid": {
                 n: {"lo": a.lo, "hi": a.hi, "n": a.n, "periodic": a.periodic}
-                for n, a in zip(("x", "y", "psi", "phi"), cfg.state_grid, strict=True)
+                for n, a in zip(STATE_AXES, cfg.state_grid, strict=True)
             },
             "control_grid": {
                 n: {"lo": a.lo, "hi": a.hi, "n": a.n}

@@ -6,6 +6,7 @@ import json
 import math
 import threading
 import time
+import typing
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -16,13 +17,14 @@ import pytest
 from fastapi import Depends, FastAPI
 from fastapi.testclient import TestClient
 
+from app import schemas
 from app.main import create_app
 from app.routes.controls import RequestRoute
 from app.settings import Settings
 from solver.build import build_table
-from solver.policy import control_at
+from solver.policy import METHODS, control_at
 from solver.relative import plan
-from solver.rollout import rollout
+from solver.rollout import MODES, rollout
 from solver.table import Table, open_table
 from tests.conftest import (
     DETOUR_START,
@@ -61,6 +63,11 @@ def _detail(response) -> dict:  # type: ignore[no-untyped-def]
     body = response.json()
     assert isinstance(body["detail"], list) and body["detail"]
     return body["detail"][0]
+
+
+def test_the_schemas_methods_and_modes_are_the_solvers() -> None:
+    assert typing.get_args(schemas.Method) == METHODS
+    assert typing.get_args(schemas.PathMode) == MODES
 
 
 def test_operations(client: TestClient) -> None:
