@@ -108,7 +108,11 @@ def wrk(url: str, seconds: int, connections: int, script: str | None = None) -> 
         command[1:1] = ["-s", script]
     out = subprocess.run(command, capture_output=True, text=True, check=True).stdout
     rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
-    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    non_2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    # wrk's "Socket errors: connect 0, read 0, write 0, timeout 0" (printed where any occurred)
+    socket = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
+    errors = int(non_2xx.group(1)) if non_2xx else 0
+    errors += sum(int(n) for n in socket.groups()) if socket else 0
 
     def percentile(p: str) -> float:
         value, unit = re.search(rf"\s{p}%\s+([\d.]+)(us|ms|s)", out).groups()  # type: ignore[union-attr]
@@ -118,7 +122,7 @@ def wrk(url: str, seconds: int, connections: int, script: str | None = None) -> 
         "rate": rate,
         "p50_ms": percentile("50"),
         "p99_ms": percentile("99"),
-        "errors": int(errors.group(1)) if errors else 0,
+        "errors": errors,  # every kind: non-2xx answers, failed connections, reads, timeouts
     }
 
 
