@@ -114,6 +114,16 @@ def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     return interpolate(value_v, cost, ip0, ip1, wp, iq, wq, ix, wx, iy, wy)
 
 
+@numba.njit(cache=True, nogil=True)
+def nearest_node(g, x, y, psi, phi):
+    """Indices (psi, phi, x, y) of the node nearest to the state."""
+    ip0, ip1, wp = locate_psi(psi, g, True)
+    iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, True)
+    ix, wx = locate(x, g.x0, g.hx, g.nx, True)
+    iy, wy = locate(y, g.y0, g.hy, g.ny, True)
+    return ip1 if wp else ip0, iq + int(wq), ix + int(wx), iy + int(wy)
+
+
 @numba.njit(cache=True, inline="always")
 def interpolate(value_v, cost, ip0, ip1, wp, iq, wq, ix, wx, iy, wy):
     """``lookup`` from located cells: heading nodes ip0, ip1 (weight wp on ip1), pendulum

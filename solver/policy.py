@@ -28,7 +28,7 @@ import numba
 import numpy as np
 
 from solver.config import InputError
-from solver.grid import interpolate, locate, locate_psi, lookup
+from solver.grid import interpolate, locate, locate_psi, lookup, nearest_node
 from solver.model import (
     angle_violation,
     last_stage,
@@ -432,16 +432,6 @@ def reoptimise(
     if best_v <= 0.0:
         return best_td, best_pd, best_cost, best_v
     return least_td, least_pd, math.inf, best_v
-
-
-@numba.njit(cache=True, nogil=True)
-def nearest_node(g, x, y, psi, phi):
-    """Indices (psi, phi, x, y) of the node nearest to the state."""
-    ip0, ip1, wp = locate_psi(psi, g, True)
-    iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, True)
-    ix, wx = locate(x, g.x0, g.hx, g.nx, True)
-    iy, wy = locate(y, g.y0, g.hy, g.ny, True)
-    return ip1 if wp else ip0, iq + int(wq), ix + int(wx), iy + int(wy)
 
 
 def _search_args(

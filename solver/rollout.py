@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from solver.config import STATE_AXES, InputError
-from solver.grid import node_values
+from solver.grid import nearest_node, node_values
 from solver.model import (
     angle_violation,
     control_violation,
@@ -39,7 +39,7 @@ from solver.model import (
     stage_cost,
     step,
 )
-from solver.policy import bound_controls, nearest_node, ranked, reoptimised
+from solver.policy import bound_controls, ranked, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
