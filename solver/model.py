@@ -69,29 +69,31 @@ class Problem(NamedTuple):
 
 
 def problem_of(cfg: Config) -> Problem:
+    """The config's model numbers (``Problem``)."""
     (x, y, psi, phi), (td, pd) = cfg.state_bounds, cfg.control_bounds
+    fastest = max(abs(td.lo), abs(td.hi)) + max(abs(pd.lo), abs(pd.hi))
     return Problem(
-        cfg.dt_s,
-        cfg.radius_m,
-        cfg.phi_dot_weight,
-        cfg.goal[0],
-        cfg.goal[1],
-        x.lo,
-        x.hi,
-        y.lo,
-        y.hi,
-        psi.lo,
-        psi.hi,
-        phi.lo,
-        phi.hi,
-        td.lo,
-        td.hi,
-        pd.lo,
-        pd.hi,
-        cfg.terminal_penalty,
-        cfg.relative,
-        cfg.dynamics == "zoh",
-        zoh_pieces(cfg.dt_s, max(abs(td.lo), abs(td.hi)) + max(abs(pd.lo), abs(pd.hi))),
+        dt_s=cfg.dt_s,
+        radius_m=cfg.radius_m,
+        phi_dot_weight=cfg.phi_dot_weight,
+        goal_x_m=cfg.goal[0],
+        goal_y_m=cfg.goal[1],
+        x_lo=x.lo,
+        x_hi=x.hi,
+        y_lo=y.lo,
+        y_hi=y.hi,
+        psi_lo=psi.lo,
+        psi_hi=psi.hi,
+        phi_lo=phi.lo,
+        phi_hi=phi.hi,
+        theta_dot_lo=td.lo,
+        theta_dot_hi=td.hi,
+        phi_dot_lo=pd.lo,
+        phi_dot_hi=pd.hi,
+        terminal_penalty=cfg.terminal_penalty,
+        psi_periodic=cfg.relative,
+        zoh=cfg.dynamics == "zoh",
+        zoh_pieces=zoh_pieces(cfg.dt_s, fastest),
     )
 
 
