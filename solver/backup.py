@@ -83,17 +83,11 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
         first_interpolated = n - 2
         if cfg.dynamics != "zoh":  # stage N-2 with the closed form at the true next state
             first_interpolated = n - 3
-            blank = np.zeros((1, 1, 1, 1), TABLE_DTYPE)
-            backup_stage(
-                blank,
-                blank,
-                blank,
+            backup_before_last(
                 g,
                 p,
                 td,
                 pd,
-                False,
-                True,
                 out.feasibility[n - 2],
                 out.cost_to_go[n - 2],
                 out.theta_dot[n - 2],
@@ -119,7 +113,6 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
             td,
             pd,
             nearest,
-            False,
             out.feasibility[k],
             out.cost_to_go[k],
             out.theta_dot[k],
@@ -138,8 +131,8 @@ def compile_kernels(cfg: Config) -> float:
     g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, False), problem_of(cfg)
     td, pd = control_values(cfg)
     _last_stage_nodes(g, p, tiny, tiny, tiny, tiny)
-    for analytic_next in (False, True):
-        _backup_stage(tiny, tiny, tiny, g, p, td, pd, False, analytic_next, tiny, tiny, tiny, tiny)
+    _backup_interpolated(tiny, tiny, tiny, g, p, td, pd, False, tiny, tiny, tiny, tiny)
+    _backup_analytic(g, p, td, pd, tiny, tiny, tiny, tiny)
     return time.perf_counter() - start
 
 
@@ -163,33 +156,27 @@ def backup_stage(
     td_values: np.ndarray,
     pd_values: np.ndarray,
     nearest: bool,
-    analytic_next: bool,
     out_v: np.ndarray,
     out_cost: np.ndarray,
     out_td: np.ndarray,
     out_pd: np.ndarray,
 ) -> None:
-    """One stage of the backward recursion (``_backup_stage``), after checking the arrays:
-    float32, C-contiguous, stage-shaped ``(npsi, nphi, nx, ny)`` (controls float64)."""
-    shape = (g.npsi, g.nphi, g.nx, g.ny)
-    named = {
-        "v_next": v_next,
-        "feasible_next": feasible_next,
-        "masked_cost_next": masked_cost_next,
-        "out_v": out_v,
-        "out_cost": out_cost,
-        "out_td": out_td,
-        "out_pd": out_pd,
-    }
-    for name, array in named.items():
-        if array.dtype != TABLE_DTYPE or not array.flags.c_contiguous:
-            raise TypeError(f"{name} must be a C-contiguous float32 array")
-        if (name.startswith("out") or not analytic_next) and array.shape != shape:
-            raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
-    for name, array in {"td_values": td_values, "pd_values": pd_values}.items():
-        if array.dtype != np.float64 or array.ndim != 1:
-            raise TypeError(f"{name} must be a 1-D float64 array")
-    _backup_stage(
+    """One stage of the backward recursion from the next stage's arrays (module docstring),
+    all nodes in parallel, after checking the arrays: float32, C-contiguous, stage-shaped
+    ``(npsi, nphi, nx, ny)`` (controls float64)."""
+    _check_arrays(
+        g,
+        td_values,
+        pd_values,
+        v_next=v_next,
+        feasible_next=feasible_next,
+        masked_cost_next=masked_cost_next,
+        out_v=out_v,
+        out_cost=out_cost,
+        out_td=out_td,
+        out_pd=out_pd,
+    )
+    _backup_interpolated(
         v_next,
         feasible_next,
         masked_cost_next,
@@ -198,12 +185,43 @@ def backup_stage(
         td_values,
         pd_values,
         bool(nearest),
-        bool(analytic_next),
         out_v,
         out_cost,
         out_td,
         out_pd,
     )
+
+
+def backup_before_last(
+    g: Grid,
+    p: Problem,
+    td_values: np.ndarray,
+    pd_values: np.ndarray,
+    out_v: np.ndarray,
+    out_cost: np.ndarray,
+    out_td: np.ndarray,
+    out_pd: np.ndarray,
+) -> None:
+    """Exact mode's stage N-2 under Euler dynamics: the next stage is the exact last stage,
+    evaluated in closed form at the true next state (``_backup_analytic``); the arrays
+    checked as by ``backup_stage``."""
+    outputs = {"out_v": out_v, "out_cost": out_cost, "out_td": out_td, "out_pd": out_pd}
+    _check_arrays(g, td_values, pd_values, **outputs)
+    _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd)
+
+
+def _check_arrays(
+    g: Grid, td_values: np.ndarray, pd_values: np.ndarray, **stage_arrays: np.ndarray
+) -> None:
+    shape = (g.npsi, g.nphi, g.nx, g.ny)
+    for name, array in stage_arrays.items():
+        if array.dtype != TABLE_DTYPE or not array.flags.c_contiguous:
+            raise TypeError(f"{name} must be a C-contiguous float32 array")
+        if array.shape != shape:
+            raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+    for name, array in {"td_values": td_values, "pd_values": pd_values}.items():
+        if array.dtype != np.float64 or array.ndim != 1:
+            raise TypeError(f"{name} must be a 1-D float64 array")
 
 
 @numba.njit(cache=True, parallel=True)
@@ -222,45 +240,6 @@ def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):
                     out_cost[ip, iq, ix, iy] = cost if v <= 0.0 else math.inf
                     out_td[ip, iq, ix, iy] = td
                     out_pd[ip, iq, ix, iy] = pd
-
-
-def _backup_stage(
-    v_next,
-    feasible_next,
-    masked_cost_next,
-    g,
-    p,
-    td_values,
-    pd_values,
-    nearest,
-    analytic_next,
-    out_v,
-    out_cost,
-    out_td,
-    out_pd,
-):
-    """Body of one stage of the backward recursion (module docstring), all nodes in parallel.
-
-    ``analytic_next``: the next stage is the exact last stage, evaluated in closed form at the
-    true next state (``v_next`` and friends are then unused).
-    """
-    if analytic_next:
-        _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd)
-    else:
-        _backup_interpolated(
-            v_next,
-            feasible_next,
-            masked_cost_next,
-            g,
-            p,
-            td_values,
-            pd_values,
-            nearest,
-            out_v,
-            out_cost,
-            out_td,
-            out_pd,
-        )
 
 
 # The interpolated stages compute in float32, the tables' type, one float32 lane per node along
