@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -29,7 +30,10 @@ class Settings(BaseSettings):
         "queues at once; past it a 503 with Retry-After",
     )
     heavy_threads: int = Field(
-        2, ge=1, description="of those, how many run at once (the others wait their turn)"
+        default_factory=lambda: max(1, len(os.sched_getaffinity(0)) - 1),
+        ge=1,
+        description="of those, how many run at once (the others wait their turn); default: "
+        "the worker's cores less one, at least one (a core left to the event loop)",
     )
     heavy_wait_s: float = Field(
         5.0, gt=0, description="a heavy request not started by then: a 503 with Retry-After"

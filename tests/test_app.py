@@ -524,7 +524,7 @@ def test_heavy_requests_past_the_limit_are_shed_at_once(
     started, release = held_plans.started, held_plans.release
     url, body = HEAVY_URL, HEAVY_BODY
     with (
-        TestClient(create_app(Settings(tables_dir=tables_dir, max_heavy=2))) as c,
+        TestClient(create_app(Settings(tables_dir=tables_dir, max_heavy=2, heavy_threads=2))) as c,
         ThreadPoolExecutor(2) as pool,
     ):
         running = [pool.submit(c.post, url, json=body) for _ in range(2)]
