@@ -6,7 +6,7 @@ For each table, over seeded random admissible states at random stages (each stag
 runs at: all but an exact table's last; on a relative table, states in its grid's extent)
 that have a feasible grid control, prints:
 - how often the grid control that the search picks (``reoptimise`` with ``refine = 1``: the
-  seeded local search of ``_descend``, or the whole grid where it applies) is the whole grid's
+  seeded local search of ``descend``, or the whole grid where it applies) is the whole grid's
   own minimum (``scores``), and the median and largest excess cost where it is not;
 - the median time per call from Python of the search alone, of the whole-grid scoring
   (``scores``: the grid part of the search before the local one), their ratio, and of the
@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from solver.policy import _search_args, reoptimise, scores
-from solver.table import Table, open_table
+from solver.policy import reoptimise
+from solver.scoring import scores
+from solver.table import Table, TableView, open_table
 
 SERVICE_STATE = (0.31, 0.22, 0.1, 0.05)  # benchmarks/service.py's control request, stage 0
 REPEATS = 200
@@ -55,24 +56,28 @@ def _random_state(table: Table, rng: np.random.Generator) -> tuple[float, float,
     )
 
 
-def _search(table: Table, stage: int, state: tuple[float, ...], refine: int) -> Any:
-    stored = (table.arrays.theta_dot, table.arrays.phi_dot)
-    return reoptimise(*_search_args(table, stage, state), *stored, refine)  # type: ignore[arg-type]
+def _search(t: TableView, stage: int, state: tuple[float, ...]) -> Any:
+    return reoptimise(t, stage, *state)
+
+
+def _scores(t: TableView, stage: int, state: tuple[float, ...]) -> Any:
+    return scores(t, stage, *state)
 
 
 def measure(table: Table, states: int, rng: np.random.Generator) -> None:
     cfg = table.cfg
     searched = cfg.stages - 1 if cfg.mode == "exact" else cfg.stages
     td_values, pd_values = table.controls
+    grid_only, refined = table.view._replace(refine=1), table.view
     minimal, excess, local_us, grid_us, refined_us = 0, [], [], [], []
     found = 0
     while found < states:
         stage, state = int(rng.integers(0, searched)), _random_state(table, rng)
-        _, total = scores(*_search_args(table, stage, state))  # type: ignore[arg-type]
+        _, total = _scores(refined, stage, state)
         if not np.isfinite(total).any():
             continue
         found += 1
-        td, pd, cost, _ = _search(table, stage, state, 1)
+        td, pd, cost, _ = _search(grid_only, stage, state)
         best = float(total.min())
         a, b = np.flatnonzero(td_values == td)[0], np.flatnonzero(pd_values == pd)[0]
         assert cost == total[a, b], "the search's cost is not the grid's score of its control"
@@ -81,9 +86,9 @@ def measure(table: Table, states: int, rng: np.random.Generator) -> None:
         else:
             excess.append(cost / best - 1.0)
         if found <= 100:  # timing: the first 100 states
-            local_us.append(_median_us(_search, table, stage, state, 1))
-            grid_us.append(_median_us(scores, *_search_args(table, stage, state)))
-            refined_us.append(_median_us(_search, table, stage, state, cfg.rollout_refine))
+            local_us.append(_median_us(_search, grid_only, stage, state))
+            grid_us.append(_median_us(_scores, refined, stage, state))
+            refined_us.append(_median_us(_search, refined, stage, state))
     print(
         f"  {states} random states with a feasible grid control: the search picks the grid's "
         f"minimum at {minimal / states:.1%}"
@@ -120,9 +125,10 @@ def main() -> None:
             f"refine {cfg.rollout_refine}"
         )
         if not cfg.relative:
-            search = _median_us(_search, table, 0, SERVICE_STATE, 1)
-            grid = _median_us(scores, *_search_args(table, 0, SERVICE_STATE))
-            refined = _median_us(_search, table, 0, SERVICE_STATE, cfg.rollout_refine)
+            t = table.view
+            search = _median_us(_search, t._replace(refine=1), 0, SERVICE_STATE)
+            grid = _median_us(_scores, t, 0, SERVICE_STATE)
+            refined = _median_us(_search, t, 0, SERVICE_STATE)
             print(
                 f"  at {SERVICE_STATE}, stage 0: search {search:.1f} us, whole-grid scoring "
                 f"{grid:.1f} us (x{grid / search:.1f}); with refine {cfg.rollout_refine} "

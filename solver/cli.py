@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from solver.build import build_table
-from solver.config import ConfigError, InputError, load_config
+from solver.config import load_config
+from solver.errors import ConfigError, InputError
 from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES

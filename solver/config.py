@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from solver.errors import ConfigError, InputError
+
 MODES = ("paper", "exact")
 DYNAMICS = ("euler", "zoh")  # solver.model: forward Euler (eq. 10-11), the zero-order hold
 KINDS = ("workspace", "relative")
@@ -26,18 +28,6 @@ CONTROL_BOUND_KEYS = ("theta_dot_rad_s", "phi_dot_rad_s")
 
 # A grid may overshoot a bound by rounding (the paper writes pi/2 as 1.57).
 _GRID_SLACK = 1e-9
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot describe a table; the message names the key."""
-
-
-class InputError(ValueError):
-    """A bad request to a table (state, stage, method, mode); ``field`` names the culprit."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(message)
-        self.field = field
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from solver.config import STATE_AXES, InputError, check_finite
+from solver.config import STATE_AXES, check_finite
+from solver.errors import InputError
 from solver.policy import Control, control_at
 from solver.polish import polished
 from solver.rollout import Path, State, improved, rollout

@@ -30,7 +30,9 @@ import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-from solver.config import STATE_AXES, InputError
+from solver.candidates import bound_controls, ranked
+from solver.config import STATE_AXES
+from solver.errors import InputError
 from solver.grid import nearest_node, node_values
 from solver.model import (
     angle_violation,
@@ -39,7 +41,7 @@ from solver.model import (
     stage_cost,
     step,
 )
-from solver.policy import bound_controls, ranked, reoptimised
+from solver.policy import reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
@@ -171,8 +173,8 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
     admissible), each of the ``candidates`` controls of lowest table cost
-    (``solver.policy.ranked``) and, in a ``rescue``, each control that lands on a bound
-    (``solver.policy.bound_controls``: detours that ride a bound the table's grid misses),
+    (``solver.candidates.ranked``) and, in a ``rescue``, each control that lands on a bound
+    (``solver.candidates.bound_controls``: detours that ride a bound the table's grid misses),
     followed by the feedback rule from the next state, replaces the path if it reaches the goal
     admissibly and the path does not, or does so more cheaply. A path that does not reach thus
     leaves the rule at the earliest stage where that reaches.
@@ -216,7 +218,7 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
 
 def alternatives(table: Table, path: Path, count: int) -> list[Path]:
     """The feedback rule's closed loops from ``path``'s start after each of the ``count``
-    cheapest-ranked first controls there (``solver.policy.ranked``) other than the path's own:
+    cheapest-ranked first controls there (``solver.candidates.ranked``) other than the path's own:
     the same start's other basins, as the table sees them (the polish's restarts)."""
     first = table.cfg.stages - len(path.theta_dot)
     start = (path.x[0], path.y[0], path.psi[0], path.phi[0])

@@ -25,13 +25,14 @@ import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import h5py
 import numpy as np
 
 from solver import __version__
-from solver.config import STATE_AXES, Config, ConfigError, parse_config
+from solver.config import STATE_AXES, Config, parse_config
+from solver.errors import ConfigError
 from solver.grid import Grid, control_values, grid_of
 from solver.model import Problem, problem_of
 
@@ -87,6 +88,24 @@ class TableError(Exception):
         self.detail = detail
 
 
+class TableView(NamedTuple):
+    """A table as the compiled search reads it (``Table.view``: ``solver.scoring``,
+    ``solver.policy``)."""
+
+    stages: int
+    exact: bool  # the config's mode is ``exact``
+    nearest: bool  # nearest-node lookups, else multilinear
+    feasibility: np.ndarray  # V, (N, npsi, nphi, nx, ny)
+    cost_to_go: np.ndarray
+    theta_dot: np.ndarray  # the stored controls
+    phi_dot: np.ndarray
+    td_values: np.ndarray  # the control grid
+    pd_values: np.ndarray
+    refine: int  # the config's ``rollout_refine``
+    grid: Grid
+    problem: Problem
+
+
 @dataclass(frozen=True)
 class Table:
     """A solved table: its config, its per-stage arrays and the file's provenance."""
@@ -108,6 +127,25 @@ class Table:
     def controls(self) -> tuple[np.ndarray, np.ndarray]:
         """The control grid's values (theta_dot, phi_dot)."""
         return control_values(self.cfg)
+
+    @cached_property
+    def view(self) -> TableView:
+        """The table as the compiled search reads it."""
+        cfg, arrays = self.cfg, self.arrays
+        return TableView(
+            stages=cfg.stages,
+            exact=cfg.mode == "exact",
+            nearest=cfg.lookup == "nearest",
+            feasibility=arrays.feasibility,
+            cost_to_go=arrays.cost_to_go,
+            theta_dot=arrays.theta_dot,
+            phi_dot=arrays.phi_dot,
+            td_values=self.controls[0],
+            pd_values=self.controls[1],
+            refine=cfg.rollout_refine,
+            grid=self.grid,
+            problem=self.problem,
+        )
 
     def metadata(self) -> dict[str, Any]:
         """The table's description (``info --json`` and ``GET /v1/tables/{name}``:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from solver.config import ConfigError, load_config, parse_config
+from solver.config import load_config, parse_config
+from solver.errors import ConfigError
 from tests.conftest import ROOT, config_text
 
 

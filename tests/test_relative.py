@@ -15,7 +15,8 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from solver.build import build_table
-from solver.config import ConfigError, InputError, parse_config
+from solver.config import parse_config
+from solver.errors import ConfigError, InputError
 from solver.optimum import optimum
 from solver.policy import control_at, reoptimised
 from solver.reference import reference_step

@@ -9,18 +9,12 @@ import numpy as np
 import pytest
 
 from solver.backup import solve
+from solver.candidates import bound_controls, landing_controls, ranked
 from solver.optimum import optimum
-from solver.policy import (
-    _bound_controls,
-    _search_args,
-    bound_controls,
-    control_at,
-    ranked,
-    reoptimise,
-    scores,
-)
+from solver.policy import control_at, reoptimise
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
+from solver.scoring import scores
 from solver.table import StageArrays, Table
 from tests.conftest import RESCUED_START, small_config
 
@@ -174,7 +168,7 @@ def test_bound_controls_land_exactly_on_a_bound(small_exact_table: Table, state:
     """Each of the refined search's bound controls is admissible and puts the next state on a
     bound (eq. 10-11 by the independent reference step); every reachable bound gets some."""
     cfg, table = small_exact_table.cfg, small_exact_table
-    tds, pds = _bound_controls(*state, table.problem, *table.controls)
+    tds, pds = landing_controls(*state, table.problem, *table.controls)
     (td_b, pd_b), hit = cfg.control_bounds, set()
     for td, pd in zip(tds, pds, strict=True):
         assert td_b.lo <= td <= td_b.hi and pd_b.lo <= pd <= pd_b.hi
@@ -242,7 +236,7 @@ def test_random_starts_against_the_optimiser(small_exact_table: Table) -> None:
     ],
 )
 def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str, solver: str) -> None:
-    """The control search (``policy._descend``, the whole grid for nearest-node lookups) finds
+    """The control search (``policy.descend``, the whole grid for nearest-node lookups) finds
     what the whole grid's scores say it costs, and at most random states exactly their minimum;
     at every stage it searches (all but an exact table's last, solved in closed form),
     interpolated tail or not."""
@@ -265,10 +259,8 @@ def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str, sol
             rng.uniform(-1.5, 1.5),
             rng.uniform(-0.5, 0.5),
         )
-        _, total = scores(*_search_args(table, k, state))
-        td, pd, cost, v = reoptimise(
-            *_search_args(table, k, state), arrays.theta_dot, arrays.phi_dot, 1
-        )
+        _, total = scores(table.view, k, *state)
+        td, pd, cost, v = reoptimise(table.view._replace(refine=1), k, *state)
         if not np.isfinite(total).any():
             assert v > 0 and math.isinf(cost)
             continue

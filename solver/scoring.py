@@ -1,0 +1,172 @@
+"""Scoring controls at a true state against a table's next stage: the backup's rule (eq. 3-4,
+level-set feasibility; docs/algorithm.md, "Closed loop"), compiled.
+
+A control's score is (V, total cost): V the largest violation of the next state's bounds and
+of the next stage's level set, the total its stage cost (eq. 19) plus the next stage's
+cost-to-go at the next state; the total is inf where V > 0. The next stage is the exact last
+stage in closed form where ``exact`` mode's stage N-2 allows it (Euler dynamics), the terminal
+penalty at the last stage of ``paper`` mode, and the next stage's table interpolated
+elsewhere. ``solver.policy`` searches these scores; ``solver.candidates`` ranks them.
+
+The kernels take a ``solver.table.TableView`` (``Table.view``): a table's arrays and numbers in
+one argument.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from solver.grid import interpolate, locate, locate_psi, lookup
+from solver.model import (
+    angle_violation,
+    last_stage,
+    position_violation,
+    stage_cost,
+    step,
+    terminal_penalty,
+    violation,
+)
+
+
+@numba.njit(cache=True)
+def evaluate(t, k, x, y, psi, phi, td, pd):
+    """(V, total cost) of control (td, pd) at the true state at stage k (eq. 3;
+    docs/algorithm.md, "exact mode")."""
+    p = t.problem
+    x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
+    v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
+    if k == t.stages - 1:  # paper mode: terminal penalty, no terminal constraint
+        v_tail = -1.0
+        cost_next = terminal_penalty(x1, y1, p)
+    elif t.exact and k == t.stages - 2 and not p.zoh:
+        _, _, cost_next, v_tail = last_stage(x1, y1, psi1, phi1, p)
+    else:
+        v_tail, cost_next = lookup(
+            t.feasibility[k + 1], t.cost_to_go[k + 1], t.grid, x1, y1, psi1, phi1, t.nearest
+        )
+    return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
+
+
+@numba.njit(cache=True, inline="always")
+def per_axis(t, k):
+    """Whether ``evaluate``'s successor at stage k is interpolated from terms of one control
+    axis each (``axis_terms``): under Euler dynamics, where the tail is interpolated, since
+    the next heading depends on theta_dot alone and the displacement is a sum of a theta_dot
+    and a phi_dot term; not under zoh (``evaluate`` scores each control)."""
+    return not (k == t.stages - 1 or t.exact and k == t.stages - 2 or t.problem.zoh)
+
+
+@numba.njit(cache=True, inline="always")
+def axis_terms(t, x, y, psi, phi, td_values, pd_values):
+    """What one control axis alone decides at the true state, once per given value (eq. 10-11,
+    19): per theta_dot the next heading's cell (ip0, ip1, wp) and violation, its share of the
+    displacement and of the stage cost; per phi_dot the same for the pendulum's angle."""
+    g, p, nearest = t.grid, t.problem, t.nearest
+    n_td, n_pd = td_values.size, pd_values.size
+    rdt = p.radius_m * p.dt_s
+    c_phi, s_phi, s_psi, c_psi = math.cos(phi), math.sin(phi), math.sin(psi), math.cos(psi)
+    ip0 = np.empty(n_td, np.int64)
+    ip1 = np.empty(n_td, np.int64)
+    wp = np.empty(n_td)
+    v_td = np.empty(n_td)
+    dx_td = np.empty(n_td)
+    dy_td = np.empty(n_td)
+    l_td = np.empty(n_td)
+    for a in range(n_td):
+        td = td_values[a]
+        psi1 = psi - p.dt_s * td * s_phi
+        ip0[a], ip1[a], wp[a] = locate_psi(psi1, g, nearest)
+        v_td[a] = -math.inf if p.psi_periodic else violation(psi1, p.psi_lo, p.psi_hi)
+        dx_td[a] = -rdt * td * c_phi * s_psi
+        dy_td[a] = rdt * td * c_phi * c_psi
+        l_td[a] = p.dt_s * td * td
+    iq = np.empty(n_pd, np.int64)
+    wq = np.empty(n_pd)
+    v_pd = np.empty(n_pd)
+    dx_pd = np.empty(n_pd)
+    dy_pd = np.empty(n_pd)
+    l_pd = np.empty(n_pd)
+    for b in range(n_pd):
+        pd = pd_values[b]
+        phi1 = phi + p.dt_s * pd
+        iq[b], wq[b] = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
+        v_pd[b] = violation(phi1, p.phi_lo, p.phi_hi)
+        dx_pd[b] = rdt * pd * c_psi
+        dy_pd[b] = rdt * pd * s_psi
+        l_pd[b] = p.dt_s * p.phi_dot_weight * pd * pd
+    return (ip0, ip1, wp, v_td, dx_td, dy_td, l_td), (iq, wq, v_pd, dx_pd, dy_pd, l_pd)
+
+
+@numba.njit(cache=True, inline="always")
+def axis_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms):
+    """(V, total cost) of control (a, b) from ``axis_terms``, the successor interpolated in
+    the next stage's arrays ``v_next``, ``cost_next``; the total is inf where V > 0. (It
+    takes the view's parts, not the view: per control, in the search's innermost loop.)"""
+    ip0, ip1, wp, v_td, dx_td, dy_td, l_td = td_terms
+    iq, wq, v_pd, dx_pd, dy_pd, l_pd = pd_terms
+    x1 = x + (dx_td[a] + dx_pd[b])
+    y1 = y + (dy_td[a] + dy_pd[b])
+    ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
+    iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
+    v_tail, cost_tail = interpolate(
+        v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
+    )
+    v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
+    return v, (l_td[a] + l_pd[b] + cost_tail if v <= 0.0 else math.inf)
+
+
+@numba.njit(cache=True)
+def pair_scores(t, k, x, y, psi, phi, td_of, pd_of):
+    """V and total cost of each control (td_of[i], pd_of[i]) as ``evaluate`` scores it (the
+    total inf where V > 0), arrays (n,); an interpolated tail through their per-axis terms."""
+    n = td_of.size
+    v_of = np.empty(n)
+    total_of = np.full(n, np.inf)
+    if not per_axis(t, k):
+        for i in range(n):
+            v, total = evaluate(t, k, x, y, psi, phi, td_of[i], pd_of[i])
+            v_of[i] = v
+            if v <= 0.0:
+                total_of[i] = total
+        return v_of, total_of
+    v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_of, pd_of)
+    for i in range(n):
+        v_of[i], total_of[i] = axis_control(
+            i, i, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
+        )
+    return v_of, total_of
+
+
+@numba.njit(cache=True)
+def grid_scores(t, k, x, y, psi, phi):
+    """``evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
+    total is inf where V > 0. Where the successor is interpolated, what depends on one control
+    axis is computed once per value (``axis_terms``)."""
+    td_values, pd_values = t.td_values, t.pd_values
+    n_td, n_pd = td_values.size, pd_values.size
+    if not per_axis(t, k):
+        every = np.arange(n_td * n_pd)  # the grid's controls, row-major
+        v, total = pair_scores(
+            t, k, x, y, psi, phi, td_values[every // n_pd], pd_values[every % n_pd]
+        )
+        return v.reshape((n_td, n_pd)), total.reshape((n_td, n_pd))
+    v_of = np.empty((n_td, n_pd))
+    total_of = np.empty((n_td, n_pd))
+    v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_values, pd_values)
+    for a in range(n_td):
+        for b in range(n_pd):
+            v_of[a, b], total_of[a, b] = axis_control(
+                a, b, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
+            )
+    return v_of, total_of
+
+
+@numba.njit(cache=True, nogil=True)
+def scores(t, k, x, y, psi, phi):
+    """``grid_scores``, callable from Python: (V, total cost) of every grid control."""
+    return grid_scores(t, k, x, y, psi, phi)
