@@ -18,7 +18,8 @@ from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
 from app.settings import Settings
-from solver.config import STATE_AXES, InputError
+from solver.config import STATE_AXES
+from solver.errors import InputError
 from solver.policy import Control
 from solver.relative import Goal, control_toward
 from solver.table import Table

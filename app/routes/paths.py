@@ -9,7 +9,7 @@ from app import schemas
 from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
-from solver.config import InputError
+from solver.errors import InputError
 from solver.relative import plan
 from solver.rollout import improvable, improved
 
