@@ -10,7 +10,8 @@ over the starts the table deems feasible: the share that converged to a point wi
 every constraint, the median and p90 time per polish, the median iterations, and the cost
 against the best of them at the same start (median and p90 excess, and how often it is within
 1e-6 of the best). IPOPT's program is CasADi's own expressions of ``solver.model.step``'s
-Python source (numpy's sin and cos on CasADi symbols), differentiated by CasADi.
+Python source and that of the compiled functions it calls (numpy's sin and cos on CasADi
+symbols), differentiated by CasADi.
 """
 
 from __future__ import annotations
@@ -18,11 +19,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
+import types
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from solver.model import Problem, step
+import solver.model
+from solver.model import Problem
 from solver.polish import polish
 from solver.rollout import rollout
 from solver.shooting import bounds, derivatives, evaluate
@@ -38,6 +42,16 @@ IPOPT_OPTIONS = {
 }  # fmt: skip
 
 
+def _python_step() -> Callable[..., Any]:
+    """``solver.model.step`` as plain Python: the source of each compiled function of the
+    module, calling one another's plain versions (so that CasADi's symbols flow through)."""
+    namespace = dict(vars(solver.model))
+    for name, value in vars(solver.model).items():
+        if hasattr(value, "py_func"):  # a numba dispatcher
+            namespace[name] = types.FunctionType(value.py_func.__code__, namespace, name)
+    return namespace["step"]  # type: ignore[no-any-return]
+
+
 def _ipopt(p: Problem, n: int) -> Any:
     """IPOPT on the polish's program, built by CasADi from ``step``'s Python source."""
     import casadi as ca
@@ -45,12 +59,13 @@ def _ipopt(p: Problem, n: int) -> Any:
     with contextlib.suppress(AttributeError):  # numpy's sin and cos on CasADi symbols
         ca.GlobalOptions.setNumpyMode(-1)
     z, start = ca.SX.sym("u", 2 * n), ca.SX.sym("start", 4)
+    step = _python_step()
     state: Any = tuple(start[i] for i in range(4))
     rows: list[Any] = []
     cost: Any = 0
     for k in range(n):
         td, pd = z[2 * k], z[2 * k + 1]
-        state = step.py_func(*state, td, pd, p)
+        state = step(*state, td, pd, p)
         cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
         rows += [state[a] for a in ((0, 1, 3) if p.psi_periodic else (0, 1, 2, 3))]
     rows += [state[0] - p.goal_x_m, state[1] - p.goal_y_m]

@@ -43,8 +43,11 @@ from solver.model import (
     Problem,
     angle_violation,
     control_violation,
+    euler_landing,
     last_stage,
+    pendulum_share,
     problem_of,
+    shaft_share,
     stage_cost,
     step,
     violation,
@@ -666,17 +669,16 @@ def _accumulate_analytic(
     best_v, best_cost, best_u, least_u, v_row, total_row,
 ):  # fmt: skip
     """One control at every node of a cell, the next stage in closed form: per row, V and
-    the cost (``solver.model.last_stage``'s arithmetic, with the next angles' trigonometry
-    given), then the least-violating keep, then, in a row with a feasible node, the cheapest
-    keep; three loops, each vectorised."""
+    the cost (``solver.model.last_stage``'s arithmetic: ``euler_landing`` and the shares of
+    eq. 10-11, with the next angles' trigonometry given), then the least-violating keep,
+    then, in a row with a feasible node, the cheapest keep; three loops, each vectorised."""
     for i in range(best_v.shape[0]):
         v_x = row_v[i]
         gx = to_goal_x[i]
         for j in range(best_v.shape[1]):
-            td2 = (-s_psi * gx + c_psi * to_goal_y[j]) / c_phi
-            pd2 = c_psi * gx + s_psi * to_goal_y[j]
-            psi2 = psi1 - p.dt_s * td2 * s_phi
-            phi2 = phi1 + p.dt_s * pd2
+            td2, pd2 = euler_landing(gx, to_goal_y[j], s_psi, c_psi, c_phi)
+            psi2 = psi1 + shaft_share(td2, s_psi, c_psi, s_phi, c_phi, p)[2]
+            phi2 = phi1 + pendulum_share(pd2, s_psi, c_psi, p)[2]
             v_tail = max(control_violation(td2, pd2, p), angle_violation(psi2, phi2, p))
             v_row[j] = max(max(v_x, vy[j]), v_tail)
             total_row[j] = cost_here + stage_cost(td2, pd2, p)

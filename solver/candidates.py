@@ -12,6 +12,7 @@ import math
 import numba
 import numpy as np
 
+from solver.model import pendulum_share, shaft_share
 from solver.scoring import scores
 from solver.table import Table
 
@@ -44,10 +45,11 @@ def patch(td0, pd0, td_values, pd_values, refine):
 
 @numba.njit(cache=True)
 def landing_controls(x, y, psi, phi, p, td_values, pd_values):
-    """Controls that put the next state exactly on a bound (eq. 10-11 solved for one control):
-    phi on each of its bounds (with each grid theta_dot); on a workspace table x or y on each
-    side of the box (for each grid theta_dot, the phi_dot that does it) and psi on each of its
-    bounds (for each grid phi_dot). Only those within the control bounds; as (td, pd) arrays.
+    """Controls that put the next state exactly on a bound (eq. 10-11 solved for one control,
+    from ``solver.model``'s shares): phi on each of its bounds (with each grid theta_dot); on
+    a workspace table x or y on each side of the box (for each grid theta_dot, the phi_dot
+    that does it) and psi on each of its bounds (for each grid phi_dot). Only those within
+    the control bounds; as (td, pd) arrays.
 
     Optimal paths ride the bounds they press against (the pendulum's angle, the box's sides
     near a corner goal); a grid of controls lands on a bound by accident only. The box and
@@ -57,10 +59,12 @@ def landing_controls(x, y, psi, phi, p, td_values, pd_values):
     out_td = np.empty(6 * n_td + 2 * n_pd)
     out_pd = np.empty(6 * n_td + 2 * n_pd)
     n = 0
-    rdt = p.radius_m * p.dt_s
     c_phi, s_phi, s_psi, c_psi = math.cos(phi), math.sin(phi), math.sin(psi), math.cos(psi)
+    # each share is linear in its control: the share of a unit rate is its coefficient
+    x_per_pd, y_per_pd, phi_per_pd = pendulum_share(1.0, s_psi, c_psi, p)
+    _, _, psi_per_td = shaft_share(1.0, s_psi, c_psi, s_phi, c_phi, p)
     for bound in (p.phi_lo, p.phi_hi):
-        pd = (bound - phi) / p.dt_s
+        pd = (bound - phi) / phi_per_pd
         if p.phi_dot_lo <= pd <= p.phi_dot_hi:
             for a in range(n_td):
                 out_td[n], out_pd[n] = td_values[a], pd
@@ -68,26 +72,27 @@ def landing_controls(x, y, psi, phi, p, td_values, pd_values):
     if not p.psi_periodic:
         for a in range(n_td):
             td = td_values[a]
+            dx_td, dy_td, _ = shaft_share(td, s_psi, c_psi, s_phi, c_phi, p)
             for bound, along_x in (
                 (p.x_lo, True),
                 (p.x_hi, True),
                 (p.y_lo, False),
                 (p.y_hi, False),
             ):
-                if along_x:  # x' = x + rdt*(-td*cos(phi)*sin(psi) + pd*cos(psi))
+                if along_x:  # x' = x + dx_td + pd*x_per_pd
                     if abs(c_psi) < 1e-12:
                         continue
-                    pd = ((bound - x) / rdt + td * c_phi * s_psi) / c_psi
-                else:  # y' = y + rdt*(td*cos(phi)*cos(psi) + pd*sin(psi))
+                    pd = (bound - x - dx_td) / x_per_pd
+                else:  # y' = y + dy_td + pd*y_per_pd
                     if abs(s_psi) < 1e-12:
                         continue
-                    pd = ((bound - y) / rdt - td * c_phi * c_psi) / s_psi
+                    pd = (bound - y - dy_td) / y_per_pd
                 if p.phi_dot_lo <= pd <= p.phi_dot_hi:
                     out_td[n], out_pd[n] = td, pd
                     n += 1
         if abs(s_phi) > 1e-12:
-            for bound in (p.psi_lo, p.psi_hi):  # psi' = psi - dt*td*sin(phi)
-                td = (psi - bound) / (p.dt_s * s_phi)
+            for bound in (p.psi_lo, p.psi_hi):  # psi' = psi + td*psi_per_td
+                td = (bound - psi) / psi_per_td
                 if p.theta_dot_lo <= td <= p.theta_dot_hi:
                     for b in range(n_pd):
                         out_td[n], out_pd[n] = td, pd_values[b]

@@ -25,10 +25,12 @@ Stage cost ``L = dt*(theta_dot^2 + w*phi_dot^2)`` with ``w = (gear_pendulum/gear
 (eq. 14-15, 19); motor speeds ``omega = gear * rate`` (eq. 13), so the energy is
 ``gear_shaft^2 * J``.
 
-Every function here is compiled by numba and shared by the backup kernel, all rollouts and
-the polish: this is the one implementation of the dynamics. ``step`` is analytic in its
-arguments and has no branch on their values, so the polish differentiates it exactly by
-complex steps (``solver.shooting``).
+Every function here is compiled by numba and shared by the backup kernel, the control search,
+all rollouts and the polish: this is the one implementation of the dynamics. An Euler stage
+is the sum of one share per control (``shaft_share``, ``pendulum_share``), from which the
+search scores a whole control grid and the backup's closed form evaluates its landings.
+``step`` is analytic in its arguments and has no branch on their values, so the polish
+differentiates it exactly by complex steps (``solver.shooting``).
 """
 
 from __future__ import annotations
@@ -122,17 +124,14 @@ def step(x, y, psi, phi, theta_dot, phi_dot, p):
     """One stage of the table's dynamics (module docstring): the next state. The same source
     runs compiled on floats and on complex numbers (the polish's derivatives by complex steps,
     ``solver.shooting``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
-    numpy's sin and cos, no call and no branch on the values."""
-    if not p.zoh:  # eq. 10-11
-        rdt = p.radius_m * p.dt_s
-        c_phi = np.cos(phi)
+    numpy's sin and cos, no branch on the values, calls only to this module's functions of
+    that kind."""
+    if not p.zoh:  # eq. 10-11: the sum of the two controls' shares
         s_psi = np.sin(psi)
         c_psi = np.cos(psi)
-        x1 = x + rdt * (-theta_dot * c_phi * s_psi + phi_dot * c_psi)
-        y1 = y + rdt * (theta_dot * c_phi * c_psi + phi_dot * s_psi)
-        psi1 = psi - p.dt_s * theta_dot * np.sin(phi)
-        phi1 = phi + p.dt_s * phi_dot
-        return x1, y1, psi1, phi1
+        dx_td, dy_td, dpsi = shaft_share(theta_dot, s_psi, c_psi, np.sin(phi), np.cos(phi), p)
+        dx_pd, dy_pd, dphi = pendulum_share(phi_dot, s_psi, c_psi, p)
+        return x + (dx_td + dx_pd), y + (dy_td + dy_pd), psi + dpsi, phi + dphi
     # the zero-order hold, piece by piece: on a piece of length h from (psi_m, phi_m),
     # psi(t) = psi_m - theta_dot*t*sin(phi_m + phi_dot*t/2)*sinc(phi_dot*t/2), t in [0, h],
     # at the quadrature's nodes and at the piece's end
@@ -160,6 +159,27 @@ def step(x, y, psi, phi, theta_dot, phi_dot, p):
         y1 = y1 + p.radius_m * h * dy
         psi1, phi1 = psi_t, phi_t
     return x1, y1, psi1, phi1
+
+
+@numba.njit(cache=True, inline="always")
+def shaft_share(theta_dot, s_psi, c_psi, s_phi, c_phi, p):
+    """theta_dot's share of an Euler stage (eq. 10-11) from angles given by their sines and
+    cosines: ``(dx, dy, dpsi)``. The stage moves the state by the sum of this and
+    ``pendulum_share``: the next heading depends on theta_dot alone, the displacement is a
+    sum of one term per control (the search scores whole control grids from these shares)."""
+    rdt = p.radius_m * p.dt_s
+    return (
+        -rdt * theta_dot * c_phi * s_psi,
+        rdt * theta_dot * c_phi * c_psi,
+        -p.dt_s * theta_dot * s_phi,
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def pendulum_share(phi_dot, s_psi, c_psi, p):
+    """phi_dot's share of an Euler stage (eq. 10-11): ``(dx, dy, dphi)``."""
+    rdt = p.radius_m * p.dt_s
+    return rdt * phi_dot * c_psi, rdt * phi_dot * s_psi, p.dt_s * phi_dot
 
 
 @numba.njit(cache=True, inline="always")
@@ -213,21 +233,24 @@ def exact_last_control(x, y, psi, phi, p):
     rdt = p.radius_m * p.dt_s
     dx = (p.goal_x_m - x) / rdt
     dy = (p.goal_y_m - y) / rdt
-    theta_dot, phi_dot = _euler_landing(dx, dy, psi, phi)
+    theta_dot, phi_dot = euler_landing(dx, dy, math.sin(psi), math.cos(psi), math.cos(phi))
     if not p.zoh:
         return theta_dot, phi_dot, True
     for _ in range(MIDPOINT_PASSES):  # the same at the stage's mid-point angles: a closer start
         psi_mid = psi - 0.5 * p.dt_s * theta_dot * math.sin(phi + 0.25 * p.dt_s * phi_dot)
-        theta_dot, phi_dot = _euler_landing(dx, dy, psi_mid, phi + 0.5 * p.dt_s * phi_dot)
+        phi_mid = phi + 0.5 * p.dt_s * phi_dot
+        theta_dot, phi_dot = euler_landing(
+            dx, dy, math.sin(psi_mid), math.cos(psi_mid), math.cos(phi_mid)
+        )
     return _land(x, y, psi, phi, theta_dot, phi_dot, p)
 
 
 @numba.njit(cache=True, inline="always")
-def _euler_landing(dx, dy, psi, phi):
-    """``M(psi, phi)^-1 [dx, dy]`` (``exact_last_control``)."""
-    s_psi = math.sin(psi)
-    c_psi = math.cos(psi)
-    return (-s_psi * dx + c_psi * dy) / math.cos(phi), c_psi * dx + s_psi * dy
+def euler_landing(dx, dy, s_psi, c_psi, c_phi):
+    """``M(psi, phi)^-1 [dx, dy]`` (``exact_last_control``), from the angles' sines and
+    cosines: the control whose shares (``shaft_share`` + ``pendulum_share``) displace the
+    state by ``rho*dt*[dx, dy]``."""
+    return (-s_psi * dx + c_psi * dy) / c_phi, c_psi * dx + s_psi * dy
 
 
 # Newton's method for the zoh landing (``_land``): its start's mid-point passes, the landing

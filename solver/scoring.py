@@ -23,7 +23,9 @@ from solver.grid import interpolate, locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
     last_stage,
+    pendulum_share,
     position_violation,
+    shaft_share,
     stage_cost,
     step,
     terminal_penalty,
@@ -62,11 +64,11 @@ def per_axis(t, k):
 @numba.njit(cache=True, inline="always")
 def axis_terms(t, x, y, psi, phi, td_values, pd_values):
     """What one control axis alone decides at the true state, once per given value (eq. 10-11,
-    19): per theta_dot the next heading's cell (ip0, ip1, wp) and violation, its share of the
-    displacement and of the stage cost; per phi_dot the same for the pendulum's angle."""
+    19; ``solver.model.shaft_share``, ``pendulum_share``): per theta_dot the next heading's
+    cell (ip0, ip1, wp) and violation, its share of the displacement and of the stage cost;
+    per phi_dot the same for the pendulum's angle."""
     g, p, nearest = t.grid, t.problem, t.nearest
     n_td, n_pd = td_values.size, pd_values.size
-    rdt = p.radius_m * p.dt_s
     c_phi, s_phi, s_psi, c_psi = math.cos(phi), math.sin(phi), math.sin(psi), math.cos(psi)
     ip0 = np.empty(n_td, np.int64)
     ip1 = np.empty(n_td, np.int64)
@@ -77,12 +79,11 @@ def axis_terms(t, x, y, psi, phi, td_values, pd_values):
     l_td = np.empty(n_td)
     for a in range(n_td):
         td = td_values[a]
-        psi1 = psi - p.dt_s * td * s_phi
+        dx_td[a], dy_td[a], dpsi = shaft_share(td, s_psi, c_psi, s_phi, c_phi, p)
+        psi1 = psi + dpsi
         ip0[a], ip1[a], wp[a] = locate_psi(psi1, g, nearest)
         v_td[a] = -math.inf if p.psi_periodic else violation(psi1, p.psi_lo, p.psi_hi)
-        dx_td[a] = -rdt * td * c_phi * s_psi
-        dy_td[a] = rdt * td * c_phi * c_psi
-        l_td[a] = p.dt_s * td * td
+        l_td[a] = stage_cost(td, 0.0, p)
     iq = np.empty(n_pd, np.int64)
     wq = np.empty(n_pd)
     v_pd = np.empty(n_pd)
@@ -91,12 +92,11 @@ def axis_terms(t, x, y, psi, phi, td_values, pd_values):
     l_pd = np.empty(n_pd)
     for b in range(n_pd):
         pd = pd_values[b]
-        phi1 = phi + p.dt_s * pd
+        dx_pd[b], dy_pd[b], dphi = pendulum_share(pd, s_psi, c_psi, p)
+        phi1 = phi + dphi
         iq[b], wq[b] = locate(phi1, g.phi0, g.hphi, g.nphi, nearest)
         v_pd[b] = violation(phi1, p.phi_lo, p.phi_hi)
-        dx_pd[b] = rdt * pd * c_psi
-        dy_pd[b] = rdt * pd * s_psi
-        l_pd[b] = p.dt_s * p.phi_dot_weight * pd * pd
+        l_pd[b] = stage_cost(0.0, pd, p)
     return (ip0, ip1, wp, v_td, dx_td, dy_td, l_td), (iq, wq, v_pd, dx_pd, dy_pd, l_pd)
 
 
