@@ -11,7 +11,9 @@ that have a feasible grid control, prints:
 - the median time per call from Python of the search alone, of the whole-grid scoring
   (``scores``: the grid part of the search before the local one), their ratio, and of the
   full search with the table's ``rollout_refine`` (the control endpoint's and the closed
-  loop's), at the state of ``benchmarks/service.py`` and over the random states.
+  loop's), at the state of ``benchmarks/service.py`` and over the random states; at that
+  state, the part of a call that is numba's dispatch of the arguments (a kernel that does
+  nothing with them).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numba
 import numpy as np
 
 from solver.policy import reoptimise
@@ -62,6 +65,16 @@ def _search(t: TableView, stage: int, state: tuple[float, ...]) -> Any:
 
 def _scores(t: TableView, stage: int, state: tuple[float, ...]) -> Any:
     return scores(t, stage, *state)
+
+
+@numba.njit(nogil=True)
+def _nothing(t, k, x, y, psi, phi):  # type: ignore[no-untyped-def]
+    """A kernel that does nothing with the search's arguments: numba's dispatch alone."""
+    return k
+
+
+def _dispatch(t: TableView, stage: int, state: tuple[float, ...]) -> Any:
+    return _nothing(t, stage, *state)
 
 
 def measure(table: Table, states: int, rng: np.random.Generator) -> None:
@@ -129,10 +142,11 @@ def main() -> None:
             search = _median_us(_search, t._replace(refine=1), 0, SERVICE_STATE)
             grid = _median_us(_scores, t, 0, SERVICE_STATE)
             refined = _median_us(_search, t, 0, SERVICE_STATE)
+            dispatch = _median_us(_dispatch, t, 0, SERVICE_STATE)
             print(
                 f"  at {SERVICE_STATE}, stage 0: search {search:.1f} us, whole-grid scoring "
                 f"{grid:.1f} us (x{grid / search:.1f}); with refine {cfg.rollout_refine} "
-                f"{refined:.1f} us"
+                f"{refined:.1f} us; of a call, numba's dispatch of the arguments {dispatch:.1f} us"
             )
         measure(table, args.states, np.random.default_rng(args.seed))
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -57,6 +58,24 @@ from solver.table import TABLE_DTYPE, StageArrays
 ProgressCallback = Callable[[int, int], None]
 
 
+class Stage(NamedTuple):
+    """One stage's results, each (npsi, nphi, nx, ny) float32: what a backup writes."""
+
+    v: np.ndarray
+    cost: np.ndarray
+    theta_dot: np.ndarray
+    phi_dot: np.ndarray
+
+
+class NextStage(NamedTuple):
+    """What a backup reads of stage k + 1, each (npsi, nphi, nx, ny) float32: V, the feasible
+    nodes' weight (1 where V <= 0, else 0) and the cost-to-go masked to them (0 elsewhere)."""
+
+    v: np.ndarray
+    feasible: np.ndarray
+    masked_cost: np.ndarray
+
+
 def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = None) -> float:
     """Fill ``out`` by backward recursion; return the wall time of the backup in seconds.
 
@@ -66,36 +85,22 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
     compile_kernels(cfg)
     g, p = grid_of(cfg), problem_of(cfg)
     td, pd = control_values(cfg)
-    out = StageArrays(
-        *(np.asarray(a) for a in (out.cost_to_go, out.feasibility, out.theta_dot, out.phi_dot))
-    )
+    arrays = [np.asarray(a) for a in (out.feasibility, out.cost_to_go, out.theta_dot, out.phi_dot)]
+
+    def stage(k: int) -> Stage:
+        return Stage(*(a[k] for a in arrays))
+
     n = cfg.stages
     nearest = cfg.lookup == "nearest"
     start = time.perf_counter()
     if cfg.mode == "exact":
-        _last_stage_nodes(
-            g,
-            p,
-            out.feasibility[n - 1],
-            out.cost_to_go[n - 1],
-            out.theta_dot[n - 1],
-            out.phi_dot[n - 1],
-        )
+        _last_stage_nodes(g, p, stage(n - 1))
         if progress:
             progress(1, n)
         first_interpolated = n - 2
         if cfg.dynamics != "zoh":  # stage N-2 with the closed form at the true next state
             first_interpolated = n - 3
-            backup_before_last(
-                g,
-                p,
-                td,
-                pd,
-                out.feasibility[n - 2],
-                out.cost_to_go[n - 2],
-                out.theta_dot[n - 2],
-                out.phi_dot[n - 2],
-            )
+            backup_before_last(g, p, td, pd, stage(n - 2))
             if progress:
                 progress(2, n)
     else:
@@ -104,23 +109,13 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
         if k == n - 1:  # paper mode's terminal penalty
             v_next, cost_next = _terminal_arrays(cfg, g, p)
         else:
-            v_next, cost_next = out.feasibility[k + 1], out.cost_to_go[k + 1]
-        feasible_next = (v_next <= 0).astype(TABLE_DTYPE)
-        masked_cost_next = np.where(v_next <= 0, cost_next, 0).astype(TABLE_DTYPE)
-        backup_stage(
-            v_next,
-            feasible_next,
-            masked_cost_next,
-            g,
-            p,
-            td,
-            pd,
-            nearest,
-            out.feasibility[k],
-            out.cost_to_go[k],
-            out.theta_dot[k],
-            out.phi_dot[k],
+            v_next, cost_next = stage(k + 1).v, stage(k + 1).cost
+        next_stage = NextStage(
+            v=v_next,
+            feasible=(v_next <= 0).astype(TABLE_DTYPE),
+            masked_cost=np.where(v_next <= 0, cost_next, 0).astype(TABLE_DTYPE),
         )
+        backup_stage(next_stage, g, p, td, pd, nearest, stage(k))
         if progress:
             progress(n - k, n)
     return time.perf_counter() - start
@@ -133,9 +128,10 @@ def compile_kernels(cfg: Config) -> float:
     tiny = np.zeros((2, 2, 2, 2), TABLE_DTYPE)
     g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, False), problem_of(cfg)
     td, pd = control_values(cfg)
-    _last_stage_nodes(g, p, tiny, tiny, tiny, tiny)
-    _backup_interpolated(tiny, tiny, tiny, g, p, td, pd, False, tiny, tiny, tiny, tiny)
-    _backup_analytic(g, p, td, pd, tiny, tiny, tiny, tiny)
+    out = Stage(tiny, tiny, tiny, tiny)
+    _last_stage_nodes(g, p, out)
+    _backup_interpolated(NextStage(tiny, tiny, tiny), g, p, td, pd, False, out)
+    _backup_analytic(g, p, td, pd, out)
     return time.perf_counter() - start
 
 
@@ -151,66 +147,33 @@ def _terminal_arrays(cfg: Config, g: Grid, p: Problem) -> tuple[np.ndarray, np.n
 
 
 def backup_stage(
-    v_next: np.ndarray,
-    feasible_next: np.ndarray,
-    masked_cost_next: np.ndarray,
+    next_stage: NextStage,
     g: Grid,
     p: Problem,
     td_values: np.ndarray,
     pd_values: np.ndarray,
     nearest: bool,
-    out_v: np.ndarray,
-    out_cost: np.ndarray,
-    out_td: np.ndarray,
-    out_pd: np.ndarray,
+    out: Stage,
 ) -> None:
     """One stage of the backward recursion from the next stage's arrays (module docstring),
     all nodes in parallel, after checking the arrays: float32, C-contiguous, stage-shaped
     ``(npsi, nphi, nx, ny)`` (controls float64)."""
-    _check_arrays(
-        g,
-        td_values,
-        pd_values,
-        v_next=v_next,
-        feasible_next=feasible_next,
-        masked_cost_next=masked_cost_next,
-        out_v=out_v,
-        out_cost=out_cost,
-        out_td=out_td,
-        out_pd=out_pd,
-    )
-    _backup_interpolated(
-        v_next,
-        feasible_next,
-        masked_cost_next,
-        g,
-        p,
-        td_values,
-        pd_values,
-        bool(nearest),
-        out_v,
-        out_cost,
-        out_td,
-        out_pd,
-    )
+    _check_arrays(g, td_values, pd_values, **_named("next_", next_stage), **_named("out_", out))
+    _backup_interpolated(next_stage, g, p, td_values, pd_values, bool(nearest), out)
 
 
 def backup_before_last(
-    g: Grid,
-    p: Problem,
-    td_values: np.ndarray,
-    pd_values: np.ndarray,
-    out_v: np.ndarray,
-    out_cost: np.ndarray,
-    out_td: np.ndarray,
-    out_pd: np.ndarray,
+    g: Grid, p: Problem, td_values: np.ndarray, pd_values: np.ndarray, out: Stage
 ) -> None:
     """Exact mode's stage N-2 under Euler dynamics: the next stage is the exact last stage,
     evaluated in closed form at the true next state (``_backup_analytic``); the arrays
     checked as by ``backup_stage``."""
-    outputs = {"out_v": out_v, "out_cost": out_cost, "out_td": out_td, "out_pd": out_pd}
-    _check_arrays(g, td_values, pd_values, **outputs)
-    _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd)
+    _check_arrays(g, td_values, pd_values, **_named("out_", out))
+    _backup_analytic(g, p, td_values, pd_values, out)
+
+
+def _named(prefix: str, arrays: Stage | NextStage) -> dict[str, np.ndarray]:
+    return {prefix + name: array for name, array in arrays._asdict().items()}
 
 
 def _check_arrays(
@@ -227,9 +190,15 @@ def _check_arrays(
             raise TypeError(f"{name} must be a 1-D float64 array")
 
 
+# PARALLEL_BODIES: numba (0.68) loses writes made through a NamedTuple's array fields inside
+# a ``prange`` body, and NamedTuples of arrays built in one read out of bounds; so a parallel
+# loop's body unpacks its arrays before the loop or calls a function that does the work.
+
+
 @numba.njit(cache=True, parallel=True)
-def _last_stage_nodes(g, p, out_v, out_cost, out_td, out_pd):
+def _last_stage_nodes(g, p, out):
     """Exact stage N-1 at every node (``solver.model.last_stage``)."""
+    out_v, out_cost, out_td, out_pd = out  # (see ``PARALLEL_BODIES``)
     for ip in numba.prange(g.npsi):
         psi = g.psi0 + ip * g.hpsi
         for iq in range(g.nphi):
@@ -271,21 +240,63 @@ def _y_padding(g, p, td_values, pd_values):
     return int(p.radius_m * p.dt_s * (td_max + pd_max) / g.hy) + 2
 
 
+class Keeps(NamedTuple):
+    """A cell's running choice per node (nx, nyv) float32: the least V seen and its control,
+    the cheapest feasible total and its control (controls as grid indices, -1 for none)."""
+
+    least_v: np.ndarray
+    least_u: np.ndarray
+    best_cost: np.ndarray
+    best_u: np.ndarray
+
+
+class Layout(NamedTuple):
+    """Where the blended next stage lies in ``q`` (``_blend_psi``): a third of ``volume``
+    floats per array, ``plane`` per phi' plane, ``nyp`` per row, of which ``pad`` columns of
+    padding before the row; ``left`` and ``right`` edge columns filled for this theta_dot."""
+
+    volume: int
+    plane: int
+    nyp: int
+    pad: int
+    left: int
+    right: int
+
+
+class Successor(NamedTuple):
+    """The next angles' cell of a control: heading nodes jp0, jp1 (weight wp on jp1),
+    pendulum nodes jq, jq + 1 (weight wq on jq + 1)."""
+
+    jp0: int
+    jp1: int
+    wp: float
+    jq: int
+    wq: float
+
+
+class Rows(NamedTuple):
+    """Per output row i (x) of a cell, for one control: the first source row's offset in
+    ``q``, the 8 weights, the row's own violation (x and the angles), the tolerance within
+    which its float32 V is settled in float64, and the next x's cell (i0, weight a)."""
+
+    start: np.ndarray
+    weights: np.ndarray
+    v: np.ndarray
+    tol: np.ndarray
+    i0: np.ndarray
+    a: np.ndarray
+
+
+class Columns(NamedTuple):
+    """Per output column j (y), for one control: the next y's violation and cell (iy0, wy)."""
+
+    v: np.ndarray
+    iy0: np.ndarray
+    wy: np.ndarray
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
-def _backup_interpolated(
-    v_next,
-    feasible_next,
-    masked_cost_next,
-    g,
-    p,
-    td_values,
-    pd_values,
-    nearest,
-    out_v,
-    out_cost,
-    out_td,
-    out_pd,
-):
+def _backup_interpolated(next_stage, g, p, td_values, pd_values, nearest, out):
     """A stage whose next stage is interpolated (module docstring).
 
     Per cell (psi, phi) and heading rate theta_dot, the next heading psi' is fixed: the two
@@ -297,7 +308,7 @@ def _backup_interpolated(
     reads node by node.
     """
     nx, ny, nphi = g.nx, g.ny, g.nphi
-    npd = pd_values.size
+    v_next = next_stage.v
     pad = _y_padding(g, p, td_values, pd_values)
     nyv = -(-ny // LANES) * LANES
     nyp = pad + nyv + pad + 1
@@ -308,188 +319,202 @@ def _backup_interpolated(
         for jq in range(nphi):
             for i in range(nx):
                 row_max[jp, jq, i] = np.abs(v_next[jp, jq, i]).max()
+    layout = Layout(volume=volume, plane=plane, nyp=nyp, pad=pad, left=0, right=0)
     for cell in numba.prange(g.npsi * nphi):
-        ip = cell // nphi
-        iq = cell % nphi
-        psi = g.psi0 + ip * g.hpsi
-        phi = g.phi0 + iq * g.hphi
-        q = np.zeros(3 * volume, SCALAR)
-        jq_of = np.empty(npd, np.int64)
-        wq_of = np.empty(npd)
-        for ipd in range(npd):
-            _, _, _, phi1 = step(0.0, 0.0, psi, phi, td_values[0], pd_values[ipd], p)
-            jq_of[ipd], wq_of[ipd] = locate(phi1, g.phi0, g.hphi, nphi, nearest)
-        q_lo, q_hi = jq_of.min(), jq_of.max() + 1
-        vy = np.full(nyv, np.inf, SCALAR)  # the padding lanes are never feasible
-        iy0 = np.empty(ny, np.int64)
-        wy = np.empty(ny)
-        row_start = np.empty(nx, np.int64)
-        row_i0 = np.empty(nx, np.int64)
-        row_a = np.empty(nx)
-        row_weights = np.empty((nx, 8), SCALAR)
-        row_v = np.empty(nx, SCALAR)
-        row_tol = np.empty(nx, SCALAR)
-        blended = np.full((nphi, nx), -1.0, SCALAR)  # zoh: the control whose rows q holds
-        best_v = np.full((nx, nyv), np.inf, SCALAR)
-        best_cost = np.full((nx, nyv), np.inf, SCALAR)
-        best_u = np.full((nx, nyv), -1.0, SCALAR)
-        least_u = np.full((nx, nyv), -1.0, SCALAR)
-        v_row = np.empty(nyv, SCALAR)
-        for itd in range(td_values.size):
-            td = td_values[itd]
-            _, _, psi1, _ = step(0.0, 0.0, psi, phi, td, pd_values[0], p)
-            jp0, jp1, wp = locate_psi(psi1, g, nearest)  # psi' of every phi_dot under Euler
-            # the edge columns this theta_dot's y shifts read
-            oy_lo, oy_hi = 0, -1
-            for ipd in range(npd):
-                _, dy, _, _ = step(0.0, 0.0, psi, phi, td, pd_values[ipd], p)
-                oy = int(math.floor(dy / g.hy))
-                oy_lo, oy_hi = min(oy_lo, oy), max(oy_hi, oy)
-            left = min(-oy_lo, pad)
-            right = min(oy_hi + 1, nyp - pad - ny)
-            if not p.zoh:
-                _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad,
-                       nyp, left, right, q, volume)  # fmt: skip
-            for ipd in range(npd):
-                pd = pd_values[ipd]
-                dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
-                v_angles = angle_violation(psi1, phi1, p)
-                jq, wq = jq_of[ipd], wq_of[ipd]
-                if p.zoh:  # this control's psi', for the two phi' planes it reads: V's
-                    # rows now, the others' as ``_accumulate`` needs them (``blended``)
-                    jp0, jp1, wp = locate_psi(psi1, g, nearest)
-                    _blend_psi(v_next, jp0, jp1, wp, jq, jq + 1, pad, nyp, left, right, q, 0)
-                # the y shift as one offset and weight for the whole row, checked against
-                # the per-node lookup (clamped at the edges, where the padding repeats them)
-                s = dy / g.hy
-                oy = int(math.floor(s))
-                b = s - oy
-                if nearest:
-                    b = 1.0 if b >= 0.5 else 0.0
-                uniform = -left <= oy < min(right, pad)
-                for j in range(ny):
-                    y1 = g.y0 + j * g.hy + dy
-                    vy[j] = _narrow(violation(y1, p.y_lo, p.y_hi))
-                    iy0[j], wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
-                    shifted = min(max(j + oy + b, 0.0), ny - 1.0)
-                    if abs(shifted - (iy0[j] + wy[j])) > 1e-9:
-                        uniform = False
-                w0 = (1.0 - wq) * (1.0 - b)
-                w1 = (1.0 - wq) * b
-                w2 = wq * (1.0 - b)
-                w3 = wq * b
-                for i in range(nx):
-                    x1 = g.x0 + i * g.hx + dx
-                    row_v[i] = _narrow(max(v_angles, violation(x1, p.x_lo, p.x_hi)))
-                    i0, a = locate(x1, g.x0, g.hx, nx, nearest)
-                    row_i0[i], row_a[i] = i0, a
-                    row_start[i] = jq * plane + i0 * nyp + pad
-                    a0 = 1.0 - a
-                    weights = (a0 * w0, a0 * w1, a0 * w2, a0 * w3, a * w0, a * w1, a * w2, a * w3)
-                    for k in range(8):
-                        row_weights[i, k] = weights[k]
-                    largest = 0.0
-                    for jp in (jp0, jp1):
-                        for c in range(2):
-                            for r in range(2):
-                                largest = max(largest, row_max[jp, jq + c, i0 + r])
-                    row_tol[i] = BORDER * largest
-                cost_here = stage_cost(td, pd, p)
-                u = SCALAR(itd * npd + ipd)
-                if uniform:
-                    _accumulate(
-                        q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy,
-                        SCALAR(cost_here), u, best_v, best_cost, best_u, least_u, v_row,
-                        v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
-                        (feasible_next, masked_cost_next, pad, left, right, blended, p.zoh),
-                    )  # fmt: skip
-                else:
-                    _accumulate_general(
-                        v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, wq,
-                        row_i0, row_a, iy0, wy, row_v, vy, cost_here, u,
-                        best_v, best_cost, best_u, least_u,
-                    )  # fmt: skip
-        _write_cell(
-            best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
-            out_v, out_cost, out_td, out_pd,
+        _interpolated_cell(
+            cell // nphi, cell % nphi, next_stage, row_max, layout, g, p, td_values, pd_values,
+            nearest, out,
         )  # fmt: skip
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _interpolated_cell(
+    ip, iq, next_stage, row_max, layout, g, p, td_values, pd_values, nearest, out
+):
+    """``_backup_interpolated`` at cell (psi node ip, phi node iq): every control at every
+    node of the x-y plane (a function of its own: ``PARALLEL_BODIES``)."""
+    nx, ny, nphi = g.nx, g.ny, g.nphi
+    npd = pd_values.size
+    v_next = next_stage.v
+    volume, plane, nyp, pad = layout.volume, layout.plane, layout.nyp, layout.pad
+    nyv = -(-ny // LANES) * LANES
+    psi = g.psi0 + ip * g.hpsi
+    phi = g.phi0 + iq * g.hphi
+    q = np.zeros(3 * volume, SCALAR)
+    jq_of = np.empty(npd, np.int64)
+    wq_of = np.empty(npd)
+    for ipd in range(npd):
+        _, _, _, phi1 = step(0.0, 0.0, psi, phi, td_values[0], pd_values[ipd], p)
+        jq_of[ipd], wq_of[ipd] = locate(phi1, g.phi0, g.hphi, nphi, nearest)
+    q_lo, q_hi = jq_of.min(), jq_of.max() + 1
+    columns = Columns(
+        v=np.full(nyv, np.inf, SCALAR),  # the padding lanes are never feasible
+        iy0=np.empty(ny, np.int64),
+        wy=np.empty(ny),
+    )
+    rows = Rows(
+        start=np.empty(nx, np.int64),
+        weights=np.empty((nx, 8), SCALAR),
+        v=np.empty(nx, SCALAR),
+        tol=np.empty(nx, SCALAR),
+        i0=np.empty(nx, np.int64),
+        a=np.empty(nx),
+    )
+    keeps = Keeps(
+        least_v=np.full((nx, nyv), np.inf, SCALAR),
+        least_u=np.full((nx, nyv), -1.0, SCALAR),
+        best_cost=np.full((nx, nyv), np.inf, SCALAR),
+        best_u=np.full((nx, nyv), -1.0, SCALAR),
+    )
+    blended = np.full((nphi, nx), -1.0, SCALAR)  # zoh: the control whose rows q holds
+    v_row = np.empty(nyv, SCALAR)
+    for itd in range(td_values.size):
+        td = td_values[itd]
+        _, _, psi1, _ = step(0.0, 0.0, psi, phi, td, pd_values[0], p)
+        jp0, jp1, wp = locate_psi(psi1, g, nearest)  # psi' of every phi_dot under Euler
+        # the edge columns this theta_dot's y shifts read
+        oy_lo, oy_hi = 0, -1
+        for ipd in range(npd):
+            _, dy, _, _ = step(0.0, 0.0, psi, phi, td, pd_values[ipd], p)
+            oy = int(math.floor(dy / g.hy))
+            oy_lo, oy_hi = min(oy_lo, oy), max(oy_hi, oy)
+        left = min(-oy_lo, pad)
+        right = min(oy_hi + 1, nyp - pad - ny)
+        layout = Layout(volume=volume, plane=plane, nyp=nyp, pad=pad, left=left, right=right)
+        if not p.zoh:
+            _blend(next_stage, jp0, jp1, wp, q_lo, q_hi, layout, q)
+        for ipd in range(npd):
+            pd = pd_values[ipd]
+            dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
+            v_angles = angle_violation(psi1, phi1, p)
+            jq, wq = jq_of[ipd], wq_of[ipd]
+            if p.zoh:  # this control's psi', for the two phi' planes it reads: V's
+                # rows now, the others' as ``_accumulate`` needs them (``blended``)
+                jp0, jp1, wp = locate_psi(psi1, g, nearest)
+                _blend_psi(v_next, jp0, jp1, wp, jq, jq + 1, layout, q, 0)
+            at = Successor(jp0=jp0, jp1=jp1, wp=wp, jq=jq, wq=wq)
+            # the y shift as one offset and weight for the whole row, checked against
+            # the per-node lookup (clamped at the edges, where the padding repeats them)
+            s = dy / g.hy
+            oy = int(math.floor(s))
+            b = s - oy
+            if nearest:
+                b = 1.0 if b >= 0.5 else 0.0
+            uniform = -left <= oy < min(right, pad)
+            for j in range(ny):
+                y1 = g.y0 + j * g.hy + dy
+                columns.v[j] = _narrow(violation(y1, p.y_lo, p.y_hi))
+                columns.iy0[j], columns.wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
+                shifted = min(max(j + oy + b, 0.0), ny - 1.0)
+                if abs(shifted - (columns.iy0[j] + columns.wy[j])) > 1e-9:
+                    uniform = False
+            w0 = (1.0 - wq) * (1.0 - b)
+            w1 = (1.0 - wq) * b
+            w2 = wq * (1.0 - b)
+            w3 = wq * b
+            for i in range(nx):
+                x1 = g.x0 + i * g.hx + dx
+                rows.v[i] = _narrow(max(v_angles, violation(x1, p.x_lo, p.x_hi)))
+                i0, a = locate(x1, g.x0, g.hx, nx, nearest)
+                rows.i0[i], rows.a[i] = i0, a
+                rows.start[i] = jq * plane + i0 * nyp + pad
+                a0 = 1.0 - a
+                weights = (a0 * w0, a0 * w1, a0 * w2, a0 * w3, a * w0, a * w1, a * w2, a * w3)
+                for k in range(8):
+                    rows.weights[i, k] = weights[k]
+                largest = 0.0
+                for jp in (jp0, jp1):
+                    for c in range(2):
+                        for r in range(2):
+                            largest = max(largest, row_max[jp, jq + c, i0 + r])
+                rows.tol[i] = BORDER * largest
+            cost_here = stage_cost(td, pd, p)
+            u = SCALAR(itd * npd + ipd)
+            if uniform:
+                _accumulate(
+                    q, layout, rows, oy, columns, SCALAR(cost_here), u, keeps, v_row,
+                    next_stage, at, blended, p.zoh,
+                )  # fmt: skip
+            else:
+                _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps)
+    _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
+
+
 @numba.njit(cache=True, inline="always")
-def _blend(v_next, feasible_next, masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left,
-           right, q, volume):  # fmt: skip
+def _blend(next_stage, jp0, jp1, wp, q_lo, q_hi, layout, q):
     """``_blend_psi`` of the next stage's three arrays into their thirds of ``q``."""
-    _blend_psi(v_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 0)
-    _blend_psi(feasible_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, volume)
-    _blend_psi(masked_cost_next, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, 2 * volume)
+    volume = layout.volume
+    _blend_psi(next_stage.v, jp0, jp1, wp, q_lo, q_hi, layout, q, 0)
+    _blend_psi(next_stage.feasible, jp0, jp1, wp, q_lo, q_hi, layout, q, volume)
+    _blend_psi(next_stage.masked_cost, jp0, jp1, wp, q_lo, q_hi, layout, q, 2 * volume)
 
 
 @numba.njit(cache=True, fastmath={"contract"})
-def _blend_psi(next_stage, jp0, jp1, wp, q_lo, q_hi, pad, nyp, left, right, q, offset):
-    """q[offset + (jq*nx + i)*nyp + pad + j] = next_stage at heading psi' (between nodes jp0
-    and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in [q_lo, q_hi], in float32;
-    each row extended with its edge values by ``left`` and ``right`` columns."""
+def _blend_psi(array, jp0, jp1, wp, q_lo, q_hi, layout, q, offset):
+    """q[offset + (jq*nx + i)*nyp + pad + j] = ``array`` (one of the next stage's) at heading
+    psi' (between nodes jp0 and jp1, weight wp on jp1), phi' node jq, node (i, j), for jq in
+    [q_lo, q_hi], in float32; each row extended with its edge values by ``layout.left`` and
+    ``layout.right`` columns."""
     for jq in range(q_lo, q_hi + 1):
-        for i in range(next_stage.shape[2]):
-            _blend_row(next_stage, jp0, jp1, wp, jq, i, pad, nyp, left, right, q, offset)
+        for i in range(array.shape[2]):
+            _blend_row(array, jp0, jp1, wp, jq, i, layout, q, offset)
 
 
 @numba.njit(cache=True, fastmath={"contract"}, inline="always")
-def _blend_row(next_stage, jp0, jp1, wp, jq, i, pad, nyp, left, right, q, offset):
+def _blend_row(array, jp0, jp1, wp, jq, i, layout, q, offset):
     """Row (jq, i) of ``_blend_psi``."""
-    nx, ny = next_stage.shape[2], next_stage.shape[3]
+    nx, ny = array.shape[2], array.shape[3]
     w0 = SCALAR(1.0 - wp)
     w1 = SCALAR(wp)
-    start = np.uint64(offset + (jq * nx + i) * nyp + pad)
-    row0 = next_stage[jp0, jq, i]
-    row1 = next_stage[jp1, jq, i]
+    start = np.uint64(offset + (jq * nx + i) * layout.nyp + layout.pad)
+    row0 = array[jp0, jq, i]
+    row1 = array[jp1, jq, i]
     for j in range(ny):
         q[start + np.uint64(j)] = w0 * row0[j] + w1 * row1[j]
     first = q[start]
-    before = start - np.uint64(left)
-    for k in range(left):
+    before = start - np.uint64(layout.left)
+    for k in range(layout.left):
         q[before + np.uint64(k)] = first
     last = q[start + np.uint64(ny - 1)]
     end = start + np.uint64(ny)
-    for k in range(right):
+    for k in range(layout.right):
         q[end + np.uint64(k)] = last
 
 
 @numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _accumulate(
-    q, volume, plane, nyp, row_start, oy, row_weights, row_v, row_tol, vy, cost_here, u,
-    best_v, best_cost, best_u, least_u, v_row,
-    v_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy, lazy,
+    q, layout, rows, oy, columns, cost_here, u, keeps, v_row, next_stage, at, blended, zoh
 ):  # fmt: skip
     """One control at every node of a cell: output row i is read from rows i0, i0 + 1 of
-    phi' planes jq, jq + 1 (from ``row_start[i]``, shifted by ``oy`` columns) with the 8
-    weights ``row_weights[i]``.
+    phi' planes jq, jq + 1 (from ``rows.start[i]``, shifted by ``oy`` columns) with the 8
+    weights ``rows.weights[i]``.
 
-    A first pass per row computes V (``_settle`` redoes in float64 any within ``row_tol``
+    A first pass per row computes V (``_settle`` redoes in float64 any within ``rows.tol``
     of 0), a second keeps the least-violating control; only a row with a feasible node takes
     the third, the feasible weight and the masked cost, and keeps the cheapest feasible
-    control. Under ``zoh`` (``lazy``: the next stage's feasibility and masked cost, the
-    blend's layout, the rows' stamps, the flag) the rows that third pass reads are blended
-    into ``q`` here, once per control (``blended[jq, i] == u``).
+    control. Under ``zoh`` the rows that third pass reads are blended into ``q`` here, once
+    per control (``blended[jq, i] == u``: the control whose rows q holds).
     Unsigned offsets: no negative-index wrap-around in the loops."""
-    feasible_next, masked_cost_next, pad, left, right, blended, zoh = lazy
+    least_v, least_u, best_cost, best_u = keeps
     one = np.uint64(1)
-    u_plane = np.uint64(plane)
-    u_row = np.uint64(nyp)
-    u_volume = np.uint64(volume)
+    u_plane = np.uint64(layout.plane)
+    u_row = np.uint64(layout.nyp)
+    u_volume = np.uint64(layout.volume)
     inf = SCALAR(np.inf)
     nan = SCALAR(np.nan)
-    for i in range(best_v.shape[0]):
-        k0, k1, k2, k3 = row_weights[i, 0], row_weights[i, 1], row_weights[i, 2], row_weights[i, 3]
-        k4, k5, k6, k7 = row_weights[i, 4], row_weights[i, 5], row_weights[i, 6], row_weights[i, 7]
-        v_x = row_v[i]
-        tol = row_tol[i]
-        r0 = np.uint64(row_start[i] + oy)
+    vy = columns.v
+    for i in range(least_v.shape[0]):
+        w = rows.weights
+        k0, k1, k2, k3 = w[i, 0], w[i, 1], w[i, 2], w[i, 3]
+        k4, k5, k6, k7 = w[i, 4], w[i, 5], w[i, 6], w[i, 7]
+        v_x = rows.v[i]
+        tol = rows.tol[i]
+        r0 = np.uint64(rows.start[i] + oy)
         r1 = r0 + u_row
         r2 = r0 + u_plane
         r3 = r2 + u_row
         unsure = False
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             c0 = np.uint64(j) + r0
             c1 = np.uint64(j) + r1
             c2 = np.uint64(j) + r2
@@ -503,27 +528,27 @@ def _accumulate(
             v_row[j] = nan if close else max(v_bound, v_tail)
             unsure |= close
         if unsure:
-            _settle(v_next, jp0, jp1, wp, jq, wq, row_i0[i], row_a[i], iy0, wy, v_x, vy, v_row)
+            _settle(next_stage.v, at, rows.i0[i], rows.a[i], columns, v_x, v_row)
         # (a loop of its own: with fewer arrays in each, each is vectorised)
         feasible = False
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             v = v_row[j]
-            bv = best_v[i, j]
+            bv = least_v[i, j]
             less = v < bv
             least_u[i, j] = u if less else least_u[i, j]
-            best_v[i, j] = v if less else bv
+            least_v[i, j] = v if less else bv
             feasible |= v <= 0.0
         if not feasible:
             continue
         if zoh:
-            for plane_q in (jq, jq + 1):
-                for r in (row_i0[i], row_i0[i] + 1):
+            for plane_q in (at.jq, at.jq + 1):
+                for r in (rows.i0[i], rows.i0[i] + 1):
                     if blended[plane_q, r] != u:
                         blended[plane_q, r] = u
-                        _blend_row(feasible_next, jp0, jp1, wp, plane_q, r, pad, nyp, left,
-                                   right, q, volume)  # fmt: skip
-                        _blend_row(masked_cost_next, jp0, jp1, wp, plane_q, r, pad, nyp, left,
-                                   right, q, 2 * volume)  # fmt: skip
+                        _blend_row(next_stage.feasible, at.jp0, at.jp1, at.wp, plane_q, r,
+                                   layout, q, layout.volume)  # fmt: skip
+                        _blend_row(next_stage.masked_cost, at.jp0, at.jp1, at.wp, plane_q, r,
+                                   layout, q, 2 * layout.volume)  # fmt: skip
         f0 = r0 + u_volume
         f1 = r1 + u_volume
         f2 = r2 + u_volume
@@ -532,7 +557,7 @@ def _accumulate(
         m1 = f1 + u_volume
         m2 = f2 + u_volume
         m3 = f3 + u_volume
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             a0 = np.uint64(j) + f0
             a1 = np.uint64(j) + f1
             a2 = np.uint64(j) + f2
@@ -557,125 +582,151 @@ def _accumulate(
 
 
 @numba.njit(cache=True)
-def _settle(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0, wy, v_x, vy, v_row):
+def _settle(v_next, at, i0, a, columns, v_x, v_row):
     """V again, by the float64 lookup (``solver.grid.multilinear``), at the nodes of a row
     whose float32 V was too close to 0 to trust its sign (``v_row`` NaN there)."""
-    for j in range(iy0.size):
+    for j in range(columns.iy0.size):
         if v_row[j] != v_row[j]:
-            v_tail = multilinear(v_next, jp0, jp1, wp, jq, wq, i0, a, iy0[j], wy[j])
-            v_row[j] = max(max(v_x, vy[j]), _narrow(v_tail))
+            v_tail = multilinear(
+                v_next, at.jp0, at.jp1, at.wp, at.jq, at.wq, i0, a, columns.iy0[j], columns.wy[j]
+            )
+            v_row[j] = max(max(v_x, columns.v[j]), _narrow(v_tail))
 
 
 @numba.njit(cache=True)
-def _accumulate_general(
-    v_next, feasible_next, masked_cost_next, jp0, jp1, wp, jq, wq, row_i0, row_a, iy0, wy,
-    row_v, vy, cost_here, u, best_v, best_cost, best_u, least_u,
-):  # fmt: skip
+def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps):
     """``_accumulate`` by the float64 lookup node by node, at the per-node y lookups
-    (iy0, wy): the fallback where one y offset and weight per row would not do."""
-    for i in range(best_v.shape[0]):
-        i0, a = row_i0[i], row_a[i]
-        for j in range(iy0.size):
-            j0, b = iy0[j], wy[j]
-            v_tail = multilinear(v_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
-            den = multilinear(feasible_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
-            num = multilinear(masked_cost_next, jp0, jp1, wp, jq, wq, i0, a, j0, b)
-            v = max(max(row_v[i], vy[j]), _narrow(v_tail))
-            if v < best_v[i, j]:
-                best_v[i, j] = v
-                least_u[i, j] = u
+    (``columns.iy0``, ``columns.wy``): the fallback where one y offset and weight per row
+    would not do."""
+    jp0, jp1, wp, jq, wq = at
+    for i in range(keeps.least_v.shape[0]):
+        i0, a = rows.i0[i], rows.a[i]
+        for j in range(columns.iy0.size):
+            j0, b = columns.iy0[j], columns.wy[j]
+            v_tail = multilinear(next_stage.v, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            den = multilinear(next_stage.feasible, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            num = multilinear(next_stage.masked_cost, jp0, jp1, wp, jq, wq, i0, a, j0, b)
+            v = max(max(rows.v[i], columns.v[j]), _narrow(v_tail))
+            if v < keeps.least_v[i, j]:
+                keeps.least_v[i, j] = v
+                keeps.least_u[i, j] = u
             if v <= 0.0:
                 total = SCALAR(cost_here + (num / den if den > 0.0 else math.inf))
-                if total < best_cost[i, j]:
-                    best_cost[i, j] = total
-                    best_u[i, j] = u
+                if total < keeps.best_cost[i, j]:
+                    keeps.best_cost[i, j] = total
+                    keeps.best_u[i, j] = u
 
 
 @numba.njit(cache=True, inline="always")
-def _write_cell(
-    best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
-    out_v, out_cost, out_td, out_pd,
-):  # fmt: skip
+def _write_cell(keeps, td_values, pd_values, ip, iq, ny, out):
     """Store a cell's result: V, and the cheapest feasible control and its cost where V <= 0,
     else cost inf and the least-violating control (0, 0 if there is none)."""
     npd = pd_values.size
-    for i in range(best_v.shape[0]):
+    for i in range(keeps.least_v.shape[0]):
         for j in range(ny):
-            out_v[ip, iq, i, j] = best_v[i, j]
-            if best_v[i, j] <= 0.0:
-                out_cost[ip, iq, i, j] = best_cost[i, j]
-                u = int(best_u[i, j])
+            v = keeps.least_v[i, j]
+            out.v[ip, iq, i, j] = v
+            if v <= 0.0:
+                out.cost[ip, iq, i, j] = keeps.best_cost[i, j]
+                u = int(keeps.best_u[i, j])
             else:
-                out_cost[ip, iq, i, j] = math.inf
-                u = int(least_u[i, j])
-            out_td[ip, iq, i, j] = td_values[u // npd] if u >= 0 else 0.0
-            out_pd[ip, iq, i, j] = pd_values[u % npd] if u >= 0 else 0.0
+                out.cost[ip, iq, i, j] = math.inf
+                u = int(keeps.least_u[i, j])
+            out.theta_dot[ip, iq, i, j] = td_values[u // npd] if u >= 0 else 0.0
+            out.phi_dot[ip, iq, i, j] = pd_values[u % npd] if u >= 0 else 0.0
+
+
+class Landing(NamedTuple):
+    """Stage N-2's next state for one control (``_accumulate_analytic``): the next angles and
+    their sines and cosines; per output row (x) its violation and the landing's x distance,
+    per column (y) the same for y (distances in units of rho*dt)."""
+
+    psi1: float
+    phi1: float
+    s_psi: float
+    c_psi: float
+    s_phi: float
+    c_phi: float
+    row_v: np.ndarray
+    to_goal_x: np.ndarray
+    column_v: np.ndarray
+    to_goal_y: np.ndarray
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy")
-def _backup_analytic(g, p, td_values, pd_values, out_v, out_cost, out_td, out_pd):
+def _backup_analytic(g, p, td_values, pd_values, out):
     """Stage N-2 of exact mode: the next stage is the exact last stage, evaluated in closed
     form (``solver.model.last_stage``) at the true next state. The trigonometry of the next
     angles is the same over the x-y plane and taken out of the node loops; the arithmetic is
     ``last_stage``'s, operation for operation."""
+    for cell in numba.prange(g.npsi * g.nphi):
+        _analytic_cell(cell // g.nphi, cell % g.nphi, g, p, td_values, pd_values, out)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _analytic_cell(ip, iq, g, p, td_values, pd_values, out):
+    """``_backup_analytic`` at cell (psi node ip, phi node iq) (``PARALLEL_BODIES``)."""
     nx, ny = g.nx, g.ny
     npd = pd_values.size
     rdt = p.radius_m * p.dt_s
-    for cell in numba.prange(g.npsi * g.nphi):
-        ip = cell // g.nphi
-        iq = cell % g.nphi
-        psi = g.psi0 + ip * g.hpsi
-        phi = g.phi0 + iq * g.hphi
-        vy = np.empty(ny)
-        to_goal_y = np.empty(ny)
-        row_v = np.empty(nx)
-        to_goal_x = np.empty(nx)
-        v_row = np.empty(ny)
-        total_row = np.empty(ny)
-        best_v = np.full((nx, ny), math.inf)
-        best_cost = np.full((nx, ny), math.inf)
-        best_u = np.full((nx, ny), -1.0)
-        least_u = np.full((nx, ny), -1.0)
-        for itd in range(td_values.size):
-            td = td_values[itd]
-            for ipd in range(npd):
-                pd = pd_values[ipd]
-                u = float(itd * npd + ipd)
-                dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
-                cost_here = stage_cost(td, pd, p)
-                v_angles = angle_violation(psi1, phi1, p)
-                for j in range(ny):
-                    y1 = g.y0 + j * g.hy + dy
-                    vy[j] = violation(y1, p.y_lo, p.y_hi)
-                    to_goal_y[j] = (p.goal_y_m - y1) / rdt
-                for i in range(nx):
-                    x1 = g.x0 + i * g.hx + dx
-                    row_v[i] = max(v_angles, violation(x1, p.x_lo, p.x_hi))
-                    to_goal_x[i] = (p.goal_x_m - x1) / rdt
-                _accumulate_analytic(
-                    p, psi1, phi1, math.sin(psi1), math.cos(psi1), math.sin(phi1),
-                    math.cos(phi1), row_v, to_goal_x, vy, to_goal_y, cost_here, u,
-                    best_v, best_cost, best_u, least_u, v_row, total_row,
-                )  # fmt: skip
-        _write_cell(
-            best_v, best_cost, best_u, least_u, td_values, pd_values, ip, iq, ny,
-            out_v, out_cost, out_td, out_pd,
-        )  # fmt: skip
+    psi = g.psi0 + ip * g.hpsi
+    phi = g.phi0 + iq * g.hphi
+    column_v = np.empty(ny)
+    to_goal_y = np.empty(ny)
+    row_v = np.empty(nx)
+    to_goal_x = np.empty(nx)
+    v_row = np.empty(ny)
+    total_row = np.empty(ny)
+    keeps = Keeps(
+        least_v=np.full((nx, ny), math.inf),
+        least_u=np.full((nx, ny), -1.0),
+        best_cost=np.full((nx, ny), math.inf),
+        best_u=np.full((nx, ny), -1.0),
+    )
+    for itd in range(td_values.size):
+        td = td_values[itd]
+        for ipd in range(npd):
+            pd = pd_values[ipd]
+            u = float(itd * npd + ipd)
+            dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
+            cost_here = stage_cost(td, pd, p)
+            v_angles = angle_violation(psi1, phi1, p)
+            for j in range(ny):
+                y1 = g.y0 + j * g.hy + dy
+                column_v[j] = violation(y1, p.y_lo, p.y_hi)
+                to_goal_y[j] = (p.goal_y_m - y1) / rdt
+            for i in range(nx):
+                x1 = g.x0 + i * g.hx + dx
+                row_v[i] = max(v_angles, violation(x1, p.x_lo, p.x_hi))
+                to_goal_x[i] = (p.goal_x_m - x1) / rdt
+            landing = Landing(
+                psi1=psi1,
+                phi1=phi1,
+                s_psi=math.sin(psi1),
+                c_psi=math.cos(psi1),
+                s_phi=math.sin(phi1),
+                c_phi=math.cos(phi1),
+                row_v=row_v,
+                to_goal_x=to_goal_x,
+                column_v=column_v,
+                to_goal_y=to_goal_y,
+            )
+            _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row)
+    _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath={"arcp", "contract"})
-def _accumulate_analytic(
-    p, psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y, cost_here, u,
-    best_v, best_cost, best_u, least_u, v_row, total_row,
-):  # fmt: skip
+def _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row):
     """One control at every node of a cell, the next stage in closed form: per row, V and
     the cost (``solver.model.last_stage``'s arithmetic: ``euler_landing`` and the shares of
     eq. 10-11, with the next angles' trigonometry given), then the least-violating keep,
     then, in a row with a feasible node, the cheapest keep; three loops, each vectorised."""
-    for i in range(best_v.shape[0]):
+    psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y = landing
+    least_v, least_u, best_cost, best_u = keeps
+    for i in range(least_v.shape[0]):
         v_x = row_v[i]
         gx = to_goal_x[i]
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             td2, pd2 = euler_landing(gx, to_goal_y[j], s_psi, c_psi, c_phi)
             psi2 = psi1 + shaft_share(td2, s_psi, c_psi, s_phi, c_phi, p)[2]
             phi2 = phi1 + pendulum_share(pd2, s_psi, c_psi, p)[2]
@@ -683,16 +734,16 @@ def _accumulate_analytic(
             v_row[j] = max(max(v_x, vy[j]), v_tail)
             total_row[j] = cost_here + stage_cost(td2, pd2, p)
         feasible = False
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             v = v_row[j]
-            bv = best_v[i, j]
+            bv = least_v[i, j]
             less = v < bv
             least_u[i, j] = u if less else least_u[i, j]
-            best_v[i, j] = v if less else bv
+            least_v[i, j] = v if less else bv
             feasible |= v <= 0.0
         if not feasible:
             continue
-        for j in range(best_v.shape[1]):
+        for j in range(least_v.shape[1]):
             total = total_row[j]
             bc = best_cost[i, j]
             take = (v_row[j] <= 0.0) & (total < bc)

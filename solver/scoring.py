@@ -33,10 +33,10 @@ from solver.model import (
 )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def evaluate(t, k, x, y, psi, phi, td, pd):
     """(V, total cost) of control (td, pd) at the true state at stage k (eq. 3;
-    docs/algorithm.md, "exact mode")."""
+    docs/algorithm.md, "exact mode"). Inlined: a call would copy the view per control."""
     p = t.problem
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
     v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
