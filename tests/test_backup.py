@@ -45,9 +45,11 @@ def test_kernel_equals_reference(case: str) -> None:
 
     v_fast, v_ref = fast.feasibility.astype(float), ref["feasibility"]
     assert np.allclose(v_fast, v_ref, rtol=1e-5, atol=1e-6)
-    # the verdict agrees wherever V is not within float tolerance of the boundary
+    # the verdict agrees at every node, those within 1e-5 of V = 0 included (a float32 V that
+    # close is settled by the float64 lookup; every case has such nodes: 4-749 of them)
+    assert np.array_equal(v_fast <= 0, v_ref <= 0)
     clear = np.abs(v_ref) > 1e-5
-    assert np.array_equal((v_fast <= 0)[clear], (v_ref <= 0)[clear])
+    assert np.count_nonzero(~clear) >= 4
     feasible = (v_ref <= 0) & clear
     if cfg.mode == "exact":  # a non-trivial mix of reachable and unreachable nodes
         assert feasible.sum() >= 50 and (v_ref > 0).sum() >= 50
