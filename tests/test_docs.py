@@ -1,0 +1,77 @@
+"""Every ``curl`` example in the README and docs/ works: each is sent, as written, to a real
+uvicorn process serving small tables under the examples' names (``default``, ``relative``),
+and answers 200 with JSON."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from collections.abc import Iterator
+
+import httpx
+import pytest
+
+from solver.build import build_table
+from tests.conftest import ROOT, relative_config, small_config, uvicorn_serving
+
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+EXAMPLE_HOST = "http://127.0.0.1:8000"
+
+
+def _examples() -> list[tuple[str, str]]:
+    """(file name, command) of every curl command in the docs, continuation lines joined."""
+    found = []
+    for file in DOCS:
+        text = file.read_text().replace("\\\n", " ")
+        for line in text.splitlines():
+            if line.lstrip().startswith("curl "):
+                found.append((file.name, line.strip()))
+    return found
+
+
+def _request(command: str) -> tuple[str, str, bytes | None]:
+    """A curl command's method, URL and body (the options the examples use: -s, -X, -H, -d)."""
+    words = shlex.split(command, comments=True)[1:]
+    method, url, body = "GET", "", None
+    while words:
+        word = words.pop(0)
+        if word == "-X":
+            method = words.pop(0)
+        elif word == "-d":
+            body = words.pop(0).encode()
+        elif word == "-H":
+            words.pop(0)  # every example's header is the JSON content type, sent below
+        elif word.startswith("-"):
+            assert word == "-s", f"an option this test does not know: {word}"
+        else:
+            url = word
+    return method, url, body
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    directory = tmp_path_factory.mktemp("docs")
+    build_table(small_config("default", horizon_s=8.0), directory / "default.h5")
+    relative = relative_config("relative", range_m=1.5, half=1.6, stages=5, horizon_s=8.0)
+    build_table(relative, directory / "relative.h5")
+    with uvicorn_serving(directory) as url:
+        yield url
+
+
+def test_the_docs_have_examples() -> None:
+    assert len(_examples()) >= 9
+    assert {name for name, _ in _examples()} >= {"README.md", "http-api.md"}
+
+
+@pytest.mark.parametrize(("file", "command"), _examples())
+def test_each_example_answers(server: str, file: str, command: str) -> None:
+    method, url, body = _request(command)
+    assert url.startswith(EXAMPLE_HOST), url
+    headers = {"content-type": "application/json"} if body is not None else {}
+    response = httpx.request(
+        method, server + url[len(EXAMPLE_HOST) :], content=body, headers=headers, timeout=30
+    )
+    assert response.status_code == 200, (file, command, response.text)
+    assert json.loads(response.text)
+    assert not re.search(r"Traceback|\.py\b", response.text)
