@@ -1,0 +1,127 @@
+"""Where the polish's tail goes: its restarts, seed by seed (docs/benchmarks.md, "Where the
+figures fall short").
+
+    python benchmarks/restarts.py [tables/default.h5] [--cases 500] [--seed 0]
+
+For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
+table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
+steps, each polish timed): a start restarts where the table deems it feasible and the best
+polished plan costs more than ``SUSPECT`` above the table's estimate (or none converges).
+Prints how many starts restart, the median time a restart takes and its parts (the
+alternatives' closed loops and the polishes from each kind of seed), how many restarts lower
+the cost by more than 0.1 %, change nothing or find no plan, and, for looser triggers, how
+many starts would restart and how many gains would be lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+from accuracy import _random_case  # type: ignore[import-not-found]
+
+from solver.policy import reoptimised
+from solver.polish import (
+    ALTERNATIVES,
+    SUSPECT,
+    _controls,
+    _earlier,
+    _perturbed,
+    polish,
+)
+from solver.rollout import Path, alternatives, rollout, simulated
+from solver.table import Table, open_table
+
+KINDS = ("rule", "alternative", "perturbed", "earlier")
+
+
+def _polishes(
+    table: Table, first: Path, seeds: list[np.ndarray], kind: str
+) -> list[dict[str, Any]]:
+    """Each seed polished and re-checked as the service does: kind, time, cost (None unless it
+    converges and reaches in bounds), controls."""
+    start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
+    out = []
+    for seed in seeds:
+        began = time.perf_counter()
+        result = polish(table.problem, start, seed)
+        ms = (time.perf_counter() - began) * 1e3
+        cost = None
+        if result.converged:
+            path = simulated(table, first, [(float(a), float(b)) for a, b in result.controls])
+            cost = path.cost if path.good else None
+        out.append({"kind": kind, "ms": ms, "cost": cost, "controls": result.controls})
+    return out
+
+
+def _best(polishes: list[dict[str, Any]], kinds: tuple[str, ...] = KINDS) -> float:
+    costs = [p["cost"] for p in polishes if p["cost"] is not None and p["kind"] in kinds]
+    return min(costs, default=np.inf)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("table", nargs="?", default="tables/default.h5")
+    parser.add_argument("--cases", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    table = open_table(args.table)
+    rng = np.random.default_rng(args.seed)
+    starts = [_random_case(table.cfg, rng)[0] for _ in range(args.cases)]
+    polished_once = rollout(table, starts[0], improve=False)
+    polish(table.problem, starts[0], _controls(polished_once))  # compile outside the timings
+    restarts = []
+    for start in starts:
+        first = rollout(table, start, improve=False)
+        _, _, estimate, v = reoptimised(table, 0, start)
+        done = _polishes(table, first, [_controls(first)], "rule")
+        rule = _best(done)
+        if not (v <= 0.0 and (rule == np.inf or rule > (1 + SUSPECT) * estimate)):
+            continue
+        began = time.perf_counter()
+        others = alternatives(table, first, ALTERNATIVES)
+        loops_ms = (time.perf_counter() - began) * 1e3
+        done += _polishes(table, first, [_controls(p) for p in others], "alternative")
+        done += _polishes(table, first, _perturbed(table.problem, _controls(first)), "perturbed")
+        found = [p for p in done if p["cost"] is not None]
+        if found:
+            best = min(found, key=lambda p: p["cost"])
+            done += _polishes(table, first, _earlier(best["controls"]), "earlier")
+        restarts.append({"estimate": estimate, "loops_ms": loops_ms, "polishes": done})
+
+    n = len(restarts)
+    print(
+        f"{args.table}: {args.cases} random starts (seed {args.seed}); {n} restart "
+        f"({n / args.cases:.1%})"
+    )
+    if not n:
+        return
+    total = [r["loops_ms"] + sum(p["ms"] for p in r["polishes"]) for r in restarts]
+    parts = [f"closed loops {np.median([r['loops_ms'] for r in restarts]):.1f} ms"]
+    for kind in KINDS:
+        ms = [sum(p["ms"] for p in r["polishes"] if p["kind"] == kind) for r in restarts]
+        parts.append(f"{kind} polishes {np.median(ms):.1f} ms")
+    print(f"  a restart, median: {np.median(total):.1f} ms ({', '.join(parts)})")
+    rule = np.array([_best(r["polishes"], ("rule",)) for r in restarts])
+    full = np.array([_best(r["polishes"]) for r in restarts])
+    none = ~np.isfinite(full)
+    gained = np.isfinite(full) & (~np.isfinite(rule) | (rule > full * 1.001))
+    print(
+        f"  lowered the cost by more than 0.1 %: {int(gained.sum())}; changed nothing: "
+        f"{int((~gained & ~none).sum())}; found no plan: {int(none.sum())}"
+    )
+    ratio = np.array([b / r["estimate"] for b, r in zip(rule, restarts, strict=True)])
+    for looser in (0.10, 0.15, 0.20):
+        kept = ratio > 1 + looser  # inf (no converged rule polish) always restarts
+        lost = ~kept & gained
+        worst = max((float(rule[i] / full[i] - 1) for i in np.flatnonzero(lost)), default=0.0)
+        print(
+            f"  trigger {looser:.0%} instead of {SUSPECT:.0%}: {int(kept.sum())} restarts "
+            f"({kept.sum() / args.cases:.1%}), {int(lost.sum())} gains lost (up to {worst:.1%})"
+        )
+
+
+if __name__ == "__main__":
+    main()
