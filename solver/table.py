@@ -31,7 +31,14 @@ import h5py
 import numpy as np
 
 from solver import __version__
-from solver.config import STATE_AXES, Config, parse_config
+from solver.config import (
+    CONTROL_AXES,
+    CONTROL_BOUND_KEYS,
+    STATE_AXES,
+    STATE_BOUND_KEYS,
+    Config,
+    parse_config,
+)
 from solver.errors import ConfigError
 from solver.grid import Grid, control_values, grid_of
 from solver.model import Problem, problem_of
@@ -151,8 +158,6 @@ class Table:
         """The table's description (``info --json`` and ``GET /v1/tables/{name}``:
         docs/http-api.md)."""
         cfg = self.cfg
-        state_names = ("x_m", "y_m", "psi_rad", "phi_rad")
-        control_names = ("theta_dot_rad_s", "phi_dot_rad_s")
         return {
             "name": cfg.name,
             "kind": cfg.kind,
@@ -170,10 +175,10 @@ class Table:
             "goal": {"x": cfg.goal[0], "y": cfg.goal[1]},
             "goal_tolerance_m": cfg.goal_tolerance_m,
             "state_bounds": {
-                n: [b.lo, b.hi] for n, b in zip(state_names, cfg.state_bounds, strict=True)
+                n: [b.lo, b.hi] for n, b in zip(STATE_BOUND_KEYS, cfg.state_bounds, strict=True)
             },
             "control_bounds": {
-                n: [b.lo, b.hi] for n, b in zip(control_names, cfg.control_bounds, strict=True)
+                n: [b.lo, b.hi] for n, b in zip(CONTROL_BOUND_KEYS, cfg.control_bounds, strict=True)
             },
             "state_grid": {
                 n: {"lo": a.lo, "hi": a.hi, "n": a.n, "periodic": a.periodic}
@@ -181,7 +186,7 @@ class Table:
             },
             "control_grid": {
                 n: {"lo": a.lo, "hi": a.hi, "n": a.n}
-                for n, a in zip(("theta_dot", "phi_dot"), cfg.control_grid, strict=True)
+                for n, a in zip(CONTROL_AXES, cfg.control_grid, strict=True)
             },
             "state_shape": list(cfg.state_shape),
             "control_shape": list(cfg.control_shape),
