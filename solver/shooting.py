@@ -9,7 +9,8 @@ the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``
 
 The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) on a relative
 one (periodic heading): ``bounds`` gives their limits. ``derivatives`` returns J's gradient,
-g's Jacobian and the Hessian of the Lagrangian J + lam'g:
+g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
+Jacobian alone):
 
 - first derivatives of a stage by complex steps, ``Im step(w + i*h*e_j) / h``: exact to
   rounding, because ``step`` is analytic and has no branch on its values; the Jacobian by
@@ -122,9 +123,9 @@ def _stage_hessian(x, y, w, mu, jac, p):
 
 
 @numba.njit(cache=True, nogil=True)
-def derivatives(z, start, lam_g, p):
-    """At controls ``z`` from ``start``, with multipliers ``lam_g`` on g: J, its gradient, g,
-    g's Jacobian (rows of g by z) and the Hessian of J + lam_g'g (module docstring)."""
+def _forward(z, start, p):
+    """The forward pass at controls ``z`` from ``start``: J, its gradient, g, g's Jacobian, and
+    for the Hessian the states, each stage's Jacobian and the states' sensitivities."""
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
@@ -136,15 +137,12 @@ def derivatives(z, start, lam_g, p):
     g = np.empty(m)
     jac = np.zeros((m, 2 * n))
     gradient = np.empty(2 * n)
-    hessian = np.zeros((2 * n, 2 * n))
     cost = 0.0
     for k in range(n):
         td, pd = z[2 * k], z[2 * k + 1]
         cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
         gradient[2 * k] = 2.0 * p.dt_s * td
         gradient[2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight * pd
-        hessian[2 * k, 2 * k] = 2.0 * p.dt_s
-        hessian[2 * k + 1, 2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight
         s = states[k]
         w = np.array([s[2], s[3], td, pd])
         a = _stage_jacobian(s[0], s[1], w, p)
@@ -162,6 +160,28 @@ def derivatives(z, start, lam_g, p):
     g[n * per + 1] = states[n, 1] - p.goal_y_m
     jac[n * per] = sens[n, 0]
     jac[n * per + 1] = sens[n, 1]
+    return cost, gradient, g, jac, states, jacobians, sens
+
+
+@numba.njit(cache=True, nogil=True)
+def constraints(z, start, p):
+    """g(z) and g's Jacobian, without the Hessian (the feasibility restoration's need)."""
+    _, _, g, jac, _, _, _ = _forward(z, start, p)
+    return g, jac
+
+
+@numba.njit(cache=True, nogil=True)
+def derivatives(z, start, lam_g, p):
+    """At controls ``z`` from ``start``, with multipliers ``lam_g`` on g: J, its gradient, g,
+    g's Jacobian (rows of g by z) and the Hessian of J + lam_g'g (module docstring)."""
+    n = z.size // 2
+    rows = _rows(p)
+    per = 3 if p.psi_periodic else 4
+    cost, gradient, g, jac, states, jacobians, sens = _forward(z, start, p)
+    hessian = np.zeros((2 * n, 2 * n))
+    for k in range(n):
+        hessian[2 * k, 2 * k] = 2.0 * p.dt_s
+        hessian[2 * k + 1, 2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight
     mu = np.zeros(4)  # the Lagrangian's weight on s_{k+1}, from the last stage back
     for k in range(n - 1, -1, -1):
         if k < n - 1:  # carried back through stage k+1: mu <- A_{k+1}' mu

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from solver.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, symmetric_eigen
-from solver.shooting import derivatives, evaluate
+from solver.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
 # constraints (m, rad); the iteration limit (from a table's plan it converges in ~3-6); the
@@ -310,13 +310,12 @@ def _restored(z0, start, p, limits):
     lbg, ubg, lbx, ubx = limits
     z = _clip(z0, lbx, ubx)
     m, n = lbg.size, z.size
-    none = np.zeros(m)
     g = evaluate(z, start, p)[1]
     for _ in range(RESTORATION_ITERATIONS):
         excess = _excess(g, lbg, ubg)
         if np.max(excess) <= TOLERANCE:
             return z, True
-        jacobian = derivatives(z, start, none, p)[3]
+        jacobian = constraints(z, start, p)[1]
         violated = excess > 0.0
         count = np.sum(violated)
         a = np.empty((count, n))
