@@ -6,8 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver.backup import solve
+from solver.backup import NextStage, Stage, backup_stage, solve
 from solver.config import Config
+from solver.grid import grid_of
+from solver.model import problem_of
 from solver.reference import reference_solve
 from solver.table import StageArrays
 from tests.conftest import relative_config, small_config
@@ -82,3 +84,36 @@ def test_exact_mode_last_stage_control_reaches_goal_from_every_feasible_node() -
     assert np.allclose(x1[feasible], 1.0, atol=1e-5) and np.allclose(y1[feasible], 1.0, atol=1e-5)
     assert np.all(td[feasible] >= -1e-6) and np.all(td[feasible] <= np.pi / 2 + 1e-6)
     assert np.all(np.abs(pd[feasible]) <= np.pi / 4 + 1e-6)
+
+
+def test_a_float32_verdict_too_close_to_call_is_the_float64_one() -> None:
+    """A next stage whose V, interpolated at a successor, lies within float32 rounding of 0:
+    V linear in x, ``A*(x - c)`` with c a hair (1e-11 to 2e-10 m) either side of the
+    successor's x, so that the float32 blend's error (~1e-10) exceeds the value. The stored
+    verdict is the sign of the float64 interpolation of the stored float32 values at every
+    such c (the kernel settles a V that close in float64, ``solver.backup.BORDER``)."""
+    cfg = small_config(mode="paper", nx=6, ny=7, npsi=5, nphi=4)
+    g, p = grid_of(cfg), problem_of(cfg)
+    td, pd = np.array([0.0]), np.array([0.05])  # one control: psi kept, x moves by 0.01 m at psi 0
+    shape = (g.npsi, g.nphi, g.nx, g.ny)
+    node = (2, 1, 2, 3)  # psi = 0, phi = -0.17, x = 0.4, y = 0.5: successor x 0.41, y 0.5
+    x1 = g.x0 + 2 * g.hx + 0.2 * p.dt_s * 0.05
+    a = (x1 - g.x0) / g.hx - 2  # the successor's weight on x node 3
+    checked = 0
+    for delta in [k * 1e-11 for k in range(-20, 21) if k]:
+        c = x1 + delta
+        xs = np.array([g.x0 + i * g.hx for i in range(g.nx)])
+        v_next = np.broadcast_to((xs - c)[None, None, :, None], shape).astype(np.float32)
+        v64 = (1 - a) * float(v_next[2, 1, 2, 3]) + a * float(v_next[2, 1, 3, 3])
+        if abs(v64) < 1e-13:  # too close to 0 for this replica's own rounding to decide
+            continue
+        next_stage = NextStage(
+            v=np.ascontiguousarray(v_next),
+            feasible=np.ascontiguousarray((v_next <= 0).astype(np.float32)),
+            masked_cost=np.zeros(shape, np.float32),
+        )
+        out = Stage(*(np.empty(shape, np.float32) for _ in range(4)))
+        backup_stage(next_stage, g, p, td, pd, False, out)
+        assert (out.v[node] <= 0) == (v64 <= 0), (delta, v64, out.v[node])
+        checked += 1
+    assert checked >= 30
