@@ -17,6 +17,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import settings
 from schemathesis.checks import positive_data_acceptance
+from schemathesis.errors import FailureGroup
 
 from app.main import create_app
 from app.settings import Settings
@@ -44,4 +45,10 @@ def test_no_server_error_and_conforming_responses(case) -> None:  # type: ignore
     assert response.status_code < 500, response.text
     # a schema-valid request may still be a 422: the schema cannot state a table's bounds (a
     # start outside the box, a goal on a workspace table), which the answer then names
-    case.validate_response(response, excluded_checks=[positive_data_acceptance])
+    try:
+        case.validate_response(response, excluded_checks=[positive_data_acceptance])
+    except FailureGroup as group:
+        # a body over the size limit is refused with a 413 before it is parsed: schemathesis
+        # counts only 4xx codes of its own list as rejecting invalid data (ST201)
+        if response.status_code != 413 or any(f.code != "ST201" for f in group.exceptions):
+            raise
