@@ -5,8 +5,7 @@ figures fall short").
 
 For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
 table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
-steps, each polish timed): a start restarts where the table deems it feasible and the best
-polished plan costs more than ``SUSPECT`` above the table's estimate (or none converges).
+steps, each polish timed): a start restarts where ``solver.polish.broke_promise`` says.
 Prints how many starts restart, the median time a restart takes and its parts (the
 alternatives' closed loops and the polishes from each kind of seed), how many restarts lower
 the cost by more than 0.1 %, change nothing or find no plan, and, for looser triggers, how
@@ -29,6 +28,7 @@ from solver.polish import (
     _controls,
     _earlier,
     _perturbed,
+    broke_promise,
     polish,
 )
 from solver.rollout import Path, alternatives, rollout, simulated
@@ -78,7 +78,7 @@ def main() -> None:
         _, _, estimate, v = reoptimised(table, 0, start)
         done = _polishes(table, first, [_controls(first)], "rule")
         rule = _best(done)
-        if not (v <= 0.0 and (rule == np.inf or rule > (1 + SUSPECT) * estimate)):
+        if not broke_promise(v, estimate, None if rule == np.inf else rule):
             continue
         began = time.perf_counter()
         others = alternatives(table, first, ALTERNATIVES)

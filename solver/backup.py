@@ -109,7 +109,8 @@ def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = Non
         if k == n - 1:  # paper mode's terminal penalty
             v_next, cost_next = _terminal_arrays(cfg, g, p)
         else:
-            v_next, cost_next = stage(k + 1).v, stage(k + 1).cost
+            after = stage(k + 1)
+            v_next, cost_next = after.v, after.cost
         next_stage = NextStage(
             v=v_next,
             feasible=(v_next <= 0).astype(TABLE_DTYPE),

@@ -34,9 +34,9 @@ from solver.scoring import (
     axis_control,
     axis_terms,
     evaluate,
-    grid_scores,
     pair_scores,
     per_axis,
+    scores,
 )
 from solver.table import Table
 
@@ -66,7 +66,7 @@ def descend(t, k, x, y, psi, phi):
     over the 3 x 3 neighbouring grid controls until none is cheaper. The best of all controls
     evaluated (the first in grid order among equals) is returned: the grid's argmin where the
     total cost is unimodal around the seeds (``benchmarks/search.py`` measures how often).
-    Controls are scored as ``solver.scoring.grid_scores`` scores them. Multilinear lookups
+    Controls are scored as ``solver.scoring.scores`` scores them. Multilinear lookups
     only: a nearest-node lookup makes the cost flat over runs of controls, where a descent
     stalls."""
     g, td_values, pd_values = t.grid, t.td_values, t.pd_values
@@ -132,7 +132,7 @@ def reoptimise(t, k, x, y, psi, phi):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
     Searches the table's control grid by the local search ``descend``, seeded with the
-    controls stored around the state, and over the whole grid (``grid_scores``; the first in
+    controls stored around the state, and over the whole grid (``scores``; the first in
     grid order among equals) where that finds nothing feasible or the lookup is ``nearest``.
     Then, with ``t.refine > 1``, a finer set: a patch around the winner spanning one grid step
     either way at ``1/refine`` of the grid step, and the controls that put the next state
@@ -154,7 +154,7 @@ def reoptimise(t, k, x, y, psi, phi):
         best_td = least_td = td_values[a]
         best_pd = least_pd = pd_values[b]
     else:
-        v_of, total_of = grid_scores(t, k, x, y, psi, phi)
+        v_of, total_of = scores(t, k, x, y, psi, phi)
         n_pd = pd_values.size
         best, least = np.argmin(total_of), np.argmin(v_of)
         best_td, best_pd = td_values[best // n_pd], pd_values[best % n_pd]

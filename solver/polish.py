@@ -103,7 +103,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     best, optimality, note = _best(table, first, seeds)
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
-    if v <= 0.0 and (best is None or best.cost > (1 + SUSPECT) * estimate):
+    if broke_promise(v, estimate, None if best is None else best.cost):
         restarts = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
         restarts += _perturbed(table.problem, _controls(first))
         again, _, _ = _best(table, first, _distinct(restarts, seeds))
@@ -118,6 +118,13 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     if first.good and best.cost > first.cost:
         return replace(kept, refine_note="the polished plan costs more than the table's")
     return best
+
+
+def broke_promise(v: float, estimate: float, cost: float | None) -> bool:
+    """Whether ``polished`` restarts: the table deems the start feasible (``v <= 0`` there)
+    but the best polished plan's ``cost`` (None where none passed) is more than ``SUSPECT``
+    above the table's ``estimate``, or there is none."""
+    return v <= 0.0 and (cost is None or cost > (1 + SUSPECT) * estimate)
 
 
 def _controls(path: Path) -> np.ndarray:

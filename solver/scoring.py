@@ -6,7 +6,8 @@ of the next stage's level set, the total its stage cost (eq. 19) plus the next s
 cost-to-go at the next state; the total is inf where V > 0. The next stage is the exact last
 stage in closed form where ``exact`` mode's stage N-2 allows it (Euler dynamics), the terminal
 penalty at the last stage of ``paper`` mode, and the next stage's table interpolated
-elsewhere. ``solver.policy`` searches these scores; ``solver.candidates`` ranks them.
+elsewhere. ``solver.policy`` searches these scores; ``solver.candidates`` ranks them
+(``scores``: the whole grid's, callable from Python, releasing the GIL).
 
 The kernels take a ``solver.table.TableView`` (``Table.view``): a table's arrays and numbers in
 one argument.
@@ -141,8 +142,8 @@ def pair_scores(t, k, x, y, psi, phi, td_of, pd_of):
     return v_of, total_of
 
 
-@numba.njit(cache=True)
-def grid_scores(t, k, x, y, psi, phi):
+@numba.njit(cache=True, nogil=True)
+def scores(t, k, x, y, psi, phi):
     """``evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
     total is inf where V > 0. Where the successor is interpolated, what depends on one control
     axis is computed once per value (``axis_terms``)."""
@@ -164,9 +165,3 @@ def grid_scores(t, k, x, y, psi, phi):
                 a, b, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
             )
     return v_of, total_of
-
-
-@numba.njit(cache=True, nogil=True)
-def scores(t, k, x, y, psi, phi):
-    """``grid_scores``, callable from Python: (V, total cost) of every grid control."""
-    return grid_scores(t, k, x, y, psi, phi)
