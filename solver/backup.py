@@ -41,8 +41,10 @@ import numpy as np
 from solver.config import Config
 from solver.grid import Grid, control_values, grid_of, locate, locate_psi, multilinear
 from solver.model import (
+    BOUND_TOLERANCE,
     Problem,
     angle_violation,
+    clearance_violation,
     control_violation,
     euler_landing,
     last_stage,
@@ -53,6 +55,7 @@ from solver.model import (
     step,
     violation,
 )
+from solver.room import near, obstacle_depth, reach_box
 from solver.table import TABLE_DTYPE, StageArrays
 
 ProgressCallback = Callable[[int, int], None]
@@ -265,20 +268,24 @@ class Layout(NamedTuple):
 
 
 class Successor(NamedTuple):
-    """The next angles' cell of a control: heading nodes jp0, jp1 (weight wp on jp1),
-    pendulum nodes jq, jq + 1 (weight wq on jq + 1)."""
+    """Where a control moves a cell's nodes: the next angles' cell, heading nodes jp0, jp1
+    (weight wp on jp1), pendulum nodes jq, jq + 1 (weight wq on jq + 1), and the contact
+    point's displacement (dx, dy)."""
 
     jp0: int
     jp1: int
     wp: float
     jq: int
     wq: float
+    dx: float
+    dy: float
 
 
 class Rows(NamedTuple):
     """Per output row i (x) of a cell, for one control: the first source row's offset in
     ``q``, the 8 weights, the row's own violation (x and the angles), the tolerance within
-    which its float32 V is settled in float64, and the next x's cell (i0, weight a)."""
+    which its float32 V is settled in float64, the next x's cell (i0, weight a), and the
+    row's own x."""
 
     start: np.ndarray
     weights: np.ndarray
@@ -286,14 +293,17 @@ class Rows(NamedTuple):
     tol: np.ndarray
     i0: np.ndarray
     a: np.ndarray
+    x: np.ndarray
 
 
 class Columns(NamedTuple):
-    """Per output column j (y), for one control: the next y's violation and cell (iy0, wy)."""
+    """Per output column j (y), for one control: the next y's violation and cell (iy0, wy),
+    and the column's own y."""
 
     v: np.ndarray
     iy0: np.ndarray
     wy: np.ndarray
+    y: np.ndarray
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy")
@@ -352,6 +362,7 @@ def _interpolated_cell(
         v=np.full(nyv, np.inf, SCALAR),  # the padding lanes are never feasible
         iy0=np.empty(ny, np.int64),
         wy=np.empty(ny),
+        y=g.y0 + g.hy * np.arange(ny),
     )
     rows = Rows(
         start=np.empty(nx, np.int64),
@@ -360,6 +371,7 @@ def _interpolated_cell(
         tol=np.empty(nx, SCALAR),
         i0=np.empty(nx, np.int64),
         a=np.empty(nx),
+        x=g.x0 + g.hx * np.arange(nx),
     )
     keeps = Keeps(
         least_v=np.full((nx, nyv), np.inf, SCALAR),
@@ -393,7 +405,7 @@ def _interpolated_cell(
                 # rows now, the others' as ``_accumulate`` needs them (``blended``)
                 jp0, jp1, wp = locate_psi(psi1, g, nearest)
                 _blend_psi(v_next, jp0, jp1, wp, jq, jq + 1, layout, q, 0)
-            at = Successor(jp0=jp0, jp1=jp1, wp=wp, jq=jq, wq=wq)
+            at = Successor(jp0=jp0, jp1=jp1, wp=wp, jq=jq, wq=wq, dx=dx, dy=dy)
             # the y shift as one offset and weight for the whole row, checked against
             # the per-node lookup (clamped at the edges, where the padding repeats them)
             s = dy / g.hy
@@ -434,10 +446,10 @@ def _interpolated_cell(
             if uniform:
                 _accumulate(
                     q, layout, rows, oy, columns, SCALAR(cost_here), u, keeps, v_row,
-                    next_stage, at, blended, p.zoh,
+                    next_stage, at, blended, p,
                 )  # fmt: skip
             else:
-                _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps)
+                _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p)
     _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
 
 
@@ -484,7 +496,7 @@ def _blend_row(array, jp0, jp1, wp, jq, i, layout, q, offset):
 
 @numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _accumulate(
-    q, layout, rows, oy, columns, cost_here, u, keeps, v_row, next_stage, at, blended, zoh
+    q, layout, rows, oy, columns, cost_here, u, keeps, v_row, next_stage, at, blended, p
 ):  # fmt: skip
     """One control at every node of a cell: output row i is read from rows i0, i0 + 1 of
     phi' planes jq, jq + 1 (from ``rows.start[i]``, shifted by ``oy`` columns) with the 8
@@ -493,8 +505,10 @@ def _accumulate(
     A first pass per row computes V (``_settle`` redoes in float64 any within ``rows.tol``
     of 0), a second keeps the least-violating control; only a row with a feasible node takes
     the third, the feasible weight and the masked cost, and keeps the cheapest feasible
-    control. Under ``zoh`` the rows that third pass reads are blended into ``q`` here, once
-    per control (``blended[jq, i] == u``: the control whose rows q holds).
+    control. In a room, the first pass's V is raised by the obstacles' clearance violation
+    along each node's segment (``_clearance_row``). Under ``zoh`` the rows that third pass
+    reads are blended into ``q`` here, once per control (``blended[jq, i] == u``: the control
+    whose rows q holds).
     Unsigned offsets: no negative-index wrap-around in the loops."""
     least_v, least_u, best_cost, best_u = keeps
     one = np.uint64(1)
@@ -530,6 +544,8 @@ def _accumulate(
             unsure |= close
         if unsure:
             _settle(next_stage.v, at, rows.i0[i], rows.a[i], columns, v_x, v_row)
+        if p.obstacles.shape[0]:
+            _clearance_row(p, rows.x[i], columns.y, at.dx, at.dy, v_row)
         # (a loop of its own: with fewer arrays in each, each is vectorised)
         feasible = False
         for j in range(least_v.shape[1]):
@@ -541,7 +557,7 @@ def _accumulate(
             feasible |= v <= 0.0
         if not feasible:
             continue
-        if zoh:
+        if p.zoh:
             for plane_q in (at.jq, at.jq + 1):
                 for r in (rows.i0[i], rows.i0[i] + 1):
                     if blended[plane_q, r] != u:
@@ -595,11 +611,37 @@ def _settle(v_next, at, i0, a, columns, v_x, v_row):
 
 
 @numba.njit(cache=True)
-def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps):
+def _clearance_row(p, x, y, dx, dy, v_row):
+    """Raise ``v_row[j]`` to the obstacles' clearance violation of the segment from node
+    (x, y[j]) by (dx, dy) (``solver.model.clearance_violation``): at the nodes whose segment
+    is ``near`` an obstacle, found among the row's nodes in the y range where it may be."""
+    ny = y.size
+    hy = y[1] - y[0] if ny > 1 else 1.0
+    scale = max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)
+    for o in range(p.obstacles.shape[0]):
+        obstacle = p.obstacles[o]
+        x0, y0, x1, y1 = reach_box(obstacle, p.clearance_m)
+        if min(x, x + dx) > x1 or max(x, x + dx) < x0:
+            continue
+        # the segment's y extent [y + min(dy, 0), y + max(dy, 0)] meets [y0, y1]; a node's
+        # margin either side, the depth below is exact
+        j_lo = max(0, int(math.floor((y0 - max(dy, 0.0) - y[0]) / hy)) - 1)
+        j_hi = min(ny - 1, int(math.ceil((y1 - min(dy, 0.0) - y[0]) / hy)) + 1)
+        for j in range(j_lo, j_hi + 1):
+            if not near(obstacle, p.clearance_m, x, y[j], x + dx, y[j] + dy):
+                continue
+            depth = obstacle_depth(obstacle, p.clearance_m, x, y[j], x + dx, y[j] + dy)
+            v = _narrow(depth / scale - BOUND_TOLERANCE)
+            if v > v_row[j]:
+                v_row[j] = v
+
+
+@numba.njit(cache=True)
+def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p):
     """``_accumulate`` by the float64 lookup node by node, at the per-node y lookups
     (``columns.iy0``, ``columns.wy``): the fallback where one y offset and weight per row
     would not do."""
-    jp0, jp1, wp, jq, wq = at
+    jp0, jp1, wp, jq, wq, _, _ = at
     for i in range(keeps.least_v.shape[0]):
         i0, a = rows.i0[i], rows.a[i]
         for j in range(columns.iy0.size):
@@ -608,6 +650,8 @@ def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps):
             den = multilinear(next_stage.feasible, jp0, jp1, wp, jq, wq, i0, a, j0, b)
             num = multilinear(next_stage.masked_cost, jp0, jp1, wp, jq, wq, i0, a, j0, b)
             v = max(max(rows.v[i], columns.v[j]), _narrow(v_tail))
+            x, y = rows.x[i], columns.y[j]
+            v = max(v, _narrow(clearance_violation(x, y, x + at.dx, y + at.dy, p)))
             if v < keeps.least_v[i, j]:
                 keeps.least_v[i, j] = v
                 keeps.least_u[i, j] = u
@@ -640,7 +684,8 @@ def _write_cell(keeps, td_values, pd_values, ip, iq, ny, out):
 class Landing(NamedTuple):
     """Stage N-2's next state for one control (``_accumulate_analytic``): the next angles and
     their sines and cosines; per output row (x) its violation and the landing's x distance,
-    per column (y) the same for y (distances in units of rho*dt)."""
+    per column (y) the same for y (distances in units of rho*dt); the rows' x and the
+    columns' y, and the control's displacement (dx, dy)."""
 
     psi1: float
     phi1: float
@@ -652,6 +697,10 @@ class Landing(NamedTuple):
     to_goal_x: np.ndarray
     column_v: np.ndarray
     to_goal_y: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    dx: float
+    dy: float
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy")
@@ -678,6 +727,8 @@ def _analytic_cell(ip, iq, g, p, td_values, pd_values, out):
     to_goal_x = np.empty(nx)
     v_row = np.empty(ny)
     total_row = np.empty(ny)
+    x_nodes = g.x0 + g.hx * np.arange(nx)
+    y_nodes = g.y0 + g.hy * np.arange(ny)
     keeps = Keeps(
         least_v=np.full((nx, ny), math.inf),
         least_u=np.full((nx, ny), -1.0),
@@ -711,6 +762,10 @@ def _analytic_cell(ip, iq, g, p, td_values, pd_values, out):
                 to_goal_x=to_goal_x,
                 column_v=column_v,
                 to_goal_y=to_goal_y,
+                x=x_nodes,
+                y=y_nodes,
+                dx=dx,
+                dy=dy,
             )
             _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row)
     _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
@@ -721,8 +776,10 @@ def _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row):
     """One control at every node of a cell, the next stage in closed form: per row, V and
     the cost (``solver.model.last_stage``'s arithmetic: ``euler_landing`` and the shares of
     eq. 10-11, with the next angles' trigonometry given), then the least-violating keep,
-    then, in a row with a feasible node, the cheapest keep; three loops, each vectorised."""
-    psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y = landing
+    then, in a row with a feasible node, the cheapest keep; three loops, each vectorised.
+    In a room, V is raised by the obstacles' clearance violation along both segments, the
+    node's to the next state and that one's to the goal."""
+    psi1, phi1, s_psi, c_psi, s_phi, c_phi, row_v, to_goal_x, vy, to_goal_y = landing[:10]
     least_v, least_u, best_cost, best_u = keeps
     for i in range(least_v.shape[0]):
         v_x = row_v[i]
@@ -734,6 +791,17 @@ def _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row):
             v_tail = max(control_violation(td2, pd2, p), angle_violation(psi2, phi2, p))
             v_row[j] = max(max(v_x, vy[j]), v_tail)
             total_row[j] = cost_here + stage_cost(td2, pd2, p)
+        if p.obstacles.shape[0]:
+            x = landing.x[i]
+            x1 = x + landing.dx
+            for j in range(least_v.shape[1]):
+                y = landing.y[j]
+                y1 = y + landing.dy
+                v_room = max(
+                    clearance_violation(x, y, x1, y1, p),
+                    clearance_violation(x1, y1, p.goal_x_m, p.goal_y_m, p),
+                )
+                v_row[j] = max(v_row[j], v_room)
         feasible = False
         for j in range(least_v.shape[1]):
             v = v_row[j]

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from solver.errors import ConfigError, InputError
+from solver.room import DISC, RECTANGLE, obstacle_depth
 
 MODES = ("paper", "exact")
 DYNAMICS = ("euler", "zoh")  # solver.model: forward Euler (eq. 10-11), the zero-order hold
@@ -63,6 +66,44 @@ class Bounds:
 
 
 @dataclass(frozen=True)
+class Obstacle:
+    """A room's obstacle by its physical outline (``solver.room``): a disc, ``numbers`` =
+    ``(cx, cy, r, 0)``, or an axis-aligned rectangle, ``(x0, y0, x1, y1)``."""
+
+    name: str
+    shape: str  # "disc" or "rectangle"
+    numbers: tuple[float, float, float, float]
+
+    def depth(self, x: float, y: float, clearance: float) -> float:
+        """How far (m) the point (x, y) lies inside the obstacle's clearance zone (<= 0:
+        clear)."""
+        return float(obstacle_depth(self.row, clearance, x, y, x, y))
+
+    @property
+    def row(self) -> np.ndarray:
+        """The obstacle as a row of ``Problem.obstacles`` (``solver.room``)."""
+        return np.array([DISC if self.shape == "disc" else RECTANGLE, *self.numbers])
+
+
+@dataclass(frozen=True)
+class Room:
+    """A workspace table's room (docs/algorithm.md, "Rooms"): its walls, the obstacles, and the
+    clearance the contact point keeps from every wall and obstacle outline, within a stage's
+    whole segment. The state box is the walls less the clearance."""
+
+    walls: tuple[Bounds, Bounds]
+    clearance_m: float
+    obstacles: tuple[Obstacle, ...]
+
+    def blocking(self, x: float, y: float) -> Obstacle | None:
+        """The first obstacle whose clearance zone holds the point (x, y), if any."""
+        for obstacle in self.obstacles:
+            if obstacle.depth(x, y, self.clearance_m) > 0.0:
+                return obstacle
+        return None
+
+
+@dataclass(frozen=True)
 class Config:
     """Everything a table is built from. ``name`` is the config file's stem (docs/http-api.md).
 
@@ -94,6 +135,7 @@ class Config:
     rotations: int = 1  # relative tables: frames tried per request (solver.relative)
     rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.rollout)
     dynamics: str = "euler"  # the stage map (solver.model): "euler" (eq. 10-11) or "zoh"
+    room: Room | None = None  # workspace tables: walls, obstacles and clearance (solver.room)
 
     @property
     def dt_s(self) -> float:
@@ -117,6 +159,12 @@ class Config:
     def relative(self) -> bool:
         return self.kind == "relative"
 
+    @property
+    def periodic_heading(self) -> bool:
+        """Whether psi is unbounded, its grid periodic on [-pi, pi) (relative tables, and
+        workspace tables with ``bounds.psi_rad = "periodic"``)."""
+        return self.state_grid[2].periodic
+
     def check_stage(self, stage: int) -> None:
         """Raise ``InputError`` for a stage outside [0, N-1]."""
         if not 0 <= stage <= self.stages - 1:
@@ -128,7 +176,9 @@ class Config:
         the goal; later (a path under way may swing wider) within the grid's extent."""
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
             check_finite(name, value)
-            if self.relative and (name == "psi" or name in ("x", "y") and stage == 0):
+            if name == "psi" and self.periodic_heading:
+                continue
+            if self.relative and name in ("x", "y") and stage == 0:
                 continue
             if not bounds.contains(value):
                 raise InputError(
@@ -136,6 +186,13 @@ class Config:
                     f"{name}={value:g} is outside the admissible range "
                     f"[{bounds.lo:g}, {bounds.hi:g}]",
                 )
+        blocking = self.room.blocking(state[0], state[1]) if self.room else None
+        if blocking is not None:
+            raise InputError(
+                "x",
+                f"the position ({state[0]:g}, {state[1]:g}) is within "
+                f"{self.room.clearance_m:g} m of obstacle {blocking.name!r}",  # type: ignore[union-attr]
+            )
         if self.relative and stage == 0:
             distance = math.hypot(state[0], state[1])
             if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
@@ -156,13 +213,15 @@ def check_finite(name: str, value: float) -> None:
 
 
 _SCHEMA: dict[str, set[str]] = {
-    "": {"kind", "mode", "dynamics", "robot", "task", "bounds", "grid", "solver"},
+    "": {"kind", "mode", "dynamics", "robot", "task", "bounds", "grid", "solver", "room"},
     "robot": {"radius_m", "gear_shaft", "gear_pendulum"},
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
     "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
     "grid": set(STATE_AXES + CONTROL_AXES),
     "solver": {"lookup", "terminal_penalty", "rollout_refine", "rotations", "rollout_candidates"},
+    "room": {"x_m", "y_m", "clearance_m", "discs", "rectangles"},
 }
+_OBSTACLE_KEYS = {"discs": {"name", "centre_m", "radius_m"}, "rectangles": {"name", "x_m", "y_m"}}
 _REQUIRED_TABLES = ("robot", "task", "bounds", "grid")
 
 
@@ -203,10 +262,23 @@ def parse_config(text: str, name: str) -> Config:
         _axis(grid, f"grid.{a}", b, min_points=1)
         for a, b in zip(CONTROL_AXES, control_bounds, strict=True)
     )
+    room = None
     if kind == "relative":
+        if "room" in raw:
+            raise ConfigError("room: only a workspace table has a room; a relative one has no box")
         goal, range_m, state_bounds, state_grid = _relative_states(task, bounds, grid)
     else:
+        if "room" in raw:
+            room = _room(raw["room"], radius_m, bounds)
+            if dynamics != "euler":
+                raise ConfigError(
+                    "room: obstacles need dynamics = 'euler' (the contact point moves on a "
+                    "straight segment within a stage)"
+                )
+            bounds = _room_box(room, bounds)
         goal, range_m, state_bounds, state_grid = _workspace_states(task, bounds, grid)
+        if room is not None:
+            _check_room(room, goal, state_grid)
     if mode == "exact" and stages < 2:
         raise ConfigError("task.stages: exact mode needs at least 2 stages")
 
@@ -253,6 +325,7 @@ def parse_config(text: str, name: str) -> Config:
         rotations=rotations,
         rollout_candidates=rollout_candidates,
         dynamics=dynamics,
+        room=room,
     )
 
 
@@ -266,11 +339,21 @@ def _workspace_states(
     if "range_m" in bounds:
         raise ConfigError("bounds.range_m: only a relative table has a range; this one has a box")
     goal = _pair(task, "task.goal")
-    state_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in STATE_BOUND_KEYS)
-    state_grid = tuple(
-        _axis(grid, f"grid.{a}", b, min_points=2)
-        for a, b in zip(STATE_AXES, state_bounds, strict=True)
-    )
+    if bounds.get("psi_rad") == "periodic":
+        box = tuple(_bounds(bounds, f"bounds.{k}") for k in ("x_m", "y_m"))
+        phi_bounds = _bounds(bounds, "bounds.phi_rad")
+        state_bounds = (*box, Bounds(-math.pi, math.pi), phi_bounds)
+        state_grid = (
+            *(_axis(grid, f"grid.{a}", b, min_points=2) for a, b in zip("xy", box, strict=True)),
+            _periodic_heading(grid),
+            _axis(grid, "grid.phi", phi_bounds, min_points=2),
+        )
+    else:
+        state_bounds = tuple(_bounds(bounds, f"bounds.{k}") for k in STATE_BOUND_KEYS)
+        state_grid = tuple(
+            _axis(grid, f"grid.{a}", b, min_points=2)
+            for a, b in zip(STATE_AXES, state_bounds, strict=True)
+        )
     for label, value, b in (("x", goal[0], state_bounds[0]), ("y", goal[1], state_bounds[1])):
         if not b.contains(value):
             raise ConfigError(
@@ -303,17 +386,98 @@ def _relative_states(task: dict[str, Any], bounds: dict[str, Any], grid: dict[st
                 "on both sides of the goal"
             )
     heading = Bounds(-math.pi, math.pi)
-    psi = _axis(grid, "grid.psi", heading, min_points=3)
-    if abs(psi.lo + math.pi) > _GRID_SLACK or abs(psi.hi - math.pi) > _GRID_SLACK:
-        raise ConfigError(
-            f"grid.psi: a relative table's heading is periodic: the grid must be "
-            f"[-pi, pi, n] (n nodes on [-pi, pi)), got [{psi.lo:g}, {psi.hi:g}]"
-        )
     phi_bounds = _bounds(bounds, "bounds.phi_rad")
     phi = _axis(grid, "grid.phi", phi_bounds, min_points=2)
     state_bounds = (Bounds(x_axis.lo, x_axis.hi), Bounds(y_axis.lo, y_axis.hi), heading, phi_bounds)
-    state_grid = (x_axis, y_axis, Axis(-math.pi, math.pi, psi.n, periodic=True), phi)
+    state_grid = (x_axis, y_axis, _periodic_heading(grid), phi)
     return (0.0, 0.0), range_m, state_bounds, state_grid
+
+
+def _periodic_heading(grid: dict[str, Any]) -> Axis:
+    """A periodic heading's grid: ``[-pi, pi, n]``, n nodes on [-pi, pi)."""
+    psi = _axis(grid, "grid.psi", Bounds(-math.pi, math.pi), min_points=3)
+    if abs(psi.lo + math.pi) > _GRID_SLACK or abs(psi.hi - math.pi) > _GRID_SLACK:
+        raise ConfigError(
+            f"grid.psi: a periodic heading's grid must be [-pi, pi, n] (n nodes on "
+            f"[-pi, pi)), got [{psi.lo:g}, {psi.hi:g}]"
+        )
+    return Axis(-math.pi, math.pi, psi.n, periodic=True)
+
+
+def _room(raw: Any, radius_m: float, bounds: dict[str, Any]) -> Room:
+    """A room from its TOML table (``Room``): walls, clearance (default: the sphere's radius)
+    and obstacles, each named by its key where it is wrong."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"room: must be a table, got {type(raw).__name__}")
+    for key in ("x_m", "y_m"):
+        if key in bounds:
+            raise ConfigError(
+                f"bounds.{key}: a room's box is its walls (room.{key}) less room.clearance_m"
+            )
+    walls = (_bounds(raw, "room.x_m"), _bounds(raw, "room.y_m"))
+    clearance = _number(raw, "room.clearance_m", default=radius_m)
+    if clearance <= 0:
+        raise ConfigError(
+            f"room.clearance_m: must be > 0 (a sphere keeps its radius from a wall), got "
+            f"{clearance:g}"
+        )
+    for wall, label in zip(walls, ("room.x_m", "room.y_m"), strict=True):
+        if wall.width <= 2 * clearance:
+            raise ConfigError(
+                f"{label}: the room is {wall.width:g} m wide, no more than twice the clearance "
+                f"({clearance:g} m)"
+            )
+    obstacles = []
+    for shape, key in (("disc", "discs"), ("rectangle", "rectangles")):
+        entries = raw.get(key, [])
+        if not isinstance(entries, list):
+            raise ConfigError(f"room.{key}: must be an array of tables, got {entries!r}")
+        for i, entry in enumerate(entries):
+            obstacles.append(_obstacle(entry, shape, f"room.{key}[{i}]", _OBSTACLE_KEYS[key]))
+    return Room(walls=walls, clearance_m=clearance, obstacles=tuple(obstacles))
+
+
+def _obstacle(entry: Any, shape: str, label: str, allowed: set[str]) -> Obstacle:
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{label}: must be a table, got {entry!r}")
+    for key in entry:
+        if key not in allowed:
+            raise ConfigError(f"unknown key {label}.{key} (allowed: {', '.join(sorted(allowed))})")
+    name = entry.get("name", label)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{label}.name: must be a non-empty string, got {name!r}")
+    if shape == "disc":
+        cx, cy = _pair(entry, f"{label}.centre_m")
+        numbers = (cx, cy, _positive(entry, f"{label}.radius_m"), 0.0)
+    else:
+        x, y = _bounds(entry, f"{label}.x_m"), _bounds(entry, f"{label}.y_m")
+        numbers = (x.lo, y.lo, x.hi, y.hi)
+    return Obstacle(name=name, shape=shape, numbers=numbers)
+
+
+def _room_box(room: Room, bounds: dict[str, Any]) -> dict[str, Any]:
+    """``bounds`` with the room's box: its walls less the clearance."""
+    c = room.clearance_m
+    x, y = room.walls
+    return {**bounds, "x_m": [x.lo + c, x.hi - c], "y_m": [y.lo + c, y.hi - c]}
+
+
+def _check_room(room: Room, goal: tuple[float, float], state_grid: tuple[Axis, ...]) -> None:
+    """The goal clear of every obstacle, and some node of the x-y grid clear of them all."""
+    for i, obstacle in enumerate(room.obstacles):
+        if obstacle.depth(goal[0], goal[1], room.clearance_m) > 0.0:
+            raise ConfigError(
+                f"{_obstacle_label(room, i)}: obstacle {obstacle.name!r} covers the goal "
+                f"({goal[0]:g}, {goal[1]:g}) within its clearance of {room.clearance_m:g} m"
+            )
+    xs, ys = (axis.values() for axis in state_grid[:2])
+    if all(room.blocking(x, y) is not None for x in xs for y in ys):
+        raise ConfigError("grid: no node of the x-y grid is clear of the room's obstacles")
+
+
+def _obstacle_label(room: Room, i: int) -> str:
+    discs = sum(o.shape == "disc" for o in room.obstacles)
+    return f"room.discs[{i}]" if i < discs else f"room.rectangles[{i - discs}]"
 
 
 def _check_keys(raw: dict[str, Any]) -> None:

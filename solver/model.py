@@ -42,10 +42,12 @@ import numba
 import numpy as np
 
 from solver.config import Config
+from solver.room import NO_OBSTACLES, near, obstacle_depth
 
 
 class Problem(NamedTuple):
-    """The model's numbers in a form numba compiles (a tuple of floats)."""
+    """The model's numbers in a form numba compiles (floats, and the room's obstacles as an
+    array of rows, ``solver.room``)."""
 
     dt_s: float
     radius_m: float
@@ -65,9 +67,11 @@ class Problem(NamedTuple):
     phi_dot_lo: float
     phi_dot_hi: float
     terminal_penalty: float
-    psi_periodic: bool  # a relative table: the heading is not bounded
+    psi_periodic: bool  # the heading is not bounded (relative tables, periodic rooms)
     zoh: bool  # the zero-order hold's exact flow, else forward Euler
     zoh_pieces: int  # the stage's pieces, each integrated by ZOH_NODES Gauss-Legendre nodes
+    obstacles: np.ndarray  # (n, 5): a room's obstacles (solver.room), none outside a room
+    clearance_m: float  # what a stage's segment keeps from every obstacle's outline
 
 
 def problem_of(cfg: Config) -> Problem:
@@ -93,10 +97,19 @@ def problem_of(cfg: Config) -> Problem:
         phi_dot_lo=pd.lo,
         phi_dot_hi=pd.hi,
         terminal_penalty=cfg.terminal_penalty,
-        psi_periodic=cfg.relative,
+        psi_periodic=cfg.periodic_heading,
         zoh=cfg.dynamics == "zoh",
         zoh_pieces=zoh_pieces(cfg.dt_s, fastest),
+        obstacles=obstacle_rows(cfg),
+        clearance_m=cfg.room.clearance_m if cfg.room else 0.0,
     )
+
+
+def obstacle_rows(cfg: Config) -> np.ndarray:
+    """The config's obstacles as ``Problem.obstacles`` rows (``solver.room``), (n, 5)."""
+    if cfg.room is None or not cfg.room.obstacles:
+        return NO_OBSTACLES
+    return np.array([o.row for o in cfg.room.obstacles])
 
 
 # The zero-order hold's quadrature: ZOH_NODES Gauss-Legendre nodes (as fractions of a piece)
@@ -212,6 +225,26 @@ def position_violation(x, y, p):
 
 
 @numba.njit(cache=True, inline="always")
+def clearance_violation(x, y, x1, y1, p):
+    """How far the stage's segment from (x, y) to (x1, y1) comes inside the clearance of the
+    room's obstacles near it (``solver.room.near``), in units of the box's larger width, less
+    ``BOUND_TOLERANCE``: <= 0 clear; -inf where no obstacle is near."""
+    depth = -math.inf
+    for i in range(p.obstacles.shape[0]):
+        obstacle = p.obstacles[i]
+        if near(obstacle, p.clearance_m, x, y, x1, y1):
+            depth = max(depth, obstacle_depth(obstacle, p.clearance_m, x, y, x1, y1))
+    return depth / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo) - BOUND_TOLERANCE
+
+
+@numba.njit(cache=True, inline="always")
+def moved_violation(x, y, x1, y1, p):
+    """The violation of a stage that moves the contact point from (x, y) to (x1, y1): the
+    box at (x1, y1) and the obstacles along the segment."""
+    return max(position_violation(x1, y1, p), clearance_violation(x, y, x1, y1, p))
+
+
+@numba.njit(cache=True, inline="always")
 def control_violation(theta_dot, phi_dot, p):
     return max(
         violation(theta_dot, p.theta_dot_lo, p.theta_dot_hi),
@@ -318,14 +351,15 @@ def last_stage(x, y, psi, phi, p):
     """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value
     (docs/algorithm.md, "exact mode").
 
-    V is the largest normalised violation of the control bounds and of the landing angles'
-    bounds (under ``zoh``, at most ``UNLANDED``, and that where Newton's method found no
-    landing: the same wherever a landing is found); V <= 0 means the goal is reached exactly
-    by an admissible control.
+    V is the largest normalised violation of the control bounds, of the landing angles'
+    bounds and of the obstacles' clearance along the segment to the goal (under ``zoh``, at
+    most ``UNLANDED``, and that where Newton's method found no landing: the same wherever a
+    landing is found); V <= 0 means the goal is reached exactly by an admissible control.
     """
     theta_dot, phi_dot, landed = exact_last_control(x, y, psi, phi, p)
     _, _, psi1, phi1 = step(x, y, psi, phi, theta_dot, phi_dot, p)
     v = max(control_violation(theta_dot, phi_dot, p), angle_violation(psi1, phi1, p))
+    v = max(v, clearance_violation(x, y, p.goal_x_m, p.goal_y_m, p))
     if p.zoh:  # at most UNLANDED, and that where Newton's method found no landing
         v = min(v, UNLANDED) if landed else UNLANDED
     return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v

@@ -25,7 +25,6 @@ bounds); a polish that does not converge or fails that check leaves the table's 
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -63,17 +62,12 @@ class Polished:
     status: str
 
 
-@functools.cache
-def _limits(p: Problem, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    return bounds(p, n)
-
-
 def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
     ``solver.sqp.solve``."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
-    limits = _limits(p, len(controls))
+    limits = bounds(p, len(controls))
     z, cost, status, iterations, kkt, violation = solve(z0, np.asarray(start, float), p, limits)
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),

@@ -55,9 +55,10 @@ def reference_solve(cfg: Config) -> Arrays:
             cfg, X[..., None], Y[..., None], PSI[..., None], PHI[..., None], TD, PD
         )
         bounded = zip((x1, y1, psi1, phi1), cfg.state_bounds, strict=True)
-        if cfg.relative:  # the heading is periodic, not bounded
+        if cfg.periodic_heading:  # the heading is not bounded
             bounded = zip((x1, y1, phi1), cfg.state_bounds[:2] + cfg.state_bounds[3:], strict=True)
         v_bound = np.maximum.reduce([_violation(v, b) for v, b in bounded])
+        v_bound = np.maximum(v_bound, reference_clearance(cfg, X[..., None], Y[..., None], x1, y1))
         if cfg.mode == "exact" and k == n - 2 and cfg.dynamics == "euler":
             _, _, cost_next, v_next = reference_last_stage(cfg, x1, y1, psi1, phi1)
         elif k == n - 1:  # paper mode: grid-sampled terminal penalty, no terminal constraint
@@ -142,8 +143,9 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
         _violation(pd, cfg.control_bounds[1]),
         _violation(phi1, cfg.state_bounds[3]),
     ]
-    if not cfg.relative:
+    if not cfg.periodic_heading:
         violations.append(_violation(psi1, cfg.state_bounds[2]))
+    violations.append(reference_clearance(cfg, x, y, *np.broadcast_arrays(*cfg.goal, x)[:2]))
     v = np.maximum.reduce(violations)
     if cfg.dynamics == "zoh":
         v = np.where(landed, np.minimum(v, UNLANDED), UNLANDED)
@@ -174,6 +176,86 @@ def _newton_landing(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd
             td, pd = td - np.where(ok, delta[..., 0], 0), pd - np.where(ok, delta[..., 1], 0)
         landed = np.linalg.norm(error(td, pd), axis=-1) <= 1e-9
     return td, pd, landed & np.isfinite(td) & np.isfinite(pd)
+
+
+def reference_clearance(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
+    """The room's clearance violation of the segments from (x, y) to (x1, y1), as
+    ``solver.model.clearance_violation`` defines it, written again: a disc's depth from the
+    point-segment distance to its centre; a rectangle's as the clearance less the least
+    distance from the segment to the rectangle's four edges (segment-segment distances by
+    orientation tests), the clearance where an end point lies inside; each obstacle's only
+    where the box around the segment meets the box around its clearance zone, -inf where
+    none does."""
+    x, y, x1, y1 = np.broadcast_arrays(x, y, x1, y1)
+    if cfg.room is None or not cfg.room.obstacles:
+        return np.full(x.shape, -np.inf)
+    c = cfg.room.clearance_m
+    depths = []
+    for obstacle in cfg.room.obstacles:
+        a, b, d, e = obstacle.numbers
+        if obstacle.shape == "disc":
+            box = (a - d - c, b - d - c, a + d + c, b + d + c)
+        else:
+            box = (a - c, b - c, d + c, e + c)
+        boxed = (
+            (np.minimum(x, x1) <= box[2])
+            & (np.maximum(x, x1) >= box[0])
+            & (np.minimum(y, y1) <= box[3])
+            & (np.maximum(y, y1) >= box[1])
+        )
+        if obstacle.shape == "disc":
+            depths.append(np.where(boxed, d + c - _point_to_segments(a, b, x, y, x1, y1), -np.inf))
+            continue
+        corners = ((a, b), (d, b), (d, e), (a, e))
+        distance = np.min(
+            [
+                _segments_to_segment(x, y, x1, y1, *corners[i], *corners[(i + 1) % 4])
+                for i in range(4)
+            ],
+            axis=0,
+        )
+        inside = (a <= x) & (x <= d) & (b <= y) & (y <= e)
+        depths.append(np.where(boxed, c - np.where(inside, 0.0, distance), -np.inf))
+    scale = max(b.width for b in cfg.state_bounds[:2])
+    return np.max(depths, axis=0) / scale - BOUND_TOLERANCE
+
+
+def _point_to_segments(px: Any, py: Any, ax: Any, ay: Any, bx: Any, by: Any) -> Any:
+    dx, dy = bx - ax, by - ay
+    length2 = dx * dx + dy * dy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(length2 > 0, ((px - ax) * dx + (py - ay) * dy) / length2, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    return np.hypot(px - (ax + t * dx), py - (ay + t * dy))
+
+
+def _segments_to_segment(
+    ax: Any, ay: Any, bx: Any, by: Any, cx: float, cy: float, dx: float, dy: float
+) -> Any:
+    """Distances from the segments a-b to the segment c-d: 0 where they cross (the end points
+    of each on opposite sides of the other's line, or on it), else the least distance from an
+    end point to the other segment (which is also 0 where collinear segments overlap)."""
+
+    def side(px: Any, py: Any, qx: Any, qy: Any, rx: Any, ry: Any) -> Any:
+        return np.sign((qx - px) * (ry - py) - (qy - py) * (rx - px))
+
+    c_side, d_side = side(ax, ay, bx, by, cx, cy), side(ax, ay, bx, by, dx, dy)
+    collinear = (c_side == 0) & (d_side == 0)
+    crossing = (
+        (c_side * d_side <= 0)
+        & (side(cx, cy, dx, dy, ax, ay) * side(cx, cy, dx, dy, bx, by) <= 0)
+        & ~collinear
+    )
+    ends = np.min(
+        [
+            _point_to_segments(ax, ay, cx, cy, dx, dy),
+            _point_to_segments(bx, by, cx, cy, dx, dy),
+            _point_to_segments(cx, cy, ax, ay, bx, by),
+            _point_to_segments(dx, dy, ax, ay, bx, by),
+        ],
+        axis=0,
+    )
+    return np.where(crossing, 0.0, ends)
 
 
 def _violation(value: np.ndarray, bounds: Bounds) -> np.ndarray:

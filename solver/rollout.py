@@ -21,11 +21,13 @@
 
 Every step goes through ``solver.model.step`` (eq. 10-11); the cost is eq. 19 and the energy
 ``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13. ``admissible``
-says whether every state and control of the path is inside its bounds.
+says whether every state and control of the path is inside its bounds (and, in a room, every
+stage's segment clear of the obstacles).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
@@ -36,6 +38,7 @@ from solver.errors import InputError
 from solver.grid import nearest_node, node_values
 from solver.model import (
     angle_violation,
+    clearance_violation,
     control_violation,
     position_violation,
     stage_cost,
@@ -195,7 +198,7 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
             if u == controls[i]:
                 continue
             after = tuple(float(v) for v in step(*states[i], *u, table.problem))
-            if not _admissible(table, [after], []):  # type: ignore[list-item]
+            if not _admissible(table, [states[i], after], []):  # type: ignore[list-item]
                 continue
             tail_states, tail_controls, _, _ = _closed_loop(table, after, k + 1)  # type: ignore[arg-type]
             candidate = _path(
@@ -264,11 +267,20 @@ def _grid(
 
 
 def _admissible(table: Table, states: list[State], controls: list[tuple[float, float]]) -> bool:
+    """Whether every state and control is in bounds and, in a room, every segment between
+    consecutive states clear of the obstacles."""
     p = table.problem
-    return all(
-        position_violation(x, y, p) <= 0.0 and angle_violation(psi, phi, p) <= 0.0
-        for x, y, psi, phi in states
-    ) and all(control_violation(td, pd, p) <= 0.0 for td, pd in controls)
+    return (
+        all(
+            position_violation(x, y, p) <= 0.0 and angle_violation(psi, phi, p) <= 0.0
+            for x, y, psi, phi in states
+        )
+        and all(control_violation(td, pd, p) <= 0.0 for td, pd in controls)
+        and all(
+            clearance_violation(a[0], a[1], b[0], b[1], p) <= 0.0
+            for a, b in itertools.pairwise(states)
+        )
+    )
 
 
 def _apply(table: Table, start: State, controls: list[tuple[float, float]]) -> list[State]:

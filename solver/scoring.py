@@ -1,13 +1,14 @@
 """Scoring controls at a true state against a table's next stage: the backup's rule (eq. 3-4,
 level-set feasibility; docs/algorithm.md, "Closed loop"), compiled.
 
-A control's score is (V, total cost): V the largest violation of the next state's bounds and
-of the next stage's level set, the total its stage cost (eq. 19) plus the next stage's
-cost-to-go at the next state; the total is inf where V > 0. The next stage is the exact last
-stage in closed form where ``exact`` mode's stage N-2 allows it (Euler dynamics), the terminal
-penalty at the last stage of ``paper`` mode, and the next stage's table interpolated
-elsewhere. ``solver.policy`` searches these scores; ``solver.candidates`` ranks them
-(``scores``: the whole grid's, callable from Python, releasing the GIL).
+A control's score is (V, total cost): V the largest violation of the next state's bounds, of
+a room's obstacles along the stage's segment and of the next stage's level set, the total its
+stage cost (eq. 19) plus the next stage's cost-to-go at the next state; the total is inf
+where V > 0. The next stage is the exact last stage in closed form where ``exact`` mode's
+stage N-2 allows it (Euler dynamics), the terminal penalty at the last stage of ``paper``
+mode, and the next stage's table interpolated elsewhere. ``solver.policy`` searches these
+scores; ``solver.candidates`` ranks them (``scores``: the whole grid's, callable from Python,
+releasing the GIL).
 
 The kernels take a ``solver.table.TableView`` (``Table.view``): a table's arrays and numbers in
 one argument.
@@ -24,8 +25,8 @@ from solver.grid import interpolate, locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
     last_stage,
+    moved_violation,
     pendulum_share,
-    position_violation,
     shaft_share,
     stage_cost,
     step,
@@ -40,7 +41,7 @@ def evaluate(t, k, x, y, psi, phi, td, pd):
     docs/algorithm.md, "exact mode"). Inlined: a call would copy the view per control."""
     p = t.problem
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
-    v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
+    v_bound = max(moved_violation(x, y, x1, y1, p), angle_violation(psi1, phi1, p))
     if k == t.stages - 1:  # paper mode: terminal penalty, no terminal constraint
         v_tail = -1.0
         cost_next = terminal_penalty(x1, y1, p)
@@ -115,7 +116,7 @@ def axis_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_term
     v_tail, cost_tail = interpolate(
         v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
     )
-    v = max(v_td[a], v_pd[b], position_violation(x1, y1, p), v_tail)
+    v = max(v_td[a], v_pd[b], moved_violation(x, y, x1, y1, p), v_tail)
     return v, (l_td[a] + l_pd[b] + cost_tail if v <= 0.0 else math.inf)
 
 

@@ -5,10 +5,14 @@ The variables are a plan's N controls ``z = (theta_dot_0, phi_dot_0, theta_dot_1
 the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``s_0``:
 
     J(z)  = sum_k dt*(theta_dot_k^2 + w*phi_dot_k^2)                        (eq. 19)
-    g(z)  = (the bounded components of s_1, ..., s_N; x_N - goal_x, y_N - goal_y)
+    g(z)  = (the bounded components of s_1, ..., s_N; x_N - goal_x, y_N - goal_y;
+             in a room, each stage's segment's gap to each obstacle)
 
-The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) on a relative
-one (periodic heading): ``bounds`` gives their limits. ``derivatives`` returns J's gradient,
+The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) where the
+heading is periodic; in a room, after the terminal rows, one row per stage k and obstacle o:
+the gap of the segment from (x_k, y_k) to (x_{k+1}, y_{k+1}) (``solver.room.segment_gap``,
+a squared distance, its gradient hand-derived) at least ``gap_bound``. ``bounds`` gives the
+limits. ``derivatives`` returns J's gradient,
 g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
 Jacobian alone):
 
@@ -18,7 +22,10 @@ Jacobian alone):
 - the Hessian by the second-order adjoint: ``sum_k W_k' (d^2/dw^2 mu_{k+1}'step)(w_k) W_k``
   with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
   ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
-  each stage's 4 x 4 block by forward differences of complex steps (~1e-8 relative).
+  each stage's 4 x 4 block by forward differences of complex steps (~1e-8 relative); a
+  room's gap rows add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P
+  the sensitivity of the segment's end points, d^2 gap by forward differences of its
+  gradient.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import numpy as np
 
 from solver.model import Problem, step
 from solver.qp import matmul
+from solver.room import gap_bound, segment_gap
 
 COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
@@ -41,8 +49,9 @@ def bounds(p: Problem, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     lo = (p.x_lo, p.y_lo, p.psi_lo, p.phi_lo)
     hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
     rows = (0, 1, 3) if p.psi_periodic else (0, 1, 2, 3)
-    lbg = np.array([*[lo[a] for a in rows] * n, 0.0, 0.0])
-    ubg = np.array([*[hi[a] for a in rows] * n, 0.0, 0.0])
+    gaps = [gap_bound(obstacle, p.clearance_m) for obstacle in p.obstacles] * n
+    lbg = np.array([*[lo[a] for a in rows] * n, 0.0, 0.0, *gaps])
+    ubg = np.array([*[hi[a] for a in rows] * n, 0.0, 0.0, *[np.inf] * len(gaps)])
     lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
     ubx = np.tile([p.theta_dot_hi, p.phi_dot_hi], n)
     return lbg, ubg, lbx, ubx
@@ -59,16 +68,21 @@ def evaluate(z, start, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
-    g = np.empty(n * per + 2)
+    n_obstacles = p.obstacles.shape[0]
+    room = n * per + 2  # the first gap row
+    g = np.empty(room + n * n_obstacles)
     x, y, psi, phi = start[0], start[1], start[2], start[3]
     cost = 0.0
     for k in range(n):
         td, pd = z[2 * k], z[2 * k + 1]
         cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
+        x0, y0 = x, y
         x, y, psi, phi = step(x, y, psi, phi, td, pd, p)
         s = (x, y, psi, phi)
         for r in range(per):
             g[k * per + r] = s[rows[r]]
+        for o in range(n_obstacles):
+            g[room + k * n_obstacles + o] = segment_gap(p.obstacles[o], x0, y0, x, y)[0]
     g[n * per] = x - p.goal_x_m
     g[n * per + 1] = y - p.goal_y_m
     return cost, g
@@ -129,7 +143,9 @@ def _forward(z, start, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
-    m = n * per + 2
+    n_obstacles = p.obstacles.shape[0]
+    room = n * per + 2  # the first gap row
+    m = room + n * n_obstacles
     states = np.empty((n + 1, 4))
     states[0] = start[:4]
     sens = np.zeros((n + 1, 4, 2 * n))  # d s_k / d z
@@ -156,11 +172,42 @@ def _forward(z, start, p):
         for r in range(per):
             g[k * per + r] = states[k + 1, rows[r]]
             jac[k * per + r] = sens[k + 1, rows[r]]
+        for o in range(n_obstacles):
+            i = room + k * n_obstacles + o
+            g[i], da_x, da_y, db_x, db_y = segment_gap(
+                p.obstacles[o], s[0], s[1], states[k + 1, 0], states[k + 1, 1]
+            )
+            jac[i] = da_x * sens[k, 0] + da_y * sens[k, 1] + db_x * sens[k + 1, 0]
+            jac[i] += db_y * sens[k + 1, 1]
     g[n * per] = states[n, 0] - p.goal_x_m
     g[n * per + 1] = states[n, 1] - p.goal_y_m
     jac[n * per] = sens[n, 0]
     jac[n * per + 1] = sens[n, 1]
     return cost, gradient, g, jac, states, jacobians, sens
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_gap_curvature(hessian, obstacle, lam, a, b, sens_a, sens_b):
+    """hessian += P' (lam d^2 gap) P for the gap of the segment from a to b (positions first),
+    P the 4 x 2n sensitivity of (a_x, a_y, b_x, b_y), d^2 gap by forward differences of its
+    gradient (``SECOND_STEP``)."""
+    ends = np.array([a[0], a[1], b[0], b[1]])
+    _, g0, g1, g2, g3 = segment_gap(obstacle, ends[0], ends[1], ends[2], ends[3])
+    base = np.array([g0, g1, g2, g3])
+    curvature = np.empty((4, 4))
+    for j in range(4):
+        moved = ends.copy()
+        delta = SECOND_STEP * max(1.0, abs(ends[j]))
+        moved[j] += delta
+        _, h0, h1, h2, h3 = segment_gap(obstacle, moved[0], moved[1], moved[2], moved[3])
+        curvature[:, j] = (np.array([h0, h1, h2, h3]) - base) * (lam / delta)
+    curvature = 0.5 * (curvature + curvature.T)
+    sensitivity = np.empty((4, sens_a.shape[1]))
+    sensitivity[0] = sens_a[0]
+    sensitivity[1] = sens_a[1]
+    sensitivity[2] = sens_b[0]
+    sensitivity[3] = sens_b[1]
+    hessian += matmul(sensitivity.T, matmul(curvature, sensitivity))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -177,6 +224,8 @@ def derivatives(z, start, lam_g, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
+    n_obstacles = p.obstacles.shape[0]
+    room = n * per + 2  # the first gap row
     cost, gradient, g, jac, states, jacobians, sens = _forward(z, start, p)
     hessian = np.zeros((2 * n, 2 * n))
     for k in range(n):
@@ -196,6 +245,17 @@ def derivatives(z, start, lam_g, p):
         if k == n - 1:
             mu[0] += lam_g[n * per]
             mu[1] += lam_g[n * per + 1]
+        for o in range(n_obstacles):  # the gaps of the segments that s_{k+1} ends and starts
+            for j in (k, k + 1):
+                lam = lam_g[room + j * n_obstacles + o] if j < n else 0.0
+                if lam == 0.0:
+                    continue
+                a, b = states[j], states[j + 1]
+                _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], a[0], a[1], b[0], b[1])
+                mu[0] += lam * (db_x if j == k else da_x)
+                mu[1] += lam * (db_y if j == k else da_y)
+                if j == k:
+                    _add_gap_curvature(hessian, p.obstacles[o], lam, a, b, sens[k], sens[k + 1])
         s = states[k]
         w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
         block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)

@@ -136,6 +136,74 @@ def relative_config(
     return parse_config(RELATIVE_TEMPLATE.format(**fields), name=name)
 
 
+ROOM_TEMPLATE = """
+kind = "workspace"
+mode = "{mode}"
+
+[robot]
+radius_m = 0.2
+gear_shaft = 8.0
+gear_pendulum = 16.0
+
+[task]
+horizon_s = {horizon_s}
+stages = {stages}
+goal = [1.2, 0.35]
+
+[room]
+x_m = [0.0, 1.4]
+y_m = [0.0, 1.0]
+clearance_m = 0.1
+
+[[room.discs]]
+name = "pillar"
+centre_m = [0.55, 0.5]
+radius_m = 0.12
+
+[[room.rectangles]]
+name = "cabinet"
+x_m = [0.85, 1.0]
+y_m = [0.0, 0.45]
+
+[bounds]
+psi_rad = "periodic"
+phi_rad = [-0.5235987755982988, 0.5235987755982988]
+theta_dot_rad_s = [0.0, 1.5707963267948966]
+phi_dot_rad_s = [-0.7853981633974483, 0.7853981633974483]
+
+[grid]
+x = [0.1, 1.3, {nx}]
+y = [0.1, 0.9, {ny}]
+psi = [-3.141592653589793, 3.141592653589793, {npsi}]
+phi = [-0.5235987755982988, 0.5235987755982988, {nphi}]
+theta_dot = [0.0, 1.5707963267948966, {ntd}]
+phi_dot = [-0.7853981633974483, 0.7853981633974483, {npd}]
+
+[solver]
+{solver}
+"""
+
+
+def room_config(
+    name: str = "small_room",
+    mode: str = "exact",
+    *,
+    stages: int = 4,
+    horizon_s: float = 6.0,
+    nx: int = 13,
+    ny: int = 9,
+    npsi: int = 8,
+    nphi: int = 3,
+    ntd: int = 5,
+    npd: int = 5,
+    solver: str = "",
+) -> Config:
+    """A small room (docs/algorithm.md, "Rooms"): 1.4 m x 1 m, a pillar and a cabinet, the
+    goal behind the cabinet, clearance 0.1 m, a periodic heading."""
+    fields = {k: v for k, v in locals().items() if k != "name"}
+    return parse_config(ROOM_TEMPLATE.format(**fields), name=name)
+
+
 def coarse_relative_config(name: str, dynamics: str = "euler") -> Config:
     """A coarse relative table of the paper's robot, T = 10 s, N = 10, starts up to 0.6 m
     from the goal: builds in about a second."""

@@ -1,5 +1,5 @@
 """The numba backup kernel against the plain-NumPy reference on tiny grids, in both modes and
-both table kinds (a relative table's periodic heading included)."""
+both table kinds (a relative table's periodic heading included) and in a room with obstacles."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from solver.grid import grid_of
 from solver.model import problem_of
 from solver.reference import reference_solve
 from solver.table import StageArrays
-from tests.conftest import relative_config, small_config
+from tests.conftest import relative_config, room_config, small_config
 
 CASES = {
     "exact": dict(mode="exact", horizon_s=8.0),
@@ -28,13 +28,18 @@ CASES = {
         mode="exact", stages=6, horizon_s=6.0, gx=0.6, gy=0.8, nphi=5, npd=5, dynamics="zoh"
     ),
     "relative-exact-zoh": dict(kind="relative", stages=5, horizon_s=5.0, dynamics="zoh"),
+    "room-exact": dict(kind="room"),
+    "room-paper": dict(kind="room", mode="paper", solver="terminal_penalty = 50.0"),
 }
 
 
 def case_config(case: str) -> Config:
     kwargs = dict(CASES[case])
-    if kwargs.pop("kind", "workspace") == "relative":
+    kind = kwargs.pop("kind", "workspace")
+    if kind == "relative":
         return relative_config(**kwargs)  # type: ignore[arg-type]
+    if kind == "room":
+        return room_config(**kwargs)  # type: ignore[arg-type]
     return small_config(**kwargs)  # type: ignore[arg-type]
 
 

@@ -64,7 +64,7 @@ def test_config_has_its_goal_at_the_origin_and_a_periodic_heading() -> None:
             "x = [-0.4, 0.6,",
             "grid.x: grid [-0.4, 0.6] must cover bounds.range_m",
         ),
-        ("psi = [-3.141592653589793,", "psi = [-3.0,", "grid.psi: a relative table's heading"),
+        ("psi = [-3.141592653589793,", "psi = [-3.0,", "grid.psi: a periodic heading's grid"),
         ("range_m = 0.5\n", "", "bounds.range_m: missing"),
         ("[solver]\n", "[solver]\nrotations = 7\n", "solver.rotations: at most one per heading"),
     ],

@@ -1,0 +1,284 @@
+"""Rooms (docs/algorithm.md, "Rooms"): the segment distances against dense sampling, the two
+clearance implementations against each other, the room's config and its errors, and paths
+that would cut a corner between stage points refused."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solver.build import build_table
+from solver.config import Config, parse_config
+from solver.errors import ConfigError, InputError
+from solver.model import Problem, clearance_violation, problem_of, step
+from solver.reference import _point_to_segments, _segments_to_segment, reference_clearance
+from solver.rollout import Path, rollout, simulated
+from solver.room import obstacle_depth, point_segment_distance, segment_rectangle_distance
+from solver.shooting import derivatives
+from solver.table import Table
+from tests.conftest import ROOM_TEMPLATE, room_config
+
+SAMPLES = 20001  # points per segment: a sampled distance is within length / 20000 of the truth
+
+
+def _sampled(ax: float, ay: float, bx: float, by: float) -> tuple[np.ndarray, np.ndarray]:
+    t = np.linspace(0.0, 1.0, SAMPLES)
+    return ax + t * (bx - ax), ay + t * (by - ay)
+
+
+def _random_segment(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    ax, ay = rng.uniform(-0.3, 1.3, 2)
+    length = rng.choice([0.0, rng.uniform(0.0, 0.05), rng.uniform(0.0, 1.5)])
+    angle = rng.uniform(-math.pi, math.pi)
+    return ax, ay, ax + length * math.cos(angle), ay + length * math.sin(angle)
+
+
+def test_segment_distances_match_dense_sampling() -> None:
+    rng = np.random.default_rng(7)
+    meeting = 0
+    for _ in range(400):
+        ax, ay, bx, by = _random_segment(rng)
+        px, py = _sampled(ax, ay, bx, by)
+        tolerance = math.hypot(bx - ax, by - ay) / (SAMPLES - 1) + 1e-12
+        cx, cy = rng.uniform(0.0, 1.0, 2)
+        sampled = np.hypot(px - cx, py - cy).min()
+        exact = point_segment_distance(cx, cy, ax, ay, bx, by)
+        assert exact <= sampled + 1e-12 and sampled - exact <= tolerance
+        x0, y0 = rng.uniform(0.0, 1.0, 2)
+        x1, y1 = x0 + rng.uniform(0.01, 0.6), y0 + rng.uniform(0.01, 0.6)
+        outside = np.hypot(
+            np.maximum.reduce([x0 - px, 0 * px, px - x1]),
+            np.maximum.reduce([y0 - py, 0 * py, py - y1]),
+        )
+        sampled = outside.min()
+        exact = segment_rectangle_distance(ax, ay, bx, by, x0, y0, x1, y1)
+        meeting += exact == 0.0
+        assert exact <= sampled + 1e-12 and sampled - exact <= tolerance
+    assert meeting >= 20  # segments that cross the rectangle are among the cases
+
+
+def test_obstacle_depth_is_clearance_less_outline_distance() -> None:
+    """Outside a disc its depth is the clearance less the distance to the outline; a segment
+    through the rectangle has the whole clearance as its depth."""
+    disc = np.array([0.0, 1.0, 1.0, 0.25, 0.0])
+    assert obstacle_depth(disc, 0.1, 1.0, 1.5, 2.0, 1.5) == pytest.approx(0.1 - 0.25)
+    rectangle = np.array([1.0, 0.0, 0.0, 1.0, 1.0])
+    assert obstacle_depth(rectangle, 0.1, -1.0, 0.5, 2.0, 0.5) == 0.1
+    assert obstacle_depth(rectangle, 0.1, 1.05, 1.05, 1.05, 1.05) == pytest.approx(
+        0.1 - math.hypot(0.05, 0.05)
+    )
+
+
+def test_clearance_violation_equals_the_independent_reference() -> None:
+    """``solver.model.clearance_violation`` (numba: Liang-Barsky and corner distances) and
+    ``solver.reference.reference_clearance`` (NumPy: edge-by-edge segment distances) agree
+    on random segments over the small room, near its obstacles and far from them."""
+    cfg = room_config()
+    p = problem_of(cfg)
+    rng = np.random.default_rng(3)
+    a = rng.uniform([0.1, 0.1], [1.3, 0.9], (3000, 2))
+    b = a + rng.normal(0.0, 0.3, (3000, 2))
+    ours = np.array([clearance_violation(*s, *e, p) for s, e in zip(a, b, strict=True)])
+    theirs = reference_clearance(cfg, a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+    assert np.array_equal(np.isinf(ours), np.isinf(theirs))
+    finite = np.isfinite(ours)
+    assert np.allclose(ours[finite], theirs[finite], rtol=0, atol=1e-12)
+    assert (ours > 0).sum() >= 300 and (ours[finite] <= 0).sum() >= 200 and (~finite).sum() > 0
+
+
+def test_room_config_derives_the_box_and_names_the_obstacles() -> None:
+    cfg = room_config()
+    assert cfg.room is not None and cfg.periodic_heading
+    assert [(b.lo, b.hi) for b in cfg.state_bounds[:2]] == [
+        pytest.approx((0.1, 1.3)),
+        pytest.approx((0.1, 0.9)),
+    ]
+    assert [o.name for o in cfg.room.obstacles] == ["pillar", "cabinet"]
+    with pytest.raises(InputError, match="within 0.1 m of obstacle 'pillar'"):
+        cfg.check_state((0.55, 0.33, 0.0, 0.0))
+    with pytest.raises(InputError, match="x=1.35 is outside"):
+        cfg.check_state((1.35, 0.8, 0.0, 0.0))
+    cfg.check_state((0.2, 0.8, 7.0, 0.0))  # any heading: it is periodic
+
+
+def _room_text(**changes: str) -> str:
+    text = ROOM_TEMPLATE.format(
+        mode="exact", horizon_s=6.0, stages=4, nx=13, ny=9, npsi=8, nphi=3, ntd=5, npd=5, solver=""
+    )
+    for old, new in changes.items():
+        assert old in text
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("clearance_m = 0.1", "clearance_m = -0.1", "room.clearance_m: must be > 0"),
+        ("clearance_m = 0.1", "clearance_m = 0", "room.clearance_m: must be > 0"),
+        ("goal = [1.2, 0.35]", "goal = [0.6, 0.5]", r"room.discs\[0\]: obstacle 'pillar' covers"),
+        ("y_m = [0.0, 0.45]", "y_m = [0.0, 0.45]\nheight = 1", "unknown key room.rectangles"),
+        ("radius_m = 0.12", "radius_m = 0", r"room.discs\[0\].radius_m: must be > 0"),
+        ('psi_rad = "periodic"', 'psi_rad = "periodic"\nx_m = [0, 1]', "bounds.x_m: a room's box"),
+        ('mode = "exact"', 'mode = "exact"\ndynamics = "zoh"', "room: obstacles need dynamics"),
+        ("psi = [-3.14", "psi = [-3.0", "grid.psi: a periodic heading's grid"),
+        ("x_m = [0.0, 1.4]", "x_m = [0.0, 0.2]", "room.x_m: the room is 0.2 m wide"),
+        ("radius_m = 0.12", "radius_m = 3.0", "covers the goal"),
+    ],
+)
+def test_room_config_errors_name_their_key(old: str, new: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_config(_room_text(**{old: new}), name="room")
+
+
+def test_a_grid_with_no_free_node_is_refused() -> None:
+    text = _room_text(
+        **{"x = [0.1, 1.3, 13]": "x = [0.5, 0.6, 2]", "y = [0.1, 0.9, 9]": "y = [0.45, 0.55, 2]"}
+    )
+    with pytest.raises(ConfigError, match="grid: no node of the x-y grid is clear"):
+        parse_config(text, name="room")
+
+
+@pytest.fixture(scope="module")
+def room_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
+    cfg = room_config(
+        "room_small", stages=6, horizon_s=9.0, nx=25, ny=17, npsi=16, nphi=5, ntd=9, npd=9
+    )
+    return build_table(cfg, tmp_path_factory.mktemp("tables") / "room_small.h5")
+
+
+def _segments_clear(table: Table, path: Path) -> bool:
+    """Every stage's segment clear of every obstacle by dense sampling (an independent check)."""
+    room = table.cfg.room
+    assert room is not None
+    points = list(zip(path.x, path.y, strict=True))
+    for (ax, ay), (bx, by) in zip(points, points[1:], strict=False):
+        px, py = _sampled(ax, ay, bx, by)
+        for o in room.obstacles:
+            if o.shape == "disc":
+                cx, cy, r, _ = o.numbers
+                if (np.hypot(px - cx, py - cy) - r).min() < room.clearance_m - 1e-6:
+                    return False
+            else:
+                x0, y0, x1, y1 = o.numbers
+                d = np.hypot(np.maximum.reduce([x0 - px, 0 * px, px - x1]),
+                             np.maximum.reduce([y0 - py, 0 * py, py - y1]))  # fmt: skip
+                if d.min() < room.clearance_m - 1e-6:
+                    return False
+    return True
+
+
+def test_closed_loop_paths_keep_their_segments_clear(room_table: Table) -> None:
+    """From starts spread over the room, every path the table calls reached keeps each
+    stage's whole segment clear of the obstacles (dense sampling). (This coarse table calls
+    about one start in six reachable.)"""
+    rng = np.random.default_rng(11)
+    reached = 0
+    tried = 0
+    while tried < 60:
+        start = (
+            *rng.uniform([0.1, 0.1], [1.3, 0.9]),
+            *rng.uniform([-math.pi, -0.5], [math.pi, 0.5]),
+        )
+        if room_table.cfg.room.blocking(start[0], start[1]) is not None:  # type: ignore[union-attr]
+            continue
+        tried += 1
+        path = rollout(room_table, start)
+        if path.good:
+            reached += 1
+            assert _segments_clear(room_table, path)
+    assert reached >= 8
+
+
+def test_a_path_cutting_a_corner_between_stage_points_is_refused(room_table: Table) -> None:
+    """Two stages whose stage points are clear of the pillar but whose first segment runs
+    through it: the re-simulated path is not admissible, whatever its end points."""
+    cfg = room_table.cfg
+    p = room_table.problem
+    start = (0.31, 0.7, -math.pi / 2, 0.0)  # heading +x (psi = -pi/2), the pillar's zone ahead
+    controls = [(p.theta_dot_hi, 0.0)] + [(0.0, 0.0)] * (cfg.stages - 1)
+    path = simulated(room_table, rollout(room_table, start), controls)
+    x1, y1 = path.x[1], path.y[1]
+    assert x1 == pytest.approx(0.31 + p.radius_m * p.dt_s * p.theta_dot_hi) and y1 == 0.7
+    assert all(cfg.room.blocking(x, y) is None for x, y in zip(path.x, path.y, strict=True))  # type: ignore[union-attr]
+    assert not path.admissible and not path.good
+    assert not _segments_clear(room_table, path)
+
+
+def _room_rows(p: Problem, cfg: Config, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
+    """The polish's constraint rows in a room from ``solver.model.step`` and the reference's
+    distances (``solver.reference``): x, y, phi per stage, the last position less the goal,
+    then each segment's squared distance to each disc's centre and to each rectangle."""
+    room = cfg.room
+    assert room is not None
+    states, rows = [start], []
+    for k in range(len(z) // 2):
+        states.append(step(*states[-1], z[2 * k], z[2 * k + 1], p))
+        rows += [states[-1][0], states[-1][1], states[-1][3]]
+    rows += [states[-1][0] - p.goal_x_m, states[-1][1] - p.goal_y_m]
+    for a, b in zip(states, states[1:], strict=False):
+        for o in room.obstacles:
+            u, v, w, t = o.numbers
+            if o.shape == "disc":
+                rows.append(float(_point_to_segments(u, v, a[0], a[1], b[0], b[1])) ** 2)
+            else:
+                corners = ((u, v), (w, v), (w, t), (u, t))
+                edges = [
+                    _segments_to_segment(a[0], a[1], b[0], b[1], *corners[i], *corners[(i + 1) % 4])
+                    for i in range(4)
+                ]
+                inside = u <= a[0] <= w and v <= a[1] <= t
+                rows.append(0.0 if inside else float(np.min(edges)) ** 2)
+    return np.array(rows)
+
+
+def _gradient(
+    p: Problem, cfg: Config, start: tuple[float, ...], z: np.ndarray, lam: np.ndarray
+) -> np.ndarray:
+    """The gradient of J + lam'g by central differences of ``_room_rows``."""
+    h = 1e-6
+    weights = np.tile([p.dt_s, p.dt_s * p.phi_dot_weight], cfg.stages)
+    out = 2.0 * weights * z
+    for i in range(z.size):
+        e = np.zeros_like(z)
+        e[i] = h
+        out[i] += (
+            lam @ (_room_rows(p, cfg, start, z + e) - _room_rows(p, cfg, start, z - e)) / (2 * h)
+        )
+    return out
+
+
+def test_room_derivatives_agree_with_finite_differences(room_table: Table) -> None:
+    """In a room the program's gap rows are the reference's squared distances; their Jacobian
+    agrees with central differences, and the Lagrangian's Hessian with central differences of
+    its gradient, at plans whose segments pass near the obstacles."""
+    cfg, p = room_table.cfg, room_table.problem
+    n = cfg.stages
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(6):
+        start = (0.3, 0.45, rng.uniform(-np.pi, np.pi), 0.1)
+        z = np.column_stack([rng.uniform(0.3, 1.5, n), rng.uniform(-0.7, 0.7, n)]).ravel()
+        values = _room_rows(p, cfg, start, z)
+        gaps = values[3 * n + 2 :]
+        lam = rng.normal(size=values.size)
+        _, _, g, jacobian, hessian = derivatives(z, np.array(start), lam, p)
+        assert g == pytest.approx(values, abs=1e-12)
+        h = 1e-6
+        for j in range(z.size):
+            e = np.zeros_like(z)
+            e[j] = h
+            column = (_room_rows(p, cfg, start, z + e) - _room_rows(p, cfg, start, z - e)) / (2 * h)
+            assert jacobian[:, j] == pytest.approx(column, abs=1e-7)
+
+        for j in range(z.size):
+            e = np.zeros_like(z)
+            e[j] = 1e-4
+            second = (
+                _gradient(p, cfg, start, z + e, lam) - _gradient(p, cfg, start, z - e, lam)
+            ) / 2e-4
+            assert hessian[:, j] == pytest.approx(second, abs=1e-3 * (1 + np.abs(hessian).max()))
+        checked += int(np.sum(gaps < 0.3**2))
+    assert checked >= 5  # segments within 0.3 m of an obstacle
