@@ -55,7 +55,7 @@ from solver.model import (
     step,
     violation,
 )
-from solver.room import near, obstacle_depth, reach_box
+from solver.room import depth_along, reach_box
 from solver.table import TABLE_DTYPE, StageArrays
 
 ProgressCallback = Callable[[int, int], None]
@@ -617,21 +617,22 @@ def _clearance_row(p, x, y, dx, dy, v_row):
     is ``near`` an obstacle, found among the row's nodes in the y range where it may be."""
     ny = y.size
     hy = y[1] - y[0] if ny > 1 else 1.0
-    scale = max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)
+    per_width = 1.0 / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)
+    inverse_length2 = 1.0 / (dx * dx + dy * dy) if dx * dx + dy * dy > 0.0 else 0.0
     for o in range(p.obstacles.shape[0]):
         obstacle = p.obstacles[o]
         x0, y0, x1, y1 = reach_box(obstacle, p.clearance_m)
-        if min(x, x + dx) > x1 or max(x, x + dx) < x0:
+        if min(x, x + dx) > x1 or max(x, x + dx) < x0:  # (``near``'s test in x)
             continue
-        # the segment's y extent [y + min(dy, 0), y + max(dy, 0)] meets [y0, y1]; a node's
-        # margin either side, the depth below is exact
+        # the segment's y extent [y + min(dy, 0), y + max(dy, 0)] meets [y0, y1] (``near``'s
+        # test in y) in this range of the row's nodes, with a node's margin either side
         j_lo = max(0, int(math.floor((y0 - max(dy, 0.0) - y[0]) / hy)) - 1)
         j_hi = min(ny - 1, int(math.ceil((y1 - min(dy, 0.0) - y[0]) / hy)) + 1)
         for j in range(j_lo, j_hi + 1):
-            if not near(obstacle, p.clearance_m, x, y[j], x + dx, y[j] + dy):
+            if min(y[j], y[j] + dy) > y1 or max(y[j], y[j] + dy) < y0:
                 continue
-            depth = obstacle_depth(obstacle, p.clearance_m, x, y[j], x + dx, y[j] + dy)
-            v = _narrow(depth / scale - BOUND_TOLERANCE)
+            depth = depth_along(obstacle, p.clearance_m, x, y[j], dx, dy, inverse_length2)
+            v = _narrow(depth * per_width - BOUND_TOLERANCE)
             if v > v_row[j]:
                 v_row[j] = v
 

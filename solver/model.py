@@ -234,7 +234,7 @@ def clearance_violation(x, y, x1, y1, p):
         obstacle = p.obstacles[i]
         if near(obstacle, p.clearance_m, x, y, x1, y1):
             depth = max(depth, obstacle_depth(obstacle, p.clearance_m, x, y, x1, y1))
-    return depth / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo) - BOUND_TOLERANCE
+    return depth * (1.0 / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)) - BOUND_TOLERANCE
 
 
 @numba.njit(cache=True, inline="always")

@@ -35,16 +35,35 @@ def point_segment_distance(px, py, ax, ay, bx, by):
     dx = bx - ax
     dy = by - ay
     length2 = dx * dx + dy * dy
-    t = 0.0
-    if length2 > 0.0:
-        t = min(max(((px - ax) * dx + (py - ay) * dy) / length2, 0.0), 1.0)
-    return math.hypot(px - ax - t * dx, py - ay - t * dy)
+    return math.sqrt(_point_segment_square(px, py, ax, ay, dx, dy, _reciprocal(length2)))
+
+
+@numba.njit(cache=True, inline="always")
+def _reciprocal(length2):
+    return 1.0 / length2 if length2 > 0.0 else 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _point_segment_square(px, py, ax, ay, dx, dy, inverse_length2):
+    """The squared distance from p to the segment from a along (dx, dy), given
+    1 / (dx^2 + dy^2) (0 for a point)."""
+    t = min(max(((px - ax) * dx + (py - ay) * dy) * inverse_length2, 0.0), 1.0)
+    ex = px - ax - t * dx
+    ey = py - ay - t * dy
+    return ex * ex + ey * ey
+
+
+@numba.njit(cache=True, inline="always")
+def _point_rectangle_square(px, py, x0, y0, x1, y1):
+    ex = max(x0 - px, 0.0, px - x1)
+    ey = max(y0 - py, 0.0, py - y1)
+    return ex * ex + ey * ey
 
 
 @numba.njit(cache=True, inline="always")
 def point_rectangle_distance(px, py, x0, y0, x1, y1):
     """The distance from point p to the rectangle [x0, x1] x [y0, y1] (0 inside)."""
-    return math.hypot(max(x0 - px, 0.0, px - x1), max(y0 - py, 0.0, py - y1))
+    return math.sqrt(_point_rectangle_square(px, py, x0, y0, x1, y1))
 
 
 @numba.njit(cache=True, inline="always")
@@ -70,25 +89,44 @@ def segment_meets_rectangle(ax, ay, bx, by, x0, y0, x1, y1):
 def segment_rectangle_distance(ax, ay, bx, by, x0, y0, x1, y1):
     """The distance from the segment a-b to the rectangle [x0, x1] x [y0, y1] (module
     docstring)."""
+    dx = bx - ax
+    dy = by - ay
+    return _rectangle_distance_along(ax, ay, dx, dy, _reciprocal(dx * dx + dy * dy), x0, y0, x1, y1)
+
+
+@numba.njit(cache=True, inline="always")
+def _rectangle_distance_along(ax, ay, dx, dy, inverse_length2, x0, y0, x1, y1):
+    """``segment_rectangle_distance`` of the segment from a along (dx, dy)."""
+    bx = ax + dx
+    by = ay + dy
     if segment_meets_rectangle(ax, ay, bx, by, x0, y0, x1, y1):
         return 0.0
-    d = min(
-        point_rectangle_distance(ax, ay, x0, y0, x1, y1),
-        point_rectangle_distance(bx, by, x0, y0, x1, y1),
+    d2 = min(
+        _point_rectangle_square(ax, ay, x0, y0, x1, y1),
+        _point_rectangle_square(bx, by, x0, y0, x1, y1),
     )
     for cx, cy in ((x0, y0), (x1, y0), (x0, y1), (x1, y1)):
-        d = min(d, point_segment_distance(cx, cy, ax, ay, bx, by))
-    return d
+        d2 = min(d2, _point_segment_square(cx, cy, ax, ay, dx, dy, inverse_length2))
+    return math.sqrt(d2)
 
 
 @numba.njit(cache=True, inline="always")
 def obstacle_depth(obstacle, clearance, ax, ay, bx, by):
     """How far (m) the segment a-b comes inside ``obstacle``'s clearance zone (<= 0: clear)."""
+    dx = bx - ax
+    dy = by - ay
+    return depth_along(obstacle, clearance, ax, ay, dx, dy, _reciprocal(dx * dx + dy * dy))
+
+
+@numba.njit(cache=True, inline="always")
+def depth_along(obstacle, clearance, ax, ay, dx, dy, inverse_length2):
+    """``obstacle_depth`` of the segment from a along (dx, dy), given 1 / (dx^2 + dy^2) (0
+    for a point): a kernel moving many nodes by one control computes that once."""
     if obstacle[0] == DISC:
-        centre = point_segment_distance(obstacle[1], obstacle[2], ax, ay, bx, by)
-        return obstacle[3] + clearance - centre
-    distance = segment_rectangle_distance(
-        ax, ay, bx, by, obstacle[1], obstacle[2], obstacle[3], obstacle[4]
+        square = _point_segment_square(obstacle[1], obstacle[2], ax, ay, dx, dy, inverse_length2)
+        return obstacle[3] + clearance - math.sqrt(square)
+    distance = _rectangle_distance_along(
+        ax, ay, dx, dy, inverse_length2, obstacle[1], obstacle[2], obstacle[3], obstacle[4]
     )
     return clearance - distance
 
