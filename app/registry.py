@@ -189,7 +189,8 @@ def _warm_up(table: Table) -> None:
     for array in (arrays.cost_to_go, arrays.feasibility, arrays.theta_dot, arrays.phi_dot):
         array.flags.writeable = False
     stand_in = Table(cfg, arrays)
-    state = tuple((b.lo + b.hi) / 2 for b in cfg.state_bounds)
+    # at the goal (clear of a room's obstacles), the angles mid-range
+    state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
     for method in TABLE_METHODS:
         control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
     rollout(stand_in, state)  # type: ignore[arg-type]

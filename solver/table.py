@@ -194,6 +194,7 @@ class Table:
             "terminal_penalty": cfg.terminal_penalty if cfg.mode == "paper" else None,
             "rollout_refine": cfg.rollout_refine,
             "range_m": cfg.range_m,
+            "room": _room_metadata(cfg),
             "rotations": cfg.rotations,
             "rollout_candidates": cfg.rollout_candidates,
             "schema_version": self.attrs.get("schema_version", SCHEMA_VERSION),
@@ -207,12 +208,34 @@ class Table:
         }
 
 
+def _room_metadata(cfg: Config) -> dict[str, Any] | None:
+    """A room's walls, clearance and obstacles (physical outlines), or None."""
+    room = cfg.room
+    if room is None:
+        return None
+    obstacles = []
+    for o in room.obstacles:
+        a, b, c, d = o.numbers
+        shape = (
+            {"centre_m": [a, b], "radius_m": c}
+            if o.shape == "disc"
+            else {"x_m": [a, c], "y_m": [b, d]}
+        )
+        obstacles.append({"name": o.name, "shape": o.shape, **shape})
+    return {
+        "x_m": [room.walls[0].lo, room.walls[0].hi],
+        "y_m": [room.walls[1].lo, room.walls[1].hi],
+        "clearance_m": room.clearance_m,
+        "obstacles": obstacles,
+    }
+
+
 # ----------------------------------------------------------------------------- writing
 # (``solver.build`` solves into these; the reader below never needs the solver)
 
 
 # The modules whose code decides what a table holds: a file built by other code is stale.
-BUILD_SOURCES = ("backup.py", "build.py", "config.py", "grid.py", "model.py", "table.py")
+BUILD_SOURCES = ("backup.py", "build.py", "config.py", "grid.py", "model.py", "room.py", "table.py")
 
 
 def build_digest() -> str:

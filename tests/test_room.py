@@ -5,7 +5,10 @@ that would cut a corner between stage points refused."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from types import SimpleNamespace
 
+import httpx
 import numpy as np
 import pytest
 
@@ -14,11 +17,12 @@ from solver.config import Config, parse_config
 from solver.errors import ConfigError, InputError
 from solver.model import Problem, clearance_violation, problem_of, step
 from solver.reference import _point_to_segments, _segments_to_segment, reference_clearance
-from solver.rollout import Path, rollout, simulated
+from solver.rollout import Path as Plan
+from solver.rollout import rollout, simulated
 from solver.room import obstacle_depth, point_segment_distance, segment_rectangle_distance
 from solver.shooting import derivatives
 from solver.table import Table
-from tests.conftest import ROOM_TEMPLATE, room_config
+from tests.conftest import ROOM_TEMPLATE, room_config, uvicorn_serving
 
 SAMPLES = 20001  # points per segment: a sampled distance is within length / 20000 of the truth
 
@@ -149,7 +153,7 @@ def room_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
     return build_table(cfg, tmp_path_factory.mktemp("tables") / "room_small.h5")
 
 
-def _segments_clear(table: Table, path: Path) -> bool:
+def _segments_clear(table: Table, path: Plan | SimpleNamespace) -> bool:
     """Every stage's segment clear of every obstacle by dense sampling (an independent check)."""
     room = table.cfg.room
     assert room is not None
@@ -282,3 +286,34 @@ def test_room_derivatives_agree_with_finite_differences(room_table: Table) -> No
             assert hessian[:, j] == pytest.approx(second, abs=1e-3 * (1 + np.abs(hessian).max()))
         checked += int(np.sum(gaps < 0.3**2))
     assert checked >= 5  # segments within 0.3 m of an obstacle
+
+
+def test_the_service_serves_a_room(room_table: Table, tmp_path: Path) -> None:
+    """A real uvicorn process: the table's description holds the room; a path is polished
+    round the obstacles with every segment clear; a start within an obstacle's clearance or
+    outside the room is a 422 naming the obstacle or the bound."""
+    assert room_table.path is not None
+    (tmp_path / "room.h5").write_bytes(room_table.path.read_bytes())
+    with uvicorn_serving(tmp_path) as url:
+        meta = httpx.get(f"{url}/v1/tables/room").json()
+        assert meta["room"]["clearance_m"] == 0.1 and meta["room"]["x_m"] == [0.0, 1.4]
+        assert [o["name"] for o in meta["room"]["obstacles"]] == ["pillar", "cabinet"]
+        assert meta["room"]["obstacles"][1] == {
+            "name": "cabinet", "shape": "rectangle", "x_m": [0.85, 1.0], "y_m": [0.0, 0.45]
+        }  # fmt: skip
+        start = {"x": 0.3, "y": 0.8, "psi": -math.pi / 2, "phi": 0.0}
+        response = httpx.post(f"{url}/v1/tables/room/path", json={"start": start}, timeout=60)
+        assert response.status_code == 200
+        body = response.json()
+        assert body["reached"] and body["refined"] and body["feasible"]
+        path = SimpleNamespace(x=body["x"], y=body["y"])
+        assert _segments_clear(room_table, path)
+        inside = {**start, "x": 0.55, "y": 0.3}
+        response = httpx.post(f"{url}/v1/tables/room/path", json={"start": inside})
+        assert response.status_code == 422
+        detail = response.json()["detail"][0]
+        assert detail["loc"] == ["body", "start", "x"] and "obstacle 'pillar'" in detail["msg"]
+        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 1.35})
+        assert response.status_code == 422 and "outside" in response.json()["detail"][0]["msg"]
+        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 0.9, "y": 0.3})
+        assert response.status_code == 422 and "'cabinet'" in response.json()["detail"][0]["msg"]

@@ -11,7 +11,7 @@ from playwright.sync_api import Page, sync_playwright
 
 from solver.build import build_table
 from solver.table import Table
-from tests.conftest import coarse_relative_config, small_config, uvicorn_serving
+from tests.conftest import coarse_relative_config, room_config, small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = [
@@ -36,6 +36,8 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
     build_table(paper, directory / "paper.h5")
     relative = coarse_relative_config("relative", dynamics="zoh")  # as tables/relative.toml
     build_table(relative, directory / "relative.h5")
+    room = room_config("room", stages=6, horizon_s=9.0, nx=25, ny=17, npsi=16, nphi=5, ntd=9, npd=9)
+    build_table(room, directory / "room.h5")
     with uvicorn_serving(directory) as served:
         yield served
 
@@ -148,3 +150,34 @@ def test_the_api_docs_render_with_no_network(url: str) -> None:
         assert "sphere-dp" in page.locator(".info .title").inner_text()
         browser.close()
     assert requested and all(r.startswith(url) for r in requested), requested
+
+
+def test_viewer_draws_a_room(url: str, tmp_path: Path) -> None:
+    """A room's walls, obstacles and clearance zones are drawn; a path goes round the pillar
+    and the cabinet to the goal; a start within an obstacle's clearance is refused, naming it."""
+    errors: list[str] = []
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        page = browser.new_page(viewport={"width": 1100, "height": 780})
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url + "/")
+        page.wait_for_selector("body[data-ready=true]")
+        page.select_option("#table", "room")
+        page.wait_for_selector("body[data-obstacles='2']")
+        view = (1.4, 0.0)  # the room's walls: 1.4 m x 1 m from the origin
+        _press_and_drag(page, 0.3, 0.8, 60, 0, view)  # dragged right: psi = -pi/2
+        page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
+        assert page.locator("#status").inner_text().startswith("reached")
+        assert page.locator("#end-point").inner_text() == "(1.2000, 0.3500)"
+        assert page.evaluate("document.body.dataset.refined") == "true"
+        page.screenshot(path=str(tmp_path / "room.png"))
+        assert errors == []
+        _press_and_drag(page, 0.55, 0.4, 60, 0, view)  # beside the pillar, within its clearance
+        page.wait_for_selector("#status:text-matches('^refused')")
+        assert "of obstacle 'pillar'" in page.locator("#status").inner_text()
+        browser.close()
+    refused = (
+        "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
+    )
+    assert errors == [refused] * 2

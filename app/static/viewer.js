@@ -3,7 +3,8 @@
 // paper-mode tables the open-loop and grid paths too) come from POST /v1/tables/{name}/path,
 // the cost-to-go picture from POST /v1/tables/{name}/controls.
 // A relative table serves any goal: "click sets goal" moves it (world coordinates), the dashed
-// circle is the table's range around it.
+// circle is the table's range around it. A room's walls and obstacles are drawn solid, the
+// clearance the contact point keeps from them dashed (GET /v1/tables/{name}: "room").
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -42,8 +43,10 @@ function post(url, body) {
 
 // ---------------------------------------------------------------- geometry
 
-// the plane shown: the workspace box, or for a relative table a square around the origin
+// the plane shown: the workspace box (a room's walls), or for a relative table a square around
+// the origin
 function extent() {
+  if (meta.room) return [meta.room.x_m, meta.room.y_m];
   if (meta.kind !== "relative") return [meta.state_bounds.x_m, meta.state_bounds.y_m];
   const half = 1.6 * meta.range_m;
   return [[-half, half], [-half, half]];
@@ -93,12 +96,14 @@ function draw() {
     ctx.arc(gx, gy, radius, 0, 2 * Math.PI);
     ctx.stroke();
   } else {
-    const [[x0, x1], [y0, y1]] = extent();
+    const [[x0, x1], [y0, y1]] = [meta.state_bounds.x_m, meta.state_bounds.y_m];
     const [ax, ay] = toCanvas(x0, y1);
     const [bx, by] = toCanvas(x1, y0);
     ctx.strokeRect(ax, ay, bx - ax, by - ay);
   }
   ctx.setLineDash([]);
+  if (meta.room) drawRoom(meta.room);
+  document.body.dataset.obstacles = String(meta.room ? meta.room.obstacles.length : 0);
   const shown = ["grid", "open_loop", ...($("show-table-path").checked ? ["table"] : []), "closed_loop"];
   for (const mode of shown) {
     if (paths[mode]) drawPath(paths[mode], COLORS[mode], mode !== "closed_loop");
@@ -123,6 +128,53 @@ function drawCostMap() {
       ctx.fillStyle = `hsl(${210 - 180 * level}, 70%, ${92 - 45 * level}%)`;
     }
     ctx.fillRect(px0, py0, px1 - px0 + 0.5, py1 - py0 + 0.5);
+  });
+}
+
+// a room: its walls, each obstacle's outline (filled) and its clearance zone (dashed)
+function drawRoom(room) {
+  const c = room.clearance_m;
+  const [[x0, x1], [y0, y1]] = [room.x_m, room.y_m];
+  const [ax, ay] = toCanvas(x0, y1);
+  const [bx, by] = toCanvas(x1, y0);
+  ctx.lineWidth = 3;
+  ctx.strokeStyle = "#333";
+  ctx.strokeRect(ax, ay, bx - ax, by - ay);
+  ctx.lineWidth = 1;
+  const scale = toCanvas(1, 0)[0] - toCanvas(0, 0)[0];
+  for (const o of room.obstacles) {
+    ctx.fillStyle = "#6e7781";
+    ctx.strokeStyle = "#333";
+    ctx.beginPath();
+    if (o.shape === "disc") {
+      const [cx, cy] = toCanvas(...o.centre_m);
+      ctx.arc(cx, cy, o.radius_m * scale, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.setLineDash([5, 4]);
+      ctx.beginPath();
+      ctx.arc(cx, cy, (o.radius_m + c) * scale, 0, 2 * Math.PI);
+    } else {
+      const [px, py] = toCanvas(o.x_m[0], o.y_m[1]);
+      const [w, h] = [(o.x_m[1] - o.x_m[0]) * scale, (o.y_m[1] - o.y_m[0]) * scale];
+      ctx.fillRect(px, py, w, h);
+      ctx.setLineDash([5, 4]);
+      ctx.beginPath();
+      ctx.roundRect(px - c * scale, py - c * scale, w + 2 * c * scale, h + 2 * c * scale, c * scale);
+    }
+    ctx.stroke();
+    ctx.setLineDash([]);
+  }
+}
+
+// whether the contact point (x, y) is within a room's clearance of an obstacle
+function blocked(x, y) {
+  if (!meta.room) return false;
+  const c = meta.room.clearance_m;
+  return meta.room.obstacles.some((o) => {
+    if (o.shape === "disc") return Math.hypot(x - o.centre_m[0], y - o.centre_m[1]) < o.radius_m + c;
+    const ex = Math.max(o.x_m[0] - x, 0, x - o.x_m[1]);
+    const ey = Math.max(o.y_m[0] - y, 0, y - o.y_m[1]);
+    return Math.hypot(ex, ey) < c;
   });
 }
 
@@ -257,10 +309,13 @@ async function loadCostMap(psi) {
     ys.push(y0 + ((i + 0.5) * (y1 - y0)) / COST_CELLS);
   }
   const phi = Number($("phi").value);
-  const states = xs.flatMap((x) => ys.map((y) => [x, y, psi, phi]));
+  const cells = xs.flatMap((x) => ys.map((y) => [x, y, psi, phi]));
+  const states = cells.filter(([x, y]) => !blocked(x, y)); // a room's obstacles are refused
   const body = await post(`/v1/tables/${meta.name}/controls`, { states, method: "interpolated" });
-  const finite = body.cost_to_go.filter((c) => c !== null);
-  costMap = { xs, ys, values: body.cost_to_go, max: Math.max(1e-9, ...finite) };
+  const costs = body.cost_to_go.values();
+  const values = cells.map(([x, y]) => (blocked(x, y) ? null : costs.next().value));
+  const finite = values.filter((c) => c !== null);
+  costMap = { xs, ys, values, max: Math.max(1e-9, ...finite) };
 }
 
 async function requestPaths() {
