@@ -2,15 +2,19 @@
 
     python benchmarks/accuracy.py [tables/default.h5] [--cases 500] [--seed 0]
     python benchmarks/accuracy.py tables/relative.h5
+    python benchmarks/accuracy.py tables/room.h5 --cases 200
 
 Cases: seeded random admissible starts (uniform in the state bounds); on a relative table,
 (start, goal) pairs: goal uniform in [-3, 3]^2, start uniform in the disc of the table's range
-around it, any heading, phi uniform in its bounds. For each, the service's path (``plan``:
+around it, any heading, phi uniform in its bounds; in a room, starts uniform in the box with
+the contact point clear of every obstacle, any heading. For each, the service's path (``plan``:
 polished) and the table's path (``refine=False``), both replayed by the reference's own model
 (``solver.optimum.replay``), against the reference optimum (``solver.optimum``: IPOPT on a
 multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
-relative pair's optimum in the goal's frame, no box, periodic heading). Gaps are signed: a
-negative gap means the reference missed the optimum.
+relative pair's optimum in the goal's frame, no box, periodic heading; in a room, with the
+guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``, and
+without them as well, to count the starts a cold multi-start alone fails on or solves worse
+than the served path). Gaps are signed: a negative gap means the reference missed the optimum.
 
 The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
 seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
@@ -47,6 +51,13 @@ REACHED_M = 1e-3
 
 def _random_case(cfg: Config, rng: np.random.Generator) -> tuple[tuple[float, ...], Any]:
     """A random admissible start (and, for a relative table, a goal), module docstring."""
+    if cfg.room is not None:
+        while True:
+            x, y = (float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds[:2])
+            if cfg.room.blocking(x, y) is None:
+                break
+        phi = cfg.state_bounds[3]
+        return (x, y, float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(phi.lo, phi.hi))), None
     if not cfg.relative:
         return tuple(float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds), None
     goal = tuple(float(v) for v in rng.uniform(-3.0, 3.0, 2))
@@ -71,14 +82,20 @@ def _goal_frame(start: tuple[float, ...], goal: Any) -> tuple[float, ...]:
 
 def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
     file, start, guesses = args
-    best = optimum(open_table(file).cfg, start, guesses=guesses)
-    return {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
+    cfg = open_table(file).cfg
+    best = optimum(cfg, start, guesses=guesses)
+    found = {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
+    if cfg.room is not None:  # the cold multi-start alone, without the routed guesses
+        cold = optimum(cfg, start, guesses=guesses, routed=False)
+        found |= {"cold_feasible": cold.feasible, "cold_cost": cold.cost if cold.feasible else None}
+    return found
 
 
 def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
     """The reference's optimum at each start in its frame, from the cache where it has it."""
     digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
-    path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{GUESSES}.json"
+    routed = "-routed" if cfg.room is not None else ""
+    path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{GUESSES}{routed}.json"
     cached = json.loads(path.read_text()) if path.exists() else {}
     keys = [json.dumps([round(v, 12) for v in s]) for s in starts]
     missing = [(k, s) for k, s in zip(keys, starts, strict=True) if k not in cached]
@@ -112,6 +129,22 @@ def _gaps(rows: list[dict[str, Any]], label: str) -> None:
         )
 
 
+def _cold(rows: list[dict[str, Any]]) -> None:
+    """A room: what a cold multi-start optimiser without the routed guesses gets wrong."""
+    feasible = [r for r in rows if r["ref"]["feasible"]]
+    missed = sum(not r["ref"]["cold_feasible"] for r in feasible)
+    worse = [
+        r for r in feasible
+        if r["ref"]["cold_feasible"] and r["served"]["good"]
+        and r["ref"]["cold_cost"] > 1.01 * r["served"]["cost"]
+    ]  # fmt: skip
+    print(
+        f"  cold multi-start ({GUESSES} guesses, none routed): finds no plan at {missed} of the "
+        f"{len(feasible)} starts the routed reference reaches; at {len(worse)} more its best "
+        f"costs over 1 % more than the served path"
+    )
+
+
 def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[str, Any]:
     """A path replayed by the reference's model: reached within 1 mm, every bound held."""
     controls = np.column_stack([path.theta_dot, path.phi_dot])
@@ -143,6 +176,8 @@ def main() -> None:
 
     rng = np.random.default_rng(args.seed)
     paper = ((0.0, 0.0, 0.0, 0.0), (1.0, 1.0) if cfg.relative else None)
+    if cfg.room is not None:  # no paper start in a room: the first case is only timed
+        paper = _random_case(cfg, np.random.default_rng(args.seed + 1))
     cases = [paper] + [_random_case(cfg, rng) for _ in range(args.cases)]
     refs = _optima(args.table, cfg, [_goal_frame(s, g) for s, g in cases], args.seed, args.workers)
     plan(table, *cases[0])  # compile and build the polish's program outside the timings
@@ -175,16 +210,20 @@ def main() -> None:
         )
 
     first, rows = rows[0], rows[1:]
-    gap = first["served"]["cost"] / first["ref"]["cost"] - 1
-    error = first["served"]["error_m"]
-    print(
-        f"paper start (0, 0, 0, 0): terminal error {error:.2e} m, cost "
-        f"{first['served']['cost']:.6f} vs reference {first['ref']['cost']:.6f} (gap {gap:+.4%})"
-    )
+    if cfg.room is None:
+        gap = first["served"]["cost"] / first["ref"]["cost"] - 1
+        error = first["served"]["error_m"]
+        print(
+            f"paper start (0, 0, 0, 0): terminal error {error:.2e} m, cost "
+            f"{first['served']['cost']:.6f} vs reference {first['ref']['cost']:.6f} "
+            f"(gap {gap:+.4%})"
+        )
     reachable = sum(r["ref"]["feasible"] for r in rows)
     print(f"{len(rows)} random cases (seed {args.seed}); the reference reaches {reachable}:")
     _gaps(rows, "served")
     _gaps(rows, "table")
+    if cfg.room is not None:
+        _cold(rows)
     for label in ("served", "table"):
         agree = sum(r[label]["verdict"] == r["ref"]["feasible"] for r in rows)
         fp = sum(r[label]["verdict"] and not r["ref"]["feasible"] for r in rows)

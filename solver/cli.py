@@ -95,13 +95,15 @@ def _parser() -> argparse.ArgumentParser:
     figure = sub.add_parser(
         "figure",
         help="render the paper's Fig. 1-3 from the paper table, or, from a relative table, "
-        "paths to one goal from starts around it",
+        "paths to one goal from starts around it, or, from a room, paths to its goal from "
+        "starts spread over it",
     )
     figure.add_argument("file", type=Path, nargs="?", default=Path("tables/paper.h5"))
     figure.add_argument(
         "--out",
         type=Path,
-        help="PNG (default: docs/paper_fig3.png, or docs/relative_paths.png for a relative table)",
+        help="PNG (default: docs/paper_fig3.png, docs/relative_paths.png for a relative table, "
+        "docs/room_paths.png for a room)",
     )
     figure.set_defaults(run=_figure)
     return parser
@@ -178,11 +180,13 @@ def _path(args: argparse.Namespace) -> int:
 
 
 def _figure(args: argparse.Namespace) -> int:
-    from solver.figure import render_paper_figure, render_relative_figure
+    from solver.figure import render_paper_figure, render_relative_figure, render_room_figure
 
     table = open_table(args.file)
     if table.cfg.relative:
         lines = render_relative_figure(table, args.out or Path("docs/relative_paths.png"))
+    elif table.cfg.room is not None:
+        lines = render_room_figure(table, args.out or Path("docs/room_paths.png"))
     else:
         lines = render_paper_figure(table, args.out or Path("docs/paper_fig3.png"))
     for line in lines:

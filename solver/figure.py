@@ -1,6 +1,7 @@
 """The paper's Fig. 1-3, redrawn from the paper table: the grid ("approximated") path, the
-open-loop ("exact") path from (0, 0, 0), and both overlaid; and, from a relative table, the
-closed-loop paths to one goal from starts around it. Needs the ``plot`` extra."""
+open-loop ("exact") path from (0, 0, 0), and both overlaid; from a relative table, the
+closed-loop paths to one goal from starts around it; from a room, the paths to its goal from
+starts spread over it. Needs the ``plot`` extra."""
 
 from __future__ import annotations
 
@@ -127,3 +128,80 @@ def render_relative_figure(table: Table, out: Path, starts: int = 12) -> list[st
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return [*lines, f"figure written to {out}"]
+
+
+def render_room_figure(table: Table, out: Path, starts: int = 12) -> list[str]:
+    """A room (docs/algorithm.md, "Rooms"): its walls, obstacles and clearance zones, and the
+    served (polished) paths to the goal from ``starts`` starts spread over the room (a 4 x 3
+    lattice of the box, each moved to the nearest clear point of a finer one; headings turning
+    a quarter turn from one start to the next), each coloured by whether it reached the goal
+    with every state, control and segment in bounds; write the PNG to ``out`` and return one
+    line per path."""
+    plt = _pyplot()
+    room = table.cfg.room
+    assert room is not None
+    (x_lo, x_hi), (y_lo, y_hi) = ((b.lo, b.hi) for b in table.cfg.state_bounds[:2])
+    (wx, wy), c = room.walls, room.clearance_m
+    fig, ax = plt.subplots(figsize=(9.0, 6.4), constrained_layout=True)
+    ax.add_patch(plt.Rectangle((wx.lo, wy.lo), wx.width, wy.width, fill=False, lw=2.5))
+    ax.add_patch(plt.Rectangle((x_lo, y_lo), x_hi - x_lo, y_hi - y_lo, fill=False, ls="--"))
+    for o in room.obstacles:
+        a, b, r, d = o.numbers
+        if o.shape == "disc":
+            ax.add_patch(plt.Circle((a, b), r, color="dimgrey"))
+            ax.add_patch(plt.Circle((a, b), r + c, fill=False, ls="--", color="dimgrey"))
+        else:
+            ax.add_patch(plt.Rectangle((a, b), r - a, d - b, color="dimgrey"))
+            ax.add_patch(
+                plt.Rectangle((a - c, b - c), r - a + 2 * c, d - b + 2 * c, fill=False, ls="--")
+            )
+        centre = ((a + r) / 2, (b + d) / 2) if o.shape == "rectangle" else (a, b)
+        ax.annotate(o.name, centre, ha="center", va="center", color="white", fontsize=8)
+    lines = []
+    for i in range(starts):
+        x = x_lo + (x_hi - x_lo) * (i % 4 + 0.5) / 4
+        y = y_lo + (y_hi - y_lo) * (i // 4 + 0.5) / max(1, math.ceil(starts / 4))
+        x, y = _clear_point(table, x, y)
+        psi = -math.pi + (math.pi / 2) * (i % 4)
+        path = plan(table, (x, y, psi, 0.0), None)
+        good = path.reached and path.admissible
+        ax.plot(path.x, path.y, "o-", ms=2.5, lw=1.2, color="tab:green" if good else "tab:red")
+        ax.annotate(
+            "",
+            xy=(x - 0.15 * math.sin(psi), y + 0.15 * math.cos(psi)),
+            xytext=(x, y),
+            arrowprops={"arrowstyle": "->", "color": "k"},
+        )
+        lines.append(
+            f"start ({x:.3f}, {y:.3f}, psi {psi:.3f}): reached in bounds {good}, "
+            f"refined {path.refined}, cost {path.cost:.3f}"
+        )
+    ax.plot(*table.cfg.goal, marker="*", color="k", ms=14, ls="none")
+    ax.set(
+        title=f"table {table.cfg.name!r}: {starts} starts to the goal {table.cfg.goal} "
+        f"(green: reached in bounds)",
+        xlabel="x [m]",
+        ylabel="y [m]",
+        aspect="equal",
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return [*lines, f"figure written to {out}"]
+
+
+def _clear_point(table: Table, x: float, y: float) -> tuple[float, float]:
+    """(x, y) if the contact point there is clear of the room's obstacles, else the nearest
+    clear point of a 0.05 m lattice of the box."""
+    room = table.cfg.room
+    assert room is not None
+    if room.blocking(x, y) is None:
+        return x, y
+    (xb, yb) = table.cfg.state_bounds[:2]
+    lattice = [
+        (xb.lo + 0.05 * i, yb.lo + 0.05 * j)
+        for i in range(int(xb.width / 0.05) + 1)
+        for j in range(int(yb.width / 0.05) + 1)
+    ]
+    clear = [p for p in lattice if room.blocking(*p) is None]
+    return min(clear, key=lambda p: math.hypot(p[0] - x, p[1] - y))

@@ -3,8 +3,15 @@
 Decision variables: the N controls, continuous within their bounds. Objective: eq. 19.
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly
 on the goal. For a relative table only phi is bounded: no box, a periodic heading (its goal is
-the origin of the frame the start is given in). Under ``zoh`` dynamics the stage is eq. 2
-integrated by classical Runge-Kutta steps (the model's is a closed form and a quadrature).
+the origin of the frame the start is given in). In a room, every stage's segment keeps the
+clearance from every obstacle, written as a separating line (apart from ``solver.room``'s
+distances, which it checks): per stage and obstacle a unit normal n (an angle) with the
+segment's end points at least the clearance beyond the obstacle's support in n (a disc:
+n'(p - c) >= r + clearance; a rectangle: n'p >= h + clearance with n'corner <= h at its four
+corners), which two convex sets satisfy exactly when they are that far apart;
+``routed_guesses`` start it round each side of every obstacle, so that it sees every way round.
+Under ``zoh`` dynamics the stage is eq. 2 integrated by classical Runge-Kutta steps (the
+model's is a closed form and a quadrature).
 Solved as a multiple-shooting program (the states are variables too, the model an equality
 per stage) by IPOPT, from cold initial
 guesses only (constant, straight to the goal, seeded random; never from a plan under test),
@@ -25,12 +32,15 @@ import numpy as np
 
 from solver.config import Config
 from solver.model import BOUND_TOLERANCE
+from solver.reference import reference_depth
 
 FEASIBILITY_TOLERANCE = 1e-7
 # Under ``zoh`` dynamics: RK4 steps per stage in the program (its error ~1e-9 m per stage) and
 # in ``replay`` (~1e-11 m), in place of the model's closed form and quadrature.
 PROGRAM_RK4_STEPS = 32
 REPLAY_RK4_STEPS = 128
+# How far beyond an obstacle's clearance zone a routed guess passes (m).
+ROUTE_MARGIN_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -84,7 +94,8 @@ def _rates(s, td, pd, rho):
 def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[float, float]:
     """A plan checked by this module's own model: the distance (m) from its last position to
     the goal, and its largest bound violation (m or rad; the states' bounds as the optimum's,
-    the controls' too), 0 when every state and control is inside."""
+    the controls' too, a room's clearance along every segment by ``solver.reference``'s
+    distances), 0 when every state and control is inside."""
     u = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
     states = _trajectory(cfg, start, u)
     lo, hi, bounded = _state_bounds(cfg)
@@ -95,6 +106,10 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
         np.max(td_b.lo - u[:, 0]), np.max(u[:, 0] - td_b.hi),
         np.max(pd_b.lo - u[:, 1]), np.max(u[:, 1] - pd_b.hi),
     ]  # fmt: skip
+    if cfg.room is not None and cfg.room.obstacles:
+        depth = reference_depth(cfg, states[:-1, 0], states[:-1, 1], states[1:, 0], states[1:, 1])
+        scale = max(b.width for b in cfg.state_bounds[:2])  # the model's tolerance, as above
+        over.append(float(np.max(depth)) - BOUND_TOLERANCE * scale)
     error = float(np.hypot(*(states[-1, :2] - np.array(cfg.goal))))
     return error, float(max(0.0, *over))
 
@@ -102,7 +117,7 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
 def _state_bounds(cfg: Config) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The bounded state axes (a relative table: only phi) and their bounds, widened by the
     model's tolerance (``solver.model.violation``)."""
-    bounded = [3] if cfg.relative else [0, 1, 2, 3]
+    bounded = [3] if cfg.relative else [0, 1, 3] if cfg.periodic_heading else [0, 1, 2, 3]
     b = [cfg.state_bounds[i] for i in bounded]
     lo = np.array([v.lo - BOUND_TOLERANCE * v.width for v in b])
     hi = np.array([v.hi + BOUND_TOLERANCE * v.width for v in b])
@@ -135,37 +150,93 @@ def initial_guesses(cfg: Config, start: Sequence[float], count: int, seed: int) 
     return guesses[:count]
 
 
+def routed_guesses(cfg: Config, start: Sequence[float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cold guesses round each side of every obstacle of a room: for each obstacle, each of
+    four points beside its clearance zone (a disc's four compass points ``ROUTE_MARGIN_M``
+    beyond it, a rectangle's four corners as far out diagonally) that lies in the box and
+    clear of every zone, the polyline start - point - goal, its N + 1 positions evenly spaced
+    along it, the heading along it, phi 0, and the controls that roll each piece straight:
+    (controls (N, 2), states (N + 1, 4)), dynamically inconsistent (the program's defects
+    start nonzero), none from any plan."""
+    room = cfg.room
+    if room is None:
+        return []
+    n, rdt = cfg.stages, cfg.radius_m * cfg.dt_s
+    (x_b, y_b), (td_b, _) = cfg.state_bounds[:2], cfg.control_bounds
+    out = []
+    for obstacle in room.obstacles:
+        a, b, c, d = obstacle.numbers
+        if obstacle.shape == "disc":
+            reach = c + room.clearance_m + ROUTE_MARGIN_M
+            points = [(a + reach * u, b + reach * v) for u, v in ((1, 0), (0, 1), (-1, 0), (0, -1))]
+        else:
+            out_m = (room.clearance_m + ROUTE_MARGIN_M) / np.sqrt(2.0)
+            points = [(x, y) for x in (a - out_m, c + out_m) for y in (b - out_m, d + out_m)]
+        for px, py in points:
+            if not (x_b.contains(px) and y_b.contains(py)) or room.blocking(px, py) is not None:
+                continue
+            corners = np.array([start[:2], (px, py), cfg.goal])
+            lengths = np.hypot(*np.diff(corners, axis=0).T)
+            along = np.linspace(0.0, lengths.sum(), n + 1)
+            xy = np.column_stack(
+                [
+                    np.interp(along, np.concatenate([[0], np.cumsum(lengths)]), corners[:, i])
+                    for i in (0, 1)
+                ]
+            )
+            moves = np.diff(xy, axis=0)
+            psi = np.arctan2(-moves[:, 0], moves[:, 1])  # rolling along (-sin psi, cos psi)
+            states = np.column_stack([xy, np.append(psi, psi[-1]), np.zeros(n + 1)])
+            states[0] = start
+            td = np.clip(np.hypot(*moves.T) / rdt, td_b.lo, td_b.hi)
+            out.append((np.column_stack([td, np.zeros(n)]), states))
+    return out
+
+
 def optimum(
     cfg: Config,
     start: Sequence[float],
     guesses: int = 16,
     seed: int = 0,
     max_iterations: int = 500,
+    routed: bool = True,
 ) -> Optimum:
     """Best feasible solution of the nonlinear program from ``start`` (module docstring), from
-    ``guesses`` cold initial guesses (``initial_guesses``), each checked by ``replay``."""
+    ``guesses`` cold initial guesses (``initial_guesses``) and, in a room where ``routed``,
+    the ``routed_guesses`` too, each checked by ``replay``."""
     best: Optimum | None = None
-    for u0 in initial_guesses(cfg, start, guesses, seed):
-        found = local_optimum(cfg, start, u0, max_iterations)
+    tries: list[tuple[np.ndarray, np.ndarray | None]] = [
+        (u0, None) for u0 in initial_guesses(cfg, start, guesses, seed)
+    ]
+    if routed:
+        tries += routed_guesses(cfg, start)  # type: ignore[arg-type]
+    for u0, states in tries:
+        found = local_optimum(cfg, start, u0, max_iterations, states)
         if found.feasible and (best is None or found.cost < best.cost):
-            best = replace(found, tries=guesses)
+            best = replace(found, tries=len(tries))
     if best is None:
-        return Optimum(False, float("inf"), np.zeros((cfg.stages, 2)), guesses)
+        return Optimum(False, float("inf"), np.zeros((cfg.stages, 2)), len(tries))
     return best
 
 
 def local_optimum(
-    cfg: Config, start: Sequence[float], u0: np.ndarray, max_iterations: int = 500
+    cfg: Config,
+    start: Sequence[float],
+    u0: np.ndarray,
+    max_iterations: int = 500,
+    states: np.ndarray | None = None,
 ) -> Optimum:
-    """IPOPT's solution of the program from the one initial guess ``u0`` (N, 2), checked by
-    ``replay``: a local optimum, for tests of another solver's local convergence from the same
-    point (a benchmark's reference is ``optimum``, from cold guesses only)."""
-    solver, lbx, ubx = _multiple_shooting(cfg, max_iterations)
+    """IPOPT's solution of the program from the one initial guess ``u0`` (N, 2) (and the
+    states ``states`` (N + 1, 4), else those ``u0`` gives), checked by ``replay``: a local
+    optimum, for tests of another solver's local convergence from the same point (a
+    benchmark's reference is ``optimum``, from cold guesses only)."""
+    solver, lbx, ubx, lbg, ubg = _multiple_shooting(cfg, max_iterations)
     n = cfg.stages
-    states = _trajectory(cfg, start, u0)
+    if states is None:
+        states = _trajectory(cfg, start, u0)
     found = solver(
-        x0=np.concatenate([u0.ravel(), states[1:].ravel()]), p=list(start),
-        lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0,
+        x0=np.concatenate([u0.ravel(), states[1:].ravel(), _separations(cfg, states)]),
+        p=list(start), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
     )  # fmt: skip
     z = np.asarray(found["x"]).ravel()
     u = np.clip(z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2))
@@ -175,12 +246,33 @@ def local_optimum(
     return Optimum(feasible, cost if feasible else float("inf"), u, 1)
 
 
+def _separations(cfg: Config, states: np.ndarray) -> np.ndarray:
+    """The separating lines' initial values for the states (N + 1, 4): per stage and obstacle
+    the angle of the normal from the obstacle's centre to the segment's mid-point, and for a
+    rectangle its support h in that normal."""
+    out: list[float] = []
+    for k in range(cfg.stages) if cfg.room else ():
+        mid = (states[k, :2] + states[k + 1, :2]) / 2
+        for o in cfg.room.obstacles:  # type: ignore[union-attr]
+            a, b, c, d = o.numbers
+            centre = (a, b) if o.shape == "disc" else ((a + c) / 2, (b + d) / 2)
+            angle = float(np.arctan2(mid[1] - centre[1], mid[0] - centre[0]))
+            out.append(angle)
+            if o.shape == "rectangle":
+                normal = np.array([np.cos(angle), np.sin(angle)])
+                out.append(max(normal @ (x, y) for x in (a, c) for y in (b, d)))
+    return np.array(out)
+
+
 @functools.cache
-def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarray, np.ndarray]:
+def _multiple_shooting(
+    cfg: Config, max_iterations: int
+) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IPOPT on the multiple-shooting program: the N controls and the N states after the start
-    are the variables, the model (written out here with CasADi) an equality per stage, every
-    bound a variable bound, the last position fixed on the goal. Returns the solver and the
-    variables' bounds."""
+    are the variables (and in a room each stage's separating lines, ``_separations``' order),
+    the model (written out here with CasADi) an equality per stage, every bound a variable
+    bound, the last position fixed on the goal, each separation an inequality (module
+    docstring). Returns the solver and the bounds of the variables and of the constraints."""
     import casadi as ca
 
     n = cfg.stages
@@ -188,6 +280,9 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
     u, s, start = ca.SX.sym("u", n, 2), ca.SX.sym("s", n, 4), ca.SX.sym("start", 4)
     cost: Any = 0
     defects = []
+    separations: list[Any] = []
+    separating: list[Any] = []
+    room = cfg.room
     previous = start.T
     for k in range(n):
         td, pd = u[k, 0], u[k, 1]
@@ -197,11 +292,31 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
             following = _rk4_stage(cfg, previous, td, pd)
         defects.append((s[k, :] - following).T)
         cost += dt * (td**2 + w * pd**2)
+        for o in room.obstacles if room else ():
+            angle = ca.SX.sym(f"angle_{k}_{o.name}")
+            separating.append(angle)
+            normal = (ca.cos(angle), ca.sin(angle))
+            a, b, c, d = o.numbers
+            ends = (previous, s[k, :])
+            if o.shape == "disc":  # n'(p - centre) >= r + clearance at both ends
+                for p in ends:
+                    separations.append(
+                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c - room.clearance_m
+                    )  # type: ignore[union-attr]
+                continue
+            support = ca.SX.sym(f"support_{k}_{o.name}")
+            separating.append(support)
+            for p in ends:  # n'p >= h + clearance
+                separations.append(normal[0] * p[0] + normal[1] * p[1] - support - room.clearance_m)  # type: ignore[union-attr]
+            for x in (a, c):  # n'corner <= h
+                for y in (b, d):
+                    separations.append(support - normal[0] * x - normal[1] * y)
         previous = s[k, :]
-    variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1))
+    variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1), *separating)
+    constraints = ca.vertcat(*defects, *separations)
     solver = ca.nlpsol(
         "reference", "ipopt",
-        {"x": variables, "p": start, "f": cost, "g": ca.vertcat(*defects)},
+        {"x": variables, "p": start, "f": cost, "g": constraints},
         {
             "print_time": False, "error_on_fail": False, "ipopt.print_level": 0,
             "ipopt.sb": "yes", "ipopt.tol": 1e-10, "ipopt.max_iter": max_iterations,
@@ -213,9 +328,12 @@ def _multiple_shooting(cfg: Config, max_iterations: int) -> tuple[Any, np.ndarra
     lo, hi, bounded = _state_bounds(cfg)
     lo_s[:, bounded], hi_s[:, bounded] = lo, hi
     lo_s[-1, :2] = hi_s[-1, :2] = cfg.goal
-    lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel()])
-    ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel()])
-    return solver, lbx, ubx
+    free = np.full(len(separating), np.inf)
+    lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel(), -free])
+    ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel(), free])
+    lbg = np.zeros(4 * n + len(separations))
+    ubg = np.concatenate([np.zeros(4 * n), np.full(len(separations), np.inf)])
+    return solver, lbx, ubx, lbg, ubg
 
 
 def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> Any:

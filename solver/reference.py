@@ -180,8 +180,16 @@ def _newton_landing(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd
 
 def reference_clearance(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
     """The room's clearance violation of the segments from (x, y) to (x1, y1), as
-    ``solver.model.clearance_violation`` defines it, written again: a disc's depth from the
-    point-segment distance to its centre; a rectangle's as the clearance less the least
+    ``solver.model.clearance_violation`` defines it: ``reference_depth`` in units of the box's
+    larger width, less the bounds' tolerance."""
+    scale = max(b.width for b in cfg.state_bounds[:2])
+    return reference_depth(cfg, x, y, x1, y1) * (1.0 / scale) - BOUND_TOLERANCE
+
+
+def reference_depth(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
+    """How far (m) the segments from (x, y) to (x1, y1) come inside the room's clearance
+    zones, as ``solver.room.obstacle_depth`` defines it, written again: a disc's depth from
+    the point-segment distance to its centre; a rectangle's as the clearance less the least
     distance from the segment to the rectangle's four edges (segment-segment distances by
     orientation tests), the clearance where an end point lies inside; each obstacle's only
     where the box around the segment meets the box around its clearance zone, -inf where
@@ -216,8 +224,7 @@ def reference_clearance(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
         )
         inside = (a <= x) & (x <= d) & (b <= y) & (y <= e)
         depths.append(np.where(boxed, c - np.where(inside, 0.0, distance), -np.inf))
-    scale = max(b.width for b in cfg.state_bounds[:2])
-    return np.max(depths, axis=0) / scale - BOUND_TOLERANCE
+    return np.max(depths, axis=0)
 
 
 def _point_to_segments(px: Any, py: Any, ax: Any, ay: Any, bx: Any, by: Any) -> Any:

@@ -317,3 +317,19 @@ def test_the_service_serves_a_room(room_table: Table, tmp_path: Path) -> None:
         assert response.status_code == 422 and "outside" in response.json()["detail"][0]["msg"]
         response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 0.9, "y": 0.3})
         assert response.status_code == 422 and "'cabinet'" in response.json()["detail"][0]["msg"]
+
+
+def test_the_room_figure_draws_a_dozen_starts(room_table: Table, tmp_path: Path) -> None:
+    """``python -m solver figure ROOM.h5``: a PNG and one line per start, each start clear of
+    the obstacles (this coarse table reaches few of them: the served room's figures are the
+    benchmark's)."""
+    from solver.figure import render_room_figure
+
+    lines = render_room_figure(room_table, tmp_path / "room.png")
+    assert (tmp_path / "room.png").stat().st_size > 20_000
+    starts = [line for line in lines if line.startswith("start (")]
+    assert len(starts) == 12 and lines[-1] == f"figure written to {tmp_path / 'room.png'}"
+    for line in starts:
+        x, y = (float(v) for v in line[len("start (") :].split(", psi")[0].split(", "))
+        assert room_table.cfg.room.blocking(x, y) is None  # type: ignore[union-attr]
+    assert any("reached in bounds True" in line for line in starts)
