@@ -45,6 +45,7 @@ from solver.rollout import rollout
 from solver.table import open_table
 
 GUESSES = 16
+ROOM_GUESSES = 48  # a room's paths are long and turn: more cold guesses (and the routed ones)
 CACHE = FilePath(__file__).parent / "optima"
 REACHED_M = 1e-3
 
@@ -83,6 +84,7 @@ def _goal_frame(start: tuple[float, ...], goal: Any) -> tuple[float, ...]:
 def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
     file, start, guesses = args
     cfg = open_table(file).cfg
+    guesses = ROOM_GUESSES if cfg.room is not None else guesses
     best = optimum(cfg, start, guesses=guesses)
     found = {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
     if cfg.room is not None:  # the cold multi-start alone, without the routed guesses
@@ -94,8 +96,8 @@ def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
 def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
     """The reference's optimum at each start in its frame, from the cache where it has it."""
     digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
-    routed = "-routed" if cfg.room is not None else ""
-    path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{GUESSES}{routed}.json"
+    guesses, routed = (ROOM_GUESSES, "-routed") if cfg.room is not None else (GUESSES, "")
+    path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{guesses}{routed}.json"
     cached = json.loads(path.read_text()) if path.exists() else {}
     keys = [json.dumps([round(v, 12) for v in s]) for s in starts]
     missing = [(k, s) for k, s in zip(keys, starts, strict=True) if k not in cached]
@@ -139,7 +141,7 @@ def _cold(rows: list[dict[str, Any]]) -> None:
         and r["ref"]["cold_cost"] > 1.01 * r["served"]["cost"]
     ]  # fmt: skip
     print(
-        f"  cold multi-start ({GUESSES} guesses, none routed): finds no plan at {missed} of the "
+        f"  cold multi-start ({ROOM_GUESSES} guesses, none routed): no plan at {missed} of the "
         f"{len(feasible)} starts the routed reference reaches; at {len(worse)} more its best "
         f"costs over 1 % more than the served path"
     )
@@ -171,7 +173,11 @@ def main() -> None:
     print(
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
         f"{cfg.rotations} frame(s) per request, reference: IPOPT, multiple shooting, "
-        f"{GUESSES} cold guesses"
+        + (
+            f"{ROOM_GUESSES} cold guesses and the routed ones"
+            if cfg.room is not None
+            else f"{GUESSES} cold guesses"
+        )
     )
 
     rng = np.random.default_rng(args.seed)
@@ -254,7 +260,7 @@ def main() -> None:
         (r for r in rows if r["ref"]["feasible"] and r["served"]["good"]),
         key=lambda r: r["ref"]["cost"] / r["served"]["cost"],
     )
-    for r in worst[: args.worst]:
+    for r in worst[: args.worst] + worst[::-1][: args.worst]:  # the largest gaps, then the least
         print(
             f"    {tuple(round(v, 3) for v in r['start'])} goal {r['goal']}: served "
             f"{r['served']['cost']:.4f}, table {r['table']['cost']:.4f} "

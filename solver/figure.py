@@ -87,6 +87,34 @@ def render_paper_figure(table: Table, out: Path) -> list[str]:
 RELATIVE_GOAL = (2.0, 1.0)
 
 
+def _saved(
+    plt: Any, fig: Any, ax: Any, goal: tuple[float, float], title: str, out: Path, lines: list[str]
+) -> list[str]:
+    """The goal's star and the axes' labels drawn, the figure written to ``out``: ``lines``
+    and a last one saying where."""
+    ax.plot(*goal, marker="*", color="k", ms=14, ls="none")
+    ax.set(title=title, xlabel="x [m]", ylabel="y [m]", aspect="equal")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return [*lines, f"figure written to {out}"]
+
+
+def _draw_path(ax: Any, path: Any, x: float, y: float, psi: float) -> bool:
+    """A served path on ``ax``, green if it reached the goal in bounds (returned), red if not,
+    with an arrow at its start (x, y) along the heading psi (rolling along (-sin psi, cos
+    psi))."""
+    good = bool(path.reached and path.admissible)
+    ax.plot(path.x, path.y, "o-", ms=2.5, lw=1.2, color="tab:green" if good else "tab:red")
+    ax.annotate(
+        "",
+        xy=(x - 0.15 * math.sin(psi), y + 0.15 * math.cos(psi)),
+        xytext=(x, y),
+        arrowprops={"arrowstyle": "->", "color": "k"},
+    )
+    return good
+
+
 def render_relative_figure(table: Table, out: Path, starts: int = 12) -> list[str]:
     """Closed-loop paths to ``RELATIVE_GOAL`` (world coordinates) from ``starts`` starts around
     it, at 0.4, 0.7 and 0.95 of the table's range in turn, heading at the goal, across it or
@@ -105,29 +133,13 @@ def render_relative_figure(table: Table, out: Path, starts: int = 12) -> list[st
         at_goal = math.atan2(-(gx - x), gy - y)
         psi = at_goal + (0.0, math.pi / 2, 3 * math.pi / 4, -math.pi / 4)[i % 4]
         path = plan(table, (x, y, psi, 0.0), RELATIVE_GOAL)
-        good = path.reached and path.admissible
-        ax.plot(path.x, path.y, "o-", ms=2.5, lw=1.2, color="tab:green" if good else "tab:red")
-        ax.annotate(
-            "",
-            xy=(x - 0.15 * math.sin(psi), y + 0.15 * math.cos(psi)),
-            xytext=(x, y),
-            arrowprops={"arrowstyle": "->", "color": "k"},
-        )
+        good = _draw_path(ax, path, x, y, psi)
         lines.append(
             f"start ({x:.3f}, {y:.3f}, psi {psi:.3f}): reached {good}, "
             f"terminal error {path.terminal_error * 1e3:.3f} mm, cost {path.cost:.3f}"
         )
-    ax.plot(gx, gy, marker="*", color="k", ms=14, ls="none")
-    ax.set(
-        title=f"table {table.cfg.name!r}: {starts} starts to the goal {RELATIVE_GOAL}",
-        xlabel="x [m]",
-        ylabel="y [m]",
-        aspect="equal",
-    )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return [*lines, f"figure written to {out}"]
+    title = f"table {table.cfg.name!r}: {starts} starts to the goal {RELATIVE_GOAL}"
+    return _saved(plt, fig, ax, (gx, gy), title, out, lines)
 
 
 def render_room_figure(table: Table, out: Path, starts: int = 12) -> list[str]:
@@ -164,30 +176,16 @@ def render_room_figure(table: Table, out: Path, starts: int = 12) -> list[str]:
         x, y = _clear_point(table, x, y)
         psi = -math.pi + (math.pi / 2) * (i % 4)
         path = plan(table, (x, y, psi, 0.0), None)
-        good = path.reached and path.admissible
-        ax.plot(path.x, path.y, "o-", ms=2.5, lw=1.2, color="tab:green" if good else "tab:red")
-        ax.annotate(
-            "",
-            xy=(x - 0.15 * math.sin(psi), y + 0.15 * math.cos(psi)),
-            xytext=(x, y),
-            arrowprops={"arrowstyle": "->", "color": "k"},
-        )
+        good = _draw_path(ax, path, x, y, psi)
         lines.append(
             f"start ({x:.3f}, {y:.3f}, psi {psi:.3f}): reached in bounds {good}, "
             f"refined {path.refined}, cost {path.cost:.3f}"
         )
-    ax.plot(*table.cfg.goal, marker="*", color="k", ms=14, ls="none")
-    ax.set(
-        title=f"table {table.cfg.name!r}: {starts} starts to the goal {table.cfg.goal} "
-        f"(green: reached in bounds)",
-        xlabel="x [m]",
-        ylabel="y [m]",
-        aspect="equal",
+    title = (
+        f"table {table.cfg.name!r}: {starts} starts to the goal {table.cfg.goal} "
+        "(green: reached in bounds)"
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return [*lines, f"figure written to {out}"]
+    return _saved(plt, fig, ax, table.cfg.goal, title, out, lines)
 
 
 def _clear_point(table: Table, x: float, y: float) -> tuple[float, float]:

@@ -155,9 +155,10 @@ def routed_guesses(cfg: Config, start: Sequence[float]) -> list[tuple[np.ndarray
     four points beside its clearance zone (a disc's four compass points ``ROUTE_MARGIN_M``
     beyond it, a rectangle's four corners as far out diagonally) that lies in the box and
     clear of every zone, the polyline start - point - goal, its N + 1 positions evenly spaced
-    along it, the heading along it, phi 0, and the controls that roll each piece straight:
-    (controls (N, 2), states (N + 1, 4)), dynamically inconsistent (the program's defects
-    start nonzero), none from any plan."""
+    along it, the heading along it, phi 0, and the controls that roll each piece straight
+    (dynamically inconsistent: the program's defects start nonzero); and the same route
+    followed from the start's own heading by pure pursuit (``_pursuit``: consistent). Each is
+    (controls (N, 2), states (N + 1, 4)); none from any plan."""
     room = cfg.room
     if room is None:
         return []
@@ -190,7 +191,34 @@ def routed_guesses(cfg: Config, start: Sequence[float]) -> list[tuple[np.ndarray
             states[0] = start
             td = np.clip(np.hypot(*moves.T) / rdt, td_b.lo, td_b.hi)
             out.append((np.column_stack([td, np.zeros(n)]), states))
+            pursued = _pursuit(cfg, start, corners[1:], lengths.sum())
+            out.append((pursued, _trajectory(cfg, start, pursued)))
     return out
+
+
+def _pursuit(
+    cfg: Config, start: Sequence[float], waypoints: np.ndarray, length: float
+) -> np.ndarray:
+    """Controls (N, 2) that follow ``waypoints`` from ``start`` with this module's Euler model:
+    at each stage the speed that covers the route's ``length`` evenly, and the pendulum's rate
+    that brings phi toward the angle whose turn (eq. 10: dpsi = -dt*theta_dot*sin(phi)) heads
+    at the current waypoint (the next once within a stage's roll of it)."""
+    n, dt, rdt = cfg.stages, cfg.dt_s, cfg.radius_m * cfg.dt_s
+    (td_b, pd_b), phi_b = cfg.control_bounds, cfg.state_bounds[3]
+    td = float(np.clip(length / (rdt * n), max(td_b.lo, 0.1 * td_b.hi), td_b.hi))
+    state: Any = np.asarray(start, dtype=np.float64)
+    controls = np.zeros((n, 2))
+    target = 0
+    for k in range(n):
+        x, y, psi, phi = state
+        while target < len(waypoints) - 1 and np.hypot(*(waypoints[target] - (x, y))) < rdt * td:
+            target += 1
+        wx, wy = waypoints[target]
+        turn = (np.arctan2(-(wx - x), wy - y) - psi + np.pi) % (2 * np.pi) - np.pi
+        wanted = float(np.clip(np.arcsin(np.clip(-turn / (dt * td), -1, 1)), phi_b.lo, phi_b.hi))
+        controls[k] = td, float(np.clip((wanted - phi) / dt, pd_b.lo, pd_b.hi))
+        state = _trajectory(cfg, state, controls[k : k + 1])[-1]
+    return controls
 
 
 def optimum(
@@ -209,7 +237,7 @@ def optimum(
         (u0, None) for u0 in initial_guesses(cfg, start, guesses, seed)
     ]
     if routed:
-        tries += routed_guesses(cfg, start)  # type: ignore[arg-type]
+        tries += routed_guesses(cfg, start)
     for u0, states in tries:
         found = local_optimum(cfg, start, u0, max_iterations, states)
         if found.feasible and (best is None or found.cost < best.cost):
@@ -283,6 +311,7 @@ def _multiple_shooting(
     separations: list[Any] = []
     separating: list[Any] = []
     room = cfg.room
+    clearance = room.clearance_m if room else 0.0
     previous = start.T
     for k in range(n):
         td, pd = u[k, 0], u[k, 1]
@@ -301,13 +330,13 @@ def _multiple_shooting(
             if o.shape == "disc":  # n'(p - centre) >= r + clearance at both ends
                 for p in ends:
                     separations.append(
-                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c - room.clearance_m
-                    )  # type: ignore[union-attr]
+                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c - clearance
+                    )
                 continue
             support = ca.SX.sym(f"support_{k}_{o.name}")
             separating.append(support)
             for p in ends:  # n'p >= h + clearance
-                separations.append(normal[0] * p[0] + normal[1] * p[1] - support - room.clearance_m)  # type: ignore[union-attr]
+                separations.append(normal[0] * p[0] + normal[1] * p[1] - support - clearance)
             for x in (a, c):  # n'corner <= h
                 for y in (b, d):
                     separations.append(support - normal[0] * x - normal[1] * y)

@@ -21,10 +21,11 @@ from solver.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, sym
 from solver.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
-# constraints (m, rad); the iteration limit (from a table's plan it converges in ~3-6); the
+# constraints (m, rad); the iteration limit per stage of the plan (from a table's plan it
+# converges in ~3-6 iterations over 10 stages, ~16 over a room's 20, between obstacles); the
 # shortest step of the line search; the merit values its non-monotone test recalls.
 TOLERANCE = 1e-9
-MAX_ITERATIONS = 30
+ITERATIONS_PER_STAGE = 3
 MIN_STEP = 1e-6
 MERIT_MEMORY = 4
 ARMIJO = 1e-4
@@ -260,7 +261,8 @@ def _sqp(z0, start, p, limits, elastic):
     recalled = np.full(MERIT_MEMORY, -np.inf)
     f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
     kkt, violation = np.inf, np.inf
-    for iteration in range(MAX_ITERATIONS + 1):
+    limit = ITERATIONS_PER_STAGE * (z0.size // 2)
+    for iteration in range(limit + 1):
         excess = _excess(g, lbg, ubg)
         violation = np.max(excess)
         total = np.sum(excess)
@@ -268,7 +270,7 @@ def _sqp(z0, start, p, limits, elastic):
         kkt = np.max(np.abs(stationarity)) / (1.0 + np.max(np.abs(gradient)))
         if violation <= TOLERANCE and kkt <= TOLERANCE:
             return z, f, CONVERGED, iteration, kkt, violation
-        if iteration == MAX_ITERATIONS:
+        if iteration == limit:
             break
         solved, d, qp_lam_g, qp_lam_x, slack, price = _step(
             hessian, gradient, jacobian, z, g, guess_rows, guess_bound, limits, penalty, elastic
@@ -297,7 +299,7 @@ def _sqp(z0, start, p, limits, elastic):
         lam_g = lam_g + t * (qp_lam_g - lam_g)
         lam_x = lam_x + t * (qp_lam_x - lam_x)
         f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
-    return z, f, ITERATION_LIMIT, MAX_ITERATIONS, kkt, violation
+    return z, f, ITERATION_LIMIT, limit, kkt, violation
 
 
 @numba.njit(cache=True, nogil=True)

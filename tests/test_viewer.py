@@ -4,6 +4,7 @@ by a real uvicorn process on loopback."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -63,8 +64,9 @@ def _press_and_drag(
     page.mouse.up()
 
 
-def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
-    errors: list[str] = []
+@contextmanager
+def _viewer(url: str, errors: list[str]) -> Iterator[Page]:
+    """The viewer's page in headless chromium, ready; console errors appended to ``errors``."""
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         page = browser.new_page(viewport={"width": 1100, "height": 780})
@@ -72,6 +74,13 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(url + "/")
         page.wait_for_selector("body[data-ready=true]")
+        yield page
+        browser.close()
+
+
+def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
+    errors: list[str] = []
+    with _viewer(url, errors) as page:
         assert page.locator("#table").input_value() == "default"
 
         # a start near (0.05, 0.05), dragged straight up: heading psi = 0
@@ -130,7 +139,6 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         _press_and_drag(page, gx + 0.7, gy, 0, 60, view)
         page.wait_for_selector("#status:text-matches('^refused')")
         assert "beyond the table's range of 0.6 m" in page.locator("#status").inner_text()
-        browser.close()
     refused = (
         "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
     )
@@ -156,13 +164,7 @@ def test_viewer_draws_a_room(url: str, tmp_path: Path) -> None:
     """A room's walls, obstacles and clearance zones are drawn; a path goes round the pillar
     and the cabinet to the goal; a start within an obstacle's clearance is refused, naming it."""
     errors: list[str] = []
-    with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1100, "height": 780})
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(url + "/")
-        page.wait_for_selector("body[data-ready=true]")
+    with _viewer(url, errors) as page:
         page.select_option("#table", "room")
         page.wait_for_selector("body[data-obstacles='2']")
         view = (1.4, 0.0)  # the room's walls: 1.4 m x 1 m from the origin
@@ -176,7 +178,6 @@ def test_viewer_draws_a_room(url: str, tmp_path: Path) -> None:
         _press_and_drag(page, 0.55, 0.4, 60, 0, view)  # beside the pillar, within its clearance
         page.wait_for_selector("#status:text-matches('^refused')")
         assert "of obstacle 'pillar'" in page.locator("#status").inner_text()
-        browser.close()
     refused = (
         "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
     )
