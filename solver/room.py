@@ -175,28 +175,31 @@ def _point_segment_gap(px, py, ax, ay, bx, by):
 
 
 @numba.njit(cache=True, inline="always")
-def segment_gap(obstacle, ax, ay, bx, by):
-    """The polish's measure of the segment a-b's distance to ``obstacle`` (module docstring),
-    kept at least ``gap_bound``: the squared distance to a disc's centre, or to a rectangle (0
-    where the segment meets it); and its gradient in (ax, ay, bx, by), that of the closest
-    feature (an end point's distance to the rectangle, or a corner's to the segment)."""
+def gap_rows(obstacle):
+    """The polish's constraint rows per stage for ``obstacle`` (``segment_gap``)."""
+    return 1 if obstacle[0] == DISC else 5
+
+
+@numba.njit(cache=True, inline="always")
+def segment_gap(obstacle, row, ax, ay, bx, by):
+    """Row ``row`` of the polish's measure of the segment a-b's distance to ``obstacle``, each
+    kept at least ``gap_bound`` and each continuously differentiable, and its gradient in
+    (ax, ay, bx, by): for a disc the squared distance from its centre to the segment; for a
+    rectangle (row 0) the squared distance from the segment's end b to the rectangle (the
+    stage's end point: the start's is given) and (rows 1-4) from each corner to the segment.
+    Together they hold the segment that far from the rectangle unless it cuts straight through
+    it past every corner, which the exact re-check refuses (one row of the least distance would
+    be the least of these, with a kink wherever two tie, as along a face)."""
     if obstacle[0] == DISC:
         return _point_segment_gap(obstacle[1], obstacle[2], ax, ay, bx, by)
     x0, y0, x1, y1 = obstacle[1], obstacle[2], obstacle[3], obstacle[4]
-    if segment_meets_rectangle(ax, ay, bx, by, x0, y0, x1, y1):
-        return 0.0, 0.0, 0.0, 0.0, 0.0
-    ex = ax - min(max(ax, x0), x1)
-    ey = ay - min(max(ay, y0), y1)
-    best = (ex * ex + ey * ey, 2.0 * ex, 2.0 * ey, 0.0, 0.0)
-    ex = bx - min(max(bx, x0), x1)
-    ey = by - min(max(by, y0), y1)
-    if ex * ex + ey * ey < best[0]:
-        best = (ex * ex + ey * ey, 0.0, 0.0, 2.0 * ex, 2.0 * ey)
-    for cx, cy in ((x0, y0), (x1, y0), (x0, y1), (x1, y1)):
-        corner = _point_segment_gap(cx, cy, ax, ay, bx, by)
-        if corner[0] < best[0]:
-            best = corner
-    return best
+    if row == 0:
+        ex = bx - min(max(bx, x0), x1)
+        ey = by - min(max(by, y0), y1)
+        return ex * ex + ey * ey, 0.0, 0.0, 2.0 * ex, 2.0 * ey
+    cx = x0 if row == 1 or row == 3 else x1
+    cy = y0 if row <= 2 else y1
+    return _point_segment_gap(cx, cy, ax, ay, bx, by)
 
 
 @numba.njit(cache=True, inline="always")

@@ -9,10 +9,10 @@ the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``
              in a room, each stage's segment's gap to each obstacle)
 
 The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) where the
-heading is periodic; in a room, after the terminal rows, one row per stage k and obstacle o:
-the gap of the segment from (x_k, y_k) to (x_{k+1}, y_{k+1}) (``solver.room.segment_gap``,
-a squared distance, its gradient hand-derived) at least ``gap_bound``. ``bounds`` gives the
-limits. ``derivatives`` returns J's gradient,
+heading is periodic; in a room, after the terminal rows, per stage k and obstacle o its
+``gap_rows``: the gaps of the segment from (x_k, y_k) to (x_{k+1}, y_{k+1})
+(``solver.room.segment_gap``, squared distances, their gradients hand-derived) at least
+``gap_bound``. ``bounds`` gives the limits. ``derivatives`` returns J's gradient,
 g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
 Jacobian alone):
 
@@ -35,7 +35,7 @@ import numpy as np
 
 from solver.model import Problem, step
 from solver.qp import matmul
-from solver.room import gap_bound, segment_gap
+from solver.room import gap_bound, gap_rows, segment_gap
 
 COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
@@ -49,7 +49,7 @@ def bounds(p: Problem, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     lo = (p.x_lo, p.y_lo, p.psi_lo, p.phi_lo)
     hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
     rows = (0, 1, 3) if p.psi_periodic else (0, 1, 2, 3)
-    gaps = [gap_bound(obstacle, p.clearance_m) for obstacle in p.obstacles] * n
+    gaps = [gap_bound(o, p.clearance_m) for o in p.obstacles for _ in range(gap_rows(o))] * n
     lbg = np.array([*[lo[a] for a in rows] * n, 0.0, 0.0, *gaps])
     ubg = np.array([*[hi[a] for a in rows] * n, 0.0, 0.0, *[np.inf] * len(gaps)])
     lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
@@ -68,9 +68,9 @@ def evaluate(z, start, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
-    n_obstacles = p.obstacles.shape[0]
+    per_room = _gaps_per_stage(p)
     room = n * per + 2  # the first gap row
-    g = np.empty(room + n * n_obstacles)
+    g = np.empty(room + n * per_room)
     x, y, psi, phi = start[0], start[1], start[2], start[3]
     cost = 0.0
     for k in range(n):
@@ -81,8 +81,11 @@ def evaluate(z, start, p):
         s = (x, y, psi, phi)
         for r in range(per):
             g[k * per + r] = s[rows[r]]
-        for o in range(n_obstacles):
-            g[room + k * n_obstacles + o] = segment_gap(p.obstacles[o], x0, y0, x, y)[0]
+        i = room + k * per_room
+        for o in range(p.obstacles.shape[0]):
+            for r in range(gap_rows(p.obstacles[o])):
+                g[i] = segment_gap(p.obstacles[o], r, x0, y0, x, y)[0]
+                i += 1
     g[n * per] = x - p.goal_x_m
     g[n * per + 1] = y - p.goal_y_m
     return cost, g
@@ -143,9 +146,9 @@ def _forward(z, start, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
-    n_obstacles = p.obstacles.shape[0]
+    per_room = _gaps_per_stage(p)
     room = n * per + 2  # the first gap row
-    m = room + n * n_obstacles
+    m = room + n * per_room
     states = np.empty((n + 1, 4))
     states[0] = start[:4]
     sens = np.zeros((n + 1, 4, 2 * n))  # d s_k / d z
@@ -172,13 +175,15 @@ def _forward(z, start, p):
         for r in range(per):
             g[k * per + r] = states[k + 1, rows[r]]
             jac[k * per + r] = sens[k + 1, rows[r]]
-        for o in range(n_obstacles):
-            i = room + k * n_obstacles + o
-            g[i], da_x, da_y, db_x, db_y = segment_gap(
-                p.obstacles[o], s[0], s[1], states[k + 1, 0], states[k + 1, 1]
-            )
-            jac[i] = da_x * sens[k, 0] + da_y * sens[k, 1] + db_x * sens[k + 1, 0]
-            jac[i] += db_y * sens[k + 1, 1]
+        i = room + k * per_room
+        for o in range(p.obstacles.shape[0]):
+            for r in range(gap_rows(p.obstacles[o])):
+                g[i], da_x, da_y, db_x, db_y = segment_gap(
+                    p.obstacles[o], r, s[0], s[1], states[k + 1, 0], states[k + 1, 1]
+                )
+                jac[i] = da_x * sens[k, 0] + da_y * sens[k, 1] + db_x * sens[k + 1, 0]
+                jac[i] += db_y * sens[k + 1, 1]
+                i += 1
     g[n * per] = states[n, 0] - p.goal_x_m
     g[n * per + 1] = states[n, 1] - p.goal_y_m
     jac[n * per] = sens[n, 0]
@@ -186,20 +191,28 @@ def _forward(z, start, p):
     return cost, gradient, g, jac, states, jacobians, sens
 
 
+@numba.njit(cache=True, inline="always")
+def _gaps_per_stage(p):
+    rows = 0
+    for o in range(p.obstacles.shape[0]):
+        rows += gap_rows(p.obstacles[o])
+    return rows
+
+
 @numba.njit(cache=True, nogil=True)
-def _add_gap_curvature(hessian, obstacle, lam, a, b, sens_a, sens_b):
+def _add_gap_curvature(hessian, obstacle, row, lam, a, b, sens_a, sens_b):
     """hessian += P' (lam d^2 gap) P for the gap of the segment from a to b (positions first),
     P the 4 x 2n sensitivity of (a_x, a_y, b_x, b_y), d^2 gap by forward differences of its
     gradient (``SECOND_STEP``)."""
     ends = np.array([a[0], a[1], b[0], b[1]])
-    _, g0, g1, g2, g3 = segment_gap(obstacle, ends[0], ends[1], ends[2], ends[3])
+    _, g0, g1, g2, g3 = segment_gap(obstacle, row, ends[0], ends[1], ends[2], ends[3])
     base = np.array([g0, g1, g2, g3])
     curvature = np.empty((4, 4))
     for j in range(4):
         moved = ends.copy()
         delta = SECOND_STEP * max(1.0, abs(ends[j]))
         moved[j] += delta
-        _, h0, h1, h2, h3 = segment_gap(obstacle, moved[0], moved[1], moved[2], moved[3])
+        _, h0, h1, h2, h3 = segment_gap(obstacle, row, moved[0], moved[1], moved[2], moved[3])
         curvature[:, j] = (np.array([h0, h1, h2, h3]) - base) * (lam / delta)
     curvature = 0.5 * (curvature + curvature.T)
     sensitivity = np.empty((4, sens_a.shape[1]))
@@ -224,7 +237,7 @@ def derivatives(z, start, lam_g, p):
     n = z.size // 2
     rows = _rows(p)
     per = 3 if p.psi_periodic else 4
-    n_obstacles = p.obstacles.shape[0]
+    per_room = _gaps_per_stage(p)
     room = n * per + 2  # the first gap row
     cost, gradient, g, jac, states, jacobians, sens = _forward(z, start, p)
     hessian = np.zeros((2 * n, 2 * n))
@@ -245,17 +258,26 @@ def derivatives(z, start, lam_g, p):
         if k == n - 1:
             mu[0] += lam_g[n * per]
             mu[1] += lam_g[n * per + 1]
-        for o in range(n_obstacles):  # the gaps of the segments that s_{k+1} ends and starts
-            for j in (k, k + 1):
-                lam = lam_g[room + j * n_obstacles + o] if j < n else 0.0
-                if lam == 0.0:
-                    continue
-                a, b = states[j], states[j + 1]
-                _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], a[0], a[1], b[0], b[1])
-                mu[0] += lam * (db_x if j == k else da_x)
-                mu[1] += lam * (db_y if j == k else da_y)
-                if j == k:
-                    _add_gap_curvature(hessian, p.obstacles[o], lam, a, b, sens[k], sens[k + 1])
+        for j in (k, k + 1):  # the gaps of the segments that s_{k+1} ends and starts
+            if j == n:
+                continue
+            i = room + j * per_room
+            a, b = states[j], states[j + 1]
+            for o in range(p.obstacles.shape[0]):
+                for r in range(gap_rows(p.obstacles[o])):
+                    lam = lam_g[i]
+                    i += 1
+                    if lam == 0.0:
+                        continue
+                    _, da_x, da_y, db_x, db_y = segment_gap(
+                        p.obstacles[o], r, a[0], a[1], b[0], b[1]
+                    )
+                    mu[0] += lam * (db_x if j == k else da_x)
+                    mu[1] += lam * (db_y if j == k else da_y)
+                    if j == k:
+                        _add_gap_curvature(
+                            hessian, p.obstacles[o], r, lam, a, b, sens[k], sens[k + 1]
+                        )
         s = states[k]
         w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
         block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)

@@ -16,7 +16,7 @@ from solver.build import build_table
 from solver.config import Config, parse_config
 from solver.errors import ConfigError, InputError
 from solver.model import Problem, clearance_violation, problem_of, step
-from solver.reference import _point_to_segments, _segments_to_segment, reference_clearance
+from solver.reference import _point_to_segments, reference_clearance
 from solver.rollout import Path as Plan
 from solver.rollout import rollout, simulated
 from solver.room import obstacle_depth, point_segment_distance, segment_rectangle_distance
@@ -214,7 +214,8 @@ def test_a_path_cutting_a_corner_between_stage_points_is_refused(room_table: Tab
 def _room_rows(p: Problem, cfg: Config, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
     """The polish's constraint rows in a room from ``solver.model.step`` and the reference's
     distances (``solver.reference``): x, y, phi per stage, the last position less the goal,
-    then each segment's squared distance to each disc's centre and to each rectangle."""
+    then per segment its squared distance to each disc's centre, and for each rectangle the
+    squared distance from its end point to the rectangle and from each corner to it."""
     room = cfg.room
     assert room is not None
     states, rows = [start], []
@@ -227,14 +228,10 @@ def _room_rows(p: Problem, cfg: Config, start: tuple[float, ...], z: np.ndarray)
             u, v, w, t = o.numbers
             if o.shape == "disc":
                 rows.append(float(_point_to_segments(u, v, a[0], a[1], b[0], b[1])) ** 2)
-            else:
-                corners = ((u, v), (w, v), (w, t), (u, t))
-                edges = [
-                    _segments_to_segment(a[0], a[1], b[0], b[1], *corners[i], *corners[(i + 1) % 4])
-                    for i in range(4)
-                ]
-                inside = u <= a[0] <= w and v <= a[1] <= t
-                rows.append(0.0 if inside else float(np.min(edges)) ** 2)
+                continue
+            rows.append(max(u - b[0], 0.0, b[0] - w) ** 2 + max(v - b[1], 0.0, b[1] - t) ** 2)
+            for cx, cy in ((u, v), (w, v), (u, t), (w, t)):
+                rows.append(float(_point_to_segments(cx, cy, a[0], a[1], b[0], b[1])) ** 2)
     return np.array(rows)
 
 
