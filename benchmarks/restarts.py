@@ -7,9 +7,9 @@ For seeded random admissible starts of a workspace table (the accuracy benchmark
 table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
 steps, each polish timed): a start restarts where ``solver.polish.broke_promise`` says.
 Prints how many starts restart, the median time a restart takes and its parts (the
-alternatives' closed loops, the rollouts and the polishes from each kind of seed), how many
-restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for looser
-triggers, how many starts would restart and how many gains would be lost.
+alternatives' closed loops and the polishes from each kind of seed), how many restarts lower
+the cost by more than 0.1 %, change nothing or find no plan, and, for looser triggers, how
+many starts would restart and how many gains would be lost.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from solver.polish import (
     broke_promise,
     polish,
 )
-from solver.rollout import Path, alternatives, improvable, improved, rollout, simulated
+from solver.rollout import Path, alternatives, rollout, simulated
 from solver.table import Table, open_table
 
-KINDS = ("rule", "alternative", "improved", "perturbed", "earlier")
+KINDS = ("rule", "alternative", "perturbed", "earlier")
 
 
 def _polishes(
@@ -84,11 +84,6 @@ def main() -> None:
         others = alternatives(table, first, ALTERNATIVES)
         loops_ms = (time.perf_counter() - began) * 1e3
         done += _polishes(table, first, [_controls(p) for p in others], "alternative")
-        if improvable(table, first):
-            began = time.perf_counter()
-            rolled = improved(table, first)
-            loops_ms += (time.perf_counter() - began) * 1e3
-            done += _polishes(table, first, [_controls(rolled)], "improved")
         done += _polishes(table, first, _perturbed(table.problem, _controls(first)), "perturbed")
         found = [p for p in done if p["cost"] is not None]
         if found:
@@ -104,7 +99,7 @@ def main() -> None:
     if not n:
         return
     total = [r["loops_ms"] + sum(p["ms"] for p in r["polishes"]) for r in restarts]
-    parts = [f"closed loops and rollouts {np.median([r['loops_ms'] for r in restarts]):.1f} ms"]
+    parts = [f"closed loops {np.median([r['loops_ms'] for r in restarts]):.1f} ms"]
     for kind in KINDS:
         ms = [sum(p["ms"] for p in r["polishes"] if p["kind"] == kind) for r in restarts]
         parts.append(f"{kind} polishes {np.median(ms):.1f} ms")

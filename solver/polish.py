@@ -34,7 +34,7 @@ import numpy as np
 
 from solver.model import Problem
 from solver.policy import reoptimised
-from solver.rollout import Path, State, alternatives, improvable, improved, simulated
+from solver.rollout import Path, State, alternatives, simulated
 from solver.shooting import bounds
 from solver.sqp import CONVERGED, STATUS, solve
 from solver.table import Table
@@ -86,10 +86,9 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     Where the table deems the start feasible but the best polished plan costs more than
     ``SUSPECT`` above the table's estimate there (or none passes), the interpolated cost-to-go
     broke its promise and the plan may sit in the wrong basin: the polish restarts from
-    ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``),
-    the rule's path improved by rollouts (``solver.rollout.improved``) and ``PERTURBED`` seeded
-    perturbations of the table's controls, then from the best plan's manoeuvres moved one
-    stage earlier (``_earlier``), and keeps the cheapest."""
+    ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
+    and ``PERTURBED`` seeded perturbations of the table's controls, then from the best plan's
+    manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)
@@ -101,8 +100,6 @@ def polished(table: Table, candidates: list[Path]) -> Path:
         kept = replace(kept, optimality=optimality)
     if broke_promise(v, estimate, None if best is None else best.cost):
         restarts = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
-        if improvable(table, first):
-            restarts.append(_controls(improved(table, first)))
         restarts += _perturbed(table.problem, _controls(first))
         again, _, _ = _best(table, first, _distinct(restarts, seeds))
         if again is not None and (best is None or again.cost < best.cost):
