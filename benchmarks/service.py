@@ -10,8 +10,9 @@ with wrk (Debian's ``wrk``). Prints, in one run:
   times, with the median ratio of each;
 - p50/p99 latency of a closed-loop ``POST .../path`` on the default table (one connection);
 - the latency at the client of polished and unpolished paths (``"refine": false``) and of
-  ``method=refined`` controls from 200 seeded random admissible starts of the default table,
-  one request at a time on one connection, p50/p90/p99;
+  ``method=refined`` controls from 200 seeded random admissible starts of the default table
+  (and 100 of the room, where the tables hold one), one request at a time on one connection,
+  p50/p90/p99;
 - the worker's resident memory after start and its time from process start to ready;
 - the app's own time per request, its ASGI callable driven directly in this process (no
   server, no network): ``/healthz`` and the control request with each method, medians;
@@ -182,17 +183,19 @@ async def _asgi_medians(
 
 def _random_starts(url: str, file: Path, count: int = 200) -> None:
     """Client-side latency of paths (polished and not) and refined controls from seeded random
-    admissible starts, one request at a time (the workload users send, not one easy start)."""
+    admissible starts (the accuracy benchmark's: in a room, clear of the obstacles, any
+    heading), one request at a time (the workload users send, not one easy start)."""
     import numpy as np
+    from accuracy import _random_case  # type: ignore[import-not-found]
 
     from solver.table import open_table
 
     cfg = open_table(file).cfg
     rng = np.random.default_rng(0)
-    starts = [[float(rng.uniform(b.lo, b.hi)) for b in cfg.state_bounds] for _ in range(count)]
+    starts = [_random_case(cfg, rng)[0] for _ in range(count)]
     timings: dict[str, list[float]] = {"path polished": [], "path refine=false": [],
                                        "control method=refined": []}  # fmt: skip
-    path_url, control_url = "/v1/tables/default/path", "/v1/tables/default/control"
+    path_url, control_url = f"/v1/tables/{cfg.name}/path", f"/v1/tables/{cfg.name}/control"
     with httpx.Client(base_url=url, timeout=30) as client:
         for x, y, psi, phi in starts:
             start = {"x": x, "y": y, "psi": psi, "phi": phi}
@@ -212,8 +215,8 @@ def _random_starts(url: str, file: Path, count: int = 200) -> None:
     for name, ms in timings.items():
         p50, p90, p99 = np.percentile(ms, [50, 90, 99])
         print(
-            f"{name:24} from {count} random starts: p50 {p50:.1f} ms, p90 {p90:.1f} ms, "
-            f"p99 {p99:.1f} ms (one connection, at the client)"
+            f"{cfg.name}: {name:24} from {count} random starts: p50 {p50:.1f} ms, p90 "
+            f"{p90:.1f} ms, p99 {p99:.1f} ms (one connection, at the client)"
         )
 
 
@@ -257,6 +260,8 @@ def main() -> None:
             f"ms, {path['rate']:.0f} req/s (1 connection, latency seen by the client)"
         )
         _random_starts(server.url, args.tables / "default.h5")
+        if (args.tables / "room.h5").exists():
+            _random_starts(server.url, args.tables / "room.h5", count=100)
         print(f"worker after the load: {_memory(server.process.pid)}")
     finally:
         server.stop()
