@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +80,7 @@ class Obstacle:
         clear)."""
         return float(obstacle_depth(self.row, clearance, x, y, x, y))
 
-    @property
+    @cached_property
     def row(self) -> np.ndarray:
         """The obstacle as a row of ``Problem.obstacles`` (``solver.room``)."""
         return np.array([DISC if self.shape == "disc" else RECTANGLE, *self.numbers])
@@ -186,12 +187,12 @@ class Config:
                     f"{name}={value:g} is outside the admissible range "
                     f"[{bounds.lo:g}, {bounds.hi:g}]",
                 )
-        blocking = self.room.blocking(state[0], state[1]) if self.room else None
-        if blocking is not None:
+        room = self.room
+        if room is not None and (blocking := room.blocking(state[0], state[1])) is not None:
             raise InputError(
                 "x",
                 f"the position ({state[0]:g}, {state[1]:g}) is within "
-                f"{self.room.clearance_m:g} m of obstacle {blocking.name!r}",  # type: ignore[union-attr]
+                f"{room.clearance_m:g} m of obstacle {blocking.name!r}",
             )
         if self.relative and stage == 0:
             distance = math.hypot(state[0], state[1])

@@ -61,12 +61,6 @@ def _point_rectangle_square(px, py, x0, y0, x1, y1):
 
 
 @numba.njit(cache=True, inline="always")
-def point_rectangle_distance(px, py, x0, y0, x1, y1):
-    """The distance from point p to the rectangle [x0, x1] x [y0, y1] (0 inside)."""
-    return math.sqrt(_point_rectangle_square(px, py, x0, y0, x1, y1))
-
-
-@numba.njit(cache=True, inline="always")
 def segment_meets_rectangle(ax, ay, bx, by, x0, y0, x1, y1):
     """Whether the segment from a to b meets the rectangle (Liang-Barsky clipping)."""
     t_in = 0.0
