@@ -79,50 +79,96 @@ class NextStage(NamedTuple):
     masked_cost: np.ndarray
 
 
-def solve(cfg: Config, out: StageArrays, progress: ProgressCallback | None = None) -> float:
+class StageWork(NamedTuple):
+    """One stage of a build: its index k and how it is solved: ``"last"`` (exact mode's
+    stage N-1 in closed form), ``"before_last"`` (exact mode's stage N-2 under Euler, the
+    closed form at the true next state), ``"terminal"`` (paper mode's stage N-1, from the
+    terminal penalty) or ``"interpolated"`` (from stage k + 1's arrays)."""
+
+    k: int
+    kind: str
+
+
+def stage_order(cfg: Config) -> list[StageWork]:
+    """The stages in the order a build solves them, N-1 first (module docstring)."""
+    n = cfg.stages
+    if cfg.mode != "exact":
+        return [StageWork(n - 1, "terminal")] + [
+            StageWork(k, "interpolated") for k in range(n - 2, -1, -1)
+        ]
+    order = [StageWork(n - 1, "last")]
+    if cfg.dynamics != "zoh":  # under zoh stage N-2 is interpolated (module docstring)
+        order.append(StageWork(n - 2, "before_last"))
+    return order + [StageWork(k, "interpolated") for k in range(n - 1 - len(order), -1, -1)]
+
+
+# How a build solves one stage into its arrays: ``(cfg, work, next_stage, out)``, with
+# ``next_stage`` None unless ``work.kind`` is "interpolated" (``solver.cluster`` splits it
+# among workers; ``solve_stage`` is the local one).
+StageSolver = Callable[[Config, StageWork, "NextStage | None", Stage], None]
+
+
+def solve(
+    cfg: Config,
+    out: StageArrays,
+    progress: ProgressCallback | None = None,
+    solve_one: StageSolver | None = None,
+) -> float:
     """Fill ``out`` by backward recursion; return the wall time of the backup in seconds.
 
-    The kernels are compiled (or loaded from numba's cache) first, outside the timing.
-    ``progress(done, total)`` is called after each stage.
+    Each stage is solved by ``solve_one`` (default: ``solve_stage``, here); the kernels are
+    compiled (or loaded from numba's cache) first, outside the timing. ``progress(done,
+    total)`` is called after each stage.
     """
     compile_kernels(cfg)
-    g, p = grid_of(cfg), problem_of(cfg)
-    td, pd = control_values(cfg)
+    solve_one = solve_one or solve_stage
     arrays = [np.asarray(a) for a in (out.feasibility, out.cost_to_go, out.theta_dot, out.phi_dot)]
 
     def stage(k: int) -> Stage:
         return Stage(*(a[k] for a in arrays))
 
-    n = cfg.stages
-    nearest = cfg.lookup == "nearest"
     start = time.perf_counter()
-    if cfg.mode == "exact":
-        _last_stage_nodes(g, p, stage(n - 1))
+    for done, work in enumerate(stage_order(cfg), 1):
+        next_stage = None
+        if work.kind == "interpolated":
+            after = stage(work.k + 1)
+            next_stage = next_stage_of(after.v, after.cost)
+        solve_one(cfg, work, next_stage, stage(work.k))
         if progress:
-            progress(1, n)
-        first_interpolated = n - 2
-        if cfg.dynamics != "zoh":  # stage N-2 with the closed form at the true next state
-            first_interpolated = n - 3
-            backup_before_last(g, p, td, pd, stage(n - 2))
-            if progress:
-                progress(2, n)
-    else:
-        first_interpolated = n - 1
-    for k in range(first_interpolated, -1, -1):
-        if k == n - 1:  # paper mode's terminal penalty
-            v_next, cost_next = _terminal_arrays(cfg, g, p)
-        else:
-            after = stage(k + 1)
-            v_next, cost_next = after.v, after.cost
-        next_stage = NextStage(
-            v=v_next,
-            feasible=(v_next <= 0).astype(TABLE_DTYPE),
-            masked_cost=np.where(v_next <= 0, cost_next, 0).astype(TABLE_DTYPE),
-        )
-        backup_stage(next_stage, g, p, td, pd, nearest, stage(k))
-        if progress:
-            progress(n - k, n)
+            progress(done, cfg.stages)
     return time.perf_counter() - start
+
+
+def next_stage_of(v: np.ndarray, cost: np.ndarray) -> NextStage:
+    """What a backup reads of a stage whose V and cost-to-go are ``v`` and ``cost``."""
+    return NextStage(
+        v=v,
+        feasible=(v <= 0).astype(TABLE_DTYPE),
+        masked_cost=np.where(v <= 0, cost, 0).astype(TABLE_DTYPE),
+    )
+
+
+def solve_stage(
+    cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage, first_psi: int = 0
+) -> None:
+    """Solve the heading rows ``first_psi ..`` of stage ``work`` that ``out`` holds (each
+    ``(rows, nphi, nx, ny)`` float32; all rows by default), all their cells in parallel.
+
+    A row's result depends only on the next stage, so any split of the rows gives the same
+    bits: the unit of work ``solver.cluster`` hands to its workers.
+    """
+    g, p = grid_of(cfg), problem_of(cfg)
+    td, pd = control_values(cfg)
+    if work.kind == "last":
+        _check_arrays(g, td, pd, first_psi, **_named("out_", out))
+        _last_stage_nodes(g, p, first_psi, out)
+    elif work.kind == "before_last":
+        backup_before_last(g, p, td, pd, out, first_psi)
+    else:
+        if work.kind == "terminal":
+            next_stage = next_stage_of(*_terminal_arrays(cfg, g, p))
+        assert next_stage is not None
+        backup_stage(next_stage, g, p, td, pd, cfg.lookup == "nearest", out, first_psi)
 
 
 def compile_kernels(cfg: Config) -> float:
@@ -133,9 +179,9 @@ def compile_kernels(cfg: Config) -> float:
     g, p = Grid(0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, 0.0, 1.0, 2, False), problem_of(cfg)
     td, pd = control_values(cfg)
     out = Stage(tiny, tiny, tiny, tiny)
-    _last_stage_nodes(g, p, out)
-    _backup_interpolated(NextStage(tiny, tiny, tiny), g, p, td, pd, False, out)
-    _backup_analytic(g, p, td, pd, out)
+    _last_stage_nodes(g, p, 0, out)
+    _backup_interpolated(NextStage(tiny, tiny, tiny), g, p, td, pd, False, 0, out)
+    _backup_analytic(g, p, td, pd, 0, out)
     return time.perf_counter() - start
 
 
@@ -158,22 +204,30 @@ def backup_stage(
     pd_values: np.ndarray,
     nearest: bool,
     out: Stage,
+    first_psi: int = 0,
 ) -> None:
     """One stage of the backward recursion from the next stage's arrays (module docstring),
-    all nodes in parallel, after checking the arrays: float32, C-contiguous, stage-shaped
-    ``(npsi, nphi, nx, ny)`` (controls float64)."""
-    _check_arrays(g, td_values, pd_values, **_named("next_", next_stage), **_named("out_", out))
-    _backup_interpolated(next_stage, g, p, td_values, pd_values, bool(nearest), out)
+    at the heading rows ``first_psi ..`` that ``out`` holds, all cells in parallel, after
+    checking the arrays: float32, C-contiguous, stage-shaped ``(npsi, nphi, nx, ny)`` (``out``
+    ``(rows, nphi, nx, ny)``; controls float64)."""
+    _check_arrays(g, td_values, pd_values, first_psi, **_named("next_", next_stage))
+    _check_arrays(g, td_values, pd_values, first_psi, **_named("out_", out))
+    _backup_interpolated(next_stage, g, p, td_values, pd_values, bool(nearest), first_psi, out)
 
 
 def backup_before_last(
-    g: Grid, p: Problem, td_values: np.ndarray, pd_values: np.ndarray, out: Stage
+    g: Grid,
+    p: Problem,
+    td_values: np.ndarray,
+    pd_values: np.ndarray,
+    out: Stage,
+    first_psi: int = 0,
 ) -> None:
     """Exact mode's stage N-2 under Euler dynamics: the next stage is the exact last stage,
     evaluated in closed form at the true next state (``_backup_analytic``); the arrays
     checked as by ``backup_stage``."""
-    _check_arrays(g, td_values, pd_values, **_named("out_", out))
-    _backup_analytic(g, p, td_values, pd_values, out)
+    _check_arrays(g, td_values, pd_values, first_psi, **_named("out_", out))
+    _backup_analytic(g, p, td_values, pd_values, first_psi, out)
 
 
 def _named(prefix: str, arrays: Stage | NextStage) -> dict[str, np.ndarray]:
@@ -181,14 +235,25 @@ def _named(prefix: str, arrays: Stage | NextStage) -> dict[str, np.ndarray]:
 
 
 def _check_arrays(
-    g: Grid, td_values: np.ndarray, pd_values: np.ndarray, **stage_arrays: np.ndarray
+    g: Grid,
+    td_values: np.ndarray,
+    pd_values: np.ndarray,
+    first_psi: int,
+    **stage_arrays: np.ndarray,
 ) -> None:
+    """Float32, C-contiguous arrays of the stage's shape; those named ``out_*`` may hold
+    only the heading rows ``first_psi ..`` (``solve_stage``)."""
     shape = (g.npsi, g.nphi, g.nx, g.ny)
     for name, array in stage_arrays.items():
         if array.dtype != TABLE_DTYPE or not array.flags.c_contiguous:
             raise TypeError(f"{name} must be a C-contiguous float32 array")
-        if array.shape != shape:
-            raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+        block = name.startswith("out_") and array.ndim == 4
+        rows, first = (array.shape[0], first_psi) if block else (g.npsi, 0)
+        if array.shape != (rows, *shape[1:]) or not 0 <= first <= g.npsi - rows:
+            raise ValueError(
+                f"{name} has shape {array.shape} from heading row {first}, expected "
+                f"{shape}" + (" or a block of its rows" if block else "")
+            )
     for name, array in {"td_values": td_values, "pd_values": pd_values}.items():
         if array.dtype != np.float64 or array.ndim != 1:
             raise TypeError(f"{name} must be a 1-D float64 array")
@@ -199,11 +264,13 @@ def _check_arrays(
 # loop's body unpacks its arrays before the loop or calls a function that does the work.
 
 
-@numba.njit(cache=True, parallel=True)
-def _last_stage_nodes(g, p, out):
-    """Exact stage N-1 at every node (``solver.model.last_stage``)."""
+@numba.njit(cache=True, parallel=True, nogil=True)
+def _last_stage_nodes(g, p, first_psi, out):
+    """Exact stage N-1 at every node of the heading rows ``first_psi ..`` that ``out`` holds
+    (``solver.model.last_stage``)."""
     out_v, out_cost, out_td, out_pd = out  # (see ``PARALLEL_BODIES``)
-    for ip in numba.prange(g.npsi):
+    for row in numba.prange(out_v.shape[0]):
+        ip = first_psi + row
         psi = g.psi0 + ip * g.hpsi
         for iq in range(g.nphi):
             phi = g.phi0 + iq * g.hphi
@@ -212,10 +279,10 @@ def _last_stage_nodes(g, p, out):
                 for iy in range(g.ny):
                     y = g.y0 + iy * g.hy
                     td, pd, cost, v = last_stage(x, y, psi, phi, p)
-                    out_v[ip, iq, ix, iy] = v
-                    out_cost[ip, iq, ix, iy] = cost if v <= 0.0 else math.inf
-                    out_td[ip, iq, ix, iy] = td
-                    out_pd[ip, iq, ix, iy] = pd
+                    out_v[row, iq, ix, iy] = v
+                    out_cost[row, iq, ix, iy] = cost if v <= 0.0 else math.inf
+                    out_td[row, iq, ix, iy] = td
+                    out_pd[row, iq, ix, iy] = pd
 
 
 # The interpolated stages compute in float32, the tables' type, one float32 lane per node along
@@ -306,9 +373,10 @@ class Columns(NamedTuple):
     y: np.ndarray
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def _backup_interpolated(next_stage, g, p, td_values, pd_values, nearest, out):
-    """A stage whose next stage is interpolated (module docstring).
+@numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def _backup_interpolated(next_stage, g, p, td_values, pd_values, nearest, first_psi, out):
+    """A stage whose next stage is interpolated (module docstring), at the heading rows
+    ``first_psi ..`` that ``out`` holds.
 
     Per cell (psi, phi) and heading rate theta_dot, the next heading psi' is fixed: the two
     psi' neighbour planes of V, feasibility and masked cost are blended once, for every phi'
@@ -331,19 +399,20 @@ def _backup_interpolated(next_stage, g, p, td_values, pd_values, nearest, out):
             for i in range(nx):
                 row_max[jp, jq, i] = np.abs(v_next[jp, jq, i]).max()
     layout = Layout(volume=volume, plane=plane, nyp=nyp, pad=pad, left=0, right=0)
-    for cell in numba.prange(g.npsi * nphi):
+    for cell in numba.prange(out.v.shape[0] * nphi):
         _interpolated_cell(
-            cell // nphi, cell % nphi, next_stage, row_max, layout, g, p, td_values, pd_values,
-            nearest, out,
+            first_psi + cell // nphi, cell % nphi, next_stage, row_max, layout, g, p, td_values,
+            pd_values, nearest, out, cell // nphi,
         )  # fmt: skip
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _interpolated_cell(
-    ip, iq, next_stage, row_max, layout, g, p, td_values, pd_values, nearest, out
+    ip, iq, next_stage, row_max, layout, g, p, td_values, pd_values, nearest, out, row
 ):
     """``_backup_interpolated`` at cell (psi node ip, phi node iq): every control at every
-    node of the x-y plane (a function of its own: ``PARALLEL_BODIES``)."""
+    node of the x-y plane, written to ``out``'s heading row ``row`` (a function of its own:
+    ``PARALLEL_BODIES``)."""
     nx, ny, nphi = g.nx, g.ny, g.nphi
     npd = pd_values.size
     v_next = next_stage.v
@@ -450,7 +519,7 @@ def _interpolated_cell(
                 )  # fmt: skip
             else:
                 _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p)
-    _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
+    _write_cell(keeps, td_values, pd_values, row, iq, ny, out)
 
 
 @numba.njit(cache=True, inline="always")
@@ -664,22 +733,23 @@ def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p):
 
 
 @numba.njit(cache=True, inline="always")
-def _write_cell(keeps, td_values, pd_values, ip, iq, ny, out):
-    """Store a cell's result: V, and the cheapest feasible control and its cost where V <= 0,
-    else cost inf and the least-violating control (0, 0 if there is none)."""
+def _write_cell(keeps, td_values, pd_values, row, iq, ny, out):
+    """Store a cell's result at ``out``'s heading row ``row``: V, and the cheapest feasible
+    control and its cost where V <= 0, else cost inf and the least-violating control (0, 0 if
+    there is none)."""
     npd = pd_values.size
     for i in range(keeps.least_v.shape[0]):
         for j in range(ny):
             v = keeps.least_v[i, j]
-            out.v[ip, iq, i, j] = v
+            out.v[row, iq, i, j] = v
             if v <= 0.0:
-                out.cost[ip, iq, i, j] = keeps.best_cost[i, j]
+                out.cost[row, iq, i, j] = keeps.best_cost[i, j]
                 u = int(keeps.best_u[i, j])
             else:
-                out.cost[ip, iq, i, j] = math.inf
+                out.cost[row, iq, i, j] = math.inf
                 u = int(keeps.least_u[i, j])
-            out.theta_dot[ip, iq, i, j] = td_values[u // npd] if u >= 0 else 0.0
-            out.phi_dot[ip, iq, i, j] = pd_values[u % npd] if u >= 0 else 0.0
+            out.theta_dot[row, iq, i, j] = td_values[u // npd] if u >= 0 else 0.0
+            out.phi_dot[row, iq, i, j] = pd_values[u % npd] if u >= 0 else 0.0
 
 
 class Landing(NamedTuple):
@@ -704,19 +774,22 @@ class Landing(NamedTuple):
     dy: float
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def _backup_analytic(g, p, td_values, pd_values, out):
+@numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def _backup_analytic(g, p, td_values, pd_values, first_psi, out):
     """Stage N-2 of exact mode: the next stage is the exact last stage, evaluated in closed
     form (``solver.model.last_stage``) at the true next state. The trigonometry of the next
     angles is the same over the x-y plane and taken out of the node loops; the arithmetic is
-    ``last_stage``'s, operation for operation."""
-    for cell in numba.prange(g.npsi * g.nphi):
-        _analytic_cell(cell // g.nphi, cell % g.nphi, g, p, td_values, pd_values, out)
+    ``last_stage``'s, operation for operation; at the heading rows ``first_psi ..`` that
+    ``out`` holds."""
+    for cell in numba.prange(out.v.shape[0] * g.nphi):
+        row, iq = cell // g.nphi, cell % g.nphi
+        _analytic_cell(first_psi + row, iq, g, p, td_values, pd_values, out, row)
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _analytic_cell(ip, iq, g, p, td_values, pd_values, out):
-    """``_backup_analytic`` at cell (psi node ip, phi node iq) (``PARALLEL_BODIES``)."""
+def _analytic_cell(ip, iq, g, p, td_values, pd_values, out, row):
+    """``_backup_analytic`` at cell (psi node ip, phi node iq), written to ``out``'s heading
+    row ``row`` (``PARALLEL_BODIES``)."""
     nx, ny = g.nx, g.ny
     npd = pd_values.size
     rdt = p.radius_m * p.dt_s
@@ -769,7 +842,7 @@ def _analytic_cell(ip, iq, g, p, td_values, pd_values, out):
                 dy=dy,
             )
             _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row)
-    _write_cell(keeps, td_values, pd_values, ip, iq, ny, out)
+    _write_cell(keeps, td_values, pd_values, row, iq, ny, out)
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath={"arcp", "contract"})

@@ -19,6 +19,7 @@ import numpy as np
 from solver.backup import solve
 from solver.config import Config
 from solver.table import (
+    StageArrays,
     Table,
     arrays_of,
     create_datasets,
@@ -29,15 +30,21 @@ from solver.table import (
     table_shape,
 )
 
+Progress = Callable[[int, int], None]
+
 
 def build_table(
-    cfg: Config, path: str | Path, progress: Callable[[int, int], None] | None = None
+    cfg: Config,
+    path: str | Path,
+    progress: Progress | None = None,
+    solver: Callable[[Config, StageArrays, Progress | None], float] | None = None,
 ) -> Table:
     """Solve ``cfg`` straight into a new table file at ``path``, atomically (module docstring).
 
     The arrays are computed in place in the file's memory-mapped datasets, so a build holds
-    one copy of the table. On any failure the temporary file is removed and ``path`` is left
-    as it was.
+    one copy of the table; ``solver`` fills them (default: ``solver.backup.solve``, here;
+    ``solver.cluster`` passes one that runs on a cluster). On any failure the temporary file
+    is removed and ``path`` is left as it was.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -47,7 +54,7 @@ def build_table(
     try:
         offsets = create_datasets(tmp, cfg)
         arrays = map_datasets(tmp, "r+", table_shape(cfg), offsets)
-        build_seconds = solve(cfg, arrays, progress)
+        build_seconds = (solver or solve)(cfg, arrays, progress)
         for array in arrays_of(arrays).values():
             assert isinstance(array, np.memmap)
             array.flush()

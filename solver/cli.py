@@ -9,18 +9,27 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from solver.build import build_table
-from solver.config import load_config
+from solver.cluster import (
+    DEFAULT_TIMEOUT_S,
+    SCHEDULER_ENV,
+    TIMEOUT_ENV,
+    ClusterError,
+    build_on_cluster,
+    timeout_from_env,
+)
+from solver.config import Config, load_config
 from solver.errors import ConfigError, InputError
 from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
-from solver.table import TableError, build_digest, open_table, stage_evaluations
+from solver.table import Table, TableError, build_digest, open_table, stage_evaluations
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -64,6 +73,14 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip a table whose file is sound and was built from the same config text by "
         "the same code (its build_digest)",
+    )
+    build.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=os.environ.get(SCHEDULER_ENV) or None,
+        help="build on the dask.distributed cluster whose scheduler is at ADDRESS, e.g. "
+        f"tcp://10.0.0.5:8786 (default: ${SCHEDULER_ENV}; none: build here); waits at most "
+        f"${TIMEOUT_ENV} seconds (default {DEFAULT_TIMEOUT_S:g}) for any task",
     )
     build.set_defaults(run=_build)
 
@@ -114,23 +131,49 @@ def _build(args: argparse.Namespace) -> int:
     if not configs:
         raise ConfigError("no configs given and no tables/*.toml found")
     loaded = [load_config(c) for c in configs]  # validate all before building any
+    jobs = []
     for path, cfg in zip(configs, loaded, strict=True):
         out = (args.out or path.parent) / f"{cfg.name}.h5"
         if args.if_missing and _is_current(out, cfg.source_toml):
             print(f"{cfg.name}: {out} is current, not rebuilt")
             continue
+        jobs.append((cfg, out))
+    if args.scheduler:
+        return _build_on_cluster(jobs, args.scheduler)
+    for cfg, out in jobs:
         started = time.perf_counter()
         table = build_table(cfg, out, StageProgress(cfg.name, stage_evaluations(cfg)))
-        wall = time.perf_counter() - started
-        meta = table.metadata()
-        states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
-        print(
-            f"{cfg.name}: {states:,} states x {controls:,} controls x {cfg.stages} stages "
-            f"in {meta['build_seconds']:.2f} s "
-            f"({meta['evaluations'] / meta['build_seconds']:.3g} evaluations/s; "
-            f"{wall:.2f} s with I/O), {meta['size_bytes'] / 1e6:.1f} MB -> {out}"
-        )
+        _report(table, out, time.perf_counter() - started)
     return EXIT_OK
+
+
+def _build_on_cluster(jobs: list[tuple[Config, Path]], address: str) -> int:
+    started = time.perf_counter()
+    try:
+        tables = build_on_cluster(
+            jobs,
+            address,
+            timeout_from_env(),
+            lambda cfg: StageProgress(cfg.name, stage_evaluations(cfg), redraw=False),
+        )
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    wall = time.perf_counter() - started
+    for table, (_, out) in zip(tables, jobs, strict=True):
+        _report(table, out, wall, f" on the cluster at {address}")
+    return EXIT_OK
+
+
+def _report(table: Table, out: Path, wall: float, where: str = "") -> None:
+    cfg, meta = table.cfg, table.metadata()
+    states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
+    print(
+        f"{cfg.name}: {states:,} states x {controls:,} controls x {cfg.stages} stages "
+        f"in {meta['build_seconds']:.2f} s{where} "
+        f"({meta['evaluations'] / meta['build_seconds']:.3g} evaluations/s; "
+        f"{wall:.2f} s with I/O), {meta['size_bytes'] / 1e6:.1f} MB -> {out}"
+    )
 
 
 def _is_current(file: Path, config_text: str) -> bool:

@@ -12,7 +12,8 @@ class StageProgress:
     the order they are solved (``solver.table.stage_evaluations``); silent for builds under a
     moment.
 
-    On a terminal the bar redraws in place; elsewhere (logs, CI) each update is one line.
+    On a terminal the bar redraws in place (unless ``redraw`` is False: builds at once);
+    elsewhere (logs, CI) each update is one line.
     """
 
     def __init__(
@@ -22,6 +23,7 @@ class StageProgress:
         stream: TextIO = sys.stderr,
         delay_s: float = 0.5,
         width: int = 24,
+        redraw: bool | None = None,
     ) -> None:
         self.label = label
         self.stage_evaluations = stage_evaluations
@@ -30,6 +32,7 @@ class StageProgress:
         self.width = width
         self.started = time.perf_counter()
         self.shown = False
+        self.redraw = stream.isatty() if redraw is None else redraw
 
     def __call__(self, done: int, total: int) -> None:
         elapsed = time.perf_counter() - self.started
@@ -43,7 +46,7 @@ class StageProgress:
         line = (
             f"{self.label}: stage {done}/{total} [{bar}] {rate:.3g} evaluations/s, ETA {eta:.1f} s"
         )
-        if self.stream.isatty():
+        if self.redraw:
             self.stream.write("\r" + line + ("\n" if done == total else ""))
         else:
             self.stream.write(line + "\n")

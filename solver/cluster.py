@@ -1,0 +1,269 @@
+"""Builds on a running ``dask.distributed`` cluster (README, "Scale-out"; docs/tables.md).
+
+Two levels of parallelism, both on the cluster's own scheduler:
+
+- several configs at once: each build is driven by a thread of the client, all submitting to
+  the same cluster; a table of at most ``WHOLE_BELOW`` state-control evaluations is solved
+  whole by one task (``solver.backup.solve`` on the worker);
+- within a larger table's stage the heading rows are independent given the next stage
+  (``solver.backup.solve_stage``), so each stage scatters the next stage's arrays to every
+  worker once, solves blocks of rows as tasks (``BLOCKS_PER_THREAD`` per worker thread, for
+  balance) and gathers the blocks into the file being built.
+
+Either way the client writes the file, atomically, as a local build does (``solver.build``),
+and the table is bitwise the local one: a row's bits depend only on the next stage, never on
+which process or thread solved it (on workers whose CPUs compile numba's code alike). A task
+runs its kernel on one numba thread: the worker's threads are the parallelism.
+
+A worker lost mid-build costs nothing but time: the scheduler re-runs its tasks elsewhere
+(the scattered arrays live on every worker). Every wait has a timeout (``TIMEOUT_ENV``):
+a build during which no task finishes for that long, a scheduler that cannot be reached or is
+lost, fails with a ``ClusterError`` that says so, and leaves no file under the final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import CancelledError, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numba
+import numpy as np
+
+from solver.backup import NextStage, Stage, StageWork, solve, solve_stage
+from solver.build import build_table
+from solver.config import Config
+from solver.table import DATASETS, TABLE_DTYPE, StageArrays, Table, evaluations
+
+SCHEDULER_ENV = "SPHERE_DP_SCHEDULER"
+TIMEOUT_ENV = "SPHERE_DP_CLUSTER_TIMEOUT"
+DEFAULT_TIMEOUT_S = 300.0
+WHOLE_BELOW = 1e9  # evaluations: ~5 s on one core of this machine
+BLOCKS_PER_THREAD = 4
+
+ProgressFor = Callable[[Config], Callable[[int, int], None] | None]
+
+
+class ClusterError(Exception):
+    """A cluster build that could not run or finish: the message says why."""
+
+
+def timeout_from_env() -> float:
+    """Seconds a build waits without progress (``TIMEOUT_ENV``, default 300)."""
+    text = os.environ.get(TIMEOUT_ENV, "")
+    try:
+        value = float(text) if text else DEFAULT_TIMEOUT_S
+    except ValueError:
+        raise ClusterError(f"{TIMEOUT_ENV}={text!r} is not a number of seconds") from None
+    if not value > 0:
+        raise ClusterError(f"{TIMEOUT_ENV}={text!r} must be positive")
+    return value
+
+
+def connect(address: str, timeout_s: float) -> Any:
+    """A ``distributed.Client`` of the scheduler at ``address``, or a ``ClusterError``."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ClusterError(
+            "a cluster build needs dask.distributed: pip install -e '.[cluster]'"
+        ) from None
+    try:
+        return Client(address, timeout=timeout_s, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise ClusterError(f"no dask scheduler at {address} ({exc})") from None
+
+
+@dataclass
+class Transfers:
+    """Bytes a build moved, per stage: scattered to the workers (each copy counted) and
+    gathered back."""
+
+    scattered: list[int] = field(default_factory=list)
+    gathered: list[int] = field(default_factory=list)
+    tasks: list[int] = field(default_factory=list)
+
+
+class ClusterStages:
+    """``solver.backup.StageSolver`` on a cluster: each stage's heading rows in blocks, one
+    task each (module docstring); ``transfers`` counts what moved."""
+
+    def __init__(self, client: Any, timeout_s: float, blocks: int | None = None) -> None:
+        self.client = client
+        self.timeout_s = timeout_s
+        self.blocks = blocks
+        self.transfers = Transfers()
+
+    def __call__(
+        self, cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage
+    ) -> None:
+        threads = _threads(self.client, self.timeout_s)
+        blocks = self.blocks or BLOCKS_PER_THREAD * sum(threads.values())
+        scattered = 0
+        inputs: Any = None
+        if next_stage is not None:
+            inputs = _call(
+                lambda: self.client.scatter([next_stage], broadcast=True, hash=False)[0],
+                "scattering the next stage",
+                self.timeout_s,
+            )
+            scattered = sum(a.nbytes for a in next_stage) * len(threads)
+        rows = _row_blocks(cfg.state_shape[2], blocks)
+        futures = {
+            self.client.submit(
+                _solve_rows, cfg, work, inputs, first, count, pure=False,
+                key=f"{cfg.name}-stage{work.k}-rows{first}-{os.urandom(4).hex()}",
+            ): first
+            for first, count in rows
+        }  # fmt: skip
+        gathered = 0
+        for future, block in _completed(
+            self.client, futures, self.timeout_s, f"{cfg.name} stage {work.k}"
+        ):
+            first = futures[future]
+            for target, part in zip(out, block, strict=True):
+                target[first : first + part.shape[0]] = part
+            gathered += sum(part.nbytes for part in block)
+        if inputs is not None:
+            inputs.release()
+        self.transfers.scattered.append(scattered)
+        self.transfers.gathered.append(gathered)
+        self.transfers.tasks.append(len(rows))
+
+
+def solve_whole(client: Any, timeout_s: float) -> Callable[..., float]:
+    """``solver.backup.solve``'s signature, solved by one task on the cluster: the arrays
+    come back to the client (for tables of at most ``WHOLE_BELOW`` evaluations)."""
+
+    def run(cfg: Config, out: StageArrays, progress: Callable[[int, int], None] | None) -> float:
+        future = client.submit(_solve_table, cfg, pure=False, key=f"{cfg.name}-whole")
+        ((_, (arrays, seconds)),) = _completed(client, {future: 0}, timeout_s, f"{cfg.name}")
+        for name in DATASETS:
+            getattr(out, name)[...] = getattr(arrays, name)
+        if progress:
+            progress(cfg.stages, cfg.stages)
+        return float(seconds)
+
+    return run
+
+
+def build_on_cluster(
+    jobs: Sequence[tuple[Config, Path]],
+    address: str,
+    timeout_s: float,
+    progress_for: ProgressFor | None = None,
+    whole_below: float = WHOLE_BELOW,
+) -> list[Table]:
+    """Build each ``(config, path)`` on the cluster at ``address``, all at once (module
+    docstring); the tables in ``jobs``' order. The first failure is raised once every build
+    has ended; a failed build leaves its path as it was."""
+    client = connect(address, timeout_s)
+    try:
+
+        def build(job: tuple[Config, Path]) -> Table:
+            cfg, path = job
+            progress = progress_for(cfg) if progress_for else None
+            if evaluations(cfg) <= whole_below:
+                return build_table(cfg, path, progress, solve_whole(client, timeout_s))
+            stages = ClusterStages(client, timeout_s)
+            return build_table(
+                cfg, path, progress, lambda c, a, p: solve(c, a, p, solve_one=stages)
+            )
+
+        with ThreadPoolExecutor(max(1, len(jobs)), thread_name_prefix="build") as pool:
+            futures = [pool.submit(build, job) for job in jobs]
+            errors = [f.exception() for f in futures]
+        for error in errors:
+            if error is not None:
+                raise error
+        return [f.result() for f in futures]
+    finally:
+        _close(client)
+
+
+def _solve_rows(
+    cfg: Config, work: StageWork, next_stage: NextStage | None, first: int, count: int
+) -> Stage:
+    """A task: heading rows ``first .. first + count - 1`` of stage ``work``."""
+    numba.set_num_threads(1)
+    nx, ny, _, nphi = cfg.state_shape
+    shape = (count, nphi, nx, ny)
+    out = Stage(*(np.empty(shape, TABLE_DTYPE) for _ in range(4)))
+    solve_stage(cfg, work, next_stage, out, first)
+    return out
+
+
+def _solve_table(cfg: Config) -> tuple[StageArrays, float]:
+    """A task: a whole table, in memory, and the seconds its backup took."""
+    numba.set_num_threads(1)
+    arrays = StageArrays.allocate(cfg)
+    return arrays, solve(cfg, arrays)
+
+
+def _row_blocks(rows: int, blocks: int) -> list[tuple[int, int]]:
+    """``rows`` split into at most ``blocks`` contiguous blocks as even as can be: (first,
+    count) each."""
+    blocks = max(1, min(blocks, rows))
+    bounds = [math.floor(rows * b / blocks) for b in range(blocks + 1)]
+    return [(lo, hi - lo) for lo, hi in zip(bounds, bounds[1:], strict=False) if hi > lo]
+
+
+def _threads(client: Any, timeout_s: float) -> dict[str, int]:
+    """The workers' threads by address, waiting (within the timeout) for at least one."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        info = _call(client.scheduler_info, "asking the scheduler for its workers", timeout_s)
+        threads = {a: int(w.get("nthreads", 1)) for a, w in info.get("workers", {}).items()}
+        if threads:
+            return threads
+        if time.monotonic() > deadline:
+            raise ClusterError(f"the cluster had no worker for {timeout_s:g} s")
+        time.sleep(0.2)
+
+
+def _completed(
+    client: Any, futures: dict[Any, int], timeout_s: float, what: str
+) -> Iterator[tuple[Any, Any]]:
+    """Each future with its result as it finishes, waiting at most ``timeout_s`` for the
+    next one."""
+    from distributed import wait
+
+    def next_done() -> tuple[set[Any], set[Any]]:
+        with client.as_current():
+            return wait(pending, timeout=timeout_s, return_when="FIRST_COMPLETED")
+
+    pending = set(futures)
+    while pending:
+        done, pending = _call(next_done, what, timeout_s)
+        for future in done:
+            yield future, _call(partial(future.result, timeout=timeout_s), what, timeout_s)
+
+
+def _call(fn: Callable[[], Any], what: str, timeout_s: float) -> Any:
+    """``fn()``; a wait past ``timeout_s``, work the cluster cancelled or a lost connection
+    as a ``ClusterError`` naming ``what`` was under way."""
+    try:
+        return fn()
+    except TimeoutError:
+        raise ClusterError(
+            f"{what}: nothing finished within {timeout_s:g} s (${TIMEOUT_ENV}): is the "
+            "scheduler up, and has it workers?"
+        ) from None
+    except CancelledError:
+        raise ClusterError(
+            f"{what}: the cluster dropped the work (its scheduler was lost or restarted)"
+        ) from None
+    except OSError as exc:
+        raise ClusterError(f"{what}: lost the connection to the cluster ({exc})") from None
+
+
+def _close(client: Any) -> None:
+    with contextlib.suppress(OSError, TimeoutError):  # a scheduler gone: nothing to close
+        client.close(timeout=5)
