@@ -393,11 +393,14 @@ def _backup_interpolated(next_stage, g, p, td_values, pd_values, nearest, first_
     nyp = pad + nyv + pad + 1
     plane = nx * nyp
     volume = nphi * plane
-    row_max = np.empty((g.npsi, nphi, nx))
+    row_max = np.empty((g.npsi, nphi, nx))  # the largest |V| of each row, without temporaries
     for jp in range(g.npsi):
         for jq in range(nphi):
             for i in range(nx):
-                row_max[jp, jq, i] = np.abs(v_next[jp, jq, i]).max()
+                largest = 0.0
+                for j in range(ny):
+                    largest = max(largest, abs(v_next[jp, jq, i, j]))
+                row_max[jp, jq, i] = largest
     layout = Layout(volume=volume, plane=plane, nyp=nyp, pad=pad, left=0, right=0)
     for cell in numba.prange(out.v.shape[0] * nphi):
         _interpolated_cell(

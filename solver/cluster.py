@@ -46,7 +46,7 @@ SCHEDULER_ENV = "SPHERE_DP_SCHEDULER"
 TIMEOUT_ENV = "SPHERE_DP_CLUSTER_TIMEOUT"
 DEFAULT_TIMEOUT_S = 300.0
 WHOLE_BELOW = 1e9  # evaluations: ~5 s on one core of this machine
-BLOCKS_PER_THREAD = 4
+BLOCKS_PER_THREAD = 8
 
 ProgressFor = Callable[[Config], Callable[[int, int], None] | None]
 
@@ -83,12 +83,14 @@ def connect(address: str, timeout_s: float) -> Any:
 
 @dataclass
 class Transfers:
-    """Bytes a build moved, per stage: scattered to the workers (each copy counted) and
-    gathered back."""
+    """What a split build moved and waited for, per stage: bytes scattered to the workers
+    (each copy counted) and gathered back, tasks, seconds scattering and seconds in all."""
 
     scattered: list[int] = field(default_factory=list)
     gathered: list[int] = field(default_factory=list)
     tasks: list[int] = field(default_factory=list)
+    scatter_seconds: list[float] = field(default_factory=list)
+    stage_seconds: list[float] = field(default_factory=list)
 
 
 class ClusterStages:
@@ -104,9 +106,10 @@ class ClusterStages:
     def __call__(
         self, cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage
     ) -> None:
+        started = time.perf_counter()
         threads = _threads(self.client, self.timeout_s)
         blocks = self.blocks or BLOCKS_PER_THREAD * sum(threads.values())
-        scattered = 0
+        scattered, scatter_started = 0, time.perf_counter()
         inputs: Any = None
         if next_stage is not None:
             inputs = _call(
@@ -115,6 +118,7 @@ class ClusterStages:
                 self.timeout_s,
             )
             scattered = sum(a.nbytes for a in next_stage) * len(threads)
+        scatter_seconds = time.perf_counter() - scatter_started
         rows = _row_blocks(cfg.state_shape[2], blocks)
         futures = {
             self.client.submit(
@@ -136,6 +140,8 @@ class ClusterStages:
         self.transfers.scattered.append(scattered)
         self.transfers.gathered.append(gathered)
         self.transfers.tasks.append(len(rows))
+        self.transfers.scatter_seconds.append(scatter_seconds)
+        self.transfers.stage_seconds.append(time.perf_counter() - started)
 
 
 def solve_whole(client: Any, timeout_s: float) -> Callable[..., float]:
