@@ -4,6 +4,9 @@
 #   docker run -p 8000:8000 sphere-dp
 #   docker run -p 8000:8000 -v "$PWD/tables:/srv/tables:ro" sphere-dp
 # Mount a directory, not a single file, so an atomically replaced table stays visible.
+# The image doubles as a dask worker (and scheduler) for builds on a cluster (README, Scale-out):
+#   docker run --network host sphere-dp dask scheduler
+#   docker run --network host sphere-dp dask worker tcp://SCHEDULER:8786
 
 FROM python:3.11-slim AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 NUMBA_CACHE_DIR=/var/cache/numba
@@ -13,7 +16,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY solver ./solver
 COPY app ./app
-RUN pip install .
+RUN pip install '.[cluster]'
 COPY tables/*.toml /srv/tables/
 ARG BUILD_TABLES=1
 # Build the tables and compile every kernel once, so the runtime starts from numba's cache.
@@ -29,10 +32,11 @@ RUN groupadd --system --gid 10001 sphere \
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build /var/cache/numba /var/cache/numba
 COPY --from=build /srv/tables /srv/tables
-# Load (or compile) the serving code once more against this stage's own files: with the build
-# stage's cache alone the container took 164 s to be ready (numba checks each source file's
-# modification time before using its cache).
+# Load (or compile) the serving code and the backup kernels once more against this stage's own
+# files: with the build stage's cache alone the container took 164 s to be ready (numba checks
+# each source file's modification time before using its cache); a worker starts warm too.
 RUN python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
+    && python -c "from solver.backup import compile_kernels; from solver.config import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
     && chown -R 10001:10001 /var/cache/numba
 USER 10001:10001
 EXPOSE 8000

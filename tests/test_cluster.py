@@ -149,6 +149,9 @@ def test_the_cli_says_so_when_no_scheduler_answers(tmp_path: Path) -> None:
 # --- faults, with a scheduler and workers in processes of their own ------------------------
 
 
+WORKER = ("worker", "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1", "--no-dashboard")
+
+
 class Processes:
     """A ``dask scheduler`` and ``dask worker`` processes on 127.0.0.1 (killed at the end)."""
 
@@ -162,11 +165,7 @@ class Processes:
         while not self.file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         self.address = json.loads(self.file.read_text())["address"]
-        self.workers = [
-            self._start("worker", self.address, "--nthreads", "1", "--no-nanny",
-                        "--host", "127.0.0.1", "--no-dashboard")  # fmt: skip
-            for _ in range(workers)
-        ]
+        self.workers = [self._start(*WORKER, self.address) for _ in range(workers)]
         client = distributed.Client(self.address, timeout=30)
         client.wait_for_workers(workers, timeout=60)
         client.close()
