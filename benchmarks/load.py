@@ -1,12 +1,15 @@
 """Sustained mixed load against a real uvicorn worker (the deployment issue's load figure).
 
     python benchmarks/load.py [--tables tables] [--seconds 60] [--connections 64] [--warmup 5]
+                              [--workers 1 2]
 
 wrk holds the connections for the whole run, cycling through a single control, a batch of
 three controls and a closed-loop path on the default table. Prints requests/s, latency
 percentiles, the error count (non-2xx responses and socket errors) and the worker's resident
 memory at start, after a short warm-up run (which maps in the table pages these requests read)
-and after the measured run: the drift is from the warm-up to the end.
+and after the measured run: the drift is from the warm-up to the end. With ``--workers 1 2``
+one run per count of uvicorn workers (the tables mapped read-only by each: one copy in the page
+cache), each worker's memory, and the requests/s against the first count's.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import argparse
 import re
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 from service import Server, _memory, _rss_mb
@@ -44,32 +48,42 @@ def _wrk(connections: int, seconds: int, script: str, url: str) -> str:
     ).stdout
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--tables", type=Path, default=Path("tables"))
-    parser.add_argument("--seconds", type=int, default=60)
-    parser.add_argument("--connections", type=int, default=64)
-    parser.add_argument("--warmup", type=int, default=5, help="seconds of load before 'before'")
-    args = parser.parse_args()
-    server = Server(args.tables)
+def _worker_pids(server: Server, workers: int) -> list[int]:
+    """The processes that answer: the server itself, or its uvicorn workers (its children)."""
+    if workers == 1:
+        return [server.process.pid]
+    pid = server.process.pid
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        if len(children) >= workers:
+            return [int(c) for c in children]
+        time.sleep(0.1)
+    raise RuntimeError(f"{workers} workers did not start")
+
+
+def _run(args: argparse.Namespace, workers: int, lua: str) -> float:
+    """One measured run against ``workers`` uvicorn workers; prints it, returns requests/s."""
+    server = Server(args.tables, workers=str(workers))
     try:
-        with tempfile.NamedTemporaryFile("w", suffix=".lua") as lua:
-            lua.write(LUA)
-            lua.flush()
-            started_text = _memory(server.process.pid)
-            _wrk(args.connections, args.warmup, lua.name, server.url)
-            before, before_anon = (_rss_mb(server.process.pid, f) for f in ("VmRSS", "RssAnon"))
-            before_text = _memory(server.process.pid)
-            out = _wrk(args.connections, args.seconds, lua.name, server.url)
-            after, after_anon = (_rss_mb(server.process.pid, f) for f in ("VmRSS", "RssAnon"))
-            after_text = _memory(server.process.pid)
+        pids = _worker_pids(server, workers)
+        started_text = [_memory(pid) for pid in pids]
+        _wrk(args.connections, args.warmup, lua, server.url)
+        before = [(_rss_mb(pid), _rss_mb(pid, "RssAnon")) for pid in pids]
+        before_text = [_memory(pid) for pid in pids]
+        out = _wrk(args.connections, args.seconds, lua, server.url)
+        after = [(_rss_mb(pid), _rss_mb(pid, "RssAnon")) for pid in pids]
+        after_text = [_memory(pid) for pid in pids]
     finally:
         server.stop()
     rate = re.search(r"Requests/sec:\s+([\d.]+)", out)
     non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
     sockets = re.search(r"Socket errors: (.*)", out)
     latency = {p: re.search(rf"\s{p}%\s+(\S+)", out) for p in ("50", "99")}
-    print(f"{args.connections} connections for {args.seconds} s, control / batch / path mixed:")
+    print(
+        f"{workers} worker{'s' if workers > 1 else ''}, {args.connections} connections for "
+        f"{args.seconds} s, control / batch / path mixed:"
+    )
     print(
         f"  {float(rate[1]) if rate else 0:.0f} requests/s, "
         f"p50 {latency['50'][1] if latency['50'] else '?'}, "
@@ -79,13 +93,35 @@ def main() -> None:
         f"  errors: non-2xx {int(non2xx[1]) if non2xx else 0}, "
         f"socket {sockets[1] if sockets else 'none'}"
     )
-    print(f"  worker at start:     {started_text}")
-    print(f"  after the warm-up:   {before_text}")
-    print(f"  after the run:       {after_text}")
-    print(
-        f"  drift: RSS {after / before - 1:+.1%}, "
-        f"anonymous (private) {after_anon / before_anon - 1:+.1%}"
+    for i, pid in enumerate(pids):
+        print(f"  worker {i + 1} (pid {pid}) at start:     {started_text[i]}")
+        print(f"  worker {i + 1} after the warm-up:   {before_text[i]}")
+        print(f"  worker {i + 1} after the run:       {after_text[i]}")
+        print(
+            f"  worker {i + 1} drift: RSS {after[i][0] / before[i][0] - 1:+.1%}, "
+            f"anonymous (private) {after[i][1] / before[i][1] - 1:+.1%}"
+        )
+    return float(rate[1]) if rate else 0.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--tables", type=Path, default=Path("tables"))
+    parser.add_argument("--seconds", type=int, default=60)
+    parser.add_argument("--connections", type=int, default=64)
+    parser.add_argument("--warmup", type=int, default=5, help="seconds of load before 'before'")
+    parser.add_argument(
+        "--workers", type=int, nargs="+", default=[1], help="uvicorn workers, one run each"
     )
+    args = parser.parse_args()
+    with tempfile.NamedTemporaryFile("w", suffix=".lua") as lua:
+        lua.write(LUA)
+        lua.flush()
+        rates = {workers: _run(args, workers, lua.name) for workers in args.workers}
+    if len(rates) > 1:
+        first = args.workers[0]
+        for workers, rate in rates.items():
+            print(f"{workers} workers: {rate / rates[first]:.2f} x the requests/s of {first}")
 
 
 if __name__ == "__main__":

@@ -149,7 +149,8 @@ def solve_whole(client: Any, timeout_s: float) -> Callable[..., float]:
     come back to the client (for tables of at most ``WHOLE_BELOW`` evaluations)."""
 
     def run(cfg: Config, out: StageArrays, progress: Callable[[int, int], None] | None) -> float:
-        future = client.submit(_solve_table, cfg, pure=False, key=f"{cfg.name}-whole")
+        key = f"{cfg.name}-whole-{os.urandom(4).hex()}"
+        future = client.submit(_solve_table, cfg, pure=False, key=key)
         ((_, (arrays, seconds)),) = _completed(client, {future: 0}, timeout_s, f"{cfg.name}")
         for name in DATASETS:
             getattr(out, name)[...] = getattr(arrays, name)
