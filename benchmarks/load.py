@@ -15,6 +15,7 @@ cache), each worker's memory, and the requests/s against the first count's.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import tempfile
@@ -49,17 +50,28 @@ def _wrk(connections: int, seconds: int, script: str, url: str) -> str:
 
 
 def _worker_pids(server: Server, workers: int) -> list[int]:
-    """The processes that answer: the server itself, or its uvicorn workers (its children)."""
+    """The processes that answer: the server itself, or its uvicorn workers (the children it
+    spawned to serve, not multiprocessing's resource tracker)."""
     if workers == 1:
         return [server.process.pid]
     pid = server.process.pid
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-        if len(children) >= workers:
-            return [int(c) for c in children]
+        spawned = [
+            int(c) for c in children
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
+        ]  # fmt: skip
+        if len(spawned) >= workers:
+            return spawned
         time.sleep(0.1)
     raise RuntimeError(f"{workers} workers did not start")
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User and system CPU time of a process so far (``/proc/PID/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _run(args: argparse.Namespace, workers: int, lua: str) -> float:
@@ -71,7 +83,9 @@ def _run(args: argparse.Namespace, workers: int, lua: str) -> float:
         _wrk(args.connections, args.warmup, lua, server.url)
         before = [(_rss_mb(pid), _rss_mb(pid, "RssAnon")) for pid in pids]
         before_text = [_memory(pid) for pid in pids]
+        cpu_before = [_cpu_seconds(pid) for pid in pids]
         out = _wrk(args.connections, args.seconds, lua, server.url)
+        cpu = [_cpu_seconds(pid) - c for pid, c in zip(pids, cpu_before, strict=True)]
         after = [(_rss_mb(pid), _rss_mb(pid, "RssAnon")) for pid in pids]
         after_text = [_memory(pid) for pid in pids]
     finally:
@@ -93,6 +107,7 @@ def _run(args: argparse.Namespace, workers: int, lua: str) -> float:
         f"  errors: non-2xx {int(non2xx[1]) if non2xx else 0}, "
         f"socket {sockets[1] if sockets else 'none'}"
     )
+    print(f"  CPU seconds per worker during the run: {', '.join(f'{c:.1f}' for c in cpu)}")
     for i, pid in enumerate(pids):
         print(f"  worker {i + 1} (pid {pid}) at start:     {started_text[i]}")
         print(f"  worker {i + 1} after the warm-up:   {before_text[i]}")
