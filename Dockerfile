@@ -16,7 +16,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY solver ./solver
 COPY app ./app
-RUN pip install '.[cluster]'
+RUN pip install "./[cluster]"
 COPY tables/*.toml /srv/tables/
 ARG BUILD_TABLES=1
 # Build the tables and compile every kernel once, so the runtime starts from numba's cache.
