@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -196,18 +197,24 @@ FAULT_CONFIG = {"stages": 10, "horizon_s": 10.0, "nx": 31, "ny": 31, "npsi": 24,
                 "ntd": 41, "npd": 37}  # fmt: skip
 
 
-def _build_in_thread(jobs: list[tuple[Config, Path]], address: str, timeout_s: float):
+def _build_in_thread(
+    name: str, address: str, directory: Path, timeout_s: float
+) -> tuple[Config, Path, threading.Thread, dict[str, object]]:
+    """A ``FAULT_CONFIG`` table named ``name`` built on the cluster by a thread; the outcome
+    gets its tables or its error."""
+    cfg = small_config(name, **FAULT_CONFIG)  # type: ignore[arg-type]
+    path = directory / "cluster" / f"{name}.h5"
     outcome: dict[str, object] = {}
 
     def run() -> None:
         try:
-            outcome["tables"] = build_on_cluster(jobs, address, timeout_s, whole_below=0)
+            outcome["tables"] = build_on_cluster([(cfg, path)], address, timeout_s, whole_below=0)
         except BaseException as exc:  # noqa: BLE001  (the test inspects it)
             outcome["error"] = exc
 
     thread = threading.Thread(target=run)
     thread.start()
-    return thread, outcome
+    return cfg, path, thread, outcome
 
 
 def _busy_worker(address: str, stage: int) -> int:
@@ -231,9 +238,7 @@ def _busy_worker(address: str, stage: int) -> int:
 def test_a_worker_killed_mid_build_still_gives_the_identical_table(
     processes: Processes, tmp_path: Path
 ) -> None:
-    cfg = small_config("fault", **FAULT_CONFIG)  # type: ignore[arg-type]
-    path = tmp_path / "cluster" / "fault.h5"
-    thread, outcome = _build_in_thread([(cfg, path)], processes.address, 120)
+    cfg, path, thread, outcome = _build_in_thread("fault", processes.address, tmp_path, 120)
     victim = _busy_worker(processes.address, stage=6)  # mid-build, mid-stage
     os.kill(victim, signal.SIGKILL)
     thread.join(240)
@@ -248,9 +253,7 @@ def test_a_worker_killed_mid_build_still_gives_the_identical_table(
 def test_a_lost_scheduler_is_a_clear_error_within_the_timeout_and_leaves_no_file(
     processes: Processes, tmp_path: Path
 ) -> None:
-    cfg = small_config("lost", **FAULT_CONFIG)  # type: ignore[arg-type]
-    path = tmp_path / "cluster" / "lost.h5"
-    thread, outcome = _build_in_thread([(cfg, path)], processes.address, 5)
+    _, path, thread, outcome = _build_in_thread("lost", processes.address, tmp_path, 5)
     _busy_worker(processes.address, stage=7)
     os.killpg(processes.scheduler.pid, signal.SIGKILL)
     killed = time.monotonic()
@@ -258,7 +261,8 @@ def test_a_lost_scheduler_is_a_clear_error_within_the_timeout_and_leaves_no_file
     assert not thread.is_alive(), "the build hung"
     assert time.monotonic() - killed < 60
     assert isinstance(outcome.get("error"), ClusterError), outcome
-    assert "cluster" in str(outcome["error"]) or "scheduler" in str(outcome["error"])
+    assert re.search("dropped the work|nothing finished within|lost the connection",
+                     str(outcome["error"])), outcome  # fmt: skip
     assert not path.exists()
     assert not list(path.parent.glob("*.tmp"))  # the temporary file removed too
 
