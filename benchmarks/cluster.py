@@ -3,10 +3,11 @@
     python benchmarks/cluster.py [--config tables/default.toml tables/room.toml]
 
 For each config, in one run on this machine: the local build (numba on every core, as
-``python -m solver build``), then the same config on a ``distributed.LocalCluster`` of 1 and
-of 2 single-threaded worker processes (``solver.cluster``; each task's kernel on one numba
-thread). Prints per build: wall time of the backup, evaluations/s, evaluations/s per core
-and its ratio to the local build's (the efficiency), and, per stage, the bytes scattered to the
+``python -m solver build``) and on one core, then the same config on a
+``distributed.LocalCluster`` of 1 and of 2 single-threaded worker processes, and of one worker
+with 2 threads (``solver.cluster``; each task's kernel on one numba thread). Prints per
+build: wall time of the backup, evaluations/s, evaluations/s per core and its ratio to the
+local build's (the efficiency), and, per stage, the bytes scattered to the
 workers and gathered back, the tasks, and the seconds spent scattering; each cluster table is
 checked bitwise against the local one. Then the constants of the scale-out model in the README:
 the throughput per core of a task, the per-stage fixed cost, the scatter bandwidth, and what
@@ -39,11 +40,13 @@ def _bitwise_equal(a: Path, b: Path) -> bool:
         return all(fa[n].attrs["sha256"] == fb[n].attrs["sha256"] for n in DATASETS)
 
 
-def _cluster_build(cfg: Config, path: Path, workers: int) -> tuple[float, ClusterStages]:
+def _cluster_build(
+    cfg: Config, path: Path, workers: int, threads: int = 1
+) -> tuple[float, ClusterStages]:
     from distributed import LocalCluster
 
     with LocalCluster(
-        n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+        n_workers=workers, threads_per_worker=threads, processes=True, host="127.0.0.1",
         dashboard_address=None,
     ) as cluster:  # fmt: skip
         client = connect(cluster.scheduler_address, 300)
@@ -91,17 +94,17 @@ def _report(cfg: Config, out: Path) -> None:
     print(f"{'local, numba on 1 core':28} {one:9.2f} {total / one:9.3g} {total / one:9.3g} "
           f"{total / one / (local_rate / cores):10.2f}")  # fmt: skip
     runs = {}
-    for workers in (1, 2):
-        path = out / f"{cfg.name}-cluster{workers}.h5"
-        seconds, stages = _cluster_build(cfg, path, workers)
-        runs[workers] = (seconds, stages)
-        rate = total / seconds
+    for workers, threads in ((1, 1), (2, 1), (1, 2)):
+        path = out / f"{cfg.name}-cluster{workers}x{threads}.h5"
+        seconds, stages = _cluster_build(cfg, path, workers, threads)
+        runs[workers, threads] = (seconds, stages)
+        rate, used = total / seconds, workers * threads
         same = "bitwise the local table" if _bitwise_equal(path, local_path) else "DIFFERS"
-        label = f"cluster, {workers} worker" + ("s" if workers > 1 else "")
-        print(f"{label:28} {seconds:9.2f} {rate:9.3g} {rate / workers:9.3g} "
-              f"{rate / workers / (local_rate / cores):10.2f}  {same}")  # fmt: skip
+        label = f"cluster, {workers} worker" + ("s" if workers > 1 else "") + f" x {threads}"
+        print(f"{label:28} {seconds:9.2f} {rate:9.3g} {rate / used:9.3g} "
+              f"{rate / used / (local_rate / cores):10.2f}  {same}")  # fmt: skip
     print("\nper stage, 2 workers (N-1 first):")
-    _, stages = runs[2]
+    _, stages = runs[2, 1]
     t = stages.transfers
     print(f"{'stage':>5} {'scattered MB':>12} {'gathered MB':>11} {'tasks':>5} "
           f"{'scatter s':>9} {'stage s':>8}")  # fmt: skip
