@@ -1,16 +1,17 @@
 """A build on a dask cluster against the local build (README, "Scale-out"; docs/benchmarks.md).
 
-    python benchmarks/cluster.py [--config tables/default.toml tables/room.toml]
+    python benchmarks/cluster.py [--config tables/default.toml tables/room.toml] [--repeats 2]
 
 For each config, in one run on this machine: the local build (numba on every core, as
 ``python -m solver build``) and on one core, then the same config on a
 ``distributed.LocalCluster`` of 1 and of 2 single-threaded worker processes, and of one worker
-with 2 threads (``solver.cluster``; each task's kernel on one numba thread). Prints per
-build: wall time of the backup, evaluations/s, evaluations/s per core and its ratio to the
-local build's (the efficiency), and, per stage, the bytes scattered to the
-workers and gathered back, the tasks, and the seconds spent scattering; each cluster table is
-checked bitwise against the local one. Then the constants of the scale-out model in the README:
-the throughput per core of a task, the per-stage fixed cost, the scatter bandwidth, and what
+with 2 threads (``solver.cluster``; each task's kernel on one numba thread); every build once
+in each of ``--repeats`` rounds. Prints per build the medians of the wall time of the backup,
+evaluations/s, evaluations/s per core and its ratio to the local build's of the same round
+(the efficiency, with its range), and, per stage, the bytes scattered to the workers and
+gathered back, the tasks, and the seconds spent scattering; each cluster table is checked
+bitwise against the local one. Then the constants of the scale-out model in the README: the
+throughput per core of a task, the per-stage fixed cost, the scatter bandwidth, and what
 reading the next stage from a shared file (the alternative to scattering it) costs here.
 """
 
@@ -77,35 +78,53 @@ def _shared_read_seconds(path: Path, k: int) -> float:
     return statistics.median(times)
 
 
-def _report(cfg: Config, out: Path) -> None:
+CLUSTERS = ((1, 1), (2, 1), (1, 2))  # (workers, threads each)
+
+
+def _report(cfg: Config, out: Path, repeats: int) -> None:
     total = evaluations(cfg)
     cores = os.cpu_count() or 1
     print(f"\n## {cfg.name}: {total:.3g} evaluations, {cfg.stages} stages, {cores} cores here")
     local_path = out / f"{cfg.name}-local.h5"
     compile_kernels(cfg)
-    local = float(build_table(cfg, local_path).attrs["build_seconds"])
-    local_rate = total / local
-    print(f"{'build':28} {'backup s':>9} {'evals/s':>9} {'per core':>9} {'efficiency':>10}")
-    print(f"{'local, numba on ' + str(cores) + ' cores':28} {local:9.2f} {local_rate:9.3g} "
-          f"{local_rate / cores:9.3g} {'1.00':>10}")  # fmt: skip
-    numba.set_num_threads(1)
-    one = float(build_table(cfg, out / f"{cfg.name}-one.h5").attrs["build_seconds"])
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    print(f"{'local, numba on 1 core':28} {one:9.2f} {total / one:9.3g} {total / one:9.3g} "
-          f"{total / one / (local_rate / cores):10.2f}")  # fmt: skip
+    times: dict[str, list[float]] = {}
     runs = {}
-    for workers, threads in ((1, 1), (2, 1), (1, 2)):
-        path = out / f"{cfg.name}-cluster{workers}x{threads}.h5"
-        seconds, stages = _cluster_build(cfg, path, workers, threads)
-        runs[workers, threads] = (seconds, stages)
-        rate, used = total / seconds, workers * threads
-        same = "bitwise the local table" if _bitwise_equal(path, local_path) else "DIFFERS"
-        label = f"cluster, {workers} worker" + ("s" if workers > 1 else "") + f" x {threads}"
-        print(f"{label:28} {seconds:9.2f} {rate:9.3g} {rate / used:9.3g} "
-              f"{rate / used / (local_rate / cores):10.2f}  {same}")  # fmt: skip
+    same = True
+    for _ in range(repeats):  # each kind of build once per round, the rounds one after another
+        times.setdefault("local", []).append(
+            float(build_table(cfg, local_path).attrs["build_seconds"])
+        )
+        numba.set_num_threads(1)
+        one = build_table(cfg, out / f"{cfg.name}-one.h5").attrs["build_seconds"]
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        times.setdefault("one", []).append(float(one))
+        for workers, threads in CLUSTERS:
+            path = out / f"{cfg.name}-cluster{workers}x{threads}.h5"
+            seconds, stages = _cluster_build(cfg, path, workers, threads)
+            runs[workers, threads] = stages
+            times.setdefault(f"{workers}x{threads}", []).append(seconds)
+            same = same and _bitwise_equal(path, local_path)
+    print(f"median of {repeats} rounds; efficiency: evaluations/s per core over the local "
+          f"build's, each round's range in brackets")  # fmt: skip
+    print(f"{'build':28} {'backup s':>9} {'evals/s':>9} {'per core':>9} {'efficiency':>10}")
+    rows = [
+        (f"local, numba on {cores} cores", "local", cores),
+        ("local, numba on 1 core", "one", 1),
+    ]
+    rows += [
+        (f"cluster, {w} worker{'s' if w > 1 else ''} x {t}", f"{w}x{t}", w * t) for w, t in CLUSTERS
+    ]
+    for label, key, used in rows:
+        seconds = statistics.median(times[key])
+        efficiency = [local_s * cores / (s * used)
+                      for s, local_s in zip(times[key], times["local"], strict=True)]  # fmt: skip
+        print(f"{label:28} {seconds:9.2f} {total / seconds:9.3g} {total / seconds / used:9.3g} "
+              f"{statistics.median(efficiency):10.2f} [{min(efficiency):.2f}-"
+              f"{max(efficiency):.2f}]")  # fmt: skip
+    print("every cluster table bitwise the local one" if same else "a cluster table DIFFERS")
+    one = statistics.median(times["one"])
     print("\nper stage, 2 workers (N-1 first):")
-    _, stages = runs[2, 1]
-    t = stages.transfers
+    t = runs[2, 1].transfers
     print(f"{'stage':>5} {'scattered MB':>12} {'gathered MB':>11} {'tasks':>5} "
           f"{'scatter s':>9} {'stage s':>8}")  # fmt: skip
     for i in range(len(t.tasks)):
@@ -133,10 +152,11 @@ def _report(cfg: Config, out: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--config", nargs="+", default=["tables/default.toml", "tables/room.toml"])
+    parser.add_argument("--repeats", type=int, default=2, help="rounds of every build")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(dir=Path.cwd()) as tmp:
         for config in args.config:
-            _report(load_config(config), Path(tmp))
+            _report(load_config(config), Path(tmp), args.repeats)
             sys.stdout.flush()
 
 
