@@ -25,6 +25,11 @@ RUN mkdir -p /var/cache/numba \
     && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()"
 
 FROM python:3.11-slim AS runtime
+# OpenMP, for numba's thread-safe threading layer: a dask worker's threads run kernels at once
+# (solver/cluster.py; without it numba falls back to a layer on which they must take turns).
+# hadolint ignore=DL3008
+RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
+    && rm -rf /var/lib/apt/lists/*
 ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables SPHERE_DP_HOST=0.0.0.0
 RUN groupadd --system --gid 10001 sphere \

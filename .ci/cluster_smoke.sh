@@ -28,10 +28,21 @@ trap cleanup EXIT
 
 "${run[@]}" --name "${names[0]}" "$image" \
   dask scheduler --host 127.0.0.1 --port "$port" --no-dashboard >/dev/null
-for name in "${names[@]:1}"; do
-  "${run[@]}" --name "$name" "$image" \
-    dask worker "tcp://127.0.0.1:$port" --nthreads 1 --host 127.0.0.1 --no-dashboard >/dev/null
+# one worker of one thread, one of two (two tasks' kernels at once: numba's layer must be safe)
+threads=(1 2)
+for i in 1 2; do
+  "${run[@]}" --name "${names[$i]}" "$image" dask worker "tcp://127.0.0.1:$port" \
+    --nthreads "${threads[$((i - 1))]}" --host 127.0.0.1 --no-dashboard >/dev/null
 done
+layer=$("${podman[@]}" run --rm --network none --ulimit "nofile=$(ulimit -Hn):$(ulimit -Hn)" \
+  --ulimit "nproc=32768:32768" --no-healthcheck "$image" python -c \
+  "import numba, numpy as np
+@numba.njit(parallel=True)
+def f(a):
+    return a.sum()
+f(np.ones(4)); print(numba.threading_layer())")
+echo "numba's threading layer in the image: $layer"
+[[ $layer == omp || $layer == tbb ]] || { echo "FAIL: not a thread-safe layer"; exit 1; }
 
 # A test-sized config (the room's shape on a coarse grid), split among the workers.
 sed -e 's/^x = \[0.2, 2.8, 41\]/x = [0.2, 2.8, 21]/' -e 's/^y = \[0.2, 1.8, 25\]/y = [0.2, 1.8, 13]/' \

@@ -13,7 +13,8 @@ Two levels of parallelism, both on the cluster's own scheduler:
 Either way the client writes the file, atomically, as a local build does (``solver.build``),
 and the table is bitwise the local one: a row's bits depend only on the next stage, never on
 which process or thread solved it (on workers whose CPUs compile numba's code alike). A task
-runs its kernel on one numba thread: the worker's threads are the parallelism.
+runs its kernel on one numba thread: the worker's threads are the parallelism, where numba's
+threading layer is thread-safe (OpenMP, as in the image, or TBB; else they take turns).
 
 A worker lost mid-build costs nothing but time: the scheduler re-runs its tasks elsewhere
 (the scattered arrays live on every worker). Every wait has a timeout (``TIMEOUT_ENV``):
@@ -26,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import CancelledError, ThreadPoolExecutor
@@ -128,15 +130,17 @@ class ClusterStages:
             for first, count in rows
         }  # fmt: skip
         gathered = 0
-        for future, block in _completed(
-            self.client, futures, self.timeout_s, f"{cfg.name} stage {work.k}"
-        ):
-            first = futures[future]
-            for target, part in zip(out, block, strict=True):
-                target[first : first + part.shape[0]] = part
-            gathered += sum(part.nbytes for part in block)
-        if inputs is not None:
-            inputs.release()
+        try:
+            for future, block in _completed(
+                self.client, futures, self.timeout_s, f"{cfg.name} stage {work.k}"
+            ):
+                first = futures[future]
+                for target, part in zip(out, block, strict=True):
+                    target[first : first + part.shape[0]] = part
+                gathered += sum(part.nbytes for part in block)
+        finally:  # on a failure, the stage's other tasks stop taking the workers' time
+            with contextlib.suppress(Exception):
+                self.client.cancel([*futures, *([inputs] if inputs is not None else [])])
         self.transfers.scattered.append(scattered)
         self.transfers.gathered.append(gathered)
         self.transfers.tasks.append(len(rows))
@@ -171,6 +175,8 @@ def build_on_cluster(
     """Build each ``(config, path)`` on the cluster at ``address``, all at once (module
     docstring); the tables in ``jobs``' order. The first failure is raised once every build
     has ended; a failed build leaves its path as it was."""
+    if not jobs:
+        return []
     client = connect(address, timeout_s)
     try:
 
@@ -195,6 +201,28 @@ def build_on_cluster(
         _close(client)
 
 
+# numba's ``workqueue`` threading layer (the one left where neither OpenMP nor TBB is
+# installed, as in a slim Python image) is not thread-safe: two threads launching parallel
+# kernels at once give wrong results. A worker's tasks then take turns (``_kernel_turn``).
+_KERNEL_LOCK = threading.Lock()
+_SAFE_LAYERS = ("omp", "tbb")
+
+
+@contextlib.contextmanager
+def _kernel_turn() -> Iterator[None]:
+    """Hold ``_KERNEL_LOCK`` around a task's kernels unless numba's threading layer, known
+    once a parallel kernel has run in this process, is thread-safe."""
+    try:
+        safe = numba.threading_layer() in _SAFE_LAYERS
+    except ValueError:  # no parallel kernel has run here yet: the layer is not chosen
+        safe = False
+    if safe:
+        yield
+    else:
+        with _KERNEL_LOCK:
+            yield
+
+
 def _solve_rows(
     cfg: Config, work: StageWork, next_stage: NextStage | None, first: int, count: int
 ) -> Stage:
@@ -203,7 +231,8 @@ def _solve_rows(
     nx, ny, _, nphi = cfg.state_shape
     shape = (count, nphi, nx, ny)
     out = Stage(*(np.empty(shape, TABLE_DTYPE) for _ in range(4)))
-    solve_stage(cfg, work, next_stage, out, first)
+    with _kernel_turn():
+        solve_stage(cfg, work, next_stage, out, first)
     return out
 
 
@@ -211,7 +240,8 @@ def _solve_table(cfg: Config) -> tuple[StageArrays, float]:
     """A task: a whole table, in memory, and the seconds its backup took."""
     numba.set_num_threads(1)
     arrays = StageArrays.allocate(cfg)
-    return arrays, solve(cfg, arrays)
+    with _kernel_turn():
+        return arrays, solve(cfg, arrays)
 
 
 def _row_blocks(rows: int, blocks: int) -> list[tuple[int, int]]:
@@ -269,6 +299,8 @@ def _call(fn: Callable[[], Any], what: str, timeout_s: float) -> Any:
         ) from None
     except OSError as exc:
         raise ClusterError(f"{what}: lost the connection to the cluster ({exc})") from None
+    except Exception as exc:  # raised by a task on a worker (KilledWorker, other code there)
+        raise ClusterError(f"{what}: a task failed ({type(exc).__name__}: {exc})") from None
 
 
 def _close(client: Any) -> None:
