@@ -253,16 +253,29 @@ def _row_blocks(rows: int, blocks: int) -> list[tuple[int, int]]:
 
 
 def _threads(client: Any, timeout_s: float) -> dict[str, int]:
-    """The workers' threads by address, waiting (within the timeout) for at least one."""
+    """Every worker's threads by address, waiting (within the timeout) for at least one."""
     deadline = time.monotonic() + timeout_s
     while True:
-        info = _call(client.scheduler_info, "asking the scheduler for its workers", timeout_s)
-        threads = {a: int(w.get("nthreads", 1)) for a, w in info.get("workers", {}).items()}
+        threads = _call(
+            partial(_within, client.nthreads, timeout_s),
+            "asking the scheduler for its workers",
+            timeout_s,
+        )
         if threads:
             return threads
         if time.monotonic() > deadline:
             raise ClusterError(f"the cluster had no worker for {timeout_s:g} s")
         time.sleep(0.2)
+
+
+def _within(fn: Callable[[], Any], timeout_s: float) -> Any:
+    """``fn()``, or a ``TimeoutError`` after ``timeout_s`` (for the client's calls that take
+    no timeout of their own; the thread left waiting ends with the client)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="cluster-call")
+    try:
+        return pool.submit(fn).result(timeout=timeout_s)
+    finally:
+        pool.shutdown(wait=False)
 
 
 def _completed(
