@@ -4,7 +4,7 @@
 #   docker run -p 8000:8000 sphere-dp
 #   docker run -p 8000:8000 -v "$PWD/tables:/srv/tables:ro" sphere-dp
 # Mount a directory, not a single file, so an atomically replaced table stays visible.
-# The image doubles as a dask worker (and scheduler) for builds on a cluster (README, Scale-out):
+# The image doubles as a dask worker (and scheduler) for builds on a cluster (docs/scale-out.md):
 #   docker run --network host sphere-dp dask scheduler
 #   docker run --network host sphere-dp dask worker tcp://SCHEDULER:8786
 

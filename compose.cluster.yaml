@@ -1,4 +1,4 @@
-# A table build on a dask cluster made of the sphere-dp image (README, "Scale-out"):
+# A table build on a dask cluster made of the sphere-dp image (docs/scale-out.md):
 # a scheduler, two workers and the client that writes the tables.
 #
 #   docker compose -f compose.cluster.yaml up -d                     # the scheduler, two workers

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The image as a dask cluster (README, "Scale-out"): a scheduler and two workers run from it
+# The image as a dask cluster (docs/scale-out.md): a scheduler and two workers run from it
 # with podman, a build from this checkout's client against them, and the table compared
 # bitwise with the same config built here. Usage: .ci/cluster_smoke.sh IMAGE
 set -euo pipefail

@@ -1,4 +1,4 @@
-"""A build on a dask cluster against the local build (README, "Scale-out"; docs/benchmarks.md).
+"""A build on a dask cluster against the local build (docs/scale-out.md, docs/benchmarks.md).
 
     python benchmarks/cluster.py [--config tables/default.toml tables/room.toml] [--repeats 2]
 
@@ -130,7 +130,7 @@ def _report(cfg: Config, out: Path, repeats: int) -> None:
     for i in range(len(t.tasks)):
         print(f"{i + 1:5} {t.scattered[i] / 1e6:12.1f} {t.gathered[i] / 1e6:11.1f} "
               f"{t.tasks[i]:5} {t.scatter_seconds[i]:9.3f} {t.stage_seconds[i]:8.2f}")  # fmt: skip
-    # the model's constants (README, "Scale-out")
+    # the model's constants (docs/scale-out.md)
     per_core = total / one
     scatters = [(b, s) for b, s in zip(t.scattered, t.scatter_seconds, strict=True) if b]
     bandwidth = sum(b for b, _ in scatters) / sum(s for _, s in scatters)

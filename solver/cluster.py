@@ -1,4 +1,4 @@
-"""Builds on a running ``dask.distributed`` cluster (README, "Scale-out"; docs/tables.md).
+"""Builds on a running ``dask.distributed`` cluster (docs/scale-out.md).
 
 Two levels of parallelism, both on the cluster's own scheduler:
 
