@@ -29,7 +29,7 @@ import h5py
 import numba
 import numpy as np
 
-from solver.backup import compile_kernels, next_stage_of, solve
+from solver.backup import compile_kernels, next_stage_of
 from solver.build import build_table
 from solver.cluster import ClusterStages, connect
 from solver.config import Config, load_config
@@ -54,7 +54,7 @@ def _cluster_build(
         try:
             client.run(compile_kernels, cfg)  # numba's cache loaded, as on a warm worker
             stages = ClusterStages(client, 300)
-            table = build_table(cfg, path, None, lambda c, a, p: solve(c, a, p, solve_one=stages))
+            table = build_table(cfg, path, None, stages.solve)
             return float(table.attrs["build_seconds"]), stages
         finally:
             client.close()

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except TableError as exc:
+    except (TableError, ClusterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_FAILURE
     except ValueError as exc:  # bad start, goal or mode for a path
@@ -149,16 +149,12 @@ def _build(args: argparse.Namespace) -> int:
 
 def _build_on_cluster(jobs: list[tuple[Config, Path]], address: str) -> int:
     started = time.perf_counter()
-    try:
-        tables = build_on_cluster(
-            jobs,
-            address,
-            timeout_from_env(),
-            lambda cfg: StageProgress(cfg.name, stage_evaluations(cfg), redraw=False),
-        )
-    except ClusterError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
+    tables = build_on_cluster(
+        jobs,
+        address,
+        timeout_from_env(),
+        lambda cfg: StageProgress(cfg.name, stage_evaluations(cfg), redraw=False),
+    )
     wall = time.perf_counter() - started
     for table, (_, out) in zip(tables, jobs, strict=True):
         _report(table, out, wall, f" on the cluster at {address}")

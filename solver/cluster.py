@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from solver.backup import NextStage, Stage, StageWork, solve, solve_stage
-from solver.build import build_table
+from solver.build import Progress, build_table
 from solver.config import Config
 from solver.table import DATASETS, TABLE_DTYPE, StageArrays, Table, evaluations
 
@@ -104,6 +104,11 @@ class ClusterStages:
         self.timeout_s = timeout_s
         self.blocks = blocks
         self.transfers = Transfers()
+
+    def solve(self, cfg: Config, out: StageArrays, progress: Progress | None) -> float:
+        """``solver.backup.solve`` with each stage solved on the cluster (``build_table``'s
+        solver)."""
+        return solve(cfg, out, progress, solve_one=self)
 
     def __call__(
         self, cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage
@@ -185,10 +190,7 @@ def build_on_cluster(
             progress = progress_for(cfg) if progress_for else None
             if evaluations(cfg) <= whole_below:
                 return build_table(cfg, path, progress, solve_whole(client, timeout_s))
-            stages = ClusterStages(client, timeout_s)
-            return build_table(
-                cfg, path, progress, lambda c, a, p: solve(c, a, p, solve_one=stages)
-            )
+            return build_table(cfg, path, progress, ClusterStages(client, timeout_s).solve)
 
         with ThreadPoolExecutor(max(1, len(jobs)), thread_name_prefix="build") as pool:
             futures = [pool.submit(build, job) for job in jobs]

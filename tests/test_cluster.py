@@ -19,7 +19,6 @@ import h5py
 import numpy as np
 import pytest
 
-from solver.backup import solve
 from solver.build import build_table
 from solver.cluster import ClusterError, ClusterStages, build_on_cluster, connect
 from solver.config import Config, load_config
@@ -85,7 +84,7 @@ def test_blocks_of_one_row_and_of_uneven_sizes_give_the_same_bits(
         for blocks in (7, 3):
             stages = ClusterStages(client, 60, blocks=blocks)
             path = tmp_path / f"blocks{blocks}.h5"
-            build_table(cfg, path, None, lambda c, a, p, s=stages: solve(c, a, p, solve_one=s))
+            build_table(cfg, path, None, stages.solve)
             _assert_same_table(path, reference)
             assert stages.transfers.tasks == [blocks] * cfg.stages
             assert all(n > 0 for n in stages.transfers.gathered)
