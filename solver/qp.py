@@ -5,15 +5,18 @@ LAPACK through SciPy, which the service does not install; for matrices this smal
 fast).
 
     minimise    1/2 d'Hd + q'd
-    subject to  a_i'd  = b_i   (i < equalities)
-                a_i'd >= b_i   (the others; b_i = -inf for none)
+    subject to  lower_i <= a_i'd <= upper_i   (an equality where lower_i = upper_i; +-inf: none)
+                lo_j <= d_j <= hi_j
 
-The method starts at the unconstrained minimum and adds the most violated constraint at a
-time, dropping those whose multiplier would turn negative: it needs no feasible point to start
-from, and every iterate is dual feasible. H is factorised once (Cholesky); the QR factors of
-the active normals in its metric are updated at each change: a Gram-Schmidt column where a
-constraint joins, Givens rotations where one leaves (an elastic QP's solution is a vertex of
-some 40 active constraints, reached after ~30 of them left on the way).
+The method starts at the unconstrained minimum and adds the most violated constraint (a row's
+side or a bound) at a time, dropping those whose multiplier would turn negative: it needs no
+feasible point to start from, and every iterate is dual feasible. H is factorised once
+(Cholesky); the QR factors of the active normals in its metric are updated at each change: a
+Gram-Schmidt column where a constraint joins, Givens rotations where one leaves (an elastic
+QP's solution is a vertex of some 40 active constraints, reached after ~30 of them left on the
+way). A row's two sides share one product a_i'd per pass, over its leading nonzeros only (the
+shooting Jacobian's row of stage k has none past stage k's controls), a bound costs one
+comparison, and a normal is taken to H's metric only when it first joins.
 """
 
 from __future__ import annotations
@@ -201,76 +204,122 @@ def _dropped(basis, upper, count, k):
 
 
 @numba.njit(cache=True, nogil=True)
-def solve_qp(h, q, normals, b, equalities):
-    """The QP of the module docstring (``normals`` m x n, its rows the a_i): the minimiser, the
-    constraints' multipliers (>= 0 on inequalities, of either sign on equalities: at the
-    solution H d + q = sum_i u_i a_i) and the status (``SOLVED``, ``INFEASIBLE``,
-    ``NOT_CONVEX``: H not positive definite, ``STEP_LIMIT``)."""
-    n, m = q.size, b.size
-    u = np.zeros(m)
+def _row_dot(a, i, extent, d):
+    """a_i'd over row i's leading ``extent[i]`` columns (the rest are zeros)."""
+    total = 0.0
+    for j in range(extent[i]):
+        total += a[i, j] * d[j]
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def solve_qp(h, q, a, lower, upper, lo, hi):
+    """The QP of the module docstring (``a`` m x n, its rows the a_i): the minimiser, the rows'
+    and the bounds' multipliers ``lam`` and ``mu`` (at the solution H d + q + a'lam + mu = 0:
+    positive where an upper side holds, negative where a lower side does) and the status
+    (``SOLVED``, ``INFEASIBLE``, ``NOT_CONVEX``: H not positive definite, ``STEP_LIMIT``)."""
+    n, m = q.size, lower.size
+    lam, mu = np.zeros(m), np.zeros(n)
     factor, convex = cholesky(h)
     if not convex:
-        return np.zeros(n), u, NOT_CONVEX
+        return np.zeros(n), lam, mu, NOT_CONVEX
     d = -_lower_transposed_solve(factor, _lower_solve(factor, q))
-    sign = np.ones(m)  # an equality's normal turned so that it is approached from below
-    scaled = np.empty((m, n))  # factor^-1 a_i: the normals in H's metric
+    extent = np.zeros(m, np.int64)
     length = np.empty(m)
+    equalities = np.empty(m, np.int64)
+    e = 0
     for i in range(m):
         total = 0.0
         for j in range(n):
-            value = normals[i, j]
-            total += value * value
-            for k in range(j):
-                value -= factor[j, k] * scaled[i, k]
-            scaled[i, j] = value / factor[j, j]
+            value = a[i, j]
+            if value != 0.0:
+                extent[i] = j + 1
+                total += value * value
         length[i] = max(np.sqrt(total), 1e-300)
+        if lower[i] == upper[i]:
+            equalities[e] = i
+            e += 1
+    # constraint c < m is row c, c >= m the bound on d_(c-m); its normal +-a_c (+-e_j), the sign
+    # +1 on a lower side; factor^-1 of its unsigned normal, made when it first joins
+    scaled = np.empty((m + n, n))
+    is_scaled = np.zeros(m + n, np.bool_)
     active = np.empty(n + 1, np.int64)
+    side = np.empty(n + 1)
     multiplier = np.zeros(n + 1)
     basis = np.zeros((n + 1, n))
-    upper = np.zeros((n + 1, n + 1))
-    count = 0
-    is_active = np.zeros(m, np.bool_)
-    for _ in range(10 * (n + m)):
-        p = -1  # the next constraint: an equality not yet active, else the most violated
-        if count < equalities:
-            p = count
-            if dot(normals[p], d) > b[p]:
-                sign[p] = -1.0
-                scaled[p] = -scaled[p]
+    upper_r = np.zeros((n + 1, n + 1))
+    count = placed = 0
+    is_active = np.zeros(m + n, np.bool_)
+    for _ in range(10 * (3 * n + 2 * m)):
+        p, sign = -1, 1.0  # the next constraint: an equality not yet active, else the most violated
+        if placed < e:
+            p = equalities[placed]
+            placed += 1
+            if _row_dot(a, p, extent, d) > lower[p]:
+                sign = -1.0
         else:
             worst = -FEASIBILITY
-            for i in range(equalities, m):
-                if not is_active[i] and b[i] > -np.inf:
-                    s = (dot(normals[i], d) - b[i]) / length[i]
-                    if s < worst:
-                        worst, p = s, i
+            for i in range(m):
+                if is_active[i] or lower[i] == upper[i]:
+                    continue
+                value = _row_dot(a, i, extent, d)
+                s = (value - lower[i]) / length[i]
+                if s < worst:
+                    worst, p, sign = s, i, 1.0
+                s = (upper[i] - value) / length[i]
+                if s < worst:
+                    worst, p, sign = s, i, -1.0
+            for j in range(n):
+                if is_active[m + j]:
+                    continue
+                if d[j] - lo[j] < worst:
+                    worst, p, sign = d[j] - lo[j], m + j, 1.0
+                if hi[j] - d[j] < worst:
+                    worst, p, sign = hi[j] - d[j], m + j, -1.0
         if p < 0:
             for j in range(count):
-                u[active[j]] = sign[active[j]] * multiplier[j]
-            return d, u, SOLVED
+                if active[j] < m:
+                    lam[active[j]] = -side[j] * multiplier[j]
+                else:
+                    mu[active[j] - m] = -side[j] * multiplier[j]
+            return d, lam, mu, SOLVED
+        if not is_scaled[p]:
+            if p < m:
+                scaled[p] = _lower_solve(factor, a[p])
+            else:
+                unit = np.zeros(n)
+                unit[p - m] = 1.0
+                scaled[p] = _lower_solve(factor, unit)
+            is_scaled[p] = True
+        w = sign * scaled[p]
         entering = 0.0
         while True:  # steps toward p's bound, dropping constraints on the way
-            w = scaled[p]
             residual, c = _orthogonal_part(basis, count, w)
-            rate = c.copy()  # the active multipliers' rate: upper^-1 c
+            rate = c.copy()  # the active multipliers' rate: upper_r^-1 c
             for i in range(count - 1, -1, -1):
                 total = c[i]
                 for k in range(i + 1, count):
-                    total -= upper[i, k] * rate[k]
-                rate[i] = total / upper[i, i]
+                    total -= upper_r[i, k] * rate[k]
+                rate[i] = total / upper_r[i, i]
             full = np.inf
-            z_dot = dot(residual, residual)  # z'a_p, z = factor^-T residual
+            z_dot = dot(residual, residual)  # z'n_p, z = factor^-T residual
             if z_dot > DEPENDENT * dot(w, w):
-                full = -sign[p] * (dot(normals[p], d) - b[p]) / z_dot
+                if p < m:  # n_p'd - b_p
+                    value = _row_dot(a, p, extent, d)
+                    excess = value - lower[p] if sign > 0.0 else upper[p] - value
+                else:
+                    excess = d[p - m] - lo[p - m] if sign > 0.0 else hi[p - m] - d[p - m]
+                full = -excess / z_dot
             partial, k = np.inf, -1
             for j in range(count):
-                if active[j] >= equalities and rate[j] > 0.0:
+                droppable = active[j] >= m or lower[active[j]] != upper[active[j]]
+                if droppable and rate[j] > 0.0:
                     ratio = multiplier[j] / rate[j]
                     if ratio < partial:
                         partial, k = ratio, j
             t = min(full, partial)
             if t == np.inf:
-                return d, u, INFEASIBLE
+                return d, lam, mu, INFEASIBLE
             if full < np.inf:
                 d = d + t * _lower_transposed_solve(factor, residual)
             for j in range(count):
@@ -279,10 +328,11 @@ def solve_qp(h, q, normals, b, equalities):
             if full <= partial:  # p joins the active set
                 norm = np.sqrt(z_dot)
                 for i in range(count):
-                    upper[i, count] = c[i]
-                upper[count, count] = norm
+                    upper_r[i, count] = c[i]
+                upper_r[count, count] = norm
                 basis[count] = residual / norm
                 active[count] = p
+                side[count] = sign
                 multiplier[count] = entering
                 is_active[p] = True
                 count += 1
@@ -290,7 +340,8 @@ def solve_qp(h, q, normals, b, equalities):
             is_active[active[k]] = False  # k leaves it
             for j in range(k, count - 1):
                 active[j] = active[j + 1]
+                side[j] = side[j + 1]
                 multiplier[j] = multiplier[j + 1]
-            _dropped(basis, upper, count, k)
+            _dropped(basis, upper_r, count, k)
             count -= 1
-    return d, u, STEP_LIMIT
+    return d, lam, mu, STEP_LIMIT

@@ -86,16 +86,17 @@ def _qp(h, q, a, z, g, limits, penalty, elastic):
     penalty)."""
     lbg, ubg, lbx, ubx = limits
     n, m = z.size, g.size
-    soft = np.zeros(m, np.bool_)
-    k = 0
-    if elastic:
-        for i in range(m):
-            soft[i] = lbg[i] == ubg[i] or g[i] < lbg[i] or g[i] > ubg[i]
-            k += soft[i]
-    equalities = 0
     if not elastic:
-        for i in range(m):
-            equalities += lbg[i] == ubg[i]
+        d, lam_g, lam_x, status = solve_qp(h, q, a, lbg - g, ubg - g, lbx - z, ubx - z)
+        if status != SOLVED:
+            return False, d, np.zeros(m), np.zeros(n), 0.0, 0.0
+        return True, d, lam_g, lam_x, 0.0, np.max(np.abs(lam_g)) if m else 0.0
+    slack_of = np.full(m, -1)  # each soft row's slack column; its upper side a row of its own
+    k = 0
+    for i in range(m):
+        if lbg[i] == ubg[i] or g[i] < lbg[i] or g[i] > ubg[i]:
+            slack_of[i] = n + k
+            k += 1
     width = n + k
     hk = np.zeros((width, width))
     hk[:n, :n] = h
@@ -105,61 +106,34 @@ def _qp(h, q, a, z, g, limits, penalty, elastic):
     for j in range(n, width):
         hk[j, j] = curvature
         qk[j] = penalty
-    rows = 2 * m - equalities + 2 * n + k
-    normals = np.zeros((rows, width))
-    b = np.empty(rows)
-    lower = np.empty(m, np.int64)  # each row's place among the normals (-1: none)
-    upper = np.empty(m, np.int64)
-    r = 0
-    for i in range(m):  # the equalities first (the QP's convention), then the rows' two sides
-        if not elastic and lbg[i] == ubg[i]:
-            normals[r, :n] = a[i]
-            b[r] = lbg[i] - g[i]
-            lower[i], upper[i] = r, -1
-            r += 1
-    column = n
-    slack_of = np.full(m, -1)
+    ak = np.zeros((m + k, width))
+    lower, upper = lbg - g, ubg - g
+    lower_k, upper_k = np.empty(m + k), np.empty(m + k)
     for i in range(m):
-        if elastic or lbg[i] != ubg[i]:
-            if soft[i]:
-                slack_of[i] = column
-                column += 1
-            normals[r, :n] = a[i]
-            b[r] = lbg[i] - g[i]
-            normals[r + 1, :n] = -a[i]
-            b[r + 1] = g[i] - ubg[i]
-            if slack_of[i] >= 0:
-                normals[r, slack_of[i]] = 1.0
-                normals[r + 1, slack_of[i]] = 1.0
-            lower[i], upper[i] = r, r + 1
-            r += 2
-    for j in range(n):
-        normals[r + j, j] = 1.0
-        b[r + j] = lbx[j] - z[j]
-        normals[r + n + j, j] = -1.0
-        b[r + n + j] = z[j] - ubx[j]
-    for j in range(k):
-        normals[r + 2 * n + j, n + j] = 1.0
-        b[r + 2 * n + j] = 0.0
-    d, u, status = solve_qp(hk, qk, normals, b, equalities)
+        ak[i, :n] = a[i]
+        lower_k[i], upper_k[i] = lower[i], upper[i]
+        c = slack_of[i]
+        if c >= 0:  # a_i d + s_i >= lower_i here, a_i d - s_i <= upper_i in row m + (c - n)
+            ak[i, c] = 1.0
+            upper_k[i] = np.inf
+            ak[m + c - n, :n] = a[i]
+            ak[m + c - n, c] = -1.0
+            lower_k[m + c - n], upper_k[m + c - n] = -np.inf, upper[i]
+    lo, hi = np.zeros(width), np.full(width, np.inf)
+    lo[:n], hi[:n] = lbx - z, ubx - z
+    d, lam, mu, status = solve_qp(hk, qk, ak, lower_k, upper_k, lo, hi)
     lam_g = np.zeros(m)
-    lam_x = np.zeros(n)
     if status != SOLVED:
-        return False, d[:n], lam_g, lam_x, 0.0, 0.0
+        return False, d[:n].copy(), lam_g, np.zeros(n), 0.0, 0.0
     price, slack = 0.0, 0.0
     for i in range(m):
-        if upper[i] < 0:  # an equality: u is the multiplier of a'd = b
-            lam_g[i] = -u[lower[i]]
-        else:
-            lam_g[i] = u[upper[i]] - u[lower[i]]
-        relaxed = slack_of[i] >= 0 and d[slack_of[i]] > 0.0
-        if slack_of[i] >= 0:
-            slack += d[slack_of[i]]
-        if not relaxed:  # a row whose slack is used is priced at the penalty
+        c = slack_of[i]
+        lam_g[i] = lam[i] + (lam[m + c - n] if c >= 0 else 0.0)
+        if c >= 0:
+            slack += d[c]
+        if c < 0 or d[c] <= 0.0:  # a row whose slack is used is priced at the penalty
             price = max(price, abs(lam_g[i]))
-    for j in range(n):
-        lam_x[j] = u[r + n + j] - u[r + j]
-    return True, d[:n].copy(), lam_g, lam_x, slack, price
+    return True, d[:n].copy(), lam_g, mu[:n].copy(), slack, price
 
 
 @numba.njit(cache=True, nogil=True)

@@ -9,19 +9,29 @@ import pytest
 from solver.qp import SOLVED, cholesky, solve_qp, symmetric_eigen
 
 
-def _random_qp(rng: np.random.Generator, n: int, equalities: int, inequalities: int):
-    """A strictly convex QP with a feasible point; some rows dependent on others."""
+def _random_qp(rng: np.random.Generator, n: int, equalities: int, rows: int):
+    """A strictly convex QP with a feasible point: ``equalities`` rows first, then rows with
+    one side, the other or both (some dependent on others, some bounds infinite), and bounds
+    on some of the variables."""
     m = rng.normal(size=(n, n))
     h = m @ m.T + 0.1 * np.eye(n)
     q = 3.0 * rng.normal(size=n)
-    normals = rng.normal(size=(equalities + inequalities, n))
-    if inequalities > 4:
-        normals[equalities + 1] = 2.0 * normals[equalities]  # parallel
-        normals[equalities + 3] = normals[equalities] - normals[equalities + 2]  # dependent
+    a = rng.normal(size=(equalities + rows, n))
+    a[:, rng.random(n) < 0.2] = 0.0  # columns a row does not reach (zeros past its extent)
+    if rows > 4:
+        a[equalities + 1] = 2.0 * a[equalities]  # parallel
+        a[equalities + 3] = a[equalities] - a[equalities + 2]  # dependent
     feasible = rng.normal(size=n)
-    slack = np.abs(rng.normal(size=equalities + inequalities))
-    slack[:equalities] = 0.0
-    return h, q, normals, normals @ feasible - slack
+    value = a @ feasible
+    lower = value - np.abs(rng.normal(size=value.size))
+    upper = value + np.abs(rng.normal(size=value.size))
+    lower[:equalities] = upper[:equalities] = value[:equalities]
+    sides = rng.integers(0, 3, size=value.size)  # 0: lower only, 1: upper only, 2: both
+    lower[equalities:][sides[equalities:] == 1] = -np.inf
+    upper[equalities:][sides[equalities:] == 0] = np.inf
+    lo = feasible - np.where(rng.random(n) < 0.5, np.abs(rng.normal(size=n)), np.inf)
+    hi = feasible + np.where(rng.random(n) < 0.5, np.abs(rng.normal(size=n)), np.inf)
+    return h, q, a, lower, upper, lo, hi
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -29,23 +39,36 @@ def test_random_qps_meet_their_kkt_conditions(seed: int) -> None:
     rng = np.random.default_rng(seed)
     for _ in range(250):
         n = int(rng.integers(2, 45))
-        equalities, inequalities = int(rng.integers(0, 3)), int(rng.integers(0, 3 * n + 20))
-        h, q, normals, b = _random_qp(rng, n, equalities, inequalities)
-        d, u, status = solve_qp(h, q, normals, b, equalities)
+        equalities, rows = int(rng.integers(0, 3)), int(rng.integers(0, 2 * n + 20))
+        h, q, a, lower, upper, lo, hi = _random_qp(rng, n, equalities, rows)
+        d, lam, mu, status = solve_qp(h, q, a, lower, upper, lo, hi)
         assert status == SOLVED
-        residual = normals @ d - b
-        scale = 1.0 + np.abs(q).max() + np.abs(u).max(initial=0.0)
-        assert np.abs(h @ d + q - normals.T @ u).max() < 1e-8 * scale  # stationarity
-        assert np.abs(residual[:equalities]).max(initial=0.0) < 1e-9
-        assert residual[equalities:].min(initial=0.0) > -1e-9  # primal feasibility
-        assert u[equalities:].min(initial=0.0) >= 0.0  # dual feasibility
-        assert np.abs(u[equalities:] * residual[equalities:]).max(initial=0.0) < 1e-8 * scale
+        value = a @ d
+        scale = 1.0 + np.abs(q).max() + np.abs(lam).max(initial=0.0) + np.abs(mu).max()
+        assert np.abs(h @ d + q + a.T @ lam + mu).max() < 1e-8 * scale  # stationarity
+        assert np.abs(value - lower)[:equalities].max(initial=0.0) < 1e-9
+        assert (value - lower).min(initial=0.0) > -1e-9  # primal feasibility
+        assert (upper - value).min(initial=0.0) > -1e-9
+        assert (d - lo).min() > -1e-9 and (hi - d).min() > -1e-9
+        # dual feasibility and complementarity: a negative multiplier on a lower side that
+        # holds, a positive one on an upper side that holds, none elsewhere
+        for multiplier, at, low, high in ((lam[equalities:], value[equalities:],
+                                           lower[equalities:], upper[equalities:]),
+                                          (mu, d, lo, hi)):  # fmt: skip
+            gap = np.where(multiplier < 0.0, at - low, np.where(multiplier > 0.0, high - at, 0.0))
+            assert np.abs(multiplier * gap).max(initial=0.0) < 1e-8 * scale
 
 
 def test_an_inconsistent_qp_is_reported_infeasible() -> None:
     h, q = np.eye(3), np.zeros(3)
-    normals = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])  # x >= 1 and x <= -1
-    assert solve_qp(h, q, normals, np.array([1.0, 1.0]), 0)[2] != SOLVED
+    a = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])  # x >= 1 and x <= -1
+    ones, inf = np.array([1.0, 1.0]), np.full(2, np.inf)
+    free = np.full(3, np.inf)
+    assert solve_qp(h, q, a, ones, inf, -free, free)[3] != SOLVED
+    # a row against a bound: x >= 1 with x <= 0
+    row = np.array([[1.0, 0.0, 0.0]])
+    hi = np.array([0.0, np.inf, np.inf])
+    assert solve_qp(h, q, row, np.ones(1), np.full(1, np.inf), -free, hi)[3] != SOLVED
 
 
 def test_cholesky_and_the_eigensolver_agree_with_numpy() -> None:
