@@ -114,45 +114,100 @@ def gram(a):
 
 
 @numba.njit(cache=True, nogil=True)
-def symmetric_eigen(h):
-    """The eigenvalues (ascending) and eigenvectors (columns) of the symmetric ``h``, by
-    cyclic Jacobi rotations until the off-diagonal part is below 1e-15 of the whole."""
+def _tridiagonal(h):
+    """Householder reflections that take the symmetric ``h`` to tridiagonal form, h = Q T Q':
+    T's diagonal, its subdiagonal (``off[i]`` couples i and i + 1) and Q. Reflection k,
+    P = I - beta v v' with v = x - sigma e_1 on the column's part x below the diagonal
+    (sigma = -sign(x_1)|x|, no cancellation), is applied as a rank-2 update of the trailing
+    block (Golub and Van Loan, Matrix Computations, 4th ed., sec. 8.3.1)."""
     n = h.shape[0]
     a = h.copy()
-    v = np.eye(n)
-    scale = 0.0
+    q = np.eye(n)
+    for k in range(n - 2):
+        below = 0.0
+        for i in range(k + 2, n):
+            below += a[i, k] * a[i, k]
+        if below == 0.0:
+            continue
+        x0 = a[k + 1, k]
+        norm = np.sqrt(below + x0 * x0)
+        sigma = -norm if x0 >= 0.0 else norm
+        v = a[k + 1 :, k].copy()
+        v[0] -= sigma
+        beta = 2.0 / dot(v, v)
+        m = v.size
+        p = np.zeros(m)
+        for i in range(m):
+            for j in range(m):
+                p[i] += a[k + 1 + i, k + 1 + j] * v[j]
+            p[i] *= beta
+        half = 0.5 * beta * dot(v, p)
+        for i in range(m):
+            p[i] -= half * v[i]  # w = p - (beta v'p / 2) v
+        for i in range(m):
+            for j in range(m):
+                a[k + 1 + i, k + 1 + j] -= v[i] * p[j] + p[i] * v[j]
+        a[k + 1, k] = a[k, k + 1] = sigma
+        for i in range(k + 2, n):
+            a[i, k] = a[k, i] = 0.0
+        for r in range(n):  # Q <- Q P
+            total = 0.0
+            for j in range(m):
+                total += q[r, k + 1 + j] * v[j]
+            total *= beta
+            for j in range(m):
+                q[r, k + 1 + j] -= total * v[j]
+    diagonal = np.empty(n)
+    off = np.zeros(n)
     for i in range(n):
-        for j in range(n):
-            scale += a[i, j] * a[i, j]
-    for _ in range(100):
-        off = 0.0
-        for i in range(n):
-            for j in range(i + 1, n):
-                off += a[i, j] * a[i, j]
-        if off <= 1e-30 * scale:
+        diagonal[i] = a[i, i]
+        if i + 1 < n:
+            off[i] = a[i + 1, i]
+    return diagonal, off, q
+
+
+@numba.njit(cache=True, nogil=True)
+def symmetric_eigen(h):
+    """The eigenvalues (ascending) and eigenvectors (columns) of the symmetric ``h``: its
+    tridiagonal form (``_tridiagonal``), then implicit symmetric QR steps with Wilkinson's
+    shift on the trailing unreduced block, each a chase of Givens rotations accumulated into
+    the eigenvectors, until every subdiagonal element is below the rounding of its two
+    neighbours (Golub and Van Loan, sec. 8.3.3-8.3.5)."""
+    n = h.shape[0]
+    d, off, q = _tridiagonal(h)
+    eps = 2.0 * np.finfo(np.float64).eps
+    hi = n - 1
+    for _ in range(30 * n):
+        while hi > 0 and abs(off[hi - 1]) <= eps * (abs(d[hi - 1]) + abs(d[hi])):
+            off[hi - 1] = 0.0
+            hi -= 1
+        if hi == 0:
             break
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                if a[p, q] == 0.0:
-                    continue
-                theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
-                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
-                if theta < 0.0:
-                    t = -t
-                c = 1.0 / np.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(n):
-                    akp, akq = a[k, p], a[k, q]
-                    a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
-                for k in range(n):
-                    apk, aqk = a[p, k], a[q, k]
-                    a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
-                for k in range(n):
-                    vkp, vkq = v[k, p], v[k, q]
-                    v[k, p], v[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
-    values = np.diag(a).copy()
-    order = np.argsort(values)
-    return values[order], v[:, order].copy()
+        lo = hi - 1
+        while lo > 0 and abs(off[lo - 1]) > eps * (abs(d[lo - 1]) + abs(d[lo])):
+            lo -= 1
+        delta = 0.5 * (d[hi - 1] - d[hi])
+        b = off[hi - 1]
+        root = np.sqrt(delta * delta + b * b)
+        shift = d[hi] - b * b / (delta + (root if delta >= 0.0 else -root))
+        x, z = d[lo] - shift, off[lo]
+        for k in range(lo, hi):
+            r = np.hypot(x, z)
+            c, s = x / r, z / r  # P = [[c, s], [-s, c]] on (k, k+1): P (x, z)' = (r, 0)'
+            if k > lo:
+                off[k - 1] = r
+            a, bk, e = d[k], off[k], d[k + 1]
+            d[k] = c * c * a + 2.0 * c * s * bk + s * s * e
+            d[k + 1] = s * s * a - 2.0 * c * s * bk + c * c * e
+            off[k] = c * s * (e - a) + (c * c - s * s) * bk
+            if k + 1 < hi:
+                x, z = off[k], s * off[k + 1]  # the bulge at (k + 2, k)
+                off[k + 1] *= c
+            for i in range(n):  # Q <- Q P'
+                left, right = q[i, k], q[i, k + 1]
+                q[i, k], q[i, k + 1] = c * left + s * right, c * right - s * left
+    order = np.argsort(d)
+    return d[order].copy(), q[:, order].copy()
 
 
 @numba.njit(cache=True, nogil=True)
