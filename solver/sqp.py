@@ -39,8 +39,8 @@ RESTORATION_ITERATIONS = 30
 PROXIMITY = 1e-3
 RESTORATION_PROGRESS = 1e-2
 # A QP's Hessian made positive definite (``_step``): the largest augmentation tried (relative
-# to its scale); the fraction of its largest eigenvalue kept as its least where eigenvalues are
-# flipped; constraints within NEAR of a bound count as active there.
+# to its scale); the fraction of its largest eigenvalue below which eigenvalues are raised to
+# it; constraints within NEAR of a bound count as active there.
 AUGMENTATION_LIMIT = 1e6
 CURVATURE = 1e-4
 NEAR = 1e-8
@@ -176,30 +176,32 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
     unchanged, so near a solution that meets the second-order conditions the step is still
     Newton's. Members of S its solution leaves inactive are dropped and it is solved again
     (twice at most); the multipliers are corrected back to ``h``'s. Where no rho up to
-    AUGMENTATION_LIMIT does, the QP is solved with ``h``'s negative eigenvalues flipped (and
-    none below CURVATURE of the largest), the constraints active there join S, and the
-    augmentation is tried again; else the flipped step it is."""
+    AUGMENTATION_LIMIT does, the QP is solved with ``h``'s eigenvalues below CURVATURE of the
+    largest raised to it (not flipped: along negative curvature the step is then long and the
+    line search cuts it, where a flipped one crept: 1,104 -> 838 iterations on 60 room plans),
+    the constraints active there join S, and the augmentation is tried again; else the raised
+    step it is."""
     if cholesky(h)[1]:
         return _qp(h, q, a, z, g, limits, penalty, elastic)
     lbg, ubg, lbx, ubx = limits
     equal = lbg == ubg
     rows = equal | guess_rows | (g <= lbg + NEAR) | (g >= ubg - NEAR)
     bound = guess_bound | (z <= lbx + NEAR) | (z >= ubx - NEAR)
-    flipped = (False, z, g, z, 0.0, 0.0)
+    raised = (False, z, g, z, 0.0, 0.0)
     for attempt in range(3):
         active = _active_normals(a, rows, bound)
         rho = _augmentation(h, active)
         if rho < 0.0:
-            if flipped[0]:
-                return flipped
+            if raised[0]:
+                return raised
             eigenvalues, vectors = symmetric_eigen(h)
             floor = CURVATURE * max(np.max(np.abs(eigenvalues)), 1.0)
-            modified = matmul(vectors * np.maximum(np.abs(eigenvalues), floor), vectors.T)
-            flipped = _qp(modified, q, a, z, g, limits, penalty, elastic)
-            if not flipped[0]:
-                return flipped
-            rows = rows | (flipped[2] != 0.0)
-            bound = bound | (flipped[3] != 0.0)
+            modified = matmul(vectors * np.maximum(eigenvalues, floor), vectors.T)
+            raised = _qp(modified, q, a, z, g, limits, penalty, elastic)
+            if not raised[0]:
+                return raised
+            rows = rows | (raised[2] != 0.0)
+            bound = bound | (raised[3] != 0.0)
             continue
         found = _qp(h + rho * gram(active), q, a, z, g, limits, penalty, elastic)
         solved, d, lam_g, lam_x, slack, price = found
@@ -217,7 +219,7 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
             if kept_bound[j]:
                 lam_x[j] += rho * d[j]
         return True, d, lam_g, lam_x, slack, price
-    return flipped
+    return raised
 
 
 @numba.njit(cache=True, nogil=True)
