@@ -12,7 +12,8 @@
   in ``exact`` mode the last stage is solved in closed form and, under Euler dynamics, the
   stage before it evaluates that closed form at the true next state (under ``zoh`` the
   closed form is a Newton iteration, too dear per control: stage N-1's table is read).
-  This is what the closed-loop rollout applies.
+  This is what the closed-loop rollout applies (``closed_loop``: the whole loop, one compiled
+  call).
 
 A state from which no control is feasible gets the least-violating control and
 ``feasible = False``; its cost-to-go is infinite.
@@ -29,7 +30,7 @@ import numpy as np
 from solver.candidates import landing_controls, patch
 from solver.errors import InputError
 from solver.grid import locate, locate_psi, lookup, nearest_node
-from solver.model import last_stage
+from solver.model import last_stage, step
 from solver.scoring import (
     axis_control,
     axis_terms,
@@ -176,6 +177,27 @@ def reoptimise(t, k, x, y, psi, phi):
     if best_v <= 0.0:
         return best_td, best_pd, best_cost, best_v
     return least_td, least_pd, math.inf, best_v
+
+
+@numba.njit(cache=True, nogil=True)
+def closed_loop(t, first, x, y, psi, phi):
+    """The feedback rule from (x, y, psi, phi) at stage ``first``: ``reoptimise`` at the true
+    state of every stage, its control applied by ``solver.model.step``. The states
+    (N - first + 1, 4), the controls (N - first, 2), and the cost-to-go and V that
+    ``reoptimise`` finds at the start (the table's estimate and verdict there)."""
+    n = t.stages - first
+    states = np.empty((n + 1, 4))
+    controls = np.empty((n, 2))
+    states[0] = x, y, psi, phi
+    estimate, verdict = math.inf, math.inf
+    for i in range(n):
+        td, pd, cost, v = reoptimise(t, first + i, x, y, psi, phi)
+        if i == 0:
+            estimate, verdict = cost, v
+        controls[i] = td, pd
+        x, y, psi, phi = step(x, y, psi, phi, td, pd, t.problem)
+        states[i + 1] = x, y, psi, phi
+    return states, controls, estimate, verdict
 
 
 def reoptimised(

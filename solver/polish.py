@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from solver.cores import each
 from solver.model import Problem
 from solver.policy import reoptimised
 from solver.rollout import Path, State, alternatives, simulated
@@ -164,8 +165,7 @@ def _best(
     last one failed, for an answer with none."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
-    for i, seed in enumerate(seeds):
-        result = polish(table.problem, start, seed)
+    for i, result in enumerate(each(lambda seed: polish(table.problem, start, seed), seeds)):
         report = {
             "converged": result.converged,
             "iterations": result.iterations,

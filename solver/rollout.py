@@ -34,6 +34,7 @@ from typing import Any
 
 from solver.candidates import bound_controls, ranked
 from solver.config import STATE_AXES
+from solver.cores import each
 from solver.errors import InputError
 from solver.grid import nearest_node, node_values
 from solver.model import (
@@ -44,7 +45,7 @@ from solver.model import (
     stage_cost,
     step,
 )
-from solver.policy import reoptimised
+from solver.policy import closed_loop, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
@@ -157,18 +158,13 @@ def _closed_loop(
 ) -> tuple[list[State], list[tuple[float, float]], bool, float]:
     """The feedback rule from ``start`` at stage ``first``: states, controls, the table's
     verdict at the start and its cost-to-go estimate there (inf when infeasible)."""
-    cfg, p = table.cfg, table.problem
-    states, controls = [start], []
-    feasible, estimate = False, math.inf
-    state = start
-    for k in range(first, cfg.stages):
-        td, pd, cost, v = reoptimised(table, k, state)
-        if k == first:  # the table's verdict at the true start
-            feasible, estimate = bool(v <= 0.0), float(cost)
-        controls.append((float(td), float(pd)))
-        state = tuple(float(s) for s in step(*state, td, pd, p))  # type: ignore[assignment]
-        states.append(state)
-    return states, controls, feasible, estimate
+    states, controls, estimate, v = closed_loop(table.view, first, *start)
+    return (
+        [start, *(tuple(s) for s in states[1:].tolist())],  # type: ignore[list-item]
+        [tuple(u) for u in controls.tolist()],  # type: ignore[misc]
+        bool(v <= 0.0),
+        float(estimate),
+    )
 
 
 def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
@@ -222,21 +218,22 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
 def alternatives(table: Table, path: Path, count: int) -> list[Path]:
     """The feedback rule's closed loops from ``path``'s start after each of the ``count``
     cheapest-ranked first controls there (``solver.candidates.ranked``) other than the path's own:
-    the same start's other basins, as the table sees them (the polish's restarts)."""
+    the same start's other basins, as the table sees them (the polish's restarts); the loops
+    run on every core (``solver.cores``)."""
     first = table.cfg.stages - len(path.theta_dot)
     start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
-    paths: list[Path] = []
     if first == table.cfg.stages - 1:  # one control left: the closed form's, no basins
-        return paths
-    for u in ranked(table, first, start)[: count + 1]:
-        if u == (path.theta_dot[0], path.phi_dot[0]) or len(paths) == count:
-            continue
-        after = tuple(float(v) for v in step(*start, *u, table.problem))
-        states, controls, _, _ = _closed_loop(table, after, first + 1)  # type: ignore[arg-type]
-        paths.append(
-            _path(table, path.mode, start, first, [start, *states], [u, *controls], path.feasible)
-        )
-    return paths
+        return []
+    own = (path.theta_dot[0], path.phi_dot[0])
+    tried = [u for u in ranked(table, first, start)[: count + 1] if u != own][:count]
+
+    def after(u: tuple[float, float]) -> Path:
+        moved = tuple(float(v) for v in step(*start, *u, table.problem))
+        states, controls, _, _ = _closed_loop(table, moved, first + 1)  # type: ignore[arg-type]
+        states, controls = [start, *states], [u, *controls]
+        return _path(table, path.mode, start, first, states, controls, path.feasible)
+
+    return each(after, tried)
 
 
 def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> Path:
