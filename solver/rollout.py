@@ -160,8 +160,8 @@ def _closed_loop(
     verdict at the start and its cost-to-go estimate there (inf when infeasible)."""
     states, controls, estimate, v = closed_loop(table.view, first, *start)
     return (
-        [start, *(tuple(s) for s in states[1:].tolist())],  # type: ignore[list-item]
-        [tuple(u) for u in controls.tolist()],  # type: ignore[misc]
+        [start, *(tuple(s) for s in states[1:].tolist())],
+        [tuple(u) for u in controls.tolist()],
         bool(v <= 0.0),
         float(estimate),
     )

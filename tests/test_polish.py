@@ -133,7 +133,7 @@ def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Tab
     "start",
     [
         (0.81, 0.66, 0.35, -0.32),  # the rule's path polished alone: 35 % above the optimum
-        (1.0, 0.79, 0.38, 0.51),  # the rule's path polished alone: no plan that converges
+        (0.87, 0.74, -0.94, -0.43),  # the rule's path polished alone: no plan that converges
     ],
 )
 def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) -> None:
