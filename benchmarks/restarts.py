@@ -5,16 +5,18 @@ figures fall short").
 
 For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
 table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
-steps, each polish timed): a start restarts where ``solver.polish.broke_promise`` says.
-Prints how many starts restart, the median time a restart takes and its parts (the
-alternatives' closed loops and the polishes from each kind of seed), how many restarts lower
-the cost by more than 0.1 %, change nothing or find no plan, and, for looser triggers, how
-many starts would restart and how many gains would be lost.
+steps, each polish timed, one at a time): a start restarts where
+``solver.polish.broke_promise`` says. Prints how many starts restart, the median time a
+restart takes and its parts (the alternatives' closed loops and the polishes from each kind of
+seed), its time as served (``polished``: the loops and polishes spread over the cores), how
+many restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for
+looser triggers, how many starts would restart and how many gains would be lost.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from typing import Any
 
@@ -30,6 +32,7 @@ from solver.polish import (
     _perturbed,
     broke_promise,
     polish,
+    polished,
 )
 from solver.rollout import Path, alternatives, rollout, simulated
 from solver.table import Table, open_table
@@ -89,7 +92,12 @@ def main() -> None:
         if found:
             best = min(found, key=lambda p: p["cost"])
             done += _polishes(table, first, _earlier(best["controls"]), "earlier")
-        restarts.append({"estimate": estimate, "loops_ms": loops_ms, "polishes": done})
+        began = time.perf_counter()
+        polished(table, [first])  # as served: the closed loops and polishes on every core
+        served_ms = (time.perf_counter() - began) * 1e3
+        restarts.append(
+            {"estimate": estimate, "loops_ms": loops_ms, "polishes": done, "served_ms": served_ms}
+        )
 
     n = len(restarts)
     print(
@@ -104,6 +112,11 @@ def main() -> None:
         ms = [sum(p["ms"] for p in r["polishes"] if p["kind"] == kind) for r in restarts]
         parts.append(f"{kind} polishes {np.median(ms):.1f} ms")
     print(f"  a restart, median: {np.median(total):.1f} ms ({', '.join(parts)})")
+    served = [r["served_ms"] for r in restarts]
+    print(
+        f"  as served (the closed loops and polishes spread over {os.cpu_count()} cores): "
+        f"median {np.median(served):.1f} ms, fastest {min(served):.1f} ms"
+    )
     rule = np.array([_best(r["polishes"], ("rule",)) for r in restarts])
     full = np.array([_best(r["polishes"]) for r in restarts])
     none = ~np.isfinite(full)

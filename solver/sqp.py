@@ -22,7 +22,7 @@ from solver.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
 # constraints (m, rad); the iteration limit per stage of the plan (from a table's plan it
-# converges in ~3-6 iterations over 10 stages, ~16 over a room's 20, between obstacles); the
+# converges in ~3-6 iterations over 10 stages, ~11 over a room's 20, between obstacles); the
 # shortest step of the line search; the merit values its non-monotone test recalls.
 TOLERANCE = 1e-9
 ITERATIONS_PER_STAGE = 3

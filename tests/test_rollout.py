@@ -4,12 +4,14 @@ re-optimised control at a node agrees with what the backup stored there."""
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
 
 from solver.backup import solve
 from solver.candidates import bound_controls, landing_controls, ranked
+from solver.cores import each
 from solver.optimum import optimum
 from solver.policy import control_at, reoptimise
 from solver.reference import reference_step
@@ -285,3 +287,16 @@ def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
         assert control.feasible and control.theta_dot == 0.0
         expected = float(arrays.cost_to_go[k, ip, iq, ix, iy])
         assert control.cost_to_go == pytest.approx(expected, rel=1e-5)
+
+
+def test_each_keeps_the_order_and_runs_on_the_pool() -> None:
+    """``solver.cores.each``: the results in the items' order; several items run in the pool's
+    threads, one in the caller's."""
+
+    def where(i: int) -> tuple[int, str]:
+        return i * i, threading.current_thread().name
+
+    many = each(where, list(range(40)))
+    assert [r for r, _ in many] == [i * i for i in range(40)]
+    assert all(name.startswith("sphere-dp") for _, name in many)
+    assert each(where, [3]) == [(9, threading.current_thread().name)]
