@@ -177,6 +177,8 @@ def _best(
         if not result.converged:
             note = f"the polish did not converge ({result.status})"
             continue
+        if best is not None and result.cost >= best.cost:  # it cannot be kept: not re-checked
+            continue
         candidate = simulated(table, first, [(float(a), float(b)) for a, b in result.controls])
         if not candidate.good:
             note = "the polished plan failed the exact re-check"
