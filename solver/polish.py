@@ -128,10 +128,13 @@ def _controls(path: Path) -> np.ndarray:
 
 
 def _distinct(seeds: list[np.ndarray], tried: Sequence[np.ndarray] = ()) -> list[np.ndarray]:
-    """``seeds`` less repeats and those in ``tried``, in order."""
+    """``seeds`` less repeats and those in ``tried``, in order (float64 controls, compared by
+    their bytes)."""
+    seen = {u.tobytes() for u in tried}
     kept: list[np.ndarray] = []
     for u in seeds:
-        if not any(np.array_equal(u, other) for other in [*tried, *kept]):
+        if u.tobytes() not in seen:
+            seen.add(u.tobytes())
             kept.append(u)
     return kept
 
