@@ -13,8 +13,10 @@ polished) and the table's path (``refine=False``), both replayed by the referenc
 multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
 relative pair's optimum in the goal's frame, no box, periodic heading; in a room, with the
 guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``, and
-without them as well, to count the starts a cold multi-start alone fails on or solves worse
-than the served path). Gaps are signed: a negative gap means the reference missed the optimum.
+where none of those reaches, from ``RESCUE_GUESSES`` more cold guesses (another seed); and
+without the routed ones as well, to count the starts a cold multi-start alone fails on or
+solves worse than the served path). Gaps are signed: a negative gap means the reference
+missed the optimum.
 
 The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
 seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
@@ -46,6 +48,9 @@ from solver.table import open_table
 
 GUESSES = 16
 ROOM_GUESSES = 48  # a room's paths are long and turn: more cold guesses (and the routed ones)
+# A room start none of those reaches gets this many more cold guesses (seeded apart): 160 found
+# plans at 3 of 8 starts the served path reaches in bounds on the reference's own model.
+RESCUE_GUESSES = 160
 CACHE = FilePath(__file__).parent / "optima"
 REACHED_M = 1e-3
 
@@ -90,13 +95,24 @@ def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
     if cfg.room is not None:  # the cold multi-start alone, without the routed guesses
         cold = optimum(cfg, start, guesses=guesses, routed=False)
         found |= {"cold_feasible": cold.feasible, "cold_cost": cold.cost if cold.feasible else None}
+        if not best.feasible:
+            found |= _rescued(cfg, start)
     return found
+
+
+def _rescued(cfg: Config, start: tuple[float, ...]) -> dict[str, Any]:
+    """A room start that no guess of the reference reaches: ``RESCUE_GUESSES`` more cold ones
+    (seed 1; the routed ones were tried)."""
+    more = optimum(cfg, start, guesses=RESCUE_GUESSES, seed=1, routed=False)
+    return {"feasible": more.feasible, "cost": more.cost if more.feasible else None}
 
 
 def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
     """The reference's optimum at each start in its frame, from the cache where it has it."""
     digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
-    guesses, routed = (ROOM_GUESSES, "-routed") if cfg.room is not None else (GUESSES, "")
+    guesses, routed = (
+        (ROOM_GUESSES, f"-routed-rescue{RESCUE_GUESSES}") if cfg.room is not None else (GUESSES, "")
+    )
     path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{guesses}{routed}.json"
     cached = json.loads(path.read_text()) if path.exists() else {}
     keys = [json.dumps([round(v, 12) for v in s]) for s in starts]
@@ -174,7 +190,8 @@ def main() -> None:
         f"table {args.table}: state grid {cfg.state_shape}, controls {cfg.control_shape}, "
         f"{cfg.rotations} frame(s) per request, reference: IPOPT, multiple shooting, "
         + (
-            f"{ROOM_GUESSES} cold guesses and the routed ones"
+            f"{ROOM_GUESSES} cold guesses and the routed ones ({RESCUE_GUESSES} more where none "
+            "reaches)"
             if cfg.room is not None
             else f"{GUESSES} cold guesses"
         )
