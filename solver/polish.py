@@ -133,8 +133,9 @@ def _distinct(seeds: list[np.ndarray], tried: Sequence[np.ndarray] = ()) -> list
     seen = {u.tobytes() for u in tried}
     kept: list[np.ndarray] = []
     for u in seeds:
-        if u.tobytes() not in seen:
-            seen.add(u.tobytes())
+        key = u.tobytes()
+        if key not in seen:
+            seen.add(key)
             kept.append(u)
     return kept
 
