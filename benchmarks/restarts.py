@@ -5,8 +5,8 @@ figures fall short").
 
 For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
 table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
-steps, each polish timed, one at a time): a start restarts where
-``solver.polish.broke_promise`` says. Prints how many starts restart, the median time a
+steps, seeds and elastic SQP policy, each polish timed, one at a time): a start restarts
+where ``solver.polish.broke_promise`` says. Prints how many starts restart, the median time a
 restart takes and its parts (the alternatives' closed loops and the polishes from each kind of
 seed), its time as served (``polished``: the loops and polishes spread over the cores), how
 many restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for
@@ -35,21 +35,23 @@ from solver.polish import (
     polished,
 )
 from solver.rollout import Path, alternatives, rollout, simulated
+from solver.sqp import ELASTIC, LAST_RESORT, PLAIN
 from solver.table import Table, open_table
 
 KINDS = ("rule", "alternative", "perturbed", "earlier")
 
 
 def _polishes(
-    table: Table, first: Path, seeds: list[np.ndarray], kind: str
+    table: Table, first: Path, seeds: list[np.ndarray], kind: str, elastic: int = LAST_RESORT
 ) -> list[dict[str, Any]]:
-    """Each seed polished and re-checked as the service does: kind, time, cost (None unless it
-    converges and reaches in bounds), controls."""
+    """Each seed polished (``elastic`` as ``solver.polish.polish`` takes it) and re-checked as
+    the service does: kind, time, cost (None unless it converges and reaches in bounds),
+    controls."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     out = []
     for seed in seeds:
         began = time.perf_counter()
-        result = polish(table.problem, start, seed)
+        result = polish(table.problem, start, seed, elastic)
         ms = (time.perf_counter() - began) * 1e3
         cost = None
         if result.converged:
@@ -86,12 +88,16 @@ def main() -> None:
         began = time.perf_counter()
         others = alternatives(table, first, ALTERNATIVES)
         loops_ms = (time.perf_counter() - began) * 1e3
-        done += _polishes(table, first, [_controls(p) for p in others], "alternative")
-        done += _polishes(table, first, _perturbed(table.problem, _controls(first)), "perturbed")
+        elastic = LAST_RESORT if table.problem.obstacles.shape[0] else PLAIN  # as served
+        perturbed = _perturbed(table.problem, _controls(first))
+        done += _polishes(table, first, [_controls(p) for p in others], "alternative", elastic)
+        done += _polishes(table, first, perturbed, "perturbed", elastic)
+        if elastic == PLAIN and all(p["cost"] is None for p in done):
+            done += _polishes(table, first, perturbed, "perturbed", ELASTIC)
         found = [p for p in done if p["cost"] is not None]
         if found:
             best = min(found, key=lambda p: p["cost"])
-            done += _polishes(table, first, _earlier(best["controls"]), "earlier")
+            done += _polishes(table, first, _earlier(best["controls"]), "earlier", elastic)
         began = time.perf_counter()
         polished(table, [first])  # as served: the closed loops and polishes on every core
         served_ms = (time.perf_counter() - began) * 1e3

@@ -37,7 +37,7 @@ from solver.model import Problem
 from solver.policy import reoptimised
 from solver.rollout import Path, State, alternatives, simulated
 from solver.shooting import bounds
-from solver.sqp import CONVERGED, STATUS, solve
+from solver.sqp import CONVERGED, ELASTIC, LAST_RESORT, PLAIN, STATUS, solve
 from solver.table import Table
 
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
@@ -64,13 +64,15 @@ class Polished:
     status: str
 
 
-def polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
+def polish(p: Problem, start: State, controls: np.ndarray, elastic: int = LAST_RESORT) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
-    ``solver.sqp.solve``."""
+    ``solver.sqp.solve`` (``elastic``: how it uses the elastic SQP, as there)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
-    z, cost, status, iterations, kkt, violation = solve(z0, np.asarray(start, float), p, limits)
+    z, cost, status, iterations, kkt, violation = solve(
+        z0, np.asarray(start, float), p, limits, elastic
+    )
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),
         float(violation), STATUS[status],
@@ -89,24 +91,32 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     broke its promise and the plan may sit in the wrong basin: the polish restarts from
     ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
     and ``PERTURBED`` seeded perturbations of the table's controls, then from the best plan's
-    manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest."""
+    manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest. Without
+    obstacles a restart's polishes go without the elastic SQP (``solver.sqp.PLAIN``), and only
+    where none of them gives a plan either, the elastic SQP alone from the perturbed seeds (a
+    feasibility search): on the 55 restarts of 500 default starts that kept every plan and
+    gain at ~20 % less time. In a room (its clearance rows' linearisations often inconsistent)
+    that lost gains: there every polish keeps the elastic SQP as its last resort."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     _, _, estimate, v = reoptimised(table, stage, start)
     seeds = _distinct([_controls(path) for path in candidates])
-    best, optimality, note = _best(table, first, seeds)
+    best, optimality, note = _best(table, first, seeds, LAST_RESORT)
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
     if broke_promise(v, estimate, None if best is None else best.cost):
-        restarts = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
-        restarts += _perturbed(table.problem, _controls(first))
-        again, _, _ = _best(table, first, _distinct(restarts, seeds))
+        others = _distinct([_controls(path) for path in alternatives(table, first, ALTERNATIVES)])
+        perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
+        elastic = LAST_RESORT if table.problem.obstacles.shape[0] else PLAIN
+        again, _, _ = _best(table, first, _distinct(others, seeds) + perturbed, elastic)
+        if again is None and best is None and elastic == PLAIN:
+            again, _, _ = _best(table, first, perturbed, ELASTIC)
         if again is not None and (best is None or again.cost < best.cost):
             best = again
         if best is not None:
-            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))))
+            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), elastic)
             if earlier is not None and earlier.cost < best.cost:
                 best = earlier
     if best is None:
@@ -162,14 +172,15 @@ def _earlier(controls: np.ndarray) -> list[np.ndarray]:
 
 
 def _best(
-    table: Table, first: Path, seeds: list[np.ndarray]
+    table: Table, first: Path, seeds: list[np.ndarray], elastic: int
 ) -> tuple[Path | None, dict[str, Any] | None, str]:
-    """The cheapest polish from ``seeds`` (controls from ``first``'s start) that converges and
-    passes the exact re-check, as a refined path; the first seed's optimality; the reason the
-    last one failed, for an answer with none."""
+    """The cheapest polish (``polish``, ``elastic`` as there) from ``seeds`` (controls from
+    ``first``'s start) that converges and passes the exact re-check, as a refined path; the
+    first seed's optimality; the reason the last one failed, for an answer with none."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
-    for i, result in enumerate(each(lambda seed: polish(table.problem, start, seed), seeds)):
+    polishes = each(lambda seed: polish(table.problem, start, seed, elastic), seeds)
+    for i, result in enumerate(polishes):
         report = {
             "converged": result.converged,
             "iterations": result.iterations,

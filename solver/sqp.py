@@ -45,6 +45,8 @@ AUGMENTATION_LIMIT = 1e6
 CURVATURE = 1e-4
 NEAR = 1e-8
 
+# How ``solve`` uses the elastic SQP: never, where the SQP fails (its last resort), or alone.
+PLAIN, LAST_RESORT, ELASTIC = range(3)
 CONVERGED, QP_FAILED, LINE_SEARCH_FAILED, ITERATION_LIMIT, LEAST_VIOLATION = range(5)
 STATUS = (
     "converged",
@@ -334,15 +336,18 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def solve(z0, start, p, limits):
+def solve(z0, start, p, limits, elastic):
     """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
-    again from a restored feasible point; where it still fails, the elastic SQP from ``z0``.
-    The controls, cost, status, iterations, KKT residual and violation of the last one run."""
+    again from a restored feasible point; where it still fails and ``elastic`` is
+    LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that alone). The controls,
+    cost, status, iterations, KKT residual and violation of the last one run."""
+    if elastic == ELASTIC:
+        return _sqp(z0, start, p, limits, True)
     result = _sqp(z0, start, p, limits, False)
     if result[2] == QP_FAILED:
         restored, found = _restored(z0, start, p, limits)
         if found:
             result = _sqp(restored, start, p, limits, False)
-    if result[2] != CONVERGED:
+    if elastic == LAST_RESORT and result[2] != CONVERGED:
         result = _sqp(z0, start, p, limits, True)
     return result
