@@ -12,11 +12,11 @@ from solver.build import build_table
 from solver.model import Problem, step
 from solver.optimum import local_optimum, optimum, replay
 from solver.policy import reoptimised
-from solver.polish import SUSPECT, Polished, polish
+from solver.polish import SUSPECT, Polished, _controls, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.shooting import bounds, derivatives, evaluate
-from solver.sqp import CONVERGED, STATUS
+from solver.sqp import CONVERGED, ELASTIC, LAST_RESORT, LEAST_VIOLATION, PLAIN, STATUS
 from solver.sqp import _sqp as compiled_sqp
 from solver.table import Table, open_table
 from tests.conftest import DETOUR_START, coarse_relative_config, small_config
@@ -168,6 +168,22 @@ def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) 
     assert not served.refined and not served.feasible
     assert served.refine_note is not None and "did not converge" in served.refine_note
     assert served.theta_dot == table_path.theta_dot and served.cost == table_path.cost
+
+
+def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
+    """``polish``'s ``elastic``: from a plan that cannot be made feasible, ``PLAIN`` stops with
+    the plain SQP's failure (never a point of least violation, the elastic SQP's end),
+    ``LAST_RESORT`` and ``ELASTIC`` with the elastic SQP's own result from the plan."""
+    p = small_exact_table.problem
+    start = (0.0, 0.95, -1.5, 0.5)  # no plan reaches from here (the test above)
+    plan_controls = _controls(rollout(small_exact_table, start, improve=False))
+    elastic = _sqp(p, start, plan_controls, elastic=True)
+    plain = polish(p, start, plan_controls, PLAIN)
+    assert not plain.converged and plain.status != STATUS[LEAST_VIOLATION]
+    for mode in (LAST_RESORT, ELASTIC):
+        result = polish(p, start, plan_controls, mode)
+        assert result.status == elastic.status == STATUS[LEAST_VIOLATION]
+        np.testing.assert_array_equal(result.controls, elastic.controls)
 
 
 def test_refined_control_is_the_first_of_the_polished_plan(small_exact_table: Table) -> None:
