@@ -168,10 +168,11 @@ def _forward(z, start, p):
         jacobians[k] = a
         states[k + 1] = step(s[0], s[1], s[2], s[3], td, pd, p)
         for c in range(4):  # x and y carry over; every component moves with psi and phi
-            carried = sens[k, c] if c < 2 else np.zeros(2 * n)
-            sens[k + 1, c] = carried + a[c, 0] * sens[k, 2] + a[c, 1] * sens[k, 3]
-            sens[k + 1, c, 2 * k] += a[c, 2]
-            sens[k + 1, c, 2 * k + 1] += a[c, 3]
+            for j in range(2 * k):  # (s_k depends on the controls before stage k only)
+                carried = sens[k, c, j] if c < 2 else 0.0
+                sens[k + 1, c, j] = carried + a[c, 0] * sens[k, 2, j] + a[c, 1] * sens[k, 3, j]
+            sens[k + 1, c, 2 * k] = a[c, 2]
+            sens[k + 1, c, 2 * k + 1] = a[c, 3]
         for r in range(per):
             g[k * per + r] = states[k + 1, rows[r]]
             jac[k * per + r] = sens[k + 1, rows[r]]
