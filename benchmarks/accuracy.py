@@ -12,11 +12,12 @@ polished) and the table's path (``refine=False``), both replayed by the referenc
 (``solver.optimum.replay``), against the reference optimum (``solver.optimum``: IPOPT on a
 multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
 relative pair's optimum in the goal's frame, no box, periodic heading; in a room, with the
-guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``, and
-where none of those reaches, from ``RESCUE_GUESSES`` more cold guesses (another seed); and
-without the routed ones as well, to count the starts a cold multi-start alone fails on or
-solves worse than the served path). Gaps are signed: a negative gap means the reference
-missed the optimum.
+guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``,
+where none of those reaches from ``RESCUE_GUESSES`` more cold guesses (another seed), and
+from the same cold and routed guesses each solved by growing the obstacles from points
+(``solver.optimum.GROWTH``); and without the routed ones as well, to count the starts a cold
+multi-start alone fails on or solves worse than the served path). Gaps are signed: a
+negative gap means the reference missed the optimum.
 
 The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
 seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
@@ -97,7 +98,19 @@ def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
         found |= {"cold_feasible": cold.feasible, "cold_cost": cold.cost if cold.feasible else None}
         if not best.feasible:
             found |= _rescued(cfg, start)
+        found = _grown(cfg, start, found)
     return found
+
+
+def _grown(cfg: Config, start: tuple[float, ...], found: dict[str, Any]) -> dict[str, Any]:
+    """A room start's reference ``found`` and the same cold and routed guesses each solved by
+    growing the obstacles from points (``solver.optimum.GROWTH``): the cheaper of the two, and
+    the grown solve's cost as ``grown_cost`` (``ungrown_cost``: ``found``'s)."""
+    grown = optimum(cfg, start, guesses=ROOM_GUESSES, grown=True)
+    before = {"grown_cost": grown.cost if grown.feasible else None, "ungrown_cost": found["cost"]}
+    if grown.feasible and (not found["feasible"] or grown.cost < found["cost"]):
+        found = found | {"feasible": True, "cost": grown.cost}
+    return found | before
 
 
 def _rescued(cfg: Config, start: tuple[float, ...]) -> dict[str, Any]:
@@ -111,7 +124,9 @@ def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, 
     """The reference's optimum at each start in its frame, from the cache where it has it."""
     digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
     guesses, routed = (
-        (ROOM_GUESSES, f"-routed-rescue{RESCUE_GUESSES}") if cfg.room is not None else (GUESSES, "")
+        (ROOM_GUESSES, f"-routed-rescue{RESCUE_GUESSES}-grown")
+        if cfg.room is not None
+        else (GUESSES, "")
     )
     path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{guesses}{routed}.json"
     cached = json.loads(path.read_text()) if path.exists() else {}
@@ -163,6 +178,21 @@ def _cold(rows: list[dict[str, Any]]) -> None:
     )
 
 
+def _growth(rows: list[dict[str, Any]]) -> None:
+    """A room: what growing the obstacles added to the reference."""
+    refs = [r["ref"] for r in rows]
+    grown = [r for r in refs if r["grown_cost"] is not None]
+    alone = sum(r["ungrown_cost"] is None for r in grown)
+    cheaper = sum(
+        r["ungrown_cost"] is not None and r["grown_cost"] < r["ungrown_cost"] * (1 - 1e-4)
+        for r in grown
+    )
+    print(
+        f"  grown solve (the obstacles grown from points, from the same guesses): a plan at "
+        f"{len(grown)} starts; the only one at {alone}, over 0.01 % cheaper at {cheaper} more"
+    )
+
+
 def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[str, Any]:
     """A path replayed by the reference's model: reached within 1 mm, every bound held."""
     controls = np.column_stack([path.theta_dot, path.phi_dot])
@@ -191,7 +221,7 @@ def main() -> None:
         f"{cfg.rotations} frame(s) per request, reference: IPOPT, multiple shooting, "
         + (
             f"{ROOM_GUESSES} cold guesses and the routed ones ({RESCUE_GUESSES} more where none "
-            "reaches)"
+            "reaches), each also solved by growing the obstacles"
             if cfg.room is not None
             else f"{GUESSES} cold guesses"
         )
@@ -247,6 +277,7 @@ def main() -> None:
     _gaps(rows, "table")
     if cfg.room is not None:
         _cold(rows)
+        _growth(rows)
     for label in ("served", "table"):
         agree = sum(r[label]["verdict"] == r["ref"]["feasible"] for r in rows)
         fp = sum(r[label]["verdict"] and not r["ref"]["feasible"] for r in rows)

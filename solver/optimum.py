@@ -9,7 +9,10 @@ distances, which it checks): per stage and obstacle a unit normal n (an angle) w
 segment's end points at least the clearance beyond the obstacle's support in n (a disc:
 n'(p - c) >= r + clearance; a rectangle: n'p >= h + clearance with n'corner <= h at its four
 corners), which two convex sets satisfy exactly when they are that far apart;
-``routed_guesses`` start it round each side of every obstacle, so that it sees every way round.
+``routed_guesses`` start it round each side of every obstacle, so that it sees every way round;
+with ``grown``, each guess is solved with the obstacles shrunk to points first and grown back
+to their size in ``GROWTH`` steps, each from the last one's solution (a continuation: a
+manoeuvre in a tight space found where there is room, then squeezed into it).
 Under ``zoh`` dynamics the stage is eq. 2 integrated by classical Runge-Kutta steps (the
 model's is a closed form and a quadrature).
 Solved as a multiple-shooting program (the states are variables too, the model an equality
@@ -41,6 +44,9 @@ PROGRAM_RK4_STEPS = 32
 REPLAY_RK4_STEPS = 128
 # How far beyond an obstacle's clearance zone a routed guess passes (m).
 ROUTE_MARGIN_M = 0.1
+# The obstacles' scales (their clearance zones' sizes about their centres) in turn of a grown
+# solve (``optimum``'s ``grown``).
+GROWTH = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 @dataclass(frozen=True)
@@ -228,10 +234,12 @@ def optimum(
     seed: int = 0,
     max_iterations: int = 500,
     routed: bool = True,
+    grown: bool = False,
 ) -> Optimum:
     """Best feasible solution of the nonlinear program from ``start`` (module docstring), from
     ``guesses`` cold initial guesses (``initial_guesses``) and, in a room where ``routed``,
-    the ``routed_guesses`` too, each checked by ``replay``."""
+    the ``routed_guesses`` too, each checked by ``replay``; in a room where ``grown``, each
+    solved by growing the obstacles (``GROWTH``)."""
     best: Optimum | None = None
     tries: list[tuple[np.ndarray, np.ndarray | None]] = [
         (u0, None) for u0 in initial_guesses(cfg, start, guesses, seed)
@@ -239,7 +247,7 @@ def optimum(
     if routed:
         tries += routed_guesses(cfg, start)
     for u0, states in tries:
-        found = local_optimum(cfg, start, u0, max_iterations, states)
+        found = local_optimum(cfg, start, u0, max_iterations, states, grown)
         if found.feasible and (best is None or found.cost < best.cost):
             best = replace(found, tries=len(tries))
     if best is None:
@@ -253,20 +261,21 @@ def local_optimum(
     u0: np.ndarray,
     max_iterations: int = 500,
     states: np.ndarray | None = None,
+    grown: bool = False,
 ) -> Optimum:
     """IPOPT's solution of the program from the one initial guess ``u0`` (N, 2) (and the
     states ``states`` (N + 1, 4), else those ``u0`` gives), checked by ``replay``: a local
     optimum, for tests of another solver's local convergence from the same point (a
-    benchmark's reference is ``optimum``, from cold guesses only)."""
+    benchmark's reference is ``optimum``, from cold guesses only). ``grown``: solved at each
+    obstacle scale of ``GROWTH`` in turn, each from the last one's solution."""
     solver, lbx, ubx, lbg, ubg = _multiple_shooting(cfg, max_iterations)
     n = cfg.stages
     if states is None:
         states = _trajectory(cfg, start, u0)
-    found = solver(
-        x0=np.concatenate([u0.ravel(), states[1:].ravel(), _separations(cfg, states)]),
-        p=list(start), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
-    )  # fmt: skip
-    z = np.asarray(found["x"]).ravel()
+    z = np.concatenate([u0.ravel(), states[1:].ravel(), _separations(cfg, states)])
+    for scale in GROWTH if grown and cfg.room is not None else (1.0,):
+        found = solver(x0=z, p=[*start, scale], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        z = np.asarray(found["x"]).ravel()
     u = np.clip(z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2))
     error, over = replay(cfg, start, u)
     cost = float(cfg.dt_s * np.sum(u[:, 0] ** 2 + cfg.phi_dot_weight * u[:, 1] ** 2))
@@ -300,18 +309,21 @@ def _multiple_shooting(
     are the variables (and in a room each stage's separating lines, ``_separations``' order),
     the model (written out here with CasADi) an equality per stage, every bound a variable
     bound, the last position fixed on the goal, each separation an inequality (module
-    docstring). Returns the solver and the bounds of the variables and of the constraints."""
+    docstring); its parameters the start and the obstacles' scale (1: as they are; a disc's
+    radius and a rectangle's half-sides, their clearance too, times it). Returns the solver
+    and the bounds of the variables and of the constraints."""
     import casadi as ca
 
     n = cfg.stages
     dt, w = cfg.dt_s, cfg.phi_dot_weight
     u, s, start = ca.SX.sym("u", n, 2), ca.SX.sym("s", n, 4), ca.SX.sym("start", 4)
+    scale = ca.SX.sym("scale")
     cost: Any = 0
     defects = []
     separations: list[Any] = []
     separating: list[Any] = []
     room = cfg.room
-    clearance = room.clearance_m if room else 0.0
+    clearance = (room.clearance_m if room else 0.0) * scale
     previous = start.T
     for k in range(n):
         td, pd = u[k, 0], u[k, 1]
@@ -330,22 +342,24 @@ def _multiple_shooting(
             if o.shape == "disc":  # n'(p - centre) >= r + clearance at both ends
                 for p in ends:
                     separations.append(
-                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c - clearance
+                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c * scale - clearance
                     )
                 continue
             support = ca.SX.sym(f"support_{k}_{o.name}")
             separating.append(support)
             for p in ends:  # n'p >= h + clearance
                 separations.append(normal[0] * p[0] + normal[1] * p[1] - support - clearance)
-            for x in (a, c):  # n'corner <= h
+            centre = ((a + c) / 2, (b + d) / 2)
+            for x in (a, c):  # n'corner <= h, the corner scaled about the centre
                 for y in (b, d):
-                    separations.append(support - normal[0] * x - normal[1] * y)
+                    corner = [m + (v - m) * scale for v, m in zip((x, y), centre, strict=True)]
+                    separations.append(support - normal[0] * corner[0] - normal[1] * corner[1])
         previous = s[k, :]
     variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1), *separating)
     constraints = ca.vertcat(*defects, *separations)
     solver = ca.nlpsol(
         "reference", "ipopt",
-        {"x": variables, "p": start, "f": cost, "g": constraints},
+        {"x": variables, "p": ca.vertcat(start, scale), "f": cost, "g": constraints},
         {
             "print_time": False, "error_on_fail": False, "ipopt.print_level": 0,
             "ipopt.sb": "yes", "ipopt.tol": 1e-10, "ipopt.max_iter": max_iterations,
