@@ -13,7 +13,7 @@ polished) and the table's path (``refine=False``), both replayed by the referenc
 multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
 relative pair's optimum in the goal's frame, no box, periodic heading; in a room, with the
 guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``,
-where none of those reaches from ``RESCUE_GUESSES`` more cold guesses (another seed), and
+where none of those reaches, from ``RESCUE_GUESSES`` more cold guesses (another seed), and
 from the same cold and routed guesses each solved by growing the obstacles from points
 (``solver.optimum.GROWTH``); and without the routed ones as well, to count the starts a cold
 multi-start alone fails on or solves worse than the served path). Gaps are signed: a

@@ -33,12 +33,13 @@ from solver.polish import (
     broke_promise,
     polish,
     polished,
+    restart_elastic,
 )
 from solver.rollout import Path, alternatives, rollout, simulated
 from solver.sqp import ELASTIC, LAST_RESORT, PLAIN
 from solver.table import Table, open_table
 
-KINDS = ("rule", "alternative", "perturbed", "earlier")
+KINDS = ("rule", "alternative", "perturbed", "elastic", "earlier")
 
 
 def _polishes(
@@ -88,12 +89,12 @@ def main() -> None:
         began = time.perf_counter()
         others = alternatives(table, first, ALTERNATIVES)
         loops_ms = (time.perf_counter() - began) * 1e3
-        elastic = LAST_RESORT if table.problem.obstacles.shape[0] else PLAIN  # as served
+        elastic = restart_elastic(table.problem)
         perturbed = _perturbed(table.problem, _controls(first))
         done += _polishes(table, first, [_controls(p) for p in others], "alternative", elastic)
         done += _polishes(table, first, perturbed, "perturbed", elastic)
         if elastic == PLAIN and all(p["cost"] is None for p in done):
-            done += _polishes(table, first, perturbed, "perturbed", ELASTIC)
+            done += _polishes(table, first, perturbed, "elastic", ELASTIC)
         found = [p for p in done if p["cost"] is not None]
         if found:
             best = min(found, key=lambda p: p["cost"])

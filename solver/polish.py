@@ -109,7 +109,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     if broke_promise(v, estimate, None if best is None else best.cost):
         others = _distinct([_controls(path) for path in alternatives(table, first, ALTERNATIVES)])
         perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
-        elastic = LAST_RESORT if table.problem.obstacles.shape[0] else PLAIN
+        elastic = restart_elastic(table.problem)
         again, _, _ = _best(table, first, _distinct(others, seeds) + perturbed, elastic)
         if again is None and best is None and elastic == PLAIN:
             again, _, _ = _best(table, first, perturbed, ELASTIC)
@@ -124,6 +124,12 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     if first.good and best.cost > first.cost:
         return replace(kept, refine_note="the polished plan costs more than the table's")
     return best
+
+
+def restart_elastic(p: Problem) -> int:
+    """How a restart's polishes use the elastic SQP (``polished``): as the last resort in a
+    room, not at all without obstacles."""
+    return LAST_RESORT if p.obstacles.shape[0] else PLAIN
 
 
 def broke_promise(v: float, estimate: float, cost: float | None) -> bool:

@@ -8,11 +8,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import solver.polish
 from solver.build import build_table
 from solver.model import Problem, step
 from solver.optimum import local_optimum, optimum, replay
 from solver.policy import reoptimised
-from solver.polish import SUSPECT, Polished, _controls, polish
+from solver.polish import PERTURBED, SUSPECT, Polished, _controls, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.shooting import bounds, derivatives, evaluate
@@ -184,6 +185,37 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
         result = polish(p, start, plan_controls, mode)
         assert result.status == elastic.status == STATUS[LEAST_VIOLATION]
         np.testing.assert_array_equal(result.controls, elastic.controls)
+    reachable = (0.3, 0.2, 0.5, 0.1)  # where the plain SQP converges, the last resort is unused
+    reachable_controls = _controls(rollout(small_exact_table, reachable, improve=False))
+    plain = polish(p, reachable, reachable_controls, PLAIN)
+    last_resort = polish(p, reachable, reachable_controls, LAST_RESORT)
+    assert plain.converged and last_resort.iterations == plain.iterations
+    np.testing.assert_array_equal(last_resort.controls, plain.controls)
+
+
+@pytest.mark.parametrize("start", [(0.81, 0.66, 0.35, -0.32), (0.87, 0.74, -0.94, -0.43)])
+def test_a_restart_polishes_without_the_elastic_sqp(
+    small_exact_table: Table, start: State, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``polished`` on a table without obstacles: the table's plan polished with the elastic
+    SQP as its last resort, the restart's seeds and the earlier manoeuvres without it, and the
+    elastic SQP alone from the perturbed seeds only where nothing else gave a plan."""
+    batches: list[tuple[int, int, bool]] = []
+    best = solver.polish._best
+
+    def recorded(table, first, seeds, elastic):  # type: ignore[no-untyped-def]
+        found = best(table, first, seeds, elastic)
+        batches.append((elastic, len(seeds), found[0] is not None))
+        return found
+
+    monkeypatch.setattr(solver.polish, "_best", recorded)
+    plan(small_exact_table, start)
+    assert batches[0][0] == LAST_RESORT and len(batches) >= 2  # these starts restart
+    assert batches[1][0] == PLAIN
+    fallback = not batches[0][2] and not batches[1][2]
+    if fallback:
+        assert batches[2][:2] == (ELASTIC, PERTURBED)
+    assert all(mode == PLAIN for mode, _, _ in batches[2 + fallback :])
 
 
 def test_refined_control_is_the_first_of_the_polished_plan(small_exact_table: Table) -> None:

@@ -12,11 +12,12 @@ import httpx
 import numpy as np
 import pytest
 
+import solver.optimum
 from solver.build import build_table
 from solver.config import Config, parse_config
 from solver.errors import ConfigError, InputError
 from solver.model import Problem, clearance_violation, problem_of, step
-from solver.optimum import _trajectory, optimum
+from solver.optimum import _trajectory, initial_guesses, local_optimum, optimum
 from solver.reference import _point_to_segments, reference_clearance
 from solver.rollout import Path as Plan
 from solver.rollout import rollout, simulated
@@ -333,16 +334,26 @@ def test_the_room_figure_draws_a_dozen_starts(room_table: Table, tmp_path: Path)
     assert any("reached in bounds True" in line for line in starts)
 
 
-def test_the_references_grown_solve_keeps_every_segment_clear(room_table: Table) -> None:
+def test_the_references_grown_solve_keeps_every_segment_clear(
+    room_table: Table, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The accuracy reference's continuation (``solver.optimum``, ``grown``: the obstacles
     grown from points to their size, each solve from the last one's solution) ends on plans
     that reach the goal with every segment clear of the obstacles by dense sampling, from
-    starts with the pillar or the cabinet in the way."""
+    starts with the pillar or the cabinet in the way; stopped at points (scale 0), its plan
+    from the straight line reaches the goal through a clearance zone."""
     cfg = room_table.cfg
     for start in [(0.3, 0.8, -2.0, 0.0), (0.6, 0.8, -2.5, 0.0)]:  # the pillar, the cabinet
         best = optimum(cfg, start, guesses=4, grown=True)
         assert best.feasible
         states = _trajectory(cfg, start, best.controls)
-        plan = SimpleNamespace(x=states[:, 0], y=states[:, 1])
-        assert _segments_clear(room_table, plan)
+        assert _segments_clear(room_table, SimpleNamespace(x=states[:, 0], y=states[:, 1]))
         assert np.hypot(*(states[-1, :2] - np.array(cfg.goal))) < 1e-6
+    monkeypatch.setattr(solver.optimum, "GROWTH", (0.0,))
+    start = (0.3, 0.8, -2.0, 0.0)
+    straight = initial_guesses(cfg, start, 4, 0)[3]
+    shrunk = local_optimum(cfg, start, straight, grown=True)
+    states = _trajectory(cfg, start, shrunk.controls)
+    assert np.hypot(*(states[-1, :2] - np.array(cfg.goal))) < 1e-6
+    assert not _segments_clear(room_table, SimpleNamespace(x=states[:, 0], y=states[:, 1]))
+    assert not shrunk.feasible  # the reference's replay refuses it too
