@@ -31,6 +31,7 @@ from solver.polish import (
     _earlier,
     _perturbed,
     broke_promise,
+    grown_polish,
     polish,
     polished,
     restart_elastic,
@@ -39,20 +40,28 @@ from solver.rollout import Path, alternatives, rollout, simulated
 from solver.sqp import ELASTIC, LAST_RESORT, PLAIN
 from solver.table import Table, open_table
 
-KINDS = ("rule", "alternative", "perturbed", "elastic", "earlier")
+KINDS = ("rule", "alternative", "perturbed", "elastic", "grown", "earlier")
 
 
 def _polishes(
-    table: Table, first: Path, seeds: list[np.ndarray], kind: str, elastic: int = LAST_RESORT
+    table: Table,
+    first: Path,
+    seeds: list[np.ndarray],
+    kind: str,
+    elastic: int = LAST_RESORT,
+    grown: bool = False,
 ) -> list[dict[str, Any]]:
-    """Each seed polished (``elastic`` as ``solver.polish.polish`` takes it) and re-checked as
-    the service does: kind, time, cost (None unless it converges and reaches in bounds),
-    controls."""
+    """Each seed polished (``elastic`` as ``solver.polish.polish`` takes it; ``grown``: by
+    ``solver.polish.grown_polish``) and re-checked as the service does: kind, time, cost (None
+    unless it converges and reaches in bounds), controls."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     out = []
     for seed in seeds:
         began = time.perf_counter()
-        result = polish(table.problem, start, seed, elastic)
+        if grown:
+            result = grown_polish(table.problem, start, seed)
+        else:
+            result = polish(table.problem, start, seed, elastic)
         ms = (time.perf_counter() - began) * 1e3
         cost = None
         if result.converged:
@@ -95,6 +104,9 @@ def main() -> None:
         done += _polishes(table, first, perturbed, "perturbed", elastic)
         if elastic == PLAIN and all(p["cost"] is None for p in done):
             done += _polishes(table, first, perturbed, "elastic", ELASTIC)
+        if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
+            seeds = [_controls(first), *(_controls(p) for p in others), *perturbed]
+            done += _polishes(table, first, seeds, "grown", grown=True)
         found = [p for p in done if p["cost"] is not None]
         if found:
             best = min(found, key=lambda p: p["cost"])

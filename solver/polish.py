@@ -36,6 +36,7 @@ from solver.cores import each
 from solver.model import Problem
 from solver.policy import reoptimised
 from solver.rollout import Path, State, alternatives, simulated
+from solver.room import DISC
 from solver.shooting import bounds
 from solver.sqp import CONVERGED, ELASTIC, LAST_RESORT, PLAIN, STATUS, solve
 from solver.table import Table
@@ -49,6 +50,9 @@ ALTERNATIVES = 16
 PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
 PERTURBATION_SEED = 20261216
+# A room's restart also polishes each seed with the obstacles grown from points: these scales
+# first (``grown_polish``).
+GROWTH = (0.0, 0.25, 0.5, 0.75)
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,30 @@ class Polished:
     kkt_residual: float
     max_violation: float
     status: str
+
+
+def grown_polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
+    """``polish`` with a room's obstacles (and their clearance) first shrunk about their
+    centres to each scale of ``GROWTH`` in turn, each polish from the last one's controls,
+    then as they are: a continuation that finds a manoeuvre where there is room and squeezes
+    it into the room as it is."""
+    for scale in GROWTH:
+        controls = polish(_shrunk(p, scale), start, controls).controls
+    return polish(p, start, controls)
+
+
+def _shrunk(p: Problem, scale: float) -> Problem:
+    """``p`` with each obstacle's clearance zone scaled about its centre by ``scale``."""
+    rows = p.obstacles.copy()
+    for row in rows:
+        if row[0] == DISC:
+            row[3] *= scale
+            continue
+        for lo, hi in ((1, 3), (2, 4)):
+            centre = (row[lo] + row[hi]) / 2
+            row[lo] = centre + (row[lo] - centre) * scale
+            row[hi] = centre + (row[hi] - centre) * scale
+    return p._replace(obstacles=rows, clearance_m=p.clearance_m * scale)
 
 
 def polish(p: Problem, start: State, controls: np.ndarray, elastic: int = LAST_RESORT) -> Polished:
@@ -96,7 +124,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     where none of them gives a plan either, the elastic SQP alone from the perturbed seeds (a
     feasibility search): on the 55 restarts of 500 default starts that kept every plan and
     gain at ~20 % less time. In a room (its clearance rows' linearisations often inconsistent)
-    that lost gains: there every polish keeps the elastic SQP as its last resort."""
+    that lost gains: there every polish keeps the elastic SQP as its last resort, and the
+    same seeds are polished again with the obstacles grown from points (``grown_polish``),
+    which finds ways through gaps the seeds' own polishes squeeze shut (200 room starts:
+    gap p90 against the reference 3.3 -> 1.8 %, max 39.6 -> 26.2 %)."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)
@@ -115,6 +146,11 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             again, _, _ = _best(table, first, perturbed, ELASTIC)
         if again is not None and (best is None or again.cost < best.cost):
             best = again
+        if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
+            restarted = seeds + _distinct(others, seeds) + perturbed
+            grown, _, _ = _best(table, first, restarted, LAST_RESORT, grown=True)
+            if grown is not None and (best is None or grown.cost < best.cost):
+                best = grown
         if best is not None:
             earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), elastic)
             if earlier is not None and earlier.cost < best.cost:
@@ -178,14 +214,17 @@ def _earlier(controls: np.ndarray) -> list[np.ndarray]:
 
 
 def _best(
-    table: Table, first: Path, seeds: list[np.ndarray], elastic: int
+    table: Table, first: Path, seeds: list[np.ndarray], elastic: int, grown: bool = False
 ) -> tuple[Path | None, dict[str, Any] | None, str]:
     """The cheapest polish (``polish``, ``elastic`` as there) from ``seeds`` (controls from
     ``first``'s start) that converges and passes the exact re-check, as a refined path; the
     first seed's optimality; the reason the last one failed, for an answer with none."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
-    polishes = each(lambda seed: polish(table.problem, start, seed, elastic), seeds)
+    if grown:
+        polishes = each(lambda seed: grown_polish(table.problem, start, seed), seeds)
+    else:
+        polishes = each(lambda seed: polish(table.problem, start, seed, elastic), seeds)
     for i, result in enumerate(polishes):
         report = {
             "converged": result.converged,
