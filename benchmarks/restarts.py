@@ -105,7 +105,7 @@ def main() -> None:
         if elastic == PLAIN and all(p["cost"] is None for p in done):
             done += _polishes(table, first, perturbed, "elastic", ELASTIC)
         if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
-            seeds = [_controls(first), *(_controls(p) for p in others), *perturbed]
+            seeds = [_controls(first), *(_controls(p) for p in others)]
             done += _polishes(table, first, seeds, "grown", grown=True)
         found = [p for p in done if p["cost"] is not None]
         if found:

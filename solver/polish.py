@@ -125,9 +125,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     feasibility search): on the 55 restarts of 500 default starts that kept every plan and
     gain at ~20 % less time. In a room (its clearance rows' linearisations often inconsistent)
     that lost gains: there every polish keeps the elastic SQP as its last resort, and the
-    same seeds are polished again with the obstacles grown from points (``grown_polish``),
-    which finds ways through gaps the seeds' own polishes squeeze shut (200 room starts:
-    gap p90 against the reference 3.3 -> 1.8 %, max 39.6 -> 26.2 %)."""
+    candidates' and the alternatives' seeds are polished again with the obstacles grown from
+    points (``grown_polish``), which finds ways through gaps the seeds' own polishes squeeze
+    shut (200 room starts: gap p90 against the reference 3.3 -> 2.0 %, max 39.6 -> 26.2 %;
+    the perturbed seeds too: 1.8 %, at 1.6x the restart's time)."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)
@@ -147,7 +148,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
         if again is not None and (best is None or again.cost < best.cost):
             best = again
         if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
-            restarted = seeds + _distinct(others, seeds) + perturbed
+            restarted = seeds + _distinct(others, seeds)
             grown, _, _ = _best(table, first, restarted, LAST_RESORT, grown=True)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
