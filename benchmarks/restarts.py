@@ -18,15 +18,19 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
 from accuracy import _random_case  # type: ignore[import-not-found]
 
+from solver.model import Problem
 from solver.policy import reoptimised
 from solver.polish import (
     ALTERNATIVES,
     SUSPECT,
+    Polished,
     _controls,
     _earlier,
     _perturbed,
@@ -36,7 +40,7 @@ from solver.polish import (
     polished,
     restart_elastic,
 )
-from solver.rollout import Path, alternatives, rollout, simulated
+from solver.rollout import Path, State, alternatives, rollout, simulated
 from solver.sqp import ELASTIC, LAST_RESORT, PLAIN
 from solver.table import Table, open_table
 
@@ -48,20 +52,16 @@ def _polishes(
     first: Path,
     seeds: list[np.ndarray],
     kind: str,
-    elastic: int = LAST_RESORT,
-    grown: bool = False,
+    polish_one: Callable[[Problem, State, np.ndarray], Polished] = polish,
 ) -> list[dict[str, Any]]:
-    """Each seed polished (``elastic`` as ``solver.polish.polish`` takes it; ``grown``: by
-    ``solver.polish.grown_polish``) and re-checked as the service does: kind, time, cost (None
-    unless it converges and reaches in bounds), controls."""
+    """Each seed polished by ``polish_one`` (``solver.polish.polish`` or ``grown_polish``) and
+    re-checked as the service does: kind, time, cost (None unless it converges and reaches in
+    bounds), controls."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     out = []
     for seed in seeds:
         began = time.perf_counter()
-        if grown:
-            result = grown_polish(table.problem, start, seed)
-        else:
-            result = polish(table.problem, start, seed, elastic)
+        result = polish_one(table.problem, start, seed)
         ms = (time.perf_counter() - began) * 1e3
         cost = None
         if result.converged:
@@ -99,18 +99,19 @@ def main() -> None:
         others = alternatives(table, first, ALTERNATIVES)
         loops_ms = (time.perf_counter() - began) * 1e3
         elastic = restart_elastic(table.problem)
+        restart = partial(polish, elastic=elastic)
         perturbed = _perturbed(table.problem, _controls(first))
-        done += _polishes(table, first, [_controls(p) for p in others], "alternative", elastic)
-        done += _polishes(table, first, perturbed, "perturbed", elastic)
+        done += _polishes(table, first, [_controls(p) for p in others], "alternative", restart)
+        done += _polishes(table, first, perturbed, "perturbed", restart)
         if elastic == PLAIN and all(p["cost"] is None for p in done):
-            done += _polishes(table, first, perturbed, "elastic", ELASTIC)
-        if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
+            done += _polishes(table, first, perturbed, "elastic", partial(polish, elastic=ELASTIC))
+        if elastic == LAST_RESORT:  # a room: the rule's and the alternatives' seeds, grown
             seeds = [_controls(first), *(_controls(p) for p in others)]
-            done += _polishes(table, first, seeds, "grown", grown=True)
+            done += _polishes(table, first, seeds, "grown", grown_polish)
         found = [p for p in done if p["cost"] is not None]
         if found:
             best = min(found, key=lambda p: p["cost"])
-            done += _polishes(table, first, _earlier(best["controls"]), "earlier", elastic)
+            done += _polishes(table, first, _earlier(best["controls"]), "earlier", restart)
         began = time.perf_counter()
         polished(table, [first])  # as served: the closed loops and polishes on every core
         served_ms = (time.perf_counter() - began) * 1e3

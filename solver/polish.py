@@ -26,8 +26,9 @@ bounds); a polish that does not converge or fails that check leaves the table's 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -135,25 +136,26 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     _, _, estimate, v = reoptimised(table, stage, start)
     seeds = _distinct([_controls(path) for path in candidates])
-    best, optimality, note = _best(table, first, seeds, LAST_RESORT)
+    best, optimality, note = _best(table, first, seeds, polish)
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
     if broke_promise(v, estimate, None if best is None else best.cost):
         others = _distinct([_controls(path) for path in alternatives(table, first, ALTERNATIVES)])
+        others = _distinct(others, seeds)
         perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
         elastic = restart_elastic(table.problem)
-        again, _, _ = _best(table, first, _distinct(others, seeds) + perturbed, elastic)
+        restart = partial(polish, elastic=elastic)
+        again, _, _ = _best(table, first, others + perturbed, restart)
         if again is None and best is None and elastic == PLAIN:
-            again, _, _ = _best(table, first, perturbed, ELASTIC)
+            again, _, _ = _best(table, first, perturbed, partial(polish, elastic=ELASTIC))
         if again is not None and (best is None or again.cost < best.cost):
             best = again
-        if table.problem.obstacles.shape[0]:  # a room: the same seeds, the obstacles grown
-            restarted = seeds + _distinct(others, seeds)
-            grown, _, _ = _best(table, first, restarted, LAST_RESORT, grown=True)
+        if elastic == LAST_RESORT:  # a room: the rule's and the alternatives' seeds, grown
+            grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
         if best is not None:
-            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), elastic)
+            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), restart)
             if earlier is not None and earlier.cost < best.cost:
                 best = earlier
     if best is None:
@@ -215,17 +217,18 @@ def _earlier(controls: np.ndarray) -> list[np.ndarray]:
 
 
 def _best(
-    table: Table, first: Path, seeds: list[np.ndarray], elastic: int, grown: bool = False
+    table: Table,
+    first: Path,
+    seeds: list[np.ndarray],
+    polish_one: Callable[[Problem, State, np.ndarray], Polished],
 ) -> tuple[Path | None, dict[str, Any] | None, str]:
-    """The cheapest polish (``polish``, ``elastic`` as there) from ``seeds`` (controls from
-    ``first``'s start) that converges and passes the exact re-check, as a refined path; the
-    first seed's optimality; the reason the last one failed, for an answer with none."""
+    """The cheapest polish by ``polish_one`` (``polish`` or ``grown_polish``) from ``seeds``
+    (controls from ``first``'s start) that converges and passes the exact re-check, as a
+    refined path; the first seed's optimality; the reason the last one failed, for an answer
+    with none."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
-    if grown:
-        polishes = each(lambda seed: grown_polish(table.problem, start, seed), seeds)
-    else:
-        polishes = each(lambda seed: polish(table.problem, start, seed, elastic), seeds)
+    polishes = each(lambda seed: polish_one(table.problem, start, seed), seeds)
     for i, result in enumerate(polishes):
         report = {
             "converged": result.converged,

@@ -203,8 +203,10 @@ def test_a_restart_polishes_without_the_elastic_sqp(
     batches: list[tuple[int, int, bool]] = []
     best = solver.polish._best
 
-    def recorded(table, first, seeds, elastic):  # type: ignore[no-untyped-def]
-        found = best(table, first, seeds, elastic)
+    def recorded(table, first, seeds, polish_one):  # type: ignore[no-untyped-def]
+        found = best(table, first, seeds, polish_one)
+        assert polish_one is polish or polish_one.func is polish  # never grown: no obstacles
+        elastic = polish_one.keywords["elastic"] if polish_one is not polish else LAST_RESORT
         batches.append((elastic, len(seeds), found[0] is not None))
         return found
 
