@@ -37,7 +37,7 @@ from solver.scoring import (
     evaluate,
     pair_scores,
     per_axis,
-    scores,
+    searched,
 )
 from solver.table import Table
 
@@ -133,8 +133,9 @@ def reoptimise(t, k, x, y, psi, phi):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
     Searches the table's control grid by the local search ``descend``, seeded with the
-    controls stored around the state, and over the whole grid (``scores``; the first in
-    grid order among equals) where that finds nothing feasible or the lookup is ``nearest``.
+    controls stored around the state, and over the whole grid (``solver.scoring.searched``;
+    the first in grid order among equals) where that finds nothing feasible or the lookup is
+    ``nearest``.
     Then, with ``t.refine > 1``, a finer set: a patch around the winner spanning one grid step
     either way at ``1/refine`` of the grid step, and the controls that put the next state
     exactly on a bound (``solver.candidates``). V is the least V among the controls tried:
@@ -155,12 +156,9 @@ def reoptimise(t, k, x, y, psi, phi):
         best_td = least_td = td_values[a]
         best_pd = least_pd = pd_values[b]
     else:
-        v_of, total_of = scores(t, k, x, y, psi, phi)
-        n_pd = pd_values.size
-        best, least = np.argmin(total_of), np.argmin(v_of)
-        best_td, best_pd = td_values[best // n_pd], pd_values[best % n_pd]
-        least_td, least_pd = td_values[least // n_pd], pd_values[least % n_pd]
-        best_cost, best_v = total_of.flat[best], v_of.flat[least]
+        best_a, best_b, best_cost, least_a, least_b, best_v = searched(t, k, x, y, psi, phi)
+        best_td, best_pd = td_values[best_a], pd_values[best_b]
+        least_td, least_pd = td_values[least_a], pd_values[least_b]
     if t.refine > 1:
         td0, pd0 = (best_td, best_pd) if best_v <= 0.0 else (least_td, least_pd)
         patch_td, patch_pd = patch(td0, pd0, td_values, pd_values, t.refine)

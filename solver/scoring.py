@@ -107,16 +107,32 @@ def axis_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_term
     """(V, total cost) of control (a, b) from ``axis_terms``, the successor interpolated in
     the next stage's arrays ``v_next``, ``cost_next``; the total is inf where V > 0. (It
     takes the view's parts, not the view: per control, in the search's innermost loop.)"""
-    ip0, ip1, wp, v_td, dx_td, dy_td, l_td = td_terms
-    iq, wq, v_pd, dx_pd, dy_pd, l_pd = pd_terms
+    x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
+    return _scored(a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms)
+
+
+@numba.njit(cache=True, inline="always")
+def _moved(a, b, x, y, p, td_terms, pd_terms):
+    """Control (a, b)'s next position from ``axis_terms`` and the violation of everything but
+    the next stage's level set (a lower bound of its V)."""
+    v_td, dx_td, dy_td = td_terms[3], td_terms[4], td_terms[5]
+    v_pd, dx_pd, dy_pd = pd_terms[2], pd_terms[3], pd_terms[4]
     x1 = x + (dx_td[a] + dx_pd[b])
     y1 = y + (dy_td[a] + dy_pd[b])
+    return x1, y1, max(v_td[a], v_pd[b], moved_violation(x, y, x1, y1, p))
+
+
+@numba.njit(cache=True, inline="always")
+def _scored(a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms):
+    """``axis_control``'s score from ``_moved``'s next position and violation."""
+    ip0, ip1, wp, l_td = td_terms[0], td_terms[1], td_terms[2], td_terms[6]
+    iq, wq, l_pd = pd_terms[0], pd_terms[1], pd_terms[5]
     ix, wx = locate(x1, g.x0, g.hx, g.nx, nearest)
     iy, wy = locate(y1, g.y0, g.hy, g.ny, nearest)
     v_tail, cost_tail = interpolate(
         v_next, cost_next, ip0[a], ip1[a], wp[a], iq[b], wq[b], ix, wx, iy, wy
     )
-    v = max(v_td[a], v_pd[b], moved_violation(x, y, x1, y1, p), v_tail)
+    v = max(bound, v_tail)
     return v, (l_td[a] + l_pd[b] + cost_tail if v <= 0.0 else math.inf)
 
 
@@ -166,3 +182,40 @@ def scores(t, k, x, y, psi, phi):
                 a, b, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
             )
     return v_of, total_of
+
+
+@numba.njit(cache=True, nogil=True)
+def searched(t, k, x, y, psi, phi):
+    """The whole control grid's cheapest feasible control and its least-violating one, as
+    ``np.argmin`` picks them from ``scores`` (the first in grid order among equals; the first
+    control, at an infinite total, where none is feasible): (a, b, total, a, b, V). Where the
+    successor is interpolated, a control whose violation without the next stage's level set
+    (``_moved``: a lower bound of its V) is positive and no less than the least V so far can
+    be neither, and its successor is not interpolated (about half the grid where no control
+    is feasible)."""
+    n_td, n_pd = t.td_values.size, t.pd_values.size
+    if not per_axis(t, k):
+        v_of, total_of = scores(t, k, x, y, psi, phi)
+        best, least = np.argmin(total_of), np.argmin(v_of)
+        return (
+            best // n_pd, best % n_pd, total_of.flat[best],
+            least // n_pd, least % n_pd, v_of.flat[least],
+        )  # fmt: skip
+    g, p, nearest = t.grid, t.problem, t.nearest
+    v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, t.td_values, t.pd_values)
+    best, best_a, best_b = math.inf, 0, 0
+    least, least_a, least_b = math.inf, 0, 0
+    for a in range(n_td):
+        for b in range(n_pd):
+            x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
+            if bound > 0.0 and bound >= least:
+                continue
+            v, total = _scored(
+                a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms
+            )
+            if v < least:
+                least, least_a, least_b = v, a, b
+            if total < best:
+                best, best_a, best_b = total, a, b
+    return best_a, best_b, best, least_a, least_b, least

@@ -16,7 +16,7 @@ from solver.optimum import optimum
 from solver.policy import control_at, reoptimise
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
-from solver.scoring import scores
+from solver.scoring import scores, searched
 from solver.table import StageArrays, Table
 from tests.conftest import RESCUED_START, small_config
 
@@ -271,6 +271,32 @@ def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str, sol
         found += 1
         minimal += cost == total.min()
     assert found >= 80 and minimal >= 0.95 * found, (found, minimal)
+
+
+@pytest.mark.parametrize("mode", ["exact", "paper"])
+def test_the_pruned_grid_search_picks_what_the_whole_grids_scores_pick(mode: str) -> None:
+    """``scoring.searched`` (the search where no local one finds a feasible control) gives the
+    controls ``np.argmin`` picks from ``scores``, at feasible and infeasible states, at every
+    stage: its pruning skips no control that could be either."""
+    cfg = small_config(mode=mode, stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5)
+    arrays = StageArrays.allocate(cfg)
+    solve(cfg, arrays)
+    view = Table(cfg, arrays).view
+    rng = np.random.default_rng(5)
+    infeasible = 0
+    for _ in range(300):
+        k = int(rng.integers(0, cfg.stages))
+        state = (rng.uniform(-0.1, 1.1), rng.uniform(-0.1, 1.1), rng.uniform(-1.6, 1.6), 0.0)
+        v_of, total_of = scores(view, k, *state)
+        n_pd = v_of.shape[1]
+        best, least = int(np.argmin(total_of)), int(np.argmin(v_of))
+        expected = (
+            best // n_pd, best % n_pd, total_of.flat[best],
+            least // n_pd, least % n_pd, v_of.flat[least],
+        )  # fmt: skip
+        assert searched(view, k, *state) == expected
+        infeasible += v_of.min() > 0
+    assert 30 <= infeasible <= 270, infeasible
 
 
 def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
