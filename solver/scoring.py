@@ -196,10 +196,10 @@ def searched(t, k, x, y, psi, phi):
     n_td, n_pd = t.td_values.size, t.pd_values.size
     if not per_axis(t, k):
         v_of, total_of = scores(t, k, x, y, psi, phi)
-        best, least = np.argmin(total_of), np.argmin(v_of)
+        cheapest, least_violating = np.argmin(total_of), np.argmin(v_of)
         return (
-            best // n_pd, best % n_pd, total_of.flat[best],
-            least // n_pd, least % n_pd, v_of.flat[least],
+            cheapest // n_pd, cheapest % n_pd, total_of.flat[cheapest],
+            least_violating // n_pd, least_violating % n_pd, v_of.flat[least_violating],
         )  # fmt: skip
     g, p, nearest = t.grid, t.problem, t.nearest
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
