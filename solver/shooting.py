@@ -16,13 +16,16 @@ heading is periodic; in a room, after the terminal rows, per stage k and obstacl
 g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
 Jacobian alone):
 
-- first derivatives of a stage by complex steps, ``Im step(w + i*h*e_j) / h``: exact to
-  rounding, because ``step`` is analytic and has no branch on its values; the Jacobian by
-  forward sensitivities ``S_{k+1} = A_k S_k + B_k``;
+- first derivatives of a stage by hand under Euler (eq. 10-11, ``_euler_jacobian``) and by
+  complex steps under the zero-order hold, ``Im step(w + i*h*e_j) / h``: exact to rounding,
+  because ``step`` is analytic and has no branch on its values; the Jacobian by forward
+  sensitivities ``S_{k+1} = A_k S_k + B_k``;
 - the Hessian by the second-order adjoint: ``sum_k W_k' (d^2/dw^2 mu_{k+1}'step)(w_k) W_k``
   with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
   ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
-  each stage's 4 x 4 block by forward differences of complex steps (~1e-8 relative); a
+  each stage's 4 x 4 block by hand under Euler (``_euler_hessian``; with the Jacobian by
+  hand, 20.4 -> 17.2 us a call on the default table) and by forward differences of complex
+  steps under the zero-order hold (~1e-8 relative); a
   room's gap rows add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P
   the sensitivity of the segment's end points, d^2 gap by forward differences of its
   gradient.
@@ -106,7 +109,10 @@ def _imaginary(x, y, w0, w1, w2, w3, j, p):
 
 @numba.njit(cache=True, nogil=True)
 def _stage_jacobian(x, y, w, p):
-    """d step / d(psi, phi, theta_dot, phi_dot) at (x, y, w): 4 x 4."""
+    """d step / d(psi, phi, theta_dot, phi_dot) at (x, y, w): 4 x 4 (``_euler_jacobian`` under
+    Euler, complex steps under the zero-order hold)."""
+    if not p.zoh:
+        return _euler_jacobian(w, p)
     jac = np.empty((4, 4))
     for j in range(4):
         jac[:, j] = _imaginary(x, y, w[0], w[1], w[2], w[3], j, p)
@@ -117,7 +123,9 @@ def _stage_jacobian(x, y, w, p):
 def _stage_hessian(x, y, w, mu, jac, p):
     """d^2 (mu'step) / d(psi, phi, theta_dot, phi_dot)^2 at (x, y, w), 4 x 4: column j by a
     forward difference along w_j of the complex-step gradient (rows i <= j; ``jac`` is the
-    stage's Jacobian at w)."""
+    stage's Jacobian at w; ``_euler_hessian`` under Euler)."""
+    if not p.zoh:
+        return _euler_hessian(w, mu, p)
     hess = np.empty((4, 4))
     for j in range(4):
         delta = SECOND_STEP * max(1.0, abs(w[j]))
@@ -136,6 +144,52 @@ def _stage_hessian(x, y, w, mu, jac, p):
             for c in range(4):
                 value += mu[c] * (moved[c] - jac[c, i])
             hess[i, j] = hess[j, i] = value / delta
+    return hess
+
+
+@numba.njit(cache=True, nogil=True)
+def _euler_jacobian(w, p):
+    """d step / d(psi, phi, theta_dot, phi_dot) of an Euler stage (eq. 10-11), by hand:
+    x' = x + R(-td cos(phi) sin(psi) + pd cos(psi)), y' = y + R(td cos(phi) cos(psi)
+    + pd sin(psi)), psi' = psi - dt td sin(phi), phi' = phi + dt pd, R = rho dt."""
+    psi, phi, td, pd = w[0], w[1], w[2], w[3]
+    r, dt = p.radius_m * p.dt_s, p.dt_s
+    s_psi, c_psi, s_phi, c_phi = np.sin(psi), np.cos(psi), np.sin(phi), np.cos(phi)
+    jac = np.zeros((4, 4))
+    jac[0, 0] = -r * (td * c_phi * c_psi + pd * s_psi)
+    jac[0, 1] = r * td * s_phi * s_psi
+    jac[0, 2] = -r * c_phi * s_psi
+    jac[0, 3] = r * c_psi
+    jac[1, 0] = r * (pd * c_psi - td * c_phi * s_psi)
+    jac[1, 1] = -r * td * s_phi * c_psi
+    jac[1, 2] = r * c_phi * c_psi
+    jac[1, 3] = r * s_psi
+    jac[2, 0] = 1.0
+    jac[2, 1] = -dt * td * c_phi
+    jac[2, 2] = -dt * s_phi
+    jac[3, 1] = 1.0
+    jac[3, 3] = dt
+    return jac
+
+
+@numba.njit(cache=True, nogil=True)
+def _euler_hessian(w, mu, p):
+    """d^2 (mu'step) / d(psi, phi, theta_dot, phi_dot)^2 of an Euler stage (``_euler_jacobian``'s
+    step), by hand: phi' is linear, and x', y', psi' are linear in each control."""
+    psi, phi, td, pd = w[0], w[1], w[2], w[3]
+    r, dt = p.radius_m * p.dt_s, p.dt_s
+    s_psi, c_psi, s_phi, c_phi = np.sin(psi), np.cos(psi), np.sin(phi), np.cos(phi)
+    mx, my, mp = r * mu[0], r * mu[1], dt * mu[2]
+    hess = np.zeros((4, 4))
+    hess[0, 0] = mx * (td * c_phi * s_psi - pd * c_psi) - my * (td * c_phi * c_psi + pd * s_psi)
+    hess[0, 1] = td * s_phi * (mx * c_psi + my * s_psi)
+    hess[0, 2] = -c_phi * (mx * c_psi + my * s_psi)
+    hess[0, 3] = my * c_psi - mx * s_psi
+    hess[1, 1] = td * c_phi * (mx * s_psi - my * c_psi) + mp * td * s_phi
+    hess[1, 2] = s_phi * (mx * s_psi - my * c_psi) - mp * c_phi
+    for i in range(4):
+        for j in range(i):
+            hess[i, j] = hess[j, i]
     return hess
 
 
@@ -282,10 +336,11 @@ def derivatives(z, start, lam_g, p):
         s = states[k]
         w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
         block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)
-        sensitivity = np.zeros((4, 2 * n))  # d w_k / d z
-        sensitivity[0] = sens[k, 2]
-        sensitivity[1] = sens[k, 3]
+        columns = 2 * k + 2  # w_k depends on the controls up to stage k's only
+        sensitivity = np.zeros((4, columns))  # d w_k / d z
+        sensitivity[0] = sens[k, 2, :columns]
+        sensitivity[1] = sens[k, 3, :columns]
         sensitivity[2, 2 * k] = 1.0
         sensitivity[3, 2 * k + 1] = 1.0
-        hessian += matmul(sensitivity.T, matmul(block, sensitivity))
+        hessian[:columns, :columns] += matmul(sensitivity.T, matmul(block, sensitivity))
     return cost, gradient, g, jac, hessian

@@ -64,7 +64,8 @@ def _lagrangian_gradient(
 @pytest.mark.parametrize("dynamics", ["euler", "zoh"])
 def test_derivatives_agree_with_finite_differences(small_exact_table: Table, dynamics: str) -> None:
     """The program's cost and constraints are the numeric model's; their gradient and Jacobian
-    (complex steps) agree with central differences of it, and the Lagrangian's Hessian with
+    (by hand under Euler, complex steps under the zero-order hold) agree with central
+    differences of it, and the Lagrangian's Hessian with
     central differences of its gradient (itself by central differences of the model)."""
     cfg = small_exact_table.cfg
     p = small_exact_table.problem._replace(zoh=dynamics == "zoh")
