@@ -244,6 +244,43 @@ def moved_violation(x, y, x1, y1, p):
     return max(position_violation(x1, y1, p), clearance_violation(x, y, x1, y1, p))
 
 
+@numba.njit(cache=True, nogil=True)
+def replay(start, controls, p):
+    """The states (n + 1, 4) from ``start`` under ``controls`` (n, 2) by ``step``: one call
+    for a whole plan (a call per stage from Python costs more than the stage)."""
+    states = np.empty((controls.shape[0] + 1, 4))
+    states[0] = start[0], start[1], start[2], start[3]
+    for k in range(controls.shape[0]):
+        s = states[k]
+        states[k + 1] = step(s[0], s[1], s[2], s[3], controls[k, 0], controls[k, 1], p)
+    return states
+
+
+@numba.njit(cache=True, nogil=True)
+def admissible(states, controls, p):
+    """Whether every state (rows of ``states``) and control (rows of ``controls``) is in
+    bounds and, in a room, every segment between consecutive states clear of the obstacles."""
+    for k in range(states.shape[0]):
+        s = states[k]
+        if position_violation(s[0], s[1], p) > 0.0 or angle_violation(s[2], s[3], p) > 0.0:
+            return False
+        if k and clearance_violation(states[k - 1, 0], states[k - 1, 1], s[0], s[1], p) > 0.0:
+            return False
+    for k in range(controls.shape[0]):
+        if control_violation(controls[k, 0], controls[k, 1], p) > 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def plan_cost(controls, p):
+    """J of a plan's controls (n, 2): the sum of eq. 19's terms in stage order."""
+    cost = 0.0
+    for k in range(controls.shape[0]):
+        cost += stage_cost(controls[k, 0], controls[k, 1], p)
+    return cost
+
+
 @numba.njit(cache=True, inline="always")
 def control_violation(theta_dot, phi_dot, p):
     return max(

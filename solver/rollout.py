@@ -27,24 +27,18 @@ stage's segment clear of the obstacles).
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
+
+import numpy as np
 
 from solver.candidates import bound_controls, ranked
 from solver.config import STATE_AXES
 from solver.cores import each
 from solver.errors import InputError
 from solver.grid import nearest_node, node_values
-from solver.model import (
-    angle_violation,
-    clearance_violation,
-    control_violation,
-    position_violation,
-    stage_cost,
-    step,
-)
+from solver.model import admissible, plan_cost, replay, step
 from solver.policy import closed_loop, reoptimised
 from solver.table import Table
 
@@ -265,26 +259,23 @@ def _grid(
 
 def _admissible(table: Table, states: list[State], controls: list[tuple[float, float]]) -> bool:
     """Whether every state and control is in bounds and, in a room, every segment between
-    consecutive states clear of the obstacles."""
-    p = table.problem
-    return (
-        all(
-            position_violation(x, y, p) <= 0.0 and angle_violation(psi, phi, p) <= 0.0
-            for x, y, psi, phi in states
-        )
-        and all(control_violation(td, pd, p) <= 0.0 for td, pd in controls)
-        and all(
-            clearance_violation(a[0], a[1], b[0], b[1], p) <= 0.0
-            for a, b in itertools.pairwise(states)
+    consecutive states clear of the obstacles (``solver.model.admissible``)."""
+    return bool(
+        admissible(
+            np.array(states, dtype=np.float64).reshape(-1, 4),
+            np.array(controls, dtype=np.float64).reshape(-1, 2),
+            table.problem,
         )
     )
 
 
 def _apply(table: Table, start: State, controls: list[tuple[float, float]]) -> list[State]:
-    states = [start]
-    for u in controls:
-        states.append(tuple(float(s) for s in step(*states[-1], *u, table.problem)))  # type: ignore[arg-type]
-    return states
+    states = replay(
+        np.array(start, dtype=np.float64),
+        np.array(controls, dtype=np.float64).reshape(-1, 2),
+        table.problem,
+    )
+    return [start, *(tuple(s) for s in states[1:].tolist())]
 
 
 def _path(
@@ -302,7 +293,7 @@ def _path(
     phi_dot = [u[1] for u in controls]
     omega_shaft = [cfg.gear_shaft * td for td in theta_dot]
     omega_pendulum = [cfg.gear_pendulum * pd for pd in phi_dot]
-    cost = sum(float(stage_cost(td, pd, p)) for td, pd in controls)
+    cost = float(plan_cost(np.array(controls, dtype=np.float64).reshape(-1, 2), p))
     energy = sum(
         cfg.dt_s * (w1 * w1 + w2 * w2) for w1, w2 in zip(omega_shaft, omega_pendulum, strict=True)
     )
