@@ -36,7 +36,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.model import Problem, step
+from solver.model import step
 from solver.qp import matmul
 from solver.room import gap_bound, gap_rows, segment_gap
 
@@ -46,17 +46,34 @@ COMPLEX_STEP = 1e-30
 SECOND_STEP = 1.5e-8
 
 
-def bounds(p: Problem, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+@numba.njit(cache=True, nogil=True)
+def bounds(p, n):
     """The limits of g (``lbg``, ``ubg``: the terminal rows equal 0) and of z (``lbx``,
     ``ubx``) for ``n`` stages."""
     lo = (p.x_lo, p.y_lo, p.psi_lo, p.phi_lo)
     hi = (p.x_hi, p.y_hi, p.psi_hi, p.phi_hi)
-    rows = (0, 1, 3) if p.psi_periodic else (0, 1, 2, 3)
-    gaps = [gap_bound(o, p.clearance_m) for o in p.obstacles for _ in range(gap_rows(o))] * n
-    lbg = np.array([*[lo[a] for a in rows] * n, 0.0, 0.0, *gaps])
-    ubg = np.array([*[hi[a] for a in rows] * n, 0.0, 0.0, *[np.inf] * len(gaps)])
-    lbx = np.tile([p.theta_dot_lo, p.phi_dot_lo], n)
-    ubx = np.tile([p.theta_dot_hi, p.phi_dot_hi], n)
+    rows = _rows(p)
+    per = 3 if p.psi_periodic else 4
+    per_room = _gaps_per_stage(p)
+    room = n * per + 2  # the first gap row
+    lbg = np.empty(room + n * per_room)
+    ubg = np.empty(lbg.size)
+    for k in range(n):
+        for r in range(per):
+            lbg[k * per + r] = lo[rows[r]]
+            ubg[k * per + r] = hi[rows[r]]
+        i = room + k * per_room
+        for o in range(p.obstacles.shape[0]):
+            for _ in range(gap_rows(p.obstacles[o])):
+                lbg[i] = gap_bound(p.obstacles[o], p.clearance_m)
+                ubg[i] = np.inf
+                i += 1
+    lbg[n * per] = ubg[n * per] = lbg[n * per + 1] = ubg[n * per + 1] = 0.0
+    lbx = np.empty(2 * n)
+    ubx = np.empty(2 * n)
+    for k in range(n):
+        lbx[2 * k], lbx[2 * k + 1] = p.theta_dot_lo, p.phi_dot_lo
+        ubx[2 * k], ubx[2 * k + 1] = p.theta_dot_hi, p.phi_dot_hi
     return lbg, ubg, lbx, ubx
 
 
