@@ -64,15 +64,15 @@ def _lower_solve(factor, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def _lower_transposed_solve(factor, b):
-    """factor^-T b (factor lower triangular)."""
-    x = b.copy()
+def _lower_transposed_solve(factor, b, x):
+    """x = factor^-T b (factor lower triangular), into ``x``."""
+    for i in range(b.size):
+        x[i] = b[i]
     for i in range(x.size - 1, -1, -1):
         total = x[i]
         for k in range(i + 1, x.size):
             total -= factor[k, i] * x[k]
         x[i] = total / factor[i, i]
-    return x
 
 
 @numba.njit(cache=True, nogil=True)
@@ -211,14 +211,16 @@ def symmetric_eigen(h):
 
 
 @numba.njit(cache=True, nogil=True)
-def _orthogonal_part(basis, count, w):
-    """``w`` less its projection on the first ``count`` orthonormal rows of ``basis``
+def _orthogonal_part(basis, count, w, before, r, c):
+    """``w`` (``before``: its squared length) less its projection on the first ``count``
+    orthonormal rows of ``basis``, into ``r``, and the projection's coefficients, into ``c``
     (Gram-Schmidt; a second pass where the first cancelled more than half of ``w``'s length,
-    "twice is enough") and the projection's coefficients."""
-    c = np.zeros(count)
-    r = w.copy()
+    "twice is enough"). In place: it runs at every step of the QP's inner loop."""
     n = w.size
-    before = dot(w, w)
+    for i in range(n):
+        r[i] = w[i]
+    for j in range(count):
+        c[j] = 0.0
     for _ in range(2):
         for j in range(count):
             cj = 0.0
@@ -231,7 +233,6 @@ def _orthogonal_part(basis, count, w):
         if after > 0.25 * before:
             break
         before = after
-    return r, c
 
 
 @numba.njit(cache=True, nogil=True)
@@ -278,7 +279,8 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
     factor, convex = cholesky(h)
     if not convex:
         return np.zeros(n), lam, mu, NOT_CONVEX
-    d = -_lower_transposed_solve(factor, _lower_solve(factor, q))
+    d = np.empty(n)
+    _lower_transposed_solve(factor, -_lower_solve(factor, q), d)
     extent = np.zeros(m, np.int64)
     length = np.empty(m)
     equalities = np.empty(m, np.int64)
@@ -305,6 +307,8 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
     upper_r = np.zeros((n + 1, n + 1))
     count = placed = 0
     is_active = np.zeros(m + n, np.bool_)
+    w, residual, direction = np.empty(n), np.empty(n), np.empty(n)  # the inner loop's work
+    c, rate = np.empty(n + 1), np.empty(n + 1)
     for _ in range(10 * (3 * n + 2 * m)):
         p, sign = -1, 1.0  # the next constraint: an equality not yet active, else the most violated
         if placed < e:
@@ -346,11 +350,14 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
                 unit[p - m] = 1.0
                 scaled[p] = _lower_solve(factor, unit)
             is_scaled[p] = True
-        w = sign * scaled[p]
+        for i in range(n):
+            w[i] = sign * scaled[p, i]
+        w_length = dot(w, w)
         entering = 0.0
         while True:  # steps toward p's bound, dropping constraints on the way
-            residual, c = _orthogonal_part(basis, count, w)
-            rate = c.copy()  # the active multipliers' rate: upper_r^-1 c
+            _orthogonal_part(basis, count, w, w_length, residual, c)
+            for i in range(count):  # the active multipliers' rate: upper_r^-1 c
+                rate[i] = c[i]
             for i in range(count - 1, -1, -1):
                 total = c[i]
                 for k in range(i + 1, count):
@@ -358,7 +365,7 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
                 rate[i] = total / upper_r[i, i]
             full = np.inf
             z_dot = dot(residual, residual)  # z'n_p, z = factor^-T residual
-            if z_dot > DEPENDENT * dot(w, w):
+            if z_dot > DEPENDENT * w_length:
                 if p < m:  # n_p'd - b_p
                     value = _row_dot(a, p, extent, d)
                     excess = value - lower[p] if sign > 0.0 else upper[p] - value
@@ -376,7 +383,9 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
             if t == np.inf:
                 return d, lam, mu, INFEASIBLE
             if full < np.inf:
-                d = d + t * _lower_transposed_solve(factor, residual)
+                _lower_transposed_solve(factor, residual, direction)
+                for i in range(n):
+                    d[i] += t * direction[i]
             for j in range(count):
                 multiplier[j] -= t * rate[j]
             entering += t
@@ -385,7 +394,8 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
                 for i in range(count):
                     upper_r[i, count] = c[i]
                 upper_r[count, count] = norm
-                basis[count] = residual / norm
+                for i in range(n):
+                    basis[count, i] = residual[i] / norm
                 active[count] = p
                 side[count] = sign
                 multiplier[count] = entering
