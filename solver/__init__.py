@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 
 def _numba_cache_by_source() -> None:
     """Unless ``NUMBA_CACHE_DIR`` is set, point numba's cache at a folder named by a hash of this
-    package's compiled modules (those that import numba; docs/development.md, "The numba
+    package's compiled modules (those that use numba; docs/development.md, "The numba
     cache"): numba invalidates an entry only when its own file changes, so a kernel that
     inlines a function from an edited module would run the old code. Runs before any module
     here imports numba, which reads it then."""
@@ -18,9 +18,12 @@ def _numba_cache_by_source() -> None:
     digest = hashlib.sha256()
     for source in sorted(Path(__file__).parent.glob("*.py")):
         text = source.read_bytes()
-        if b"import numba" in text:
+        if b"\nimport numba\n" in text:
             digest.update(source.name.encode() + b"\0" + text)
-    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    try:
+        home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:  # no home directory: numba's own place (beside the sources)
+        return
     os.environ["NUMBA_CACHE_DIR"] = str(home / "sphere-dp" / "numba" / digest.hexdigest()[:16])
 
 
