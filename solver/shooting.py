@@ -23,12 +23,10 @@ Jacobian alone):
 - the Hessian by the second-order adjoint: ``sum_k W_k' (d^2/dw^2 mu_{k+1}'step)(w_k) W_k``
   with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
   ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
-  each stage's 4 x 4 block by hand under Euler (``_euler_hessian``; with the Jacobian by
-  hand, 20.4 -> 17.2 us a call on the default table) and by forward differences of complex
-  steps under the zero-order hold (~1e-8 relative); a
-  room's gap rows add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P
-  the sensitivity of the segment's end points, d^2 gap by forward differences of its
-  gradient.
+  each stage's 4 x 4 block by hand under Euler (``_euler_hessian``) and by forward
+  differences of complex steps under the zero-order hold (~1e-8 relative); a room's gap rows
+  add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P the sensitivity
+  of the segment's end points, d^2 gap by forward differences of its gradient.
 """
 
 from __future__ import annotations
