@@ -393,12 +393,29 @@ def last_stage(x, y, psi, phi, p):
     most ``UNLANDED``, and that where Newton's method found no landing: the same wherever a
     landing is found); V <= 0 means the goal is reached exactly by an admissible control.
     """
+    if not p.zoh:
+        s_psi, c_psi, s_phi, c_phi = math.sin(psi), math.cos(psi), math.sin(phi), math.cos(phi)
+        return euler_last_stage(x, y, psi, phi, s_psi, c_psi, s_phi, c_phi, p)
     theta_dot, phi_dot, landed = exact_last_control(x, y, psi, phi, p)
     _, _, psi1, phi1 = step(x, y, psi, phi, theta_dot, phi_dot, p)
     v = max(control_violation(theta_dot, phi_dot, p), angle_violation(psi1, phi1, p))
     v = max(v, clearance_violation(x, y, p.goal_x_m, p.goal_y_m, p))
-    if p.zoh:  # at most UNLANDED, and that where Newton's method found no landing
-        v = min(v, UNLANDED) if landed else UNLANDED
+    v = min(v, UNLANDED) if landed else UNLANDED  # zoh: where Newton's method found no landing
+    return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v
+
+
+@numba.njit(cache=True, inline="always")
+def euler_last_stage(x, y, psi, phi, s_psi, c_psi, s_phi, c_phi, p):
+    """``last_stage`` under Euler, the angles' sines and cosines given (a search scores many
+    states that share them: ``solver.scoring``): the closed-form landing
+    (``euler_landing``), its next angles by the shares of eq. 10-11."""
+    rdt = p.radius_m * p.dt_s
+    dx, dy = (p.goal_x_m - x) / rdt, (p.goal_y_m - y) / rdt
+    theta_dot, phi_dot = euler_landing(dx, dy, s_psi, c_psi, c_phi)
+    psi1 = psi + shaft_share(theta_dot, s_psi, c_psi, s_phi, c_phi, p)[2]
+    phi1 = phi + pendulum_share(phi_dot, s_psi, c_psi, p)[2]
+    v = max(control_violation(theta_dot, phi_dot, p), angle_violation(psi1, phi1, p))
+    v = max(v, clearance_violation(x, y, p.goal_x_m, p.goal_y_m, p))
     return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v
 
 

@@ -34,6 +34,9 @@ from solver.model import last_stage, step
 from solver.scoring import (
     axis_control,
     axis_terms,
+    closed_control,
+    closed_tail,
+    closed_terms,
     evaluate,
     pair_scores,
     per_axis,
@@ -75,11 +78,12 @@ def descend(t, k, x, y, psi, phi):
     on_axes = per_axis(t, k)
     last = t.stages - 1
     v_next, cost_next = t.feasibility[min(k + 1, last)], t.cost_to_go[min(k + 1, last)]
-    # the per-axis terms serve ``per_axis`` tails only: none are computed for the others
+    # the per-axis terms serve ``per_axis`` scores only: none are computed for the others
     n_td_terms, n_pd_terms = (n_td, n_pd) if on_axes else (0, 0)
-    td_terms, pd_terms = axis_terms(
-        t, x, y, psi, phi, td_values[:n_td_terms], pd_values[:n_pd_terms]
-    )
+    closed = closed_tail(t, k)
+    td_on, pd_on = td_values[:n_td_terms], pd_values[:n_pd_terms]
+    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_on, pd_on)
+    td_closed, pd_closed = closed_terms(t, psi, phi, td_on, pd_on, closed)
     total_of = np.full((n_td, n_pd), np.nan)  # nan: not evaluated yet
     passed = np.zeros((n_td, n_pd), np.bool_)  # a descent has been at this control
     # the control grid's steps (1 on an axis of one value: every control rounds to it)
@@ -108,7 +112,11 @@ def descend(t, k, x, y, psi, phi):
                 for j in range(max(b - 1, 0), min(b + 2, n_pd)):
                     total = total_of[i, j]
                     if total != total:
-                        if on_axes:
+                        if on_axes and closed:
+                            v, total = closed_control(
+                                i, j, x, y, t.problem, td_terms, pd_terms, td_closed, pd_closed
+                            )
+                        elif on_axes:
                             v, total = axis_control(
                                 i, j, x, y, t.nearest, v_next, cost_next, g, t.problem,
                                 td_terms, pd_terms,

@@ -24,6 +24,7 @@ import numpy as np
 from solver.grid import interpolate, locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
+    euler_last_stage,
     last_stage,
     moved_violation,
     pendulum_share,
@@ -56,11 +57,20 @@ def evaluate(t, k, x, y, psi, phi, td, pd):
 
 @numba.njit(cache=True, inline="always")
 def per_axis(t, k):
-    """Whether ``evaluate``'s successor at stage k is interpolated from terms of one control
-    axis each (``axis_terms``): under Euler dynamics, where the tail is interpolated, since
-    the next heading depends on theta_dot alone and the displacement is a sum of a theta_dot
-    and a phi_dot term; not under zoh (``evaluate`` scores each control)."""
-    return not (k == t.stages - 1 or t.exact and k == t.stages - 2 or t.problem.zoh)
+    """Whether ``evaluate``'s score at stage k is made from terms of one control axis each
+    (``axis_terms``): under Euler dynamics, where the next stage is the table (interpolated)
+    or the exact last stage (``closed_tail``), since the next heading depends on theta_dot
+    alone, the next pendulum angle on phi_dot alone and the displacement is a sum of a
+    theta_dot and a phi_dot term; not under zoh nor at paper mode's last stage (``evaluate``
+    scores each control)."""
+    return not (k == t.stages - 1 or t.problem.zoh)
+
+
+@numba.njit(cache=True, inline="always")
+def closed_tail(t, k):
+    """Whether stage k's successor is scored by the exact last stage in closed form
+    (``evaluate``; with ``per_axis``: from ``closed_terms``)."""
+    return t.exact and k == t.stages - 2 and not t.problem.zoh
 
 
 @numba.njit(cache=True, inline="always")
@@ -103,12 +113,53 @@ def axis_terms(t, x, y, psi, phi, td_values, pd_values):
 
 
 @numba.njit(cache=True, inline="always")
+def closed_terms(t, psi, phi, td_values, pd_values, closed):
+    """Where the tail is ``closed`` (``closed_tail``), what the exact last stage needs of one
+    control axis, once per given value: per theta_dot the value, the next heading and its
+    sine and cosine; per phi_dot the same for the pendulum's angle (empty arrays where it is
+    not ``closed``)."""
+    p = t.problem
+    n_td, n_pd = (td_values.size, pd_values.size) if closed else (0, 0)
+    s_phi, c_phi, s_psi, c_psi = math.sin(phi), math.cos(phi), math.sin(psi), math.cos(psi)
+    psi1, s_psi1, c_psi1 = np.empty(n_td), np.empty(n_td), np.empty(n_td)
+    for a in range(n_td):
+        psi1[a] = psi + shaft_share(td_values[a], s_psi, c_psi, s_phi, c_phi, p)[2]
+        s_psi1[a], c_psi1[a] = math.sin(psi1[a]), math.cos(psi1[a])
+    phi1, s_phi1, c_phi1 = np.empty(n_pd), np.empty(n_pd), np.empty(n_pd)
+    for b in range(n_pd):
+        phi1[b] = phi + pendulum_share(pd_values[b], s_psi, c_psi, p)[2]
+        s_phi1[b], c_phi1[b] = math.sin(phi1[b]), math.cos(phi1[b])
+    return (td_values, psi1, s_psi1, c_psi1), (pd_values, phi1, s_phi1, c_phi1)
+
+
+@numba.njit(cache=True, inline="always")
+def _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed):
+    """The score of control (a, b) from ``_moved``'s next position and violation, the tail
+    the exact last stage (``closed_terms``): ``evaluate``'s arithmetic operation for operation
+    (``solver.model.last_stage``, then the pair's stage cost), the same scores bitwise."""
+    td_of, psi1, s_psi1, c_psi1 = td_closed
+    pd_of, phi1, s_phi1, c_phi1 = pd_closed
+    _, _, cost_tail, v_tail = euler_last_stage(
+        x1, y1, psi1[a], phi1[b], s_psi1[a], c_psi1[a], s_phi1[b], c_phi1[b], p
+    )
+    v = max(bound, v_tail)
+    return v, (stage_cost(td_of[a], pd_of[b], p) + cost_tail if v <= 0.0 else math.inf)
+
+
+@numba.njit(cache=True, inline="always")
 def axis_control(a, b, x, y, nearest, v_next, cost_next, g, p, td_terms, pd_terms):
     """(V, total cost) of control (a, b) from ``axis_terms``, the successor interpolated in
     the next stage's arrays ``v_next``, ``cost_next``; the total is inf where V > 0. (It
     takes the view's parts, not the view: per control, in the search's innermost loop.)"""
     x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
     return _scored(a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms)
+
+
+@numba.njit(cache=True, inline="always")
+def closed_control(a, b, x, y, p, td_terms, pd_terms, td_closed, pd_closed):
+    """``axis_control`` where the successor is the exact last stage (``closed_terms``)."""
+    x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
+    return _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed)
 
 
 @numba.njit(cache=True, inline="always")
@@ -151,11 +202,18 @@ def pair_scores(t, k, x, y, psi, phi, td_of, pd_of):
                 total_of[i] = total
         return v_of, total_of
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    closed = closed_tail(t, k)
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_of, pd_of)
+    td_closed, pd_closed = closed_terms(t, psi, phi, td_of, pd_of, closed)
     for i in range(n):
-        v_of[i], total_of[i] = axis_control(
-            i, i, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
-        )
+        if closed:
+            v_of[i], total_of[i] = closed_control(
+                i, i, x, y, t.problem, td_terms, pd_terms, td_closed, pd_closed
+            )
+        else:
+            v_of[i], total_of[i] = axis_control(
+                i, i, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
+            )
     return v_of, total_of
 
 
@@ -175,12 +233,20 @@ def scores(t, k, x, y, psi, phi):
     v_of = np.empty((n_td, n_pd))
     total_of = np.empty((n_td, n_pd))
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    closed = closed_tail(t, k)
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_values, pd_values)
+    td_closed, pd_closed = closed_terms(t, psi, phi, td_values, pd_values, closed)
     for a in range(n_td):
         for b in range(n_pd):
-            v_of[a, b], total_of[a, b] = axis_control(
-                a, b, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
-            )
+            if closed:
+                v_of[a, b], total_of[a, b] = closed_control(
+                    a, b, x, y, t.problem, td_terms, pd_terms, td_closed, pd_closed
+                )
+            else:
+                v_of[a, b], total_of[a, b] = axis_control(
+                    a, b, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms,
+                    pd_terms,
+                )  # fmt: skip
     return v_of, total_of
 
 
@@ -189,10 +255,9 @@ def searched(t, k, x, y, psi, phi):
     """The whole control grid's cheapest feasible control and its least-violating one, as
     ``np.argmin`` picks them from ``scores`` (the first in grid order among equals; the first
     control, at an infinite total, where none is feasible): (a, b, total, a, b, V). Where the
-    successor is interpolated, a control whose violation without the next stage's level set
-    (``_moved``: a lower bound of its V) is positive and no less than the least V so far can
-    be neither, and its successor is not interpolated (about half the grid where no control
-    is feasible)."""
+    scores are per axis, a control whose violation without the next stage's (``_moved``: a
+    lower bound of its V) is positive and no less than the least V so far can be neither,
+    and its successor is not scored (about half the grid where no control is feasible)."""
     n_td, n_pd = t.td_values.size, t.pd_values.size
     if not per_axis(t, k):
         v_of, total_of = scores(t, k, x, y, psi, phi)
@@ -204,6 +269,8 @@ def searched(t, k, x, y, psi, phi):
     g, p, nearest = t.grid, t.problem, t.nearest
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, t.td_values, t.pd_values)
+    closed = closed_tail(t, k)
+    td_closed, pd_closed = closed_terms(t, psi, phi, t.td_values, t.pd_values, closed)
     best, best_a, best_b = math.inf, 0, 0
     least, least_a, least_b = math.inf, 0, 0
     for a in range(n_td):
@@ -211,9 +278,12 @@ def searched(t, k, x, y, psi, phi):
             x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
             if bound > 0.0 and bound >= least:
                 continue
-            v, total = _scored(
-                a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms
-            )
+            if closed:
+                v, total = _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed)
+            else:
+                v, total = _scored(
+                    a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms
+                )
             if v < least:
                 least, least_a, least_b = v, a, b
             if total < best:
