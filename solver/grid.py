@@ -101,6 +101,43 @@ def locate_psi(psi, g, nearest):
     return i0, (i0 + 1) % g.npsi, w
 
 
+def level_floor(feasibility: np.ndarray) -> np.ndarray:
+    """A lower bound of ``interpolate``'s V in each x-y cell, per stage and heading node:
+    (N, npsi, nx - 1, ny - 1), the least V over the pendulum axis at the cell's four nodes
+    and those of the eight cells around it (a point rounded into a neighbouring cell is still
+    covered). Interpolated weights are a convex combination, so V at any state whose heading
+    nodes include ``ip`` and whose x-y point lies in the cell is at least
+    ``min(floor[ip0], floor[ip1])`` there, up to the rounding of the weights' sum
+    (``FLOOR_ROUNDING``). The whole-grid search prunes by it (``solver.scoring.searched``)."""
+    least = feasibility.min(axis=2)  # over phi: (N, npsi, nx, ny), exact in float32
+    cells = np.minimum(
+        np.minimum(least[..., :-1, :-1], least[..., 1:, :-1]),
+        np.minimum(least[..., :-1, 1:], least[..., 1:, 1:]),
+    )
+    wide = cells.copy()
+    wide[..., 1:, :] = np.minimum(wide[..., 1:, :], cells[..., :-1, :])
+    wide[..., :-1, :] = np.minimum(wide[..., :-1, :], cells[..., 1:, :])
+    floor = wide.copy()
+    floor[..., 1:] = np.minimum(floor[..., 1:], wide[..., :-1])
+    floor[..., :-1] = np.minimum(floor[..., :-1], wide[..., 1:])
+    return np.ascontiguousarray(floor)
+
+
+# ``interpolate``'s V can fall below its corners' least by the rounding of its 16 weights'
+# sum (a few units in the last place): a floor is lowered by this fraction before it prunes.
+FLOOR_ROUNDING = 1e-13
+
+
+@numba.njit(cache=True, inline="always")
+def excluded_by_floor(floor, ip0, ip1, x, y, g, least):
+    """Whether V at (x, y) with heading nodes ip0, ip1 is surely no less than ``least`` and
+    positive, by ``level_floor``'s ``floor`` (one stage's)."""
+    cx = min(max(int((x - g.x0) * (1.0 / g.hx)), 0), g.nx - 2)
+    cy = min(max(int((y - g.y0) * (1.0 / g.hy)), 0), g.ny - 2)
+    bound = min(floor[ip0, cx, cy], floor[ip1, cx, cy]) * (1.0 - FLOOR_ROUNDING)
+    return bound > 0.0 and bound >= least
+
+
 @numba.njit(cache=True, nogil=True)
 def lookup(value_v, cost, g, x, y, psi, phi, nearest):
     """(V, cost-to-go) of one stage at a state: V multilinear, cost from feasible nodes only.

@@ -21,7 +21,7 @@ import math
 import numba
 import numpy as np
 
-from solver.grid import interpolate, locate, locate_psi, lookup
+from solver.grid import excluded_by_floor, interpolate, locate, locate_psi, lookup
 from solver.model import (
     angle_violation,
     euler_last_stage,
@@ -255,9 +255,10 @@ def searched(t, k, x, y, psi, phi):
     """The whole control grid's cheapest feasible control and its least-violating one, as
     ``np.argmin`` picks them from ``scores`` (the first in grid order among equals; the first
     control, at an infinite total, where none is feasible): (a, b, total, a, b, V). Where the
-    scores are per axis, a control whose violation without the next stage's (``_moved``: a
-    lower bound of its V) is positive and no less than the least V so far can be neither,
-    and its successor is not scored (about half the grid where no control is feasible)."""
+    scores are per axis, a control whose V is surely positive and no less than the least V
+    so far can be neither, and its successor is not scored: where the violation without the
+    next stage's (``_moved``) says so, or, the next stage interpolated, its floor there
+    (``solver.grid.level_floor``; together about 3/4 of the grid where none is feasible)."""
     n_td, n_pd = t.td_values.size, t.pd_values.size
     if not per_axis(t, k):
         v_of, total_of = scores(t, k, x, y, psi, phi)
@@ -267,8 +268,9 @@ def searched(t, k, x, y, psi, phi):
             least_violating // n_pd, least_violating % n_pd, v_of.flat[least_violating],
         )  # fmt: skip
     g, p, nearest = t.grid, t.problem, t.nearest
-    v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
+    v_next, cost_next, floor = t.feasibility[k + 1], t.cost_to_go[k + 1], t.floor[k + 1]
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, t.td_values, t.pd_values)
+    ip0, ip1 = td_terms[0], td_terms[1]
     closed = closed_tail(t, k)
     td_closed, pd_closed = closed_terms(t, psi, phi, t.td_values, t.pd_values, closed)
     best, best_a, best_b = math.inf, 0, 0
@@ -277,6 +279,8 @@ def searched(t, k, x, y, psi, phi):
         for b in range(n_pd):
             x1, y1, bound = _moved(a, b, x, y, p, td_terms, pd_terms)
             if bound > 0.0 and bound >= least:
+                continue
+            if not closed and excluded_by_floor(floor, ip0[a], ip1[a], x1, y1, g, least):
                 continue
             if closed:
                 v, total = _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed)

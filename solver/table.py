@@ -40,7 +40,7 @@ from solver.config import (
     parse_config,
 )
 from solver.errors import ConfigError
-from solver.grid import Grid, control_values, grid_of
+from solver.grid import Grid, control_values, grid_of, level_floor
 from solver.model import Problem, problem_of
 
 SCHEMA_VERSION = 1
@@ -103,6 +103,7 @@ class TableView(NamedTuple):
     exact: bool  # the config's mode is ``exact``
     nearest: bool  # nearest-node lookups, else multilinear
     feasibility: np.ndarray  # V, (N, npsi, nphi, nx, ny)
+    floor: np.ndarray  # V's lower bound per x-y cell (``solver.grid.level_floor``)
     cost_to_go: np.ndarray
     theta_dot: np.ndarray  # the stored controls
     phi_dot: np.ndarray
@@ -144,6 +145,7 @@ class Table:
             exact=cfg.mode == "exact",
             nearest=cfg.lookup == "nearest",
             feasibility=arrays.feasibility,
+            floor=level_floor(arrays.feasibility),
             cost_to_go=arrays.cost_to_go,
             theta_dot=arrays.theta_dot,
             phi_dot=arrays.phi_dot,

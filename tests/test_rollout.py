@@ -12,13 +12,14 @@ import pytest
 from solver.backup import solve
 from solver.candidates import bound_controls, landing_controls, ranked
 from solver.cores import each
+from solver.grid import excluded_by_floor, level_floor, locate_psi, lookup
 from solver.optimum import optimum
 from solver.policy import control_at, reoptimise
 from solver.reference import reference_step
 from solver.rollout import RESCUE_CANDIDATES, rollout
 from solver.scoring import scores, searched
 from solver.table import StageArrays, Table
-from tests.conftest import RESCUED_START, small_config
+from tests.conftest import RESCUED_START, relative_config, small_config
 
 START = (0.0, 0.0, 0.0, 0.0)
 
@@ -297,6 +298,38 @@ def test_the_pruned_grid_search_picks_what_the_whole_grids_scores_pick(mode: str
         assert searched(view, k, *state) == expected
         infeasible += v_of.min() > 0
     assert 30 <= infeasible <= 270, infeasible
+
+
+@pytest.mark.parametrize("kind", ["workspace", "relative"])
+def test_the_level_floor_never_exceeds_an_interpolated_v_in_its_cell(kind: str) -> None:
+    """``grid.level_floor`` is a lower bound of V wherever it prunes: at random states (some
+    outside the grid, on cell edges and nodes; a periodic heading on the relative table), the
+    floor never excludes a V above the true one, and it excludes a quarter of it at a tenth
+    of the states where V > 0 at least (it prunes, even on grids this coarse)."""
+    if kind == "workspace":
+        cfg = small_config(stages=4, horizon_s=6.0, nx=9, ny=7, npsi=7, nphi=5)
+    else:
+        cfg = relative_config(stages=4, nx=9, ny=7, npsi=8, nphi=5)
+    arrays = StageArrays.allocate(cfg)
+    solve(cfg, arrays)
+    table = Table(cfg, arrays)
+    g, floor = table.grid, level_floor(arrays.feasibility)
+    rng = np.random.default_rng(11)
+    positive = excluded = 0
+    for i in range(3000):
+        k = int(rng.integers(0, cfg.stages))
+        x = rng.uniform(g.x0 - 0.2, g.x0 + g.hx * (g.nx - 1) + 0.2)
+        y = rng.uniform(g.y0 - 0.2, g.y0 + g.hy * (g.ny - 1) + 0.2)
+        if i % 3 == 0:  # on a node or a cell edge
+            x, y = g.x0 + g.hx * int(rng.integers(0, g.nx)), g.y0 + g.hy * rng.integers(0, g.ny)
+        psi, phi = rng.uniform(-3.0, 3.0), rng.uniform(-0.6, 0.6)
+        v, _ = lookup(arrays.feasibility[k], arrays.cost_to_go[k], g, x, y, psi, phi, False)
+        ip0, ip1, _ = locate_psi(psi, g, False)
+        assert not excluded_by_floor(floor[k], ip0, ip1, x, y, g, np.nextafter(v, np.inf))
+        if v > 0:
+            positive += 1
+            excluded += excluded_by_floor(floor[k], ip0, ip1, x, y, g, 0.25 * v)
+    assert positive >= 500 and excluded >= 0.1 * positive, (positive, excluded)
 
 
 def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
