@@ -38,7 +38,7 @@ from solver.scoring import (
     closed_tail,
     closed_terms,
     evaluate,
-    pair_scores,
+    improved_pick,
     per_axis,
     searched,
 )
@@ -173,13 +173,9 @@ def reoptimise(t, k, x, y, psi, phi):
         bound_td, bound_pd = landing_controls(x, y, psi, phi, p, td_values, pd_values)
         refined_td = np.concatenate((patch_td, bound_td))
         refined_pd = np.concatenate((patch_pd, bound_pd))
-        refined_v, refined_total = pair_scores(t, k, x, y, psi, phi, refined_td, refined_pd)
-        for i in range(refined_td.size):
-            td, pd, v, total = refined_td[i], refined_pd[i], refined_v[i], refined_total[i]
-            if v < best_v:
-                best_v, least_td, least_pd = v, td, pd
-            if v <= 0.0 and total < best_cost:
-                best_cost, best_td, best_pd = total, td, pd
+        pick = (best_cost, best_td, best_pd, best_v, least_td, least_pd)
+        pick = improved_pick(t, k, x, y, psi, phi, refined_td, refined_pd, pick)
+        best_cost, best_td, best_pd, best_v, least_td, least_pd = pick
     if best_v <= 0.0:
         return best_td, best_pd, best_cost, best_v
     return least_td, least_pd, math.inf, best_v

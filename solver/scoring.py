@@ -217,6 +217,47 @@ def pair_scores(t, k, x, y, psi, phi, td_of, pd_of):
     return v_of, total_of
 
 
+@numba.njit(cache=True)
+def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
+    """``pick``, the cheapest feasible control and the least-violating one found so far at
+    the true state (cost, td, pd, V, td, pd), updated by each control (td_of[i], pd_of[i])
+    in turn as ``evaluate`` scores it: a cheaper feasible one replaces the first, a less
+    violating one the second. A control whose V is surely positive and no less than the
+    least so far changes neither and is not scored (as in ``searched``)."""
+    best_cost, best_td, best_pd, least_v, least_td, least_pd = pick
+    if not per_axis(t, k):
+        for i in range(td_of.size):
+            v, total = evaluate(t, k, x, y, psi, phi, td_of[i], pd_of[i])
+            if v < least_v:
+                least_v, least_td, least_pd = v, td_of[i], pd_of[i]
+            if v <= 0.0 and total < best_cost:
+                best_cost, best_td, best_pd = total, td_of[i], pd_of[i]
+        return best_cost, best_td, best_pd, least_v, least_td, least_pd
+    g, p, nearest = t.grid, t.problem, t.nearest
+    v_next, cost_next, floor = t.feasibility[k + 1], t.cost_to_go[k + 1], t.floor[k + 1]
+    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_of, pd_of)
+    ip0, ip1 = td_terms[0], td_terms[1]
+    closed = closed_tail(t, k)
+    td_closed, pd_closed = closed_terms(t, psi, phi, td_of, pd_of, closed)
+    for i in range(td_of.size):
+        x1, y1, bound = _moved(i, i, x, y, p, td_terms, pd_terms)
+        if bound > 0.0 and bound >= least_v:
+            continue
+        if not closed and excluded_by_floor(floor, ip0[i], ip1[i], x1, y1, g, least_v):
+            continue
+        if closed:
+            v, total = _closed_scored(i, i, x1, y1, bound, p, td_closed, pd_closed)
+        else:
+            v, total = _scored(
+                i, i, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_terms
+            )
+        if v < least_v:
+            least_v, least_td, least_pd = v, td_of[i], pd_of[i]
+        if v <= 0.0 and total < best_cost:
+            best_cost, best_td, best_pd = total, td_of[i], pd_of[i]
+    return best_cost, best_td, best_pd, least_v, least_td, least_pd
+
+
 @numba.njit(cache=True, nogil=True)
 def scores(t, k, x, y, psi, phi):
     """``evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
