@@ -101,12 +101,12 @@ def main() -> None:
         elastic = restart_elastic(table.problem)
         restart = partial(polish, elastic=elastic)
         perturbed = _perturbed(table.problem, _controls(first))
-        done += _polishes(table, first, [_controls(p) for p in others], "alternative", restart)
+        done += _polishes(table, first, others, "alternative", restart)
         done += _polishes(table, first, perturbed, "perturbed", restart)
         if elastic == PLAIN and all(p["cost"] is None for p in done):
             done += _polishes(table, first, perturbed, "elastic", partial(polish, elastic=ELASTIC))
         if elastic == LAST_RESORT:  # a room: the rule's and the alternatives' seeds, grown
-            seeds = [_controls(first), *(_controls(p) for p in others)]
+            seeds = [_controls(first), *others]
             done += _polishes(table, first, seeds, "grown", grown_polish)
         found = [p for p in done if p["cost"] is not None]
         if found:

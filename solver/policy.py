@@ -202,6 +202,17 @@ def closed_loop(t, first, x, y, psi, phi):
     return states, controls, estimate, verdict
 
 
+@numba.njit(cache=True, nogil=True)
+def closed_loop_after(t, first, x, y, psi, phi, td, pd):
+    """The controls (N - first, 2) of control (td, pd) at (x, y, psi, phi) at stage
+    ``first`` followed by the feedback rule (``closed_loop``) from the state it leads to."""
+    x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, t.problem)
+    controls = np.empty((t.stages - first, 2))
+    controls[0] = td, pd
+    controls[1:] = closed_loop(t, first + 1, x1, y1, psi1, phi1)[1]
+    return controls
+
+
 def reoptimised(
     table: Table, stage: int, state: tuple[float, float, float, float]
 ) -> tuple[float, float, float, float]:

@@ -140,8 +140,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
     if broke_promise(v, estimate, None if best is None else best.cost):
-        others = [_controls(path) for path in alternatives(table, first, ALTERNATIVES)]
-        others = _distinct(others, seeds)
+        others = _distinct(alternatives(table, first, ALTERNATIVES), seeds)
         perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
         elastic = restart_elastic(table.problem)
         restart = partial(polish, elastic=elastic)

@@ -39,7 +39,7 @@ from solver.cores import each
 from solver.errors import InputError
 from solver.grid import nearest_node, node_values
 from solver.model import admissible, plan_cost, replay, step
-from solver.policy import closed_loop, reoptimised
+from solver.policy import closed_loop, closed_loop_after, reoptimised
 from solver.table import Table
 
 MODES = ("closed_loop", "open_loop", "grid")
@@ -209,25 +209,19 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
     return best
 
 
-def alternatives(table: Table, path: Path, count: int) -> list[Path]:
-    """The feedback rule's closed loops from ``path``'s start after each of the ``count``
-    cheapest-ranked first controls there (``solver.candidates.ranked``) other than the path's own:
-    the same start's other basins, as the table sees them (the polish's restarts); the loops
-    run on every core (``solver.cores``)."""
+def alternatives(table: Table, path: Path, count: int) -> list[np.ndarray]:
+    """The controls (n, 2) of the feedback rule's closed loops from ``path``'s start after each
+    of the ``count`` cheapest-ranked first controls there (``solver.candidates.ranked``) other
+    than the path's own: the same start's other basins, as the table sees them (the polish's
+    restarts); the loops run on every core (``solver.cores``)."""
     first = table.cfg.stages - len(path.theta_dot)
     start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
     if first == table.cfg.stages - 1:  # one control left: the closed form's, no basins
         return []
     own = (path.theta_dot[0], path.phi_dot[0])
     tried = [u for u in ranked(table, first, start)[: count + 1] if u != own][:count]
-
-    def after(u: tuple[float, float]) -> Path:
-        moved = tuple(float(v) for v in step(*start, *u, table.problem))
-        states, controls, _, _ = _closed_loop(table, moved, first + 1)  # type: ignore[arg-type]
-        states, controls = [start, *states], [u, *controls]
-        return _path(table, path.mode, start, first, states, controls, path.feasible)
-
-    return each(after, tried)
+    view = table.view
+    return each(lambda u: closed_loop_after(view, first, *start, *u), tried)
 
 
 def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> Path:

@@ -12,7 +12,7 @@ import solver.polish
 from solver.build import build_table
 from solver.model import Problem, step
 from solver.optimum import local_optimum, optimum, replay
-from solver.policy import reoptimised
+from solver.policy import closed_loop, reoptimised
 from solver.polish import PERTURBED, SUSPECT, Polished, _controls, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
@@ -141,8 +141,8 @@ def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Tab
 def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) -> None:
     """Where the rule's path polished alone is dearer than the table's estimate by more than
     ``SUSPECT`` (or fails), the restarts find the cold reference's optimum (within 1 %), replayed
-    in bounds by its own model; the restarts' paths start where the rule's does, each with
-    another first control."""
+    in bounds by its own model; the alternatives' plans are the rule's closed loops after
+    another first control each."""
     table, cfg = small_exact_table, small_exact_table.cfg
     rule = rollout(table, start, improve=False)
     alone = polish(table.problem, start, np.column_stack([rule.theta_dot, rule.phi_dot]))
@@ -154,10 +154,12 @@ def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) 
     error, over = replay(cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0
     others = alternatives(table, rule, 4)
-    firsts = {(p.theta_dot[0], p.phi_dot[0]) for p in others}
+    firsts = {(u[0, 0], u[0, 1]) for u in others}
     assert len(firsts) == 4 and (rule.theta_dot[0], rule.phi_dot[0]) not in firsts
-    assert all((p.x[0], p.y[0], p.psi[0], p.phi[0]) == start for p in others)
-    assert all(len(p.theta_dot) == cfg.stages for p in others)
+    assert all(u.shape == (cfg.stages, 2) for u in others)
+    for u in others:  # after its first control, the rule's closed loop from where it leads
+        after = step(*start, u[0, 0], u[0, 1], table.problem)
+        assert np.array_equal(u[1:], closed_loop(table.view, 1, *after)[1])
 
 
 def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) -> None:
