@@ -145,7 +145,7 @@ class Table:
             exact=cfg.mode == "exact",
             nearest=cfg.lookup == "nearest",
             feasibility=arrays.feasibility,
-            floor=level_floor(arrays.feasibility),
+            floor=_floor_of(self),
             cost_to_go=arrays.cost_to_go,
             theta_dot=arrays.theta_dot,
             phi_dot=arrays.phi_dot,
@@ -313,6 +313,31 @@ def open_table(path: str | Path, verify: bool = False, name: str | None = None) 
     if verify:
         verify_checksums(table)
     return table
+
+
+def _floor_of(table: Table) -> np.ndarray:
+    """``solver.grid.level_floor`` of the table's V. From a table file, V is read stage by
+    stage with plain reads, not through the mapping (as ``verify_checksums`` reads it), so that
+    the floor does not make V's pages resident in the process; through the mapping where the
+    table has no file or its file was replaced since it was opened."""
+    v = table.arrays.feasibility
+    if table.path is None or "offsets" not in table.attrs:
+        return level_floor(v)
+    stage = np.empty((1, *v.shape[1:]), dtype=TABLE_DTYPE)
+    floors = []
+    try:
+        with open(table.path, "rb", buffering=0) as f:
+            info = os.fstat(f.fileno())
+            if (info.st_dev, info.st_ino) != table.attrs["file_id"]:
+                return level_floor(v)
+            for k in range(v.shape[0]):
+                f.seek(table.attrs["offsets"]["feasibility"] + k * stage.nbytes)
+                if f.readinto(stage.data) != stage.nbytes:
+                    return level_floor(v)
+                floors.append(level_floor(stage))
+    except OSError:
+        return level_floor(v)
+    return np.concatenate(floors)
 
 
 def verify_checksums(table: Table) -> None:

@@ -17,6 +17,7 @@ import pytest
 from solver import backup, build
 from solver.backup import solve
 from solver.build import build_table
+from solver.grid import level_floor
 from solver.table import DATASETS, SCHEMA_VERSION, StageArrays, Table, TableError, open_table
 from tests.conftest import ROOT, small_config
 
@@ -194,3 +195,23 @@ def test_verifying_checksums_does_not_make_the_table_resident(
     assert size > 8e6 and _resident_bytes_of(copy) < 0.05 * size
     table.arrays.cost_to_go[0].sum()  # reading a stage through the mapping makes it resident
     assert _resident_bytes_of(copy) > 0.05 * size / 4
+
+
+def test_the_level_floor_is_read_without_making_the_table_resident(
+    small_exact_table: Table, tmp_path: Path
+) -> None:
+    """A table's view reads V for its floor (``solver.grid.level_floor``) with plain reads:
+    the same floor as through the mapping, none of V's pages resident; where the file was
+    replaced since it was opened, the floor of the mapped arrays."""
+    assert small_exact_table.path is not None
+    copy = tmp_path / "copy.h5"
+    shutil.copy(small_exact_table.path, copy)
+    table = open_table(copy)
+    floor = table.view.floor
+    assert _resident_bytes_of(copy) < 0.05 * copy.stat().st_size
+    expected = level_floor(np.asarray(table.arrays.feasibility))  # through the mapping
+    assert np.array_equal(floor, expected)
+    replaced = open_table(copy)
+    copy.unlink()
+    build_table(CFG, copy)  # another table at the same path
+    assert np.array_equal(replaced.view.floor, expected)
