@@ -188,36 +188,6 @@ def _scored(a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_ter
 
 
 @numba.njit(cache=True)
-def pair_scores(t, k, x, y, psi, phi, td_of, pd_of):
-    """V and total cost of each control (td_of[i], pd_of[i]) as ``evaluate`` scores it (the
-    total inf where V > 0), arrays (n,); an interpolated tail through their per-axis terms."""
-    n = td_of.size
-    v_of = np.empty(n)
-    total_of = np.full(n, np.inf)
-    if not per_axis(t, k):
-        for i in range(n):
-            v, total = evaluate(t, k, x, y, psi, phi, td_of[i], pd_of[i])
-            v_of[i] = v
-            if v <= 0.0:
-                total_of[i] = total
-        return v_of, total_of
-    v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
-    closed = closed_tail(t, k)
-    td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_of, pd_of)
-    td_closed, pd_closed = closed_terms(t, psi, phi, td_of, pd_of, closed)
-    for i in range(n):
-        if closed:
-            v_of[i], total_of[i] = closed_control(
-                i, i, x, y, t.problem, td_terms, pd_terms, td_closed, pd_closed
-            )
-        else:
-            v_of[i], total_of[i] = axis_control(
-                i, i, x, y, t.nearest, v_next, cost_next, t.grid, t.problem, td_terms, pd_terms
-            )
-    return v_of, total_of
-
-
-@numba.njit(cache=True)
 def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
     """``pick``, the cheapest feasible control and the least-violating one found so far at
     the true state (cost, td, pd, V, td, pd), updated by each control (td_of[i], pd_of[i])
@@ -261,18 +231,18 @@ def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
 @numba.njit(cache=True, nogil=True)
 def scores(t, k, x, y, psi, phi):
     """``evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
-    total is inf where V > 0. Where the successor is interpolated, what depends on one control
-    axis is computed once per value (``axis_terms``)."""
+    total is inf where V > 0. Where the scores are per axis (``per_axis``), what depends on one
+    control axis is computed once per value (``axis_terms``, ``closed_terms``)."""
     td_values, pd_values = t.td_values, t.pd_values
     n_td, n_pd = td_values.size, pd_values.size
-    if not per_axis(t, k):
-        every = np.arange(n_td * n_pd)  # the grid's controls, row-major
-        v, total = pair_scores(
-            t, k, x, y, psi, phi, td_values[every // n_pd], pd_values[every % n_pd]
-        )
-        return v.reshape((n_td, n_pd)), total.reshape((n_td, n_pd))
     v_of = np.empty((n_td, n_pd))
     total_of = np.empty((n_td, n_pd))
+    if not per_axis(t, k):
+        for a in range(n_td):
+            for b in range(n_pd):
+                v, total = evaluate(t, k, x, y, psi, phi, td_values[a], pd_values[b])
+                v_of[a, b], total_of[a, b] = v, (total if v <= 0.0 else math.inf)
+        return v_of, total_of
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]
     closed = closed_tail(t, k)
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, td_values, pd_values)
