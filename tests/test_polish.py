@@ -17,7 +17,16 @@ from solver.polish import PERTURBED, SUSPECT, Polished, _controls, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.shooting import bounds, derivatives, evaluate
-from solver.sqp import CONVERGED, ELASTIC, LAST_RESORT, LEAST_VIOLATION, PLAIN, STATUS
+from solver.sqp import (
+    CONVERGED,
+    ELASTIC,
+    JOIN_RADIUS,
+    JOINED,
+    LAST_RESORT,
+    LEAST_VIOLATION,
+    PLAIN,
+    STATUS,
+)
 from solver.sqp import _sqp as compiled_sqp
 from solver.table import Table, open_table
 from tests.conftest import DETOUR_START, coarse_relative_config, small_config
@@ -28,7 +37,7 @@ def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) 
     that ``polish`` adds."""
     limits = bounds(p, len(controls))
     z, cost, status, iterations, kkt, violation = compiled_sqp(
-        np.ravel(controls).astype(float), np.array(start, float), p, limits, elastic
+        np.ravel(controls).astype(float), np.array(start, float), p, limits, elastic, np.empty(0)
     )
     return Polished(
         z.reshape(-1, 2), cost, status == CONVERGED, iterations, kkt, violation, STATUS[status]
@@ -205,12 +214,20 @@ def test_a_restart_polishes_without_the_elastic_sqp(
     elastic SQP alone from the perturbed seeds only where nothing else gave a plan."""
     batches: list[tuple[int, int, bool]] = []
     best = solver.polish._best
+    found_so_far: list[np.ndarray] = []
 
     def recorded(table, first, seeds, polish_one):  # type: ignore[no-untyped-def]
-        found = best(table, first, seeds, polish_one)
         assert polish_one is polish or polish_one.func is polish  # never grown: no obstacles
+        if polish_one is not polish and polish_one.keywords["elastic"] == PLAIN:
+            known = polish_one.keywords["known"]  # the best plan's so far: its polishes stop there
+            assert (known is None) == (not found_so_far)
+            if known is not None:
+                np.testing.assert_array_equal(known, min(found_so_far, key=lambda u: u[1])[0])
+        found = best(table, first, seeds, polish_one)
         elastic = polish_one.keywords["elastic"] if polish_one is not polish else LAST_RESORT
         batches.append((elastic, len(seeds), found[0] is not None))
+        if found[0] is not None:
+            found_so_far.append((_controls(found[0]), found[0].cost))
         return found
 
     monkeypatch.setattr(solver.polish, "_best", recorded)
@@ -221,6 +238,28 @@ def test_a_restart_polishes_without_the_elastic_sqp(
     if fallback:
         assert batches[2][:2] == (ELASTIC, PERTURBED)
     assert all(mode == PLAIN for mode, _, _ in batches[2 + fallback :])
+
+
+def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table) -> None:
+    """Given the optimum it would reach as ``known``, a polish from the table's plan stops,
+    not converged, within JOIN_RADIUS of it and in fewer iterations; as the last resort's
+    polish too (joining is no failure that calls the elastic SQP); a polish whose optimum is
+    elsewhere is not stopped by it."""
+    p = small_exact_table.problem
+    start = (0.0, 0.0, 0.0, 0.0)
+    seed = _controls(rollout(small_exact_table, start, improve=False))
+    alone = polish(p, start, seed, PLAIN)
+    assert alone.converged and alone.iterations >= 2
+    for mode in (PLAIN, LAST_RESORT):
+        joined = polish(p, start, seed, mode, known=alone.controls)
+        assert joined.status == STATUS[JOINED] and not joined.converged
+        assert 0 < joined.iterations < alone.iterations
+        assert np.max(np.abs(joined.controls - alone.controls)) < JOIN_RADIUS
+    other = (0.3, 0.2, 0.5, 0.1)
+    elsewhere = polish(p, other, _controls(rollout(small_exact_table, other, improve=False)))
+    not_stopped = polish(p, other, _controls(rollout(small_exact_table, other, improve=False)),
+                         PLAIN, known=alone.controls)  # fmt: skip
+    assert not_stopped.converged and not_stopped.cost == elsewhere.cost
 
 
 def test_refined_control_is_the_first_of_the_polished_plan(small_exact_table: Table) -> None:

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
 
 from solver.backup import solve
 from solver.candidates import bound_controls, landing_controls, ranked
-from solver.cores import each
+from solver.cores import CORES, each
 from solver.grid import excluded_by_floor, level_floor, locate_psi, lookup
 from solver.optimum import optimum
 from solver.policy import control_at, reoptimise
@@ -348,14 +349,36 @@ def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
         assert control.cost_to_go == pytest.approx(expected, rel=1e-5)
 
 
-def test_each_keeps_the_order_and_runs_on_the_pool() -> None:
-    """``solver.cores.each``: the results in the items' order; several items run in the pool's
-    threads, one in the caller's."""
+def test_each_keeps_the_order_and_runs_on_every_core() -> None:
+    """``solver.cores.each``: the results in the items' order; several items run in the
+    caller's thread and the helpers' (on a machine with more than one core), one in the
+    caller's; an item's exception is raised in the caller after the others ran; a call from
+    within an item does not deadlock."""
 
     def where(i: int) -> tuple[int, str]:
+        time.sleep(0.002)  # long enough for a helper to take items
         return i * i, threading.current_thread().name
 
+    caller = threading.current_thread().name
     many = each(where, list(range(40)))
     assert [r for r, _ in many] == [i * i for i in range(40)]
-    assert all(name.startswith("sphere-dp") for _, name in many)
-    assert each(where, [3]) == [(9, threading.current_thread().name)]
+    names = {name for _, name in many}
+    assert caller in names
+    if CORES > 1:
+        assert any(name.startswith("sphere-dp") for name in names)
+    assert each(where, [3]) == [(9, caller)]
+
+    ran: list[int] = []
+
+    def failing(i: int) -> int:
+        ran.append(i)
+        if i == 5:
+            raise ValueError("item 5")
+        return i
+
+    with pytest.raises(ValueError, match="item 5"):
+        each(failing, list(range(12)))
+    assert sorted(ran) == list(range(12))
+
+    nested = each(lambda i: sum(each(lambda j: i * j, list(range(4)))), list(range(8)))
+    assert nested == [6 * i for i in range(8)]
