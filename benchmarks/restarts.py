@@ -99,7 +99,8 @@ def main() -> None:
         others = alternatives(table, first, ALTERNATIVES)
         loops_ms = (time.perf_counter() - began) * 1e3
         elastic = restart_elastic(table.problem)
-        restart = partial(polish, elastic=elastic)
+        known = None if rule == np.inf else min(done, key=lambda p: p["cost"])["controls"]
+        restart = partial(polish, elastic=elastic, known=known)
         perturbed = _perturbed(table.problem, _controls(first))
         done += _polishes(table, first, others, "alternative", restart)
         done += _polishes(table, first, perturbed, "perturbed", restart)
@@ -111,6 +112,7 @@ def main() -> None:
         found = [p for p in done if p["cost"] is not None]
         if found:
             best = min(found, key=lambda p: p["cost"])
+            restart = partial(polish, elastic=elastic, known=best["controls"])
             done += _polishes(table, first, _earlier(best["controls"]), "earlier", restart)
         began = time.perf_counter()
         polished(table, [first])  # as served: the closed loops and polishes on every core
