@@ -1,6 +1,6 @@
 """Accuracy of the served paths against an independent, cold reference optimum (docs/benchmarks.md).
 
-    python benchmarks/accuracy.py [tables/default.h5] [--cases 500] [--seed 0]
+    python benchmarks/accuracy.py [tables/default.h5] [--cases 1500] [--seed 0]
     python benchmarks/accuracy.py tables/relative.h5
     python benchmarks/accuracy.py tables/room.h5 --cases 200
 
@@ -24,7 +24,9 @@ seed and guess count; deleted to rebuild), so reruns take a minute. Prints the p
 terminal error and gap; how many cases the reference reaches and how many of those each path
 reaches within 1 mm with every state and control in bounds; the gap's median, p90, p95, p99,
 max and the shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
-the polish changed; and the time per plan in this process (table path, polish).
+the polish changed; and the time per plan in this process (the table path, the served path
+and, on a workspace table, the polish of the rule's path alone). 1,500 cases by default: on
+500 the p99 and the time's p90, which sit on a tail of ~1 start in 10, move with the seed.
 """
 
 from __future__ import annotations
@@ -204,7 +206,7 @@ def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("table", nargs="?", default="tables/default.h5")
-    parser.add_argument("--cases", type=int, default=500)
+    parser.add_argument("--cases", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--worst", type=int, default=0, help="list the N largest gaps")
@@ -240,17 +242,15 @@ def main() -> None:
         t0 = time.perf_counter()
         rule = plan(table, start, goal, refine=False)
         t1 = time.perf_counter()
-        if cfg.relative:  # what the service answers: the chosen frame's paths polished
-            served = plan(table, start, goal)
-            t3 = t2 = time.perf_counter()
-        else:  # the same, with the polish alone timed
-            candidates = [rollout(table, start, improve=False)]
-            t2 = time.perf_counter()
-            served = polished(table, candidates)
-            t3 = time.perf_counter()
-            polish_ms.append((t3 - t2) * 1e3)
+        served = plan(table, start, goal)  # what the service answers
+        t2 = time.perf_counter()
         table_ms.append((t1 - t0) * 1e3)
-        served_ms.append((t3 - t1) * 1e3)
+        served_ms.append((t2 - t1) * 1e3)
+        if not cfg.relative:  # the polish of the rule's path alone, timed on its own
+            candidates = [rollout(table, start, improve=False)]
+            t3 = time.perf_counter()
+            polished(table, candidates)
+            polish_ms.append((time.perf_counter() - t3) * 1e3)
         rows.append(
             {
                 "start": start,
@@ -300,7 +300,7 @@ def main() -> None:
     print(f"  polish not kept: {sum(notes.values())} ({notes})")
     timed = [("table path", table_ms[1:]), ("served path (polished)", served_ms[1:])]
     if polish_ms:
-        timed.append(("polish alone", polish_ms[1:]))
+        timed.append(("polish of the rule's path alone", polish_ms[1:]))
     for label, times in timed:
         p50, p90, p99 = np.percentile(times, [50, 90, 99])
         print(f"  time, {label}: p50 {p50:.1f} ms, p90 {p90:.1f} ms, p99 {p99:.1f} ms")

@@ -100,6 +100,29 @@ def rotation_candidates(
     return a, [path]
 
 
+def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tuple[float, Path]:
+    """The polished closed loop from ``start`` at ``stage`` and the rotation ``a`` of its frame
+    (0 on a workspace table, ``goal`` None): the feedback rule's path (a relative table's
+    frames') polished (``solver.polish.polished``). Where no polish passes and that path does
+    not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
+    polished instead, or returned as it is where it reaches and no polish of it passes: a
+    polish never answers worse than the table's path (relative, 1,500 seeded pairs: 9 starts
+    the table's path reaches and the rule's polish did not)."""
+    if goal is None:
+        rule = rollout(table, start, "closed_loop", stage, improve=False)
+        path = polished(table, [rule])
+        if path.refined or path.good:
+            return 0.0, path
+        answer = improved(table, rule)
+        return 0.0, polished(table, [answer]) if answer.good else path
+    a, paths = rotation_candidates(table, start, goal, stage, improve=False)
+    path = polished(table, paths)
+    if path.refined or path.good:
+        return a, path
+    a_answer, answers = rotation_candidates(table, start, goal, stage)
+    return (a_answer, polished(table, answers)) if answers[0].good else (a, path)
+
+
 def to_table_frame(state: State, goal: Goal, a: float) -> State:
     """A world state in the table's frame under rotation ``a`` (module docstring)."""
     dx, dy = state[0] - goal[0], state[1] - goal[1]
@@ -161,13 +184,14 @@ def plan(
     if world_goal is None:
         if not refine:
             return rollout(table, start, mode, improve=improve)
-        return polished(table, [rollout(table, start, mode, improve=False)])
-    a, paths = rotation_candidates(table, start, world_goal, improve=not refine)
-    path = paths[0]
+        return refined(table, start, None)[1]
+    if refine:
+        a, path = refined(table, start, world_goal)
+    else:
+        a, paths = rotation_candidates(table, start, world_goal)
+        path = paths[0]
     if mode != "closed_loop":
         path = rollout(table, to_table_frame(start, world_goal, a), mode)
-    elif refine:
-        path = polished(table, paths)
     world = [
         to_world(s, world_goal, a) for s in zip(path.x, path.y, path.psi, path.phi, strict=True)
     ]
@@ -193,11 +217,7 @@ def control_toward(
     (receding horizon), with its cost; the other methods are ``solver.policy.control_at``'s."""
     state, world_goal = _checked(table, state, goal, stage)
     if method == "refined":
-        if world_goal is None:
-            paths = [rollout(table, state, "closed_loop", stage, improve=False)]
-        else:
-            paths = rotation_candidates(table, state, world_goal, stage, improve=False)[1]
-        path = polished(table, paths)
+        path = refined(table, state, world_goal, stage)[1]
         cost = path.cost if path.good else math.inf
         return Control(stage, path.theta_dot[0], path.phi_dot[0], cost, path.good, method)
     if world_goal is None:

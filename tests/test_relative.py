@@ -17,10 +17,19 @@ from app.settings import Settings
 from solver.build import build_table
 from solver.config import parse_config
 from solver.errors import ConfigError, InputError
-from solver.optimum import optimum
+from solver.optimum import optimum, replay
 from solver.policy import control_at, reoptimised
+from solver.polish import polished
 from solver.reference import reference_step
-from solver.relative import control_toward, plan, rotation, rotations, to_table_frame, to_world
+from solver.relative import (
+    control_toward,
+    plan,
+    rotation,
+    rotation_candidates,
+    rotations,
+    to_table_frame,
+    to_world,
+)
 from solver.rollout import rollout
 from solver.table import Table
 from tests.conftest import RELATIVE_TEMPLATE, assert_answers_while_held, coarse_relative_config
@@ -379,3 +388,20 @@ def test_any_finite_heading_is_wrapped_before_any_index(client: TestClient, psi:
         ]
         assert [c.status_code for c in controls] == [200, 200]
         assert controls[0].json()["theta_dot"] == controls[1].json()["theta_dot"]
+
+
+def test_a_polish_never_answers_worse_than_the_tables_path(table: Table) -> None:
+    """Where no polish of the rule's paths passes and none of them reaches, but the table's own
+    answer (rescued by rollouts) does, the served path is that answer polished: refined,
+    reaching the goal on the reference's own model with every bound held, no dearer than the
+    table's path, whose cost it reports as ``table_cost``."""
+    start, goal = (0.261, -0.26, 1.652, -0.035), (0.0, 0.0)
+    rule = polished(table, rotation_candidates(table, start, goal, improve=False)[1])
+    assert not rule.refined and not rule.good  # the case at hand
+    table_path = plan(table, start, goal, refine=False)
+    served = plan(table, start, goal)
+    assert table_path.good and served.refined and served.good and served.feasible
+    assert served.cost <= table_path.cost and served.table_cost == table_path.cost
+    goal_frame = (start[0] - goal[0], start[1] - goal[1], start[2], start[3])
+    error, over = replay(table.cfg, goal_frame, np.column_stack([served.theta_dot, served.phi_dot]))
+    assert error <= 1e-3 and over == 0.0
