@@ -44,8 +44,8 @@ from solver.table import Table
 
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
 # more than SUSPECT is restarted from ALTERNATIVES other first controls and PERTURBED
-# perturbations of the table's controls (noise of PERTURBATION_SCALES of each range), then
-# from the best one's manoeuvres moved one stage earlier.
+# perturbations of the table's controls (noise of PERTURBATION_SCALES of each range); every
+# plan then from its manoeuvres moved one stage earlier, while that gains.
 SUSPECT = 0.05
 ALTERNATIVES = 16
 PERTURBED = 16
@@ -127,11 +127,13 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     ``SUSPECT`` above the table's estimate there (or none passes), the interpolated cost-to-go
     broke its promise and the plan may sit in the wrong basin: the polish restarts from
     ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
-    and ``PERTURBED`` seeded perturbations of the table's controls, then from the best plan's
-    manoeuvres moved one stage earlier (``_earlier``), and keeps the cheapest; each of these
-    polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far
-    (it would end there: 170 restarts of the default table take 10 % less CPU and end at the
-    same plans, their costs within 1e-9). Without
+    and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest.
+    Every plan, restarted or not, is then polished again from its manoeuvres moved one stage
+    earlier (``_earlier``), as long as that makes it cheaper (1,500 default starts: gap p99
+    +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 -> 7.7 ms). Each of these polishes
+    stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it would
+    end there: 170 restarts of the default table take 10 % less CPU and end at the same
+    plans, their costs within 1e-9). Without
     obstacles a restart's polishes go without the elastic SQP (``solver.sqp.PLAIN``), and only
     where none of them gives a plan either, the elastic SQP alone from the perturbed seeds (a
     feasibility search): on the 55 restarts of 500 default starts that kept every plan and
@@ -164,11 +166,12 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
-        if best is not None:
-            restart = partial(polish, elastic=elastic, known=_known(best))
-            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), restart)
-            if earlier is not None and earlier.cost < best.cost:
-                best = earlier
+    while best is not None:  # every plan: its manoeuvres one stage earlier, while that gains
+        shifted = partial(polish, elastic=restart_elastic(table.problem), known=_known(best))
+        earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
+        if earlier is None or earlier.cost >= best.cost:
+            break
+        best = earlier
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:
