@@ -45,7 +45,8 @@ from solver.table import Table
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
 # more than SUSPECT is restarted from ALTERNATIVES other first controls and PERTURBED
 # perturbations of the table's controls (noise of PERTURBATION_SCALES of each range); every
-# plan then from its manoeuvres moved one stage earlier, while that gains.
+# plan (in a room, every restarted one) then from its manoeuvres moved one stage earlier,
+# while that gains.
 SUSPECT = 0.05
 ALTERNATIVES = 16
 PERTURBED = 16
@@ -130,9 +131,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest.
     Every plan, restarted or not, is then polished again from its manoeuvres moved one stage
     earlier (``_earlier``), as long as that makes it cheaper (1,500 default starts: gap p99
-    +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 -> 7.7 ms). Each of these polishes
-    stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it would
-    end there: 170 restarts of the default table take 10 % less CPU and end at the same
+    +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 -> 7.7 ms); in a room, where a polish
+    costs ~10x more, a restarted plan only (every plan: room p50 15 -> 69 ms). Each of these
+    polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it
+    would end there: 170 restarts of the default table take 10 % less CPU and end at the same
     plans, their costs within 1e-9). Without
     obstacles a restart's polishes go without the elastic SQP (``solver.sqp.PLAIN``), and only
     where none of them gives a plan either, the elastic SQP alone from the perturbed seeds (a
@@ -152,7 +154,8 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     best, optimality, note = _best(table, first, seeds, polish)
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
-    if broke_promise(v, estimate, None if best is None else best.cost):
+    restarted = broke_promise(v, estimate, None if best is None else best.cost)
+    if restarted:
         others = _distinct(alternatives(table, first, ALTERNATIVES), seeds)
         perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
         elastic = restart_elastic(table.problem)
@@ -166,7 +169,8 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
-    while best is not None:  # every plan: its manoeuvres one stage earlier, while that gains
+    shifts = restarted or not table.problem.obstacles.shape[0]  # in a room, restarts only
+    while shifts and best is not None:  # its manoeuvres one stage earlier, while that gains
         shifted = partial(polish, elastic=restart_elastic(table.problem), known=_known(best))
         earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
         if earlier is None or earlier.cost >= best.cost:
