@@ -6,7 +6,9 @@ figures fall short").
 For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
 table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
 steps, seeds and elastic SQP policy, each polish timed, one at a time): a start restarts
-where ``solver.polish.broke_promise`` says. Prints how many starts restart, the median time a
+where ``solver.polish.broke_promise`` says (the shifted manoeuvres, which the service repeats
+while they gain and, without obstacles, runs for every plan, are timed here as one round from
+the restart's best). Prints how many starts restart, the median time a
 restart takes and its parts (the alternatives' closed loops and the polishes from each kind of
 seed), its time as served (``polished``: the loops and polishes spread over the cores), how
 many restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for
