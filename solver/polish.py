@@ -49,6 +49,9 @@ from solver.table import Table
 # while that gains.
 SUSPECT = 0.05
 ALTERNATIVES = 16
+# At most SHIFT_ROUNDS rounds of shifted manoeuvres (1,500 default starts: 951 ran one, 22
+# two, 4 three, the last of each finding no gain).
+SHIFT_ROUNDS = 4
 PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
 PERTURBATION_SEED = 20261216
@@ -130,8 +133,9 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
     and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest.
     Every plan, restarted or not, is then polished again from its manoeuvres moved one stage
-    earlier (``_earlier``), as long as that makes it cheaper (1,500 default starts: gap p99
-    +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 -> 7.7 ms); in a room, where a polish
+    earlier (``_earlier``), while that makes it cheaper (at most ``SHIFT_ROUNDS`` rounds;
+    1,500 default starts: gap p99 +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 ->
+    7.7 ms); in a room, where a polish
     costs ~10x more, a restarted plan only (every plan: room p50 15 -> 69 ms). Each of these
     polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it
     would end there: 170 restarts of the default table take 10 % less CPU and end at the same
@@ -170,7 +174,9 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
     shifts = restarted or not table.problem.obstacles.shape[0]  # in a room, restarts only
-    while shifts and best is not None:  # its manoeuvres one stage earlier, while that gains
+    for _ in range(SHIFT_ROUNDS if shifts else 0):  # manoeuvres one stage earlier, while it gains
+        if best is None:
+            break
         shifted = partial(polish, elastic=restart_elastic(table.problem), known=_known(best))
         earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
         if earlier is None or earlier.cost >= best.cost:
