@@ -173,15 +173,13 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
-    shifts = restarted or not table.problem.obstacles.shape[0]  # in a room, restarts only
-    for _ in range(SHIFT_ROUNDS if shifts else 0):  # manoeuvres one stage earlier, while it gains
-        if best is None:
-            break
-        shifted = partial(polish, elastic=restart_elastic(table.problem), known=_known(best))
-        earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
-        if earlier is None or earlier.cost >= best.cost:
-            break
-        best = earlier
+    if best is not None and (restarted or not table.problem.obstacles.shape[0]):  # a room: restarts
+        for _ in range(SHIFT_ROUNDS):  # its manoeuvres one stage earlier, while that gains
+            shifted = partial(polish, elastic=restart_elastic(table.problem), known=_controls(best))
+            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
+            if earlier is None or earlier.cost >= best.cost:
+                break
+            best = earlier
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:

@@ -108,19 +108,23 @@ def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tu
     polished instead, or returned as it is where it reaches and no polish of it passes: a
     polish never answers worse than the table's path (relative, 1,500 seeded pairs: 9 starts
     the table's path reaches and the rule's polish did not)."""
-    if goal is None:
-        rule = rollout(table, start, "closed_loop", stage, improve=False)
-        path = polished(table, [rule])
-        if path.refined or path.good:
-            return 0.0, path
-        answer = improved(table, rule)
-        return 0.0, polished(table, [answer]) if answer.good else path
-    a, paths = rotation_candidates(table, start, goal, stage, improve=False)
+    a, paths = _table_paths(table, start, goal, stage, improve=False)
     path = polished(table, paths)
     if path.refined or path.good:
         return a, path
-    a_answer, answers = rotation_candidates(table, start, goal, stage)
+    a_answer, answers = _table_paths(table, start, goal, stage, improve=True)
     return (a_answer, polished(table, answers)) if answers[0].good else (a, path)
+
+
+def _table_paths(
+    table: Table, start: State, goal: Goal | None, stage: int, improve: bool
+) -> tuple[float, list[Path]]:
+    """The table's closed loops from ``start`` at ``stage``, the answer first, and the rotation
+    of their frame: ``rotation_candidates`` on a relative table, the rule's path (improved by
+    rollouts if ``improve``) on a workspace table, in its own frame."""
+    if goal is None:
+        return 0.0, [rollout(table, start, "closed_loop", stage, improve=improve)]
+    return rotation_candidates(table, start, goal, stage, improve=improve)
 
 
 def to_table_frame(state: State, goal: Goal, a: float) -> State:
