@@ -52,6 +52,9 @@ ALTERNATIVES = 16
 # At most SHIFT_ROUNDS rounds of shifted manoeuvres (1,500 default starts: 951 ran one, 22
 # two, 4 three, the last of each finding no gain).
 SHIFT_ROUNDS = 4
+# Where no polish passes at a start the table deems feasible or unreachable by less than
+# NEAR_MISS (its level set's units, m or rad), the table's own manoeuvres are shifted.
+NEAR_MISS = 0.002
 PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
 PERTURBATION_SEED = 20261216
@@ -173,17 +176,34 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
-    if best is not None and (restarted or not table.problem.obstacles.shape[0]):  # a room: restarts
-        for _ in range(SHIFT_ROUNDS):  # its manoeuvres one stage earlier, while that gains
-            shifted = partial(polish, elastic=restart_elastic(table.problem), known=_controls(best))
-            earlier, _, _ = _best(table, first, _distinct(_earlier(_controls(best))), shifted)
-            if earlier is None or earlier.cost >= best.cost:
-                break
-            best = earlier
+    has_obstacles = table.problem.obstacles.shape[0] > 0
+    if v <= NEAR_MISS if best is None else restarted or not has_obstacles:
+        best = _shifted(table, first, best)
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:
         return replace(kept, refine_note="the polished plan costs more than the table's")
+    return best
+
+
+def _shifted(table: Table, first: Path, best: Path | None) -> Path | None:
+    """``best`` polished again from its manoeuvres moved one stage earlier (``_earlier``),
+    round after round while that makes it cheaper (at most ``SHIFT_ROUNDS``), each polish
+    stopping where it joins ``best``; where ``best`` is None (no polish passed), the first
+    round shifts the table's own path (``first``) and polishes by the plain SQP, which gives up
+    early where it fails (200 room starts: 5-30 ms where nothing passes, 80-190 ms with the
+    elastic SQP's last resort)."""
+    for _ in range(SHIFT_ROUNDS):
+        if best is None:
+            seeds, shifted = _earlier(_controls(first)), partial(polish, elastic=PLAIN, known=None)
+        else:
+            elastic = restart_elastic(table.problem)
+            seeds = _earlier(_controls(best))
+            shifted = partial(polish, elastic=elastic, known=_controls(best))
+        earlier, _, _ = _best(table, first, _distinct(seeds), shifted)
+        if earlier is None or (best is not None and earlier.cost >= best.cost):
+            break
+        best = earlier
     return best
 
 
