@@ -53,7 +53,9 @@ ALTERNATIVES = 16
 # two, 4 three, the last of each finding no gain).
 SHIFT_ROUNDS = 4
 # Where no polish passes at a start the table deems feasible or unreachable by less than
-# NEAR_MISS (its level set's units, m or rad), the table's own manoeuvres are shifted.
+# NEAR_MISS (its level set's units, m or rad), the table path's own manoeuvres are shifted
+# (``_shifted``; 200 room starts: 5 have 0 < V < 2 mm; at 1 cm 15 paid for it, none more
+# reached, the p50 15 -> 22 ms).
 NEAR_MISS = 0.002
 PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
@@ -139,7 +141,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     earlier (``_earlier``), while that makes it cheaper (at most ``SHIFT_ROUNDS`` rounds;
     1,500 default starts: gap p99 +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 ->
     7.7 ms); in a room, where a polish
-    costs ~10x more, a restarted plan only (every plan: room p50 15 -> 69 ms). Each of these
+    costs ~10x more, a restarted plan only (every plan: room p50 15 -> 69 ms). Where no polish
+    passes and the table deems the start feasible or unreachable by less than ``NEAR_MISS``,
+    the table path's own manoeuvres are shifted (200 room starts: the last one the reference
+    reaches is reached, 169 -> 170 of 170; 1,500 default starts: 972 -> 973 of 976). Each of these
     polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it
     would end there: 170 restarts of the default table take 10 % less CPU and end at the same
     plans, their costs within 1e-9). Without

@@ -13,7 +13,7 @@ from solver.build import build_table
 from solver.model import Problem, step
 from solver.optimum import local_optimum, optimum, replay
 from solver.policy import closed_loop, reoptimised
-from solver.polish import PERTURBED, SUSPECT, Polished, _controls, polish
+from solver.polish import NEAR_MISS, PERTURBED, SUSPECT, Polished, _controls, polish
 from solver.relative import control_toward, plan
 from solver.rollout import State, alternatives, rollout
 from solver.shooting import bounds, derivatives, evaluate
@@ -329,6 +329,27 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     assert served.refined and served.feasible and not rule.good
     error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0
+
+
+def test_a_start_unreachable_by_a_hair_is_polished_from_the_tables_shifted_manoeuvres(
+    small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Where the table calls a start unreachable by less than NEAR_MISS and no polish of the
+    rule's path passes, the table's own manoeuvres moved one stage earlier are polished: from
+    this start that reaches the goal in bounds on the reference's own model, within 0.1 % of
+    the reference's cold optimum; without the shifted manoeuvres no plan passes."""
+    start = (0.11, 0.9, -0.75, -0.25)  # 1 of 1,500 seeded starts of this table like it
+    assert 0.0 < reoptimised(small_exact_table, 0, start)[3] <= NEAR_MISS
+    served = plan(small_exact_table, start)
+    assert served.refined and served.feasible
+    controls = np.column_stack([served.theta_dot, served.phi_dot])
+    error, over = replay(small_exact_table.cfg, start, controls)
+    assert error <= 1e-3 and over == 0.0
+    best = optimum(small_exact_table.cfg, start, guesses=16)
+    assert best.feasible and served.cost <= best.cost * 1.001
+    monkeypatch.setattr(solver.polish, "NEAR_MISS", 0.0)
+    without = plan(small_exact_table, start)
+    assert not without.refined and not without.feasible
 
 
 def test_zoh_plans_land_on_the_continuous_model(tmp_path_factory: pytest.TempPathFactory) -> None:
