@@ -39,7 +39,16 @@ from solver.policy import reoptimised
 from solver.rollout import Path, State, alternatives, simulated
 from solver.room import DISC
 from solver.shooting import bounds
-from solver.sqp import CONVERGED, ELASTIC, LAST_RESORT, PLAIN, STATUS, solve
+from solver.sqp import (
+    CONVERGED,
+    ELASTIC,
+    LAST_RESORT,
+    PLAIN,
+    QUICK_STATIONARY,
+    STATIONARY,
+    STATUS,
+    solve,
+)
 from solver.table import Table
 
 # Restarts (``polished``): a polished plan dearer than the table's estimate at its start by
@@ -108,16 +117,18 @@ def polish(
     controls: np.ndarray,
     elastic: int = LAST_RESORT,
     known: np.ndarray | None = None,
+    stationary: float = STATIONARY,
 ) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
     ``solver.sqp.solve`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
-    converged, where it comes close to the ``known`` optimum's controls)."""
+    converged, where it comes close to the ``known`` optimum's controls; its elastic SQP at a
+    point of least violation by ``stationary``)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
     joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
     z, cost, status, iterations, kkt, violation = solve(
-        z0, np.asarray(start, float), p, limits, elastic, joined
+        z0, np.asarray(start, float), p, limits, elastic, joined, stationary
     )
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),
@@ -163,7 +174,9 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     _, _, estimate, v = reoptimised(table, stage, start)
     seeds = _distinct([_controls(path) for path in candidates])
-    best, optimality, note = _best(table, first, seeds, polish)
+    best, optimality, note = _best(
+        table, first, seeds, partial(polish, stationary=QUICK_STATIONARY)
+    )
     if optimality is not None:
         kept = replace(kept, optimality=optimality)
     restarted = broke_promise(v, estimate, None if best is None else best.cost)

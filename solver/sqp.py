@@ -30,9 +30,14 @@ MIN_STEP = 1e-6
 MERIT_MEMORY = 4
 ARMIJO = 1e-4
 # The elastic SQP: the slacks' first price, and the relative decrease of the violation below
-# which a step is taken as none (a point of least violation).
+# which a step is taken as none (a point of least violation): STATIONARY where it searches for
+# a plan (a restart's seeds), QUICK_STATIONARY in the first polish of the table's own paths,
+# where it gives up sooner (persisting there found no plan at any of 549 starts of `default`
+# and `room` the table calls unreachable; 200 room starts: p50 18.1 -> 12.3 ms, paired, the
+# same accuracy figures; 1 of their first polishes that converged now gives up, then restarts).
 ELASTIC_PENALTY = 100.0
 STATIONARY = 1e-2
+QUICK_STATIONARY = 0.05
 # The feasibility restoration (``_restored``): its iteration limit, its proximity weight and
 # the least relative decrease of the violation per step before it gives up.
 RESTORATION_ITERATIONS = 30
@@ -230,12 +235,12 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sqp(z0, start, p, limits, elastic, known):
+def _sqp(z0, start, p, limits, elastic, known, stationary=STATIONARY):
     """The SQP (module docstring) from controls ``z0``: the controls it ended at, their cost,
     the status, the iterations, the KKT residual and the largest constraint violation.
     ``elastic``: the QPs' violated rows relaxed (``_qp``), priced from ELASTIC_PENALTY; it
-    stops at a point of least violation (no step reduces it). It stops too within
-    JOIN_RADIUS of the ``known`` controls (none where empty): JOINED."""
+    stops at a point of least violation (no step reduces it by ``stationary`` of it). It
+    stops too within JOIN_RADIUS of the ``known`` controls (none where empty): JOINED."""
     lbg, ubg, lbx, ubx = limits
     z = _clip(z0, lbx, ubx)
     m = lbg.size
@@ -264,7 +269,7 @@ def _sqp(z0, start, p, limits, elastic, known):
         if not solved:
             return z, f, QP_FAILED, iteration, kkt, violation
         guess_rows, guess_bound = qp_lam_g != 0.0, qp_lam_x != 0.0
-        if elastic and slack >= (1.0 - STATIONARY) * total > 0.0:
+        if elastic and slack >= (1.0 - stationary) * total > 0.0:
             return z, f, LEAST_VIOLATION, iteration, kkt, violation
         penalty = max(penalty, 1.1 * price)
         recalled[iteration % MERIT_MEMORY] = f + penalty * total
@@ -344,19 +349,20 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def solve(z0, start, p, limits, elastic, known):
+def solve(z0, start, p, limits, elastic, known, stationary=STATIONARY):
     """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
     again from a restored feasible point; where it still fails and ``elastic`` is
     LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that alone). Each stops
-    where it joins the ``known`` optimum's controls (``_sqp``; none where empty). The controls,
-    cost, status, iterations, KKT residual and violation of the last one run."""
+    where it joins the ``known`` optimum's controls (``_sqp``; none where empty); the elastic
+    SQP at a point of least violation by ``stationary``. The controls, cost, status,
+    iterations, KKT residual and violation of the last one run."""
     if elastic == ELASTIC:
-        return _sqp(z0, start, p, limits, True, known)
+        return _sqp(z0, start, p, limits, True, known, stationary)
     result = _sqp(z0, start, p, limits, False, known)
     if result[2] == QP_FAILED:
         restored, found = _restored(z0, start, p, limits)
         if found:
             result = _sqp(restored, start, p, limits, False, known)
     if elastic == LAST_RESORT and result[2] not in (CONVERGED, JOINED):
-        result = _sqp(z0, start, p, limits, True, known)
+        result = _sqp(z0, start, p, limits, True, known, stationary)
     return result

@@ -25,6 +25,8 @@ from solver.sqp import (
     LAST_RESORT,
     LEAST_VIOLATION,
     PLAIN,
+    QUICK_STATIONARY,
+    STATIONARY,
     STATUS,
 )
 from solver.sqp import _sqp as compiled_sqp
@@ -186,7 +188,8 @@ def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) 
 def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
     """``polish``'s ``elastic``: from a plan that cannot be made feasible, ``PLAIN`` stops with
     the plain SQP's failure (never a point of least violation, the elastic SQP's end),
-    ``LAST_RESORT`` and ``ELASTIC`` with the elastic SQP's own result from the plan."""
+    ``LAST_RESORT`` and ``ELASTIC`` with the elastic SQP's own result from the plan, which
+    gives up sooner, at a larger violation, with ``QUICK_STATIONARY``."""
     p = small_exact_table.problem
     start = (0.0, 0.95, -1.5, 0.5)  # no plan reaches from here (the test above)
     plan_controls = _controls(rollout(small_exact_table, start, improve=False))
@@ -197,6 +200,9 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
         result = polish(p, start, plan_controls, mode)
         assert result.status == elastic.status == STATUS[LEAST_VIOLATION]
         np.testing.assert_array_equal(result.controls, elastic.controls)
+    quick = polish(p, start, plan_controls, LAST_RESORT, stationary=QUICK_STATIONARY)
+    assert quick.status == STATUS[LEAST_VIOLATION]  # it gives up sooner: 3 iterations, not 16
+    assert quick.iterations < result.iterations and result.max_violation < quick.max_violation
     reachable = (0.3, 0.2, 0.5, 0.1)  # where the plain SQP converges, the last resort is unused
     reachable_controls = _controls(rollout(small_exact_table, reachable, improve=False))
     plain = polish(p, reachable, reachable_controls, PLAIN)
@@ -210,22 +216,26 @@ def test_a_restart_polishes_without_the_elastic_sqp(
     small_exact_table: Table, start: State, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``polished`` on a table without obstacles: the table's plan polished with the elastic
-    SQP as its last resort, the restart's seeds and the earlier manoeuvres without it, and the
-    elastic SQP alone from the perturbed seeds only where nothing else gave a plan."""
+    SQP as its last resort (quick to give up: QUICK_STATIONARY), the restart's seeds and the
+    earlier manoeuvres without it, and the elastic SQP alone (persistent: STATIONARY) from the
+    perturbed seeds only where nothing else gave a plan."""
     batches: list[tuple[int, int, bool]] = []
     best = solver.polish._best
     found_so_far: list[np.ndarray] = []
 
     def recorded(table, first, seeds, polish_one):  # type: ignore[no-untyped-def]
-        assert polish_one is polish or polish_one.func is polish  # never grown: no obstacles
-        if polish_one is not polish and polish_one.keywords["elastic"] == PLAIN:
-            known = polish_one.keywords["known"]  # the best plan's so far: its polishes stop there
+        assert polish_one.func is polish  # never grown: no obstacles
+        options = polish_one.keywords
+        assert options.get("stationary", STATIONARY) == (
+            QUICK_STATIONARY if not batches else STATIONARY
+        )
+        if options.get("elastic") == PLAIN:
+            known = options["known"]  # the best plan's so far: its polishes stop there
             assert (known is None) == (not found_so_far)
             if known is not None:
                 np.testing.assert_array_equal(known, min(found_so_far, key=lambda u: u[1])[0])
         found = best(table, first, seeds, polish_one)
-        elastic = polish_one.keywords["elastic"] if polish_one is not polish else LAST_RESORT
-        batches.append((elastic, len(seeds), found[0] is not None))
+        batches.append((options.get("elastic", LAST_RESORT), len(seeds), found[0] is not None))
         if found[0] is not None:
             found_so_far.append((_controls(found[0]), found[0].cost))
         return found
