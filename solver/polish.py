@@ -194,8 +194,10 @@ def polished(table: Table, candidates: list[Path]) -> Path:
             grown, _, _ = _best(table, first, seeds + others, grown_polish)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
-    has_obstacles = table.problem.obstacles.shape[0] > 0
-    if v <= NEAR_MISS if best is None else restarted or not has_obstacles:
+    # where nothing passed, the table path's manoeuvres if the table (nearly) calls the start
+    # reachable; else the best plan's, in a room a restarted one's only
+    obstacles = table.problem.obstacles.shape[0] > 0
+    if (v <= NEAR_MISS) if best is None else (restarted or not obstacles):
         best = _shifted(table, first, best)
     if best is None:
         return replace(kept, refined=False, refine_note=note)
@@ -209,7 +211,7 @@ def _shifted(table: Table, first: Path, best: Path | None) -> Path | None:
     round after round while that makes it cheaper (at most ``SHIFT_ROUNDS``), each polish
     stopping where it joins ``best``; where ``best`` is None (no polish passed), the first
     round shifts the table's own path (``first``) and polishes by the plain SQP, which gives up
-    early where it fails (200 room starts: 5-30 ms where nothing passes, 80-190 ms with the
+    early where it fails (200 room starts: 15-30 ms where nothing passes, 80-190 ms with the
     elastic SQP's last resort)."""
     for _ in range(SHIFT_ROUNDS):
         if best is None:
