@@ -214,13 +214,10 @@ def _shifted(table: Table, first: Path, best: Path | None) -> Path | None:
     early where it fails (200 room starts: 15-30 ms where nothing passes, 80-190 ms with the
     elastic SQP's last resort)."""
     for _ in range(SHIFT_ROUNDS):
-        if best is None:
-            seeds, shifted = _earlier(_controls(first)), partial(polish, elastic=PLAIN, known=None)
-        else:
-            elastic = restart_elastic(table.problem)
-            seeds = _earlier(_controls(best))
-            shifted = partial(polish, elastic=elastic, known=_controls(best))
-        earlier, _, _ = _best(table, first, _distinct(seeds), shifted)
+        elastic = PLAIN if best is None else restart_elastic(table.problem)
+        shifted = partial(polish, elastic=elastic, known=_known(best))
+        seeds = _distinct(_earlier(_controls(first if best is None else best)))
+        earlier, _, _ = _best(table, first, seeds, shifted)
         if earlier is None or (best is not None and earlier.cost >= best.cost):
             break
         best = earlier
