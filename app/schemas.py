@@ -41,6 +41,14 @@ class Goal(_Strict):
     y: Finite
 
 
+class Violation(BaseModel):
+    """How a state lies outside the admissible region."""
+
+    field: str = Field(description="the state component: x, y, psi or phi")
+    bound: str = Field(description="the bound crossed, or the obstacle whose clearance it is in")
+    excess: float = Field(description="by how much [m or rad]")
+
+
 class Control(BaseModel):
     """The optimal control for one state at one stage."""
 
@@ -54,6 +62,10 @@ class Control(BaseModel):
     cost_to_go: float | None = Field(description="J from this state; null if unreachable")
     feasible: bool = Field(description="the goal can be reached in the remaining time")
     method: Method
+    violations: list[Violation] = Field(
+        description="where the state lies outside the admissible region (within the recovery "
+        "margin): the control then brings it back, and feasible is false; empty inside"
+    )
 
 
 class ControlsRequest(_Strict):

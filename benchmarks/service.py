@@ -73,7 +73,7 @@ class Server:
     """``python -m app`` (as the Docker image runs it) on a free loopback port, serving
     ``tables``, with ``settings`` as ``SPHERE_DP_`` variables; ready when constructed."""
 
-    def __init__(self, tables: Path, **settings: str) -> None:
+    def __init__(self, tables: Path, ready_timeout_s: float = 120.0, **settings: str) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(tables), "SPHERE_DP_LOG_LEVEL": "warning"}
@@ -92,7 +92,7 @@ class Server:
                     break
             except httpx.TransportError:
                 pass
-            if self.process.poll() is not None or time.perf_counter() - started > 120:
+            if self.process.poll() is not None or time.perf_counter() - started > ready_timeout_s:
                 raise RuntimeError("the server did not become ready")
             time.sleep(0.02)
         self.ready_s = time.perf_counter() - started

@@ -32,6 +32,15 @@ CONTROL_BOUND_KEYS = ("theta_dot_rad_s", "phi_dot_rad_s")
 
 # A grid may overshoot a bound by rounding (the paper writes pi/2 as 1.57).
 _GRID_SLACK = 1e-9
+# Bounds hold to this fraction of their width: a state computed on a bound up to rounding
+# (a node on the box's edge moved along it, say) stays feasible however the sum was ordered
+# (``solver.model.violation``; a request's state is judged by the same rule).
+BOUND_TOLERANCE = 1e-6
+# How far outside the admissible region a control request's state may lie and still be
+# answered with the control that brings it back (SPEC section 11): what sensor noise and model
+# mismatch produce (``bounds.recovery_margin_m``, ``bounds.recovery_margin_rad``).
+RECOVERY_MARGIN_M = 0.05
+RECOVERY_MARGIN_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,11 @@ class Bounds:
 
     def contains(self, value: float) -> bool:
         return self.lo <= value <= self.hi
+
+    def excess(self, value: float) -> float:
+        """How far ``value`` lies outside the bounds (<= 0 inside), less ``BOUND_TOLERANCE``
+        of the width: > 0 only where the model's ``violation`` is."""
+        return max(self.lo - value, value - self.hi) - BOUND_TOLERANCE * self.width
 
 
 @dataclass(frozen=True)
@@ -103,6 +117,17 @@ class Room:
                 return obstacle
         return None
 
+    def deepest(self, x: float, y: float) -> tuple[Obstacle, float] | None:
+        """The obstacle whose clearance zone the point (x, y) lies deepest in, and how deep
+        (m, beyond ``BOUND_TOLERANCE`` of the walls' larger width: the model's rule), if any."""
+        slack = BOUND_TOLERANCE * max(w.width for w in self.walls)
+        found = max(
+            ((o, o.depth(x, y, self.clearance_m) - slack) for o in self.obstacles),
+            key=lambda pair: pair[1],
+            default=None,
+        )
+        return found if found is not None and found[1] > 0.0 else None
+
 
 @dataclass(frozen=True)
 class Config:
@@ -137,6 +162,8 @@ class Config:
     rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.rollout)
     dynamics: str = "euler"  # the stage map (solver.model): "euler" (eq. 10-11) or "zoh"
     room: Room | None = None  # workspace tables: walls, obstacles and clearance (solver.room)
+    recovery_margin_m: float = RECOVERY_MARGIN_M  # a control request's state beyond the box
+    recovery_margin_rad: float = RECOVERY_MARGIN_RAD  # ... and beyond an angle's bound
 
     @property
     def dt_s(self) -> float:
@@ -171,37 +198,80 @@ class Config:
         if not 0 <= stage <= self.stages - 1:
             raise InputError("stage", f"stage={stage} is out of range [0, {self.stages - 1}]")
 
-    def check_state(self, state: tuple[float, float, float, float], stage: int = 0) -> None:
-        """Raise ``InputError`` naming the first state component outside its bound. A relative
-        table's state is in its frame, any heading: at stage 0 (a start) within ``range_m`` of
-        the goal; later (a path under way may swing wider) within the grid's extent."""
+    def check_state(
+        self, state: tuple[float, float, float, float], stage: int = 0, recover: bool = False
+    ) -> tuple[Excursion, ...]:
+        """Raise ``InputError`` naming the first state component outside its bound (by the
+        model's rule, ``Bounds.excess``). A relative table's state is in its frame, any
+        heading: at stage 0 (a start) within ``range_m`` of the goal; later (a path under way
+        may swing wider) within the grid's extent.
+
+        With ``recover`` (a control request: SPEC section 11), a state outside the box, an
+        angle's bound or an obstacle's clearance zone by at most the recovery margin
+        (``recovery_margin_m``, ``recovery_margin_rad``; a clearance zone up to the obstacle's
+        outline) is not refused: its excursions are returned, each naming the field, the
+        bound and the excess. Without ``recover`` none is (and the result is empty)."""
+        excursions = []
         for name, value, bounds in zip(STATE_AXES, state, self.state_bounds, strict=True):
             check_finite(name, value)
             if name == "psi" and self.periodic_heading:
                 continue
             if self.relative and name in ("x", "y") and stage == 0:
                 continue
-            if not bounds.contains(value):
+            excess = bounds.excess(value)
+            if excess <= 0.0:
+                continue
+            margin = self.recovery_margin_m if name in ("x", "y") else self.recovery_margin_rad
+            if not recover or excess > margin or self.relative and name in ("x", "y"):
                 raise InputError(
                     name,
                     f"{name}={value:g} is outside the admissible range "
-                    f"[{bounds.lo:g}, {bounds.hi:g}]",
+                    f"[{bounds.lo:g}, {bounds.hi:g}]"
+                    + (f" by more than the recovery margin of {margin:g}" if recover else ""),
                 )
+            side = bounds.lo if value < bounds.lo else bounds.hi
+            excursions.append(Excursion(name, f"{name} bound {side:g}", excess))
         room = self.room
-        if room is not None and (blocking := room.blocking(state[0], state[1])) is not None:
-            raise InputError(
-                "x",
-                f"the position ({state[0]:g}, {state[1]:g}) is within "
-                f"{room.clearance_m:g} m of obstacle {blocking.name!r}",
-            )
-        if self.relative and stage == 0:
+        if room is not None and (deepest := room.deepest(state[0], state[1])) is not None:
+            obstacle, depth = deepest
+            inside = obstacle.depth(state[0], state[1], 0.0) >= 0.0  # on or inside the outline
+            if not recover or inside:
+                where = (
+                    "inside the outline of"
+                    if inside and recover
+                    else (f"within {room.clearance_m:g} m of")
+                )
+                raise InputError(
+                    "x", f"the position ({state[0]:g}, {state[1]:g}) is {where} obstacle "
+                    f"{obstacle.name!r}",
+                )  # fmt: skip
+            excursions.append(Excursion("x", f"clearance of {obstacle.name!r}", depth))
+        if self.relative and stage == 0:  # with ``recover``, the range is widened by the margin
             distance = math.hypot(state[0], state[1])
-            if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
+            reach = self.range_m + (self.recovery_margin_m if recover else 0.0)  # type: ignore[operator]
+            if distance > reach * (1 + 1e-12):
                 raise InputError(
                     "x",
                     f"the position is {distance:g} m from the goal, beyond the table's range "
-                    f"of {self.range_m:g} m",
+                    f"of {self.range_m:g} m"
+                    + (
+                        f" and the recovery margin of {self.recovery_margin_m:g} m"
+                        if recover
+                        else ""
+                    ),
                 )
+        return tuple(excursions)
+
+
+@dataclass(frozen=True)
+class Excursion:
+    """How a state lies outside the admissible region: the state ``field`` concerned, the
+    ``bound`` it crosses (a bound's value, or an obstacle's clearance) and by how much
+    (``excess``, m or rad)."""
+
+    field: str
+    bound: str
+    excess: float
 
 
 def check_finite(name: str, value: float) -> None:
@@ -217,7 +287,11 @@ _SCHEMA: dict[str, set[str]] = {
     "": {"kind", "mode", "dynamics", "robot", "task", "bounds", "grid", "solver", "room"},
     "robot": {"radius_m", "gear_shaft", "gear_pendulum"},
     "task": {"horizon_s", "stages", "goal", "goal_tolerance_m"},
-    "bounds": set(STATE_BOUND_KEYS + CONTROL_BOUND_KEYS + ("range_m",)),
+    "bounds": set(
+        STATE_BOUND_KEYS
+        + CONTROL_BOUND_KEYS
+        + ("range_m", "recovery_margin_m", "recovery_margin_rad")
+    ),
     "grid": set(STATE_AXES + CONTROL_AXES),
     "solver": {"lookup", "terminal_penalty", "rollout_refine", "rotations", "rollout_candidates"},
     "room": {"x_m", "y_m", "clearance_m", "discs", "rectangles"},
@@ -280,6 +354,8 @@ def parse_config(text: str, name: str) -> Config:
         goal, range_m, state_bounds, state_grid = _workspace_states(task, bounds, grid)
         if room is not None:
             _check_room(room, goal, state_grid)
+    recovery_margin_m = _positive(bounds, "bounds.recovery_margin_m", RECOVERY_MARGIN_M)
+    recovery_margin_rad = _positive(bounds, "bounds.recovery_margin_rad", RECOVERY_MARGIN_RAD)
     if mode == "exact" and stages < 2:
         raise ConfigError("task.stages: exact mode needs at least 2 stages")
 
@@ -327,6 +403,8 @@ def parse_config(text: str, name: str) -> Config:
         rollout_candidates=rollout_candidates,
         dynamics=dynamics,
         room=room,
+        recovery_margin_m=recovery_margin_m,
+        recovery_margin_rad=recovery_margin_rad,
     )
 
 

@@ -41,7 +41,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from solver.config import Config
+from solver.config import BOUND_TOLERANCE, Config
 from solver.room import NO_OBSTACLES, near, obstacle_depth
 
 
@@ -201,14 +201,10 @@ def stage_cost(theta_dot, phi_dot, p):
     return p.dt_s * (theta_dot * theta_dot + p.phi_dot_weight * phi_dot * phi_dot)
 
 
-# Bounds hold to this fraction of their width: a state computed on a bound up to rounding
-# (a node on the box's edge moved along it, say) stays feasible however the sum was ordered.
-BOUND_TOLERANCE = 1e-6
-
-
 @numba.njit(cache=True, inline="always")
 def violation(value, lo, hi):
-    """Signed distance outside [lo, hi] in units of its width, less ``BOUND_TOLERANCE``:
+    """Signed distance outside [lo, hi] in units of its width, less ``BOUND_TOLERANCE`` (the
+    fraction of a width within which bounds hold, ``solver.config``):
     <= 0 inside, > 0 outside."""
     return max(lo - value, value - hi) / (hi - lo) - BOUND_TOLERANCE
 

@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 from solver.candidates import landing_controls, patch
+from solver.config import Excursion
 from solver.errors import InputError
 from solver.grid import locate, locate_psi, lookup, nearest_node
 from solver.model import last_stage, step
@@ -45,7 +46,7 @@ from solver.scoring import (
 from solver.table import Table
 
 # What ``control_at`` reads from a table; ``refined`` (the first control of the polished plan
-# from the state) is planned by ``solver.relative.control_toward``.
+# from the state) is planned by ``solver.controller.control_toward``.
 TABLE_METHODS = ("nearest", "interpolated", "reoptimised")
 METHODS = (*TABLE_METHODS, "refined")
 
@@ -58,6 +59,7 @@ class Control:
     cost_to_go: float
     feasible: bool
     method: str
+    excursions: tuple[Excursion, ...] = ()  # a state outside the region (solver.controller)
 
 
 @numba.njit(cache=True)

@@ -1,8 +1,8 @@
 """Plans between world positions through a relative table (docs/algorithm.md, "Any start,
 any goal").
 
-``plan`` and ``control_toward`` are the entry points for a request to any table: a workspace
-table has its goal fixed and is planned as is.
+``plan`` is the entry point for a path request to any table (``solver.controller`` answers
+control requests): a workspace table has its goal fixed and is planned as is.
 
 A relative table is solved in the goal's frame: the goal is its origin and the heading axis is
 periodic. The model (eq. 10-11) does not depend on the position and turns with the heading: a
@@ -25,7 +25,6 @@ from dataclasses import replace
 
 from solver.config import STATE_AXES, check_finite
 from solver.errors import InputError
-from solver.policy import Control, control_at
 from solver.polish import polished
 from solver.rollout import Path, State, improved, rollout
 from solver.table import Table
@@ -141,9 +140,7 @@ def to_world(state: State, goal: Goal, a: float) -> State:
     return (goal[0] + c * x + s * y, goal[1] - s * x + c * y, state[2] - a, state[3])
 
 
-def _checked(
-    table: Table, start: State, goal: Goal | None, stage: int
-) -> tuple[State, Goal | None]:
+def checked(table: Table, start: State, goal: Goal | None, stage: int) -> tuple[State, Goal | None]:
     """The start, its heading wrapped into [-pi, pi] on a relative table (a periodic axis: any
     finite heading is one of these), and the goal to plan toward in world coordinates, or None
     for a workspace table (whose goal is fixed); ``InputError`` naming the field for a goal
@@ -183,7 +180,7 @@ def plan(
     rule's path polished (``solver.polish``, whose restarts make rollouts redundant) if
     ``refine``, else the rule's path improved by rollouts if ``improve``. ``InputError`` on bad
     input, a start beyond a relative table's range included."""
-    start, world_goal = _checked(table, start, goal, 0)
+    start, world_goal = checked(table, start, goal, 0)
     refine = refine and mode == "closed_loop"
     if world_goal is None:
         if not refine:
@@ -208,25 +205,3 @@ def plan(
         psi=[s[2] for s in world],
         phi=[s[3] for s in world],
     )
-
-
-def control_toward(
-    table: Table, state: State, stage: int, method: str, goal: Goal | None = None
-) -> Control:
-    """The control at ``state`` and ``stage`` by ``method``: on a workspace table toward its
-    fixed goal; on a relative table toward a world ``goal``, in the frame that ``rotation``
-    picks from there, and for ``reoptimised`` the first control of the plan from this state
-    (with the plan's cost when it reaches; controls are the same in every frame). ``refined``
-    is the first control of the polished plan from this state over the remaining stages
-    (receding horizon), with its cost; the other methods are ``solver.policy.control_at``'s."""
-    state, world_goal = _checked(table, state, goal, stage)
-    if method == "refined":
-        path = refined(table, state, world_goal, stage)[1]
-        cost = path.cost if path.good else math.inf
-        return Control(stage, path.theta_dot[0], path.phi_dot[0], cost, path.good, method)
-    if world_goal is None:
-        return control_at(table, state, stage, method)
-    a, path = rotation(table, state, world_goal, stage)
-    if method == "reoptimised" and path.good:  # the plan's cost is measured, not estimated
-        return Control(stage, path.theta_dot[0], path.phi_dot[0], path.cost, True, method)
-    return control_at(table, to_table_frame(state, world_goal, a), stage, method)

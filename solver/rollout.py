@@ -233,6 +233,13 @@ def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> 
     return _path(table, path.mode, start, first, states, controls, path.feasible, path.deviates_at)
 
 
+def applied(table: Table, start: State, stage: int, controls: list[tuple[float, float]]) -> Path:
+    """The closed loop of ``controls`` from ``start`` at ``stage``, simulated by the model and
+    checked (reached, admissible)."""
+    states = _apply(table, start, controls)
+    return _path(table, "closed_loop", start, stage, states, controls, True)
+
+
 def _grid(
     table: Table, start: State, first: int
 ) -> tuple[list[State], list[tuple[float, float]], bool]:

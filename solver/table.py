@@ -41,6 +41,7 @@ from solver.config import (
 )
 from solver.errors import ConfigError
 from solver.grid import Grid, control_values, grid_of, level_floor
+from solver.memory import PlanMemory
 from solver.model import Problem, problem_of
 
 SCHEMA_VERSION = 1
@@ -135,6 +136,11 @@ class Table:
     def controls(self) -> tuple[np.ndarray, np.ndarray]:
         """The control grid's values (theta_dot, phi_dot)."""
         return control_values(self.cfg)
+
+    @cached_property
+    def plans(self) -> PlanMemory:
+        """The plans served from this table in this process (``solver.memory``)."""
+        return PlanMemory()
 
     @cached_property
     def view(self) -> TableView:

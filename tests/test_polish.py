@@ -10,11 +10,12 @@ import pytest
 
 import solver.polish
 from solver.build import build_table
+from solver.controller import control_toward
 from solver.model import Problem, step
 from solver.optimum import local_optimum, optimum, replay
 from solver.policy import closed_loop, reoptimised
 from solver.polish import NEAR_MISS, PERTURBED, SUSPECT, Polished, _controls, polish
-from solver.relative import control_toward, plan
+from solver.relative import plan
 from solver.rollout import State, alternatives, rollout
 from solver.shooting import bounds, derivatives, evaluate
 from solver.sqp import (

@@ -16,13 +16,13 @@ from app.main import create_app
 from app.settings import Settings
 from solver.build import build_table
 from solver.config import parse_config
+from solver.controller import control_toward
 from solver.errors import ConfigError, InputError
 from solver.optimum import optimum, replay
 from solver.policy import control_at, reoptimised
 from solver.polish import polished
 from solver.reference import reference_step
 from solver.relative import (
-    control_toward,
     plan,
     rotation,
     rotation_candidates,

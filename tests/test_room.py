@@ -291,7 +291,9 @@ def test_room_derivatives_agree_with_finite_differences(room_table: Table) -> No
 def test_the_service_serves_a_room(room_table: Table, tmp_path: Path) -> None:
     """A real uvicorn process: the table's description holds the room; a path is polished
     round the obstacles with every segment clear; a start within an obstacle's clearance or
-    outside the room is a 422 naming the obstacle or the bound."""
+    outside the room is a 422 naming the obstacle or the bound; a control request's state is
+    one beyond the recovery margin or inside an obstacle's outline (tests/test_controller.py
+    for those within it)."""
     assert room_table.path is not None
     (tmp_path / "room.h5").write_bytes(room_table.path.read_bytes())
     with uvicorn_serving(tmp_path) as url:
@@ -313,10 +315,19 @@ def test_the_service_serves_a_room(room_table: Table, tmp_path: Path) -> None:
         assert response.status_code == 422
         detail = response.json()["detail"][0]
         assert detail["loc"] == ["body", "start", "x"] and "obstacle 'pillar'" in detail["msg"]
-        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 1.35})
-        assert response.status_code == 422 and "outside" in response.json()["detail"][0]["msg"]
+        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 1.33})
+        body = response.json()  # within the recovery margin: the control that brings it back
+        assert response.status_code == 200 and body["feasible"] is False
+        assert [v["field"] for v in body["violations"]] == ["x"]
+        assert body["violations"][0]["excess"] == pytest.approx(0.03, abs=1e-5)
+        response = httpx.get(f"{url}/v1/tables/room/control", params=start)
+        assert response.status_code == 200 and response.json()["violations"] == []
+        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 1.36})
+        assert response.status_code == 422
+        assert "outside" in (msg := response.json()["detail"][0]["msg"]) and "margin" in msg
         response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 0.9, "y": 0.3})
-        assert response.status_code == 422 and "'cabinet'" in response.json()["detail"][0]["msg"]
+        assert response.status_code == 422
+        assert "outline of obstacle 'cabinet'" in response.json()["detail"][0]["msg"]
 
 
 def test_the_room_figure_draws_a_dozen_starts(room_table: Table, tmp_path: Path) -> None:

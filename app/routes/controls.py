@@ -19,9 +19,10 @@ from app.routes import OVERLOADED, problems
 from app.service import service_of
 from app.settings import Settings
 from solver.config import STATE_AXES
+from solver.controller import control_toward
 from solver.errors import InputError
 from solver.policy import Control
-from solver.relative import Goal, control_toward
+from solver.relative import Goal
 from solver.table import Table
 
 
@@ -90,6 +91,9 @@ async def control(request: Request) -> Response:
             "cost_to_go": _finite_or_none(c.cost_to_go),
             "feasible": c.feasible,
             "method": method,
+            "violations": [
+                {"field": e.field, "bound": e.bound, "excess": e.excess} for e in c.excursions
+            ],
         }
     )
 

@@ -1,0 +1,315 @@
+"""A robot that drives itself by the service (docs/benchmarks.md, "Closed loop").
+
+    python benchmarks/closed_loop.py tables/relative.h5 [--cases 200] [--seed 0]
+    python benchmarks/closed_loop.py tables/room.h5 --method refined --noise both
+
+Starts the real server (``python -m app``, one worker) on a loopback port, serving the table,
+and simulates robots on it: each robot measures its state, asks ``GET .../control`` at its
+stage, holds the answer for the stage and asks again; no plan is fetched up front. The robot
+moves by its own integrator of the continuous kinematics (eq. 2): classical Runge-Kutta with
+``SUBSTEPS`` steps a stage, written here apart from ``solver.model``, the states sampled
+``SAMPLES`` times a stage for the bounds and the clearance (own distances to discs and
+rectangles, apart from ``solver.room``).
+
+Starts: the seeded cases of ``benchmarks/accuracy.py`` that its reference optimum (cached in
+``benchmarks/optima``; computed where missing) reaches, the first ``--cases`` of them. With
+noise, the robot measures its state with Gaussian errors (``SENSOR_M`` on x and y,
+``SENSOR_RAD`` on the angles) and each rate it applies is the answer's scaled by
+``1 + N(0, ACTUATION)``; the noise is seeded per start.
+
+Prints, per condition: arrivals within 1 mm and 1 cm with every bound and clearance held
+along the sampled trajectory (beyond ``TOLERANCE`` of a bound's width), stranded runs (any
+answer other than 200, and the first such answers' messages), the worst excess over the box,
+the heading's and the pendulum's bounds and into a clearance zone, the cost of the controls
+applied over the start's polished plan (``POST .../path`` from the start, asked after all the
+runs) and over the reference optimum, signed, and the control requests' latency at the client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from accuracy import _goal_frame, _optima, _random_case  # type: ignore[import-not-found]
+from service import Server  # type: ignore[import-not-found]
+
+from solver.config import Config
+from solver.table import open_table
+
+SUBSTEPS = 256  # Runge-Kutta steps a stage: ~1e-10 m from the exact flow over 1.5 s stages
+SAMPLES = 64  # states a stage checked against the bounds and the clearance
+TOLERANCE = 1e-6  # of a bound's width, as the model's (solver.model.BOUND_TOLERANCE)
+SENSOR_M = 0.002
+SENSOR_RAD = 0.002
+ACTUATION = 0.02
+NOISE_SEED = 35
+
+
+def rates(s: np.ndarray, td: np.ndarray, pd: np.ndarray, rho: float) -> np.ndarray:
+    """Eq. 2 for robots in rows of ``s`` (n, 4), each with its rates (theta_dot, phi_dot)."""
+    psi, phi = s[:, 2], s[:, 3]
+    speed = td * np.cos(phi)
+    return np.column_stack(
+        [
+            rho * (-speed * np.sin(psi) + pd * np.cos(psi)),
+            rho * (speed * np.cos(psi) + pd * np.sin(psi)),
+            -td * np.sin(phi),
+            pd,
+        ]
+    )
+
+
+def stage(s: np.ndarray, td: np.ndarray, pd: np.ndarray, rho: float, dt: float) -> np.ndarray:
+    """The robots' states over one stage, each holding its rates: (SAMPLES + 1, n, 4), the
+    first the stage's start."""
+    h = dt / SUBSTEPS
+    out = [s]
+    for i in range(1, SUBSTEPS + 1):
+        k1 = rates(s, td, pd, rho)
+        k2 = rates(s + 0.5 * h * k1, td, pd, rho)
+        k3 = rates(s + 0.5 * h * k2, td, pd, rho)
+        k4 = rates(s + h * k3, td, pd, rho)
+        s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if i % (SUBSTEPS // SAMPLES) == 0:
+            out.append(s)
+    return np.array(out)
+
+
+def clearance_depth(cfg: Config, xy: np.ndarray) -> np.ndarray:
+    """How far (m) each point of ``xy`` (..., 2) lies inside the clearance zone of the room's
+    obstacles (the deepest; -inf without a room), from their outlines as the config gives them."""
+    depth = np.full(xy.shape[:-1], -np.inf)
+    if cfg.room is None:
+        return depth
+    c = cfg.room.clearance_m
+    x, y = xy[..., 0], xy[..., 1]
+    for o in cfg.room.obstacles:
+        if o.shape == "disc":
+            cx, cy, r, _ = o.numbers
+            d = np.hypot(x - cx, y - cy) - r
+        else:
+            x0, y0, x1, y1 = o.numbers
+            ex = np.maximum(np.maximum(x0 - x, x - x1), 0.0)
+            ey = np.maximum(np.maximum(y0 - y, y - y1), 0.0)
+            d = np.hypot(ex, ey)
+        depth = np.maximum(depth, c - d)
+    return depth
+
+
+def excesses(cfg: Config, samples: np.ndarray) -> dict[str, np.ndarray]:
+    """Per robot, the largest excess along ``samples`` (m, n, 4) over the box (m), the heading's
+    and the pendulum's bounds (rad) and into a clearance zone (m); 0 within ``TOLERANCE``."""
+    out = {}
+    names = {"box": (0, 1), "heading": (2,), "pendulum": (3,)}
+    for name, axes in names.items():
+        worst = np.zeros(samples.shape[1])
+        for a in axes:
+            if cfg.relative and a < 3 or a == 2 and cfg.periodic_heading:
+                continue
+            b = cfg.state_bounds[a]
+            excess = np.maximum(b.lo - samples[:, :, a], samples[:, :, a] - b.hi)
+            worst = np.maximum(worst, np.where(excess > TOLERANCE * b.width, excess, 0.0).max(0))
+        out[name] = worst
+    depth = clearance_depth(cfg, samples[:, :, :2]).max(0)
+    width = max(b.width for b in cfg.state_bounds[:2])
+    out["clearance"] = np.where(depth > TOLERANCE * width, depth, 0.0)
+    return out
+
+
+class Fleet:
+    """Robots from ``starts`` driven by ``client``'s control endpoint at ``method``, with or
+    without noise (module docstring)."""
+
+    def __init__(self, cfg: Config, client: httpx.Client, name: str, method: str) -> None:
+        self.cfg, self.client, self.name, self.method = cfg, client, name, method
+        self.latency_ms: list[float] = []
+
+    def ask(self, state: np.ndarray, k: int, goal: Any) -> tuple[int, Any]:
+        params: dict[str, Any] = dict(zip(("x", "y", "psi", "phi"), map(float, state), strict=True))
+        params |= {"stage": k, "method": self.method}
+        if goal is not None:
+            params |= {"goal_x": goal[0], "goal_y": goal[1]}
+        began = time.perf_counter()
+        answer = self.client.get(f"/v1/tables/{self.name}/control", params=params)
+        self.latency_ms.append((time.perf_counter() - began) * 1e3)
+        body = answer.json()
+        return answer.status_code, body
+
+    def drive(self, starts: list[tuple[float, ...]], goals: list[Any], noisy: bool) -> dict:
+        cfg = self.cfg
+        n, w = len(starts), cfg.phi_dot_weight
+        rng = np.random.default_rng(NOISE_SEED)
+        states = np.array(starts, dtype=float)
+        stranded: dict[int, str] = {}
+        cost = np.zeros(n)
+        worst = {key: np.zeros(n) for key in ("box", "heading", "pendulum", "clearance")}
+        recoveries = 0
+        for k in range(cfg.stages):
+            td, pd = np.zeros(n), np.zeros(n)
+            for i in range(n):
+                if i in stranded:
+                    continue
+                measured = states[i].copy()
+                if noisy:
+                    measured += rng.normal(0.0, [SENSOR_M, SENSOR_M, SENSOR_RAD, SENSOR_RAD])
+                status, body = self.ask(measured, k, goals[i])
+                if status != 200:
+                    stranded[i] = f"stage {k}: {status} {_message(body)}"
+                    continue
+                recoveries += not body["feasible"]
+                td[i], pd[i] = body["theta_dot"], body["phi_dot"]
+                cost[i] += cfg.dt_s * (td[i] ** 2 + w * pd[i] ** 2)
+            if noisy:
+                td = td * (1.0 + rng.normal(0.0, ACTUATION, n))
+                pd = pd * (1.0 + rng.normal(0.0, ACTUATION, n))
+            moving = np.array([i not in stranded for i in range(n)])
+            samples = stage(states[moving], td[moving], pd[moving], cfg.radius_m, cfg.dt_s)
+            for key, value in excesses(cfg, samples).items():
+                worst[key][moving] = np.maximum(worst[key][moving], value)
+            states[moving] = samples[-1]
+        targets = np.array([g if g is not None else cfg.goal for g in goals], dtype=float)
+        error = np.hypot(*(states[:, :2] - targets).T)
+        clear = np.all([worst[key] == 0.0 for key in worst], axis=0)
+        return {
+            "stranded": stranded,
+            "error": error,
+            "clear": clear,
+            "worst": worst,
+            "cost": cost,
+            "recoveries": recoveries,
+        }
+
+
+def _message(body: Any) -> str:
+    try:
+        return str(body["detail"][0]["msg"])
+    except (KeyError, IndexError, TypeError):
+        return str(body)[:200]
+
+
+def _percentiles(values: list[float] | np.ndarray, unit: str, scale: float = 1.0) -> str:
+    if len(values) == 0:
+        return "none"
+    p = np.percentile(np.asarray(values) * scale, [50, 90, 95, 99])
+    top = float(np.max(values)) * scale
+    return (
+        f"median {p[0]:+.3f} / p90 {p[1]:+.3f} / p95 {p[2]:+.3f} / p99 {p[3]:+.3f} / "
+        f"max {top:+.3f} {unit}"
+    )
+
+
+def _plans(client: httpx.Client, name: str, starts: list, goals: list) -> list[float]:
+    """The polished plan's cost from each start (inf where it does not reach)."""
+    costs = []
+    for start, goal in zip(starts, goals, strict=True):
+        body: dict[str, Any] = {"start": dict(zip(("x", "y", "psi", "phi"), start, strict=True))}
+        if goal is not None:
+            body["goal"] = {"x": goal[0], "y": goal[1]}
+        path = client.post(f"/v1/tables/{name}/path", json=body).json()
+        costs.append(path["cost"] if path.get("reached") and path.get("feasible") else math.inf)
+    return costs
+
+
+def report(label: str, run: dict, n: int, plan_cost: list[float], ref_cost: list[float]) -> None:
+    stranded, error, clear = run["stranded"], run["error"], run["clear"]
+    ok = np.array([i not in stranded for i in range(n)])
+    within_mm = int(np.sum(ok & clear & (error <= 1e-3)))
+    within_cm = int(np.sum(ok & (error <= 1e-2)))
+    clear_cm = int(np.sum(ok & clear & (error <= 1e-2)))
+    print(f"  {label}:")
+    print(f"    arrived within 1 mm with every bound and clearance held: {within_mm} of {n} "
+          f"({100 * within_mm / n:.1f} %); within 1 cm: {within_cm} ({100 * within_cm / n:.1f} "
+          f"%), of which {clear_cm} held every bound ({100 * clear_cm / n:.1f} %)")  # fmt: skip
+    print(f"    stranded (an answer other than 200): {len(stranded)}; answers feasible: false "
+          f"(recovery) {run['recoveries']}")  # fmt: skip
+    for i, why in list(stranded.items())[:3]:
+        print(f"      e.g. start {i}: {why}")
+    arrived = error[ok]
+    if arrived.size:
+        print(f"    terminal error: {_percentiles(arrived, 'mm', 1e3)}")
+    for key, value in run["worst"].items():
+        unit, scale = ("mm", 1e3) if key in ("box", "clearance") else ("mrad", 1e3)
+        over = int(np.sum(value[ok] > 0))
+        print(f"    worst excess over the {key}: {value[ok].max(initial=0) * scale:.3f} {unit} "
+              f"({over} runs over it)")  # fmt: skip
+    for name, reference in (("the start's plan", plan_cost), ("the reference optimum", ref_cost)):
+        gaps = [
+            100 * (c / r - 1) for i, (c, r) in enumerate(zip(run["cost"], reference, strict=True))
+            if ok[i] and error[i] <= 1e-2 and math.isfinite(r) and r > 0
+        ]  # fmt: skip
+        print(f"    cost over {name} ({len(gaps)} arrived within 1 cm): {_percentiles(gaps, '%')}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("table", help="a table file, e.g. tables/relative.h5")
+    parser.add_argument("--cases", type=int, default=200, help="reachable starts driven")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--method", default=None, help="the control method (default: the API's)")
+    parser.add_argument("--noise", choices=("none", "noisy", "both"), default="both")
+    parser.add_argument("--workers", type=int, default=2, help="processes for missing optima")
+    args = parser.parse_args()
+    file = Path(args.table).resolve()
+    cfg = open_table(file).cfg
+    rng = np.random.default_rng(args.seed)
+    pool, budget = [], 3 * args.cases
+    while len(pool) < budget:
+        pool.append(_random_case(cfg, rng))
+        if len(pool) % args.cases == 0:
+            frames = [_goal_frame(s, g) for s, g in pool]
+            refs = _optima(str(file), cfg, frames, args.seed, args.workers)
+            if sum(r["feasible"] for r in refs) >= args.cases:
+                break
+    frames = [_goal_frame(s, g) for s, g in pool]
+    refs = _optima(str(file), cfg, frames, args.seed, args.workers)
+    chosen = [i for i, r in enumerate(refs) if r["feasible"]][: args.cases]
+    starts = [pool[i][0] for i in chosen]
+    goals = [pool[i][1] for i in chosen]
+    ref_cost = [refs[i]["cost"] for i in chosen]
+    print(f"{cfg.name} ({cfg.dynamics}): {len(starts)} starts the reference reaches "
+          f"(of the first {chosen[-1] + 1} cases, seed {args.seed}), method "
+          f"{args.method or 'the default'}; eq. 2 by RK4, {SUBSTEPS} steps a stage, "
+          f"{SAMPLES} samples a stage")  # fmt: skip
+    with tempfile.TemporaryDirectory() as directory:
+        (Path(directory) / file.name).symlink_to(file)
+        server = Server(Path(directory), ready_timeout_s=900.0)  # a cold numba cache: minutes
+        try:
+            client = httpx.Client(base_url=server.url, timeout=60)
+            fleet = Fleet(cfg, client, cfg.name, args.method or "")
+            fleet.method = args.method or _default_method(client)
+            conditions = {"none": [False], "noisy": [True], "both": [False, True]}[args.noise]
+            runs = {noisy: fleet.drive(starts, goals, noisy) for noisy in conditions}
+            latency = list(fleet.latency_ms)
+            plan_cost = _plans(client, cfg.name, starts, goals)
+        finally:
+            server.stop()
+    for noisy, run in runs.items():
+        label = (
+            f"sensor noise {SENSOR_M * 1e3:g} mm / {SENSOR_RAD * 1e3:g} mrad, actuation "
+            f"{ACTUATION * 100:g} %"
+            if noisy
+            else "noise-free"
+        )
+        report(label, run, len(starts), plan_cost, ref_cost)
+    q = np.percentile(latency, [50, 90, 99])
+    print(f"  control requests ({len(latency)}, method {fleet.method}): p50 {q[0]:.1f} / "
+          f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
+
+
+def _default_method(client: httpx.Client) -> str:
+    """The method the control endpoint answers by when none is given."""
+    schema = client.get("/openapi.json").json()
+    for parameter in schema["paths"]["/v1/tables/{name}/control"]["get"]["parameters"]:
+        if parameter["name"] == "method":
+            return str(parameter["schema"].get("default", "reoptimised"))
+    return "reoptimised"
+
+
+if __name__ == "__main__":
+    main()
