@@ -44,18 +44,22 @@ from solver.model import (
     BOUND_TOLERANCE,
     Problem,
     angle_violation,
+    arc_clearance,
+    arc_points,
     clearance_violation,
     control_violation,
     euler_landing,
+    inside_violation,
     last_stage,
     pendulum_share,
     problem_of,
     shaft_share,
     stage_cost,
     step,
+    turn_violation,
     violation,
 )
-from solver.room import depth_along, reach_box
+from solver.room import depth_along, near, point_segment_distance, reach_box
 from solver.table import TABLE_DTYPE, StageArrays
 
 ProgressCallback = Callable[[int, int], None]
@@ -452,6 +456,11 @@ def _interpolated_cell(
         best_u=np.full((nx, nyv), -1.0, SCALAR),
     )
     blended = np.full((nphi, nx), -1.0, SCALAR)  # zoh: the control whose rows q holds
+    arc = Arc(
+        points=np.zeros((p.arc_pieces + 1, 3)),
+        inverse_length2=np.zeros(p.arc_pieces),
+        extent=np.zeros(6),
+    )
     v_row = np.empty(nyv, SCALAR)
     for itd in range(td_values.size):
         td = td_values[itd]
@@ -472,6 +481,8 @@ def _interpolated_cell(
             pd = pd_values[ipd]
             dx, dy, psi1, phi1 = step(0.0, 0.0, psi, phi, td, pd, p)
             v_angles = angle_violation(psi1, phi1, p)
+            if p.arc_pieces > 1:
+                v_angles = max(v_angles, _trace_arc(psi, phi, td, pd, p, arc))
             jq, wq = jq_of[ipd], wq_of[ipd]
             if p.zoh:  # this control's psi', for the two phi' planes it reads: V's
                 # rows now, the others' as ``_accumulate`` needs them (``blended``)
@@ -488,7 +499,10 @@ def _interpolated_cell(
             uniform = -left <= oy < min(right, pad)
             for j in range(ny):
                 y1 = g.y0 + j * g.hy + dy
-                columns.v[j] = _narrow(violation(y1, p.y_lo, p.y_hi))
+                columns.v[j] = _narrow(
+                    violation(y1, p.y_lo, p.y_hi) if p.arc_pieces == 1
+                    else _extent_violation(g.y0 + j * g.hy, arc.extent[2:4], y1, p.y_lo, p.y_hi, p)
+                )  # fmt: skip
                 columns.iy0[j], columns.wy[j] = locate(y1, g.y0, g.hy, ny, nearest)
                 shifted = min(max(j + oy + b, 0.0), ny - 1.0)
                 if abs(shifted - (columns.iy0[j] + columns.wy[j])) > 1e-9:
@@ -499,7 +513,11 @@ def _interpolated_cell(
             w3 = wq * b
             for i in range(nx):
                 x1 = g.x0 + i * g.hx + dx
-                rows.v[i] = _narrow(max(v_angles, violation(x1, p.x_lo, p.x_hi)))
+                v_x = (
+                    violation(x1, p.x_lo, p.x_hi) if p.arc_pieces == 1
+                    else _extent_violation(g.x0 + i * g.hx, arc.extent[0:2], x1, p.x_lo, p.x_hi, p)
+                )  # fmt: skip
+                rows.v[i] = _narrow(max(v_angles, v_x))
                 i0, a = locate(x1, g.x0, g.hx, nx, nearest)
                 rows.i0[i], rows.a[i] = i0, a
                 rows.start[i] = jq * plane + i0 * nyp + pad
@@ -518,10 +536,10 @@ def _interpolated_cell(
             if uniform:
                 _accumulate(
                     q, layout, rows, oy, columns, SCALAR(cost_here), u, keeps, v_row,
-                    next_stage, at, blended, p,
+                    next_stage, at, blended, arc, p,
                 )  # fmt: skip
             else:
-                _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p)
+                _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, arc, p)
     _write_cell(keeps, td_values, pd_values, row, iq, ny, out)
 
 
@@ -568,7 +586,7 @@ def _blend_row(array, jp0, jp1, wp, jq, i, layout, q, offset):
 
 @numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _accumulate(
-    q, layout, rows, oy, columns, cost_here, u, keeps, v_row, next_stage, at, blended, p
+    q, layout, rows, oy, columns, cost_here, u, keeps, v_row, next_stage, at, blended, arc, p
 ):  # fmt: skip
     """One control at every node of a cell: output row i is read from rows i0, i0 + 1 of
     phi' planes jq, jq + 1 (from ``rows.start[i]``, shifted by ``oy`` columns) with the 8
@@ -616,7 +634,9 @@ def _accumulate(
             unsure |= close
         if unsure:
             _settle(next_stage.v, at, rows.i0[i], rows.a[i], columns, v_x, v_row)
-        if p.obstacles.shape[0]:
+        if p.obstacles.shape[0] and p.arc_pieces > 1:
+            _arc_clearance_row(p, rows.x[i], columns.y, arc, v_row)
+        elif p.obstacles.shape[0]:
             _clearance_row(p, rows.x[i], columns.y, at.dx, at.dy, v_row)
         # (a loop of its own: with fewer arrays in each, each is vectorised)
         feasible = False
@@ -709,8 +729,96 @@ def _clearance_row(p, x, y, dx, dy, v_row):
                 v_row[j] = v
 
 
+class Arc(NamedTuple):
+    """A workspace zoh stage's arc for one control from a cell (``solver.model.arc_points``,
+    from the origin): its points (m + 1, 3), each chord's 1 / length^2 (m), and its extent
+    (``_trace_arc``): the least and largest x and y of the points between the ends, the
+    largest distance of any point from the chord between the ends plus the arc's sag, and
+    0."""
+
+    points: np.ndarray
+    inverse_length2: np.ndarray
+    extent: np.ndarray
+
+
 @numba.njit(cache=True)
-def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p):
+def _trace_arc(psi, phi, td, pd, p, arc):
+    """Fill ``arc`` for control (td, pd) from the cell's angles; return the violation of a
+    bounded heading within the stage (``solver.model.turn_violation``)."""
+    points = arc.points
+    arc_points(0.0, 0.0, psi, phi, td, pd, p, points)
+    m = points.shape[0] - 1
+    ex, ey = points[m, 0], points[m, 1]
+    extent = arc.extent
+    extent[0], extent[1], extent[2], extent[3] = np.inf, -np.inf, np.inf, -np.inf
+    spread = 0.0
+    for k in range(m + 1):
+        if 0 < k < m:
+            extent[0], extent[1] = min(extent[0], points[k, 0]), max(extent[1], points[k, 0])
+            extent[2], extent[3] = min(extent[2], points[k, 1]), max(extent[3], points[k, 1])
+        if k < m:
+            dx, dy = points[k + 1, 0] - points[k, 0], points[k + 1, 1] - points[k, 1]
+            arc.inverse_length2[k] = 1.0 / (dx * dx + dy * dy) if dx * dx + dy * dy > 0 else 0.0
+        spread = max(spread, point_segment_distance(points[k, 0], points[k, 1], 0.0, 0.0, ex, ey))
+    extent[4] = spread + p.arc_sag_m
+    return turn_violation(psi, phi, td, pd, p)
+
+
+@numba.njit(cache=True, inline="always")
+def _extent_violation(node, extent, end, lo, hi, p):
+    """The violation of [lo, hi] along an arc from ``node`` (one coordinate): its points
+    between the ends ``arc_box_m`` inside (their least and largest offsets ``extent``), its
+    ``end`` as it is (``solver.model.arc_violation``'s, in units of the width)."""
+    v = violation(end, lo, hi)
+    v = max(v, inside_violation(node + extent[0], lo, hi, p.arc_box_m))
+    return max(v, inside_violation(node + extent[1], lo, hi, p.arc_box_m))
+
+
+@numba.njit(cache=True)
+def _arc_clearance_row(p, x, y, arc, v_row):
+    """``_clearance_row`` along the arcs from node (x, y[j]) (``solver.model.arc_clearance``):
+    at the nodes whose arc's box meets an obstacle's zone, where the chord between the arc's
+    ends bounds its depth above (by ``arc.extent[4]``: every point of the arc is that close to
+    it) by more than ``v_row[j]``, the arc's chords one by one."""
+    points = arc.points
+    m = points.shape[0] - 1
+    ny = y.size
+    hy = y[1] - y[0] if ny > 1 else 1.0
+    per_width = 1.0 / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)
+    ex, ey = points[m, 0], points[m, 1]
+    inverse = 1.0 / (ex * ex + ey * ey) if ex * ex + ey * ey > 0.0 else 0.0
+    reach = p.clearance_m + p.arc_sag_m
+    ox_lo, ox_hi = min(0.0, ex, arc.extent[0]), max(0.0, ex, arc.extent[1])
+    oy_lo, oy_hi = min(0.0, ey, arc.extent[2]), max(0.0, ey, arc.extent[3])
+    for o in range(p.obstacles.shape[0]):
+        obstacle = p.obstacles[o]
+        x0, y0, x1, y1 = reach_box(obstacle, reach)
+        if x + ox_lo > x1 or x + ox_hi < x0:
+            continue
+        j_lo = max(0, int(math.floor((y0 - oy_hi - y[0]) / hy)) - 1)
+        j_hi = min(ny - 1, int(math.ceil((y1 - oy_lo - y[0]) / hy)) + 1)
+        for j in range(j_lo, j_hi + 1):
+            if y[j] + oy_lo > y1 or y[j] + oy_hi < y0:
+                continue
+            bound = depth_along(obstacle, p.clearance_m, x, y[j], ex, ey, inverse)
+            if _narrow((bound + arc.extent[4]) * per_width - BOUND_TOLERANCE) <= v_row[j]:
+                continue  # the arc cannot raise it
+            depth = -math.inf
+            for k in range(m):
+                ax, ay = x + points[k, 0], y[j] + points[k, 1]
+                dx, dy = points[k + 1, 0] - points[k, 0], points[k + 1, 1] - points[k, 1]
+                if near(obstacle, reach, ax, ay, ax + dx, ay + dy):
+                    chord = depth_along(
+                        obstacle, p.clearance_m, ax, ay, dx, dy, arc.inverse_length2[k]
+                    )
+                    depth = max(depth, chord + p.arc_sag_m)
+            v = _narrow(depth * per_width - BOUND_TOLERANCE)
+            if v > v_row[j]:
+                v_row[j] = v
+
+
+@numba.njit(cache=True)
+def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, arc, p):
     """``_accumulate`` by the float64 lookup node by node, at the per-node y lookups
     (``columns.iy0``, ``columns.wy``): the fallback where one y offset and weight per row
     would not do."""
@@ -724,7 +832,10 @@ def _accumulate_general(next_stage, at, rows, columns, cost_here, u, keeps, p):
             num = multilinear(next_stage.masked_cost, jp0, jp1, wp, jq, wq, i0, a, j0, b)
             v = max(max(rows.v[i], columns.v[j]), _narrow(v_tail))
             x, y = rows.x[i], columns.y[j]
-            v = max(v, _narrow(clearance_violation(x, y, x + at.dx, y + at.dy, p)))
+            if p.arc_pieces > 1:
+                v = max(v, _narrow(arc_clearance(arc.points, x, y, p)))
+            else:
+                v = max(v, _narrow(clearance_violation(x, y, x + at.dx, y + at.dy, p)))
             if v < keeps.least_v[i, j]:
                 keeps.least_v[i, j] = v
                 keeps.least_u[i, j] = u

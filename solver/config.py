@@ -345,11 +345,6 @@ def parse_config(text: str, name: str) -> Config:
     else:
         if "room" in raw:
             room = _room(raw["room"], radius_m, bounds)
-            if dynamics != "euler":
-                raise ConfigError(
-                    "room: obstacles need dynamics = 'euler' (the contact point moves on a "
-                    "straight segment within a stage)"
-                )
             bounds = _room_box(room, bounds)
         goal, range_m, state_bounds, state_grid = _workspace_states(task, bounds, grid)
         if room is not None:

@@ -72,6 +72,9 @@ class Problem(NamedTuple):
     zoh_pieces: int  # the stage's pieces, each integrated by ZOH_NODES Gauss-Legendre nodes
     obstacles: np.ndarray  # (n, 5): a room's obstacles (solver.room), none outside a room
     clearance_m: float  # what a stage's segment keeps from every obstacle's outline
+    arc_pieces: int  # a workspace zoh stage's arc is checked on this many chords (else 1)
+    arc_sag_m: float  # how far the arc may stray from its chords (``arc_margins``)
+    arc_box_m: float  # the margin inside the box at the arc's points between the stage's ends
 
 
 def problem_of(cfg: Config) -> Problem:
@@ -102,7 +105,51 @@ def problem_of(cfg: Config) -> Problem:
         zoh_pieces=zoh_pieces(cfg.dt_s, fastest),
         obstacles=obstacle_rows(cfg),
         clearance_m=cfg.room.clearance_m if cfg.room else 0.0,
+        **arc_margins(cfg)._asdict(),
     )
+
+
+# A workspace zoh stage's arc is checked on chords short enough that its margins (below) stay
+# under ARC_MARGIN_M.
+ARC_MARGIN_M = 0.005
+
+
+class ArcMargins(NamedTuple):
+    """``Problem``'s arc fields (``arc_margins``)."""
+
+    arc_pieces: int
+    arc_sag_m: float
+    arc_box_m: float
+
+
+def arc_margins(cfg: Config) -> ArcMargins:
+    """How a workspace zoh stage's arc is checked against the box, the heading's bounds and
+    the obstacles (``arc_violation``): on ``arc_pieces`` chords between points of the exact
+    flow, each piece of ``h = dt/arc_pieces``, with rigorous margins for what lies between.
+
+    Over a piece the velocity's direction ``psi + atan2(theta_dot*cos(phi), phi_dot)`` turns by
+    at most ``D = 2*h*theta_dot_max*sin(phi_max)`` (both terms change at most at
+    ``theta_dot*|sin(phi)|``) and the path is at most ``L = rho*h*hypot(theta_dot_max,
+    phi_dot_max)`` long. With ``D < pi/2`` every point of the piece lies within ``(L/2)*sin(D)``
+    of its chord (``arc_sag_m``: the clearance is held from the chords by that much more), and
+    within ``min(s, L - s)*tan(D)`` of the chord's point at its projection, s its arc length:
+    a convex box holds the piece where its ends' margins inside it add up to ``L*tan(D)``, so
+    the stage's ends keep the box as they are and the points between keep ``arc_box_m =
+    L*tan(D)``. (A bounded heading is held exactly: ``turn_violation``.) Euler stages
+    (straight) and relative tables (no box, no obstacles) take one piece and no margins."""
+    if cfg.dynamics != "zoh" or cfg.relative:
+        return ArcMargins(1, 0.0, 0.0)
+    (td, pd), phi = cfg.control_bounds, cfg.state_bounds[3]
+    td_max, pd_max = max(abs(td.lo), abs(td.hi)), max(abs(pd.lo), abs(pd.hi))
+    sin_phi = math.sin(min(max(abs(phi.lo), abs(phi.hi)), math.pi / 2))
+    pieces = 1
+    while True:
+        h = cfg.dt_s / pieces
+        turn, length = 2.0 * h * td_max * sin_phi, cfg.radius_m * h * math.hypot(td_max, pd_max)
+        if turn < 1.0 and length * math.tan(turn) <= ARC_MARGIN_M:
+            break
+        pieces += 1
+    return ArcMargins(pieces, 0.5 * length * math.sin(turn), length * math.tan(turn))
 
 
 def obstacle_rows(cfg: Config) -> np.ndarray:
@@ -145,12 +192,19 @@ def step(x, y, psi, phi, theta_dot, phi_dot, p):
         dx_td, dy_td, dpsi = shaft_share(theta_dot, s_psi, c_psi, np.sin(phi), np.cos(phi), p)
         dx_pd, dy_pd, dphi = pendulum_share(phi_dot, s_psi, c_psi, p)
         return x + (dx_td + dx_pd), y + (dy_td + dy_pd), psi + dpsi, phi + dphi
-    # the zero-order hold, piece by piece: on a piece of length h from (psi_m, phi_m),
+    return held(x, y, psi, phi, theta_dot, phi_dot, p.dt_s, p.zoh_pieces, p)
+
+
+@numba.njit(cache=True, inline="always")
+def held(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, p):
+    """The zero-order hold's exact flow of eq. 2 over ``duration`` (module docstring), in
+    ``pieces`` pieces of ``ZOH_NODES`` Gauss-Legendre nodes each."""
+    # on a piece of length h from (psi_m, phi_m),
     # psi(t) = psi_m - theta_dot*t*sin(phi_m + phi_dot*t/2)*sinc(phi_dot*t/2), t in [0, h],
     # at the quadrature's nodes and at the piece's end
-    h = p.dt_s / p.zoh_pieces
+    h = duration / pieces
     x1, y1, psi1, phi1 = x, y, psi, phi
-    for _ in range(p.zoh_pieces):
+    for _ in range(pieces):
         dx = 0.0
         dy = 0.0
         psi_t, phi_t = psi1, phi1
@@ -240,6 +294,93 @@ def moved_violation(x, y, x1, y1, p):
     return max(position_violation(x1, y1, p), clearance_violation(x, y, x1, y1, p))
 
 
+@numba.njit(cache=True, inline="always")
+def stage_violation(x, y, psi, phi, theta_dot, phi_dot, x1, y1, p):
+    """The violation of the stage from (x, y, psi, phi) under (theta_dot, phi_dot) that ends
+    at (x1, y1): the box at the end and the obstacles along the way, on the segment
+    (``moved_violation``) or, with arc pieces, along the whole arc (``arc_violation``)."""
+    if p.arc_pieces == 1:
+        return moved_violation(x, y, x1, y1, p)
+    return max(position_violation(x1, y1, p), along(x, y, psi, phi, theta_dot, phi_dot, p))
+
+
+@numba.njit(cache=True, inline="always")
+def along(x, y, psi, phi, theta_dot, phi_dot, p):
+    """``arc_violation`` and ``turn_violation`` of the stage's arc from (x, y, psi, phi) under
+    (theta_dot, phi_dot)."""
+    points = np.empty((p.arc_pieces + 1, 3))
+    arc_points(x, y, psi, phi, theta_dot, phi_dot, p, points)
+    return max(arc_violation(points, p), turn_violation(psi, phi, theta_dot, phi_dot, p))
+
+
+@numba.njit(cache=True, inline="always")
+def turn_violation(psi, phi, theta_dot, phi_dot, p):
+    """A bounded heading's violation within a zoh stage: psi_dot = -theta_dot*sin(phi) keeps
+    its sign unless phi crosses 0, at t* = -phi/phi_dot, where psi turns back; its value there
+    (the closed form of the module docstring) is the stage's extreme beyond its ends'. -inf
+    where the heading is periodic or phi does not cross 0 within the stage."""
+    if p.psi_periodic or phi_dot == 0.0:
+        return -math.inf
+    t = -phi / phi_dot
+    if not 0.0 < t < p.dt_s:
+        return -math.inf
+    u = 0.5 * phi_dot * t
+    sinc = SINC_COEFFICIENTS[-1]
+    for k in range(SINC_COEFFICIENTS.size - 2, -1, -1):
+        sinc = sinc * (u * u) + SINC_COEFFICIENTS[k]
+    return violation(psi - theta_dot * t * math.sin(phi + u) * sinc, p.psi_lo, p.psi_hi)
+
+
+@numba.njit(cache=True, inline="always")
+def arc_points(x, y, psi, phi, theta_dot, phi_dot, p, out):
+    """The stage's arc (``arc_margins``): ``out[i]`` = (x, y, psi) after i of its
+    ``arc_pieces`` pieces (the exact flow, ``held``), i = 0 .. arc_pieces."""
+    m = p.arc_pieces
+    h = p.dt_s / m
+    sub = max(1, -(-p.zoh_pieces // m))
+    out[0, 0], out[0, 1], out[0, 2] = x, y, psi
+    for i in range(1, m + 1):
+        x, y, psi, phi = held(x, y, psi, phi, theta_dot, phi_dot, h, sub, p)
+        out[i, 0], out[i, 1], out[i, 2] = x, y, psi
+
+
+@numba.njit(cache=True, inline="always")
+def inside_violation(value, lo, hi, margin):
+    """``violation`` of [lo + margin, hi - margin], in units of the width of [lo, hi]."""
+    return max(lo + margin - value, value - hi + margin) / (hi - lo) - BOUND_TOLERANCE
+
+
+@numba.njit(cache=True, inline="always")
+def arc_violation(points, p):
+    """The violation along an arc (``arc_points``, rigorous by ``arc_margins``): its points
+    between the ends ``arc_box_m`` inside the box, and each chord's clearance from the
+    obstacles near it with ``arc_sag_m`` more; in units of widths, less ``BOUND_TOLERANCE``
+    (the ends in the box are the caller's: states, or the goal)."""
+    v = -math.inf
+    for i in range(1, points.shape[0] - 1):
+        v = max(v, inside_violation(points[i, 0], p.x_lo, p.x_hi, p.arc_box_m))
+        v = max(v, inside_violation(points[i, 1], p.y_lo, p.y_hi, p.arc_box_m))
+    return max(v, arc_clearance(points, 0.0, 0.0, p))
+
+
+@numba.njit(cache=True, inline="always")
+def arc_clearance(points, x, y, p):
+    """How far the arc ``points`` moved by (x, y) comes inside the obstacles' clearance, its
+    chords' depths (``solver.room.obstacle_depth``) plus ``arc_sag_m``, in units of the box's
+    larger width, less ``BOUND_TOLERANCE``: <= 0 clear; -inf where no obstacle is near."""
+    depth = -math.inf
+    reach = p.clearance_m + p.arc_sag_m
+    for o in range(p.obstacles.shape[0]):
+        obstacle = p.obstacles[o]
+        for i in range(points.shape[0] - 1):
+            ax, ay = x + points[i, 0], y + points[i, 1]
+            bx, by = x + points[i + 1, 0], y + points[i + 1, 1]
+            if near(obstacle, reach, ax, ay, bx, by):
+                chord = obstacle_depth(obstacle, p.clearance_m, ax, ay, bx, by)
+                depth = max(depth, chord + p.arc_sag_m)
+    return depth * (1.0 / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)) - BOUND_TOLERANCE
+
+
 @numba.njit(cache=True, nogil=True)
 def replay(start, controls, p):
     """The states (n + 1, 4) from ``start`` under ``controls`` (n, 2) by ``step``: one call
@@ -255,12 +396,17 @@ def replay(start, controls, p):
 @numba.njit(cache=True, nogil=True)
 def admissible(states, controls, p):
     """Whether every state (rows of ``states``) and control (rows of ``controls``) is in
-    bounds and, in a room, every segment between consecutive states clear of the obstacles."""
+    bounds and every stage (``stage_violation``: the segment between consecutive states, or
+    the arc) keeps the box and, in a room, clear of the obstacles."""
     for k in range(states.shape[0]):
         s = states[k]
         if position_violation(s[0], s[1], p) > 0.0 or angle_violation(s[2], s[3], p) > 0.0:
             return False
-        if k and clearance_violation(states[k - 1, 0], states[k - 1, 1], s[0], s[1], p) > 0.0:
+        if k and k <= controls.shape[0]:
+            a, u = states[k - 1], controls[k - 1]
+            if stage_violation(a[0], a[1], a[2], a[3], u[0], u[1], s[0], s[1], p) > 0.0:
+                return False
+        elif k and clearance_violation(states[k - 1, 0], states[k - 1, 1], s[0], s[1], p) > 0.0:
             return False
     for k in range(controls.shape[0]):
         if control_violation(controls[k, 0], controls[k, 1], p) > 0.0:
@@ -385,7 +531,8 @@ def last_stage(x, y, psi, phi, p):
     (docs/algorithm.md, "exact mode").
 
     V is the largest normalised violation of the control bounds, of the landing angles'
-    bounds and of the obstacles' clearance along the segment to the goal (under ``zoh``, at
+    bounds and of the obstacles' clearance along the segment to the goal (with arc pieces,
+    ``arc_violation`` along the arc; under ``zoh``, at
     most ``UNLANDED``, and that where Newton's method found no landing: the same wherever a
     landing is found); V <= 0 means the goal is reached exactly by an admissible control.
     """
@@ -395,7 +542,10 @@ def last_stage(x, y, psi, phi, p):
     theta_dot, phi_dot, landed = exact_last_control(x, y, psi, phi, p)
     _, _, psi1, phi1 = step(x, y, psi, phi, theta_dot, phi_dot, p)
     v = max(control_violation(theta_dot, phi_dot, p), angle_violation(psi1, phi1, p))
-    v = max(v, clearance_violation(x, y, p.goal_x_m, p.goal_y_m, p))
+    if p.arc_pieces > 1:
+        v = max(v, along(x, y, psi, phi, theta_dot, phi_dot, p))
+    else:
+        v = max(v, clearance_violation(x, y, p.goal_x_m, p.goal_y_m, p))
     v = min(v, UNLANDED) if landed else UNLANDED  # zoh: where Newton's method found no landing
     return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v
 

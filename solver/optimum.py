@@ -14,7 +14,11 @@ with ``grown``, each guess is solved with the obstacles shrunk to points first a
 to their size in ``GROWTH`` steps, each from the last one's solution (a continuation: a
 manoeuvre in a tight space found where there is room, then squeezed into it).
 Under ``zoh`` dynamics the stage is eq. 2 integrated by classical Runge-Kutta steps (the
-model's is a closed form and a quadrature).
+model's is a closed form and a quadrature); on a workspace table the box and a room's
+separating lines then hold at samples of the trajectory within each stage too (one line per
+stage and obstacle for the whole sampled arc: a stage that would wrap round an obstacle is
+refused, a reference more cautious than the product there), and ``replay`` checks the
+trajectory at every one of its RK4 steps.
 Solved as a multiple-shooting program (the states are variables too, the model an equality
 per stage) by IPOPT, from cold initial
 guesses only (constant, straight to the goal, seeded random; never from a plan under test),
@@ -41,6 +45,7 @@ FEASIBILITY_TOLERANCE = 1e-7
 # Under ``zoh`` dynamics: RK4 steps per stage in the program (its error ~1e-9 m per stage) and
 # in ``replay`` (~1e-11 m), in place of the model's closed form and quadrature.
 PROGRAM_RK4_STEPS = 32
+PROGRAM_SAMPLE_EVERY = 2  # zoh workspace tables: 15 samples within each stage
 REPLAY_RK4_STEPS = 128
 # How far beyond an obstacle's clearance zone a routed guess passes (m).
 ROUTE_MARGIN_M = 0.1
@@ -91,6 +96,26 @@ def _propagate(start, u, rho, dt_s, rk4_steps):
 
 
 @numba.njit(cache=True)
+def _dense(start, u, rho, dt_s, rk4_steps):
+    """Every state of ``_propagate``'s RK4 steps: (n * rk4_steps + 1, 4)."""
+    n = u.shape[0]
+    out = np.empty((n * rk4_steps + 1, 4))
+    out[0] = start
+    s = start.copy()
+    h = dt_s / rk4_steps
+    for k in range(n):
+        td, pd = u[k, 0], u[k, 1]
+        for i in range(rk4_steps):
+            k1 = _rates(s, td, pd, rho)
+            k2 = _rates(s + 0.5 * h * k1, td, pd, rho)
+            k3 = _rates(s + 0.5 * h * k2, td, pd, rho)
+            k4 = _rates(s + h * k3, td, pd, rho)
+            s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            out[k * rk4_steps + i + 1] = s
+    return out
+
+
+@numba.njit(cache=True)
 def _rates(s, td, pd, rho):
     """Eq. 2: the state's time derivative."""
     cf, sf, cp, sp = np.cos(s[3]), np.sin(s[3]), np.cos(s[2]), np.sin(s[2])
@@ -101,7 +126,9 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
     """A plan checked by this module's own model: the distance (m) from its last position to
     the goal, and its largest bound violation (m or rad; the states' bounds as the optimum's,
     the controls' too, a room's clearance along every segment by ``solver.reference``'s
-    distances), 0 when every state and control is inside."""
+    distances; a workspace table on ``zoh``: the box and the clearance along the trajectory,
+    at each of ``REPLAY_RK4_STEPS`` steps a stage and the chords between them), 0 when every
+    state and control is inside."""
     u = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
     states = _trajectory(cfg, start, u)
     lo, hi, bounded = _state_bounds(cfg)
@@ -112,8 +139,13 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
         np.max(td_b.lo - u[:, 0]), np.max(u[:, 0] - td_b.hi),
         np.max(pd_b.lo - u[:, 1]), np.max(u[:, 1] - pd_b.hi),
     ]  # fmt: skip
+    path = states
+    if cfg.dynamics == "zoh" and not cfg.relative:  # the whole arc: every RK4 step's state
+        path = _dense(np.asarray(start, np.float64), u, cfg.radius_m, cfg.dt_s, REPLAY_RK4_STEPS)
+        xy = path[1:, :2]
+        over += [np.max(lo[:2] - xy), np.max(xy - hi[:2])]
     if cfg.room is not None and cfg.room.obstacles:
-        depth = reference_depth(cfg, states[:-1, 0], states[:-1, 1], states[1:, 0], states[1:, 1])
+        depth = reference_depth(cfg, path[:-1, 0], path[:-1, 1], path[1:, 0], path[1:, 1])
         scale = max(b.width for b in cfg.state_bounds[:2])  # the model's tolerance, as above
         over.append(float(np.max(depth)) - BOUND_TOLERANCE * scale)
     error = float(np.hypot(*(states[-1, :2] - np.array(cfg.goal))))
@@ -322,23 +354,28 @@ def _multiple_shooting(
     defects = []
     separations: list[Any] = []
     separating: list[Any] = []
+    inside: list[Any] = []
     room = cfg.room
     clearance = (room.clearance_m if room else 0.0) * scale
     previous = start.T
     for k in range(n):
         td, pd = u[k, 0], u[k, 1]
+        samples: list[Any] = []
         if cfg.dynamics == "euler":
             following = previous + dt * _symbolic_rates(cfg, previous, td, pd)
         else:
-            following = _rk4_stage(cfg, previous, td, pd)
+            following, samples = _rk4_stage(cfg, previous, td, pd)
         defects.append((s[k, :] - following).T)
+        if not cfg.relative:  # zoh: the box at the trajectory's samples within the stage
+            for p in samples:
+                inside.extend([p[0], p[1]])
         cost += dt * (td**2 + w * pd**2)
         for o in room.obstacles if room else ():
             angle = ca.SX.sym(f"angle_{k}_{o.name}")
             separating.append(angle)
             normal = (ca.cos(angle), ca.sin(angle))
             a, b, c, d = o.numbers
-            ends = (previous, s[k, :])
+            ends = (previous, *samples, s[k, :])  # zoh: the trajectory's samples too
             if o.shape == "disc":  # n'(p - centre) >= r + clearance at both ends
                 for p in ends:
                     separations.append(
@@ -356,7 +393,7 @@ def _multiple_shooting(
                     separations.append(support - normal[0] * corner[0] - normal[1] * corner[1])
         previous = s[k, :]
     variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1), *separating)
-    constraints = ca.vertcat(*defects, *separations)
+    constraints = ca.vertcat(*defects, *separations, *inside)
     solver = ca.nlpsol(
         "reference", "ipopt",
         {"x": variables, "p": ca.vertcat(start, scale), "f": cost, "g": constraints},
@@ -374,21 +411,28 @@ def _multiple_shooting(
     free = np.full(len(separating), np.inf)
     lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel(), -free])
     ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel(), free])
-    lbg = np.zeros(4 * n + len(separations))
-    ubg = np.concatenate([np.zeros(4 * n), np.full(len(separations), np.inf)])
+    lbg = np.concatenate([np.zeros(4 * n + len(separations)), np.tile(lo[:2], len(inside) // 2)])
+    ubg = np.concatenate(
+        [np.zeros(4 * n), np.full(len(separations), np.inf), np.tile(hi[:2], len(inside) // 2)]
+    )
     return solver, lbx, ubx, lbg, ubg
 
 
-def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> Any:
-    """Eq. 2 over one stage by ``PROGRAM_RK4_STEPS`` RK4 steps, on CasADi expressions."""
+def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> tuple[Any, list[Any]]:
+    """Eq. 2 over one stage by ``PROGRAM_RK4_STEPS`` RK4 steps, on CasADi expressions: the
+    stage's end, and its states every ``PROGRAM_SAMPLE_EVERY`` steps before the end (where a
+    workspace table's box and a room's clearance are held along the trajectory)."""
     h = cfg.dt_s / PROGRAM_RK4_STEPS
-    for _ in range(PROGRAM_RK4_STEPS):
+    samples = []
+    for i in range(1, PROGRAM_RK4_STEPS + 1):
         k1 = _symbolic_rates(cfg, state, td, pd)
         k2 = _symbolic_rates(cfg, state + h / 2 * k1, td, pd)
         k3 = _symbolic_rates(cfg, state + h / 2 * k2, td, pd)
         k4 = _symbolic_rates(cfg, state + h * k3, td, pd)
         state = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return state
+        if i % PROGRAM_SAMPLE_EVERY == 0 and i < PROGRAM_RK4_STEPS:
+            samples.append(state)
+    return state, samples
 
 
 def _symbolic_rates(cfg: Config, state: Any, td: Any, pd: Any) -> Any:

@@ -19,10 +19,6 @@ import math
 import numba
 
 from solver.grid import lookup
-
-# The search's grid: the table's control grid with FINER steps between its values (a
-# correction of a few centimetres needs rates between the table's).
-FINER = 4
 from solver.model import (
     angle_violation,
     clearance_violation,
@@ -31,6 +27,10 @@ from solver.model import (
     stage_cost,
     step,
 )
+
+# The search's grid: the table's control grid with FINER steps between its values (a
+# correction of a few centimetres needs rates between the table's).
+FINER = 4
 
 
 @numba.njit(cache=True, inline="always")

@@ -8,6 +8,8 @@ the two on tiny grids and benchmarks can measure the kernel against it. Not used
 Under ``zoh`` dynamics its stage is classical Runge-Kutta on eq. 2 (``RK4_STEPS`` steps; the
 model's is a closed form and Gauss-Legendre quadrature), its landing Newton's method on that
 with a central-difference Jacobian, and stage N-2 interpolates stage N-1 as the kernel does.
+A workspace zoh table's stages are judged along their arcs (``reference_arc``): the rule and its
+margins are ``solver.model.arc_margins``'s, the arc's points RK4's here.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from solver.config import Bounds, Config
-from solver.model import BOUND_TOLERANCE
+from solver.model import BOUND_TOLERANCE, ArcMargins, arc_margins
 
 Arrays = dict[str, np.ndarray]
 
@@ -38,6 +40,7 @@ def reference_solve(cfg: Config) -> Arrays:
     PSI, PHI, X, Y = np.meshgrid(psi, phi, x, y, indexing="ij")
     TD, PD = (a.reshape(-1) for a in np.meshgrid(td, pd, indexing="ij"))
     n, shape = cfg.stages, PSI.shape
+    margins = arc_margins(cfg)
     out = {k: np.empty((n, *shape)) for k in ("cost_to_go", "feasibility", "theta_dot", "phi_dot")}
     out["q"] = np.full((n, *shape, TD.size), np.inf)
 
@@ -58,7 +61,14 @@ def reference_solve(cfg: Config) -> Arrays:
         if cfg.periodic_heading:  # the heading is not bounded
             bounded = zip((x1, y1, phi1), cfg.state_bounds[:2] + cfg.state_bounds[3:], strict=True)
         v_bound = np.maximum.reduce([_violation(v, b) for v, b in bounded])
-        v_bound = np.maximum(v_bound, reference_clearance(cfg, X[..., None], Y[..., None], x1, y1))
+        if margins.arc_pieces > 1:
+            along = reference_arc(cfg, margins, X[..., None], Y[..., None], PSI[..., None],
+                                  PHI[..., None], TD, PD)  # fmt: skip
+            v_bound = np.maximum(v_bound, along)
+        else:
+            v_bound = np.maximum(
+                v_bound, reference_clearance(cfg, X[..., None], Y[..., None], x1, y1)
+            )
         if cfg.mode == "exact" and k == n - 2 and cfg.dynamics == "euler":
             _, _, cost_next, v_next = reference_last_stage(cfg, x1, y1, psi1, phi1)
         elif k == n - 1:  # paper mode: grid-sampled terminal penalty, no terminal constraint
@@ -145,7 +155,11 @@ def reference_last_stage(cfg: Config, x: Any, y: Any, psi: Any, phi: Any) -> Any
     ]
     if not cfg.periodic_heading:
         violations.append(_violation(psi1, cfg.state_bounds[2]))
-    violations.append(reference_clearance(cfg, x, y, *np.broadcast_arrays(*cfg.goal, x)[:2]))
+    margins = arc_margins(cfg)
+    if margins.arc_pieces > 1:
+        violations.append(reference_arc(cfg, margins, x, y, psi, phi, td, pd))
+    else:
+        violations.append(reference_clearance(cfg, x, y, *np.broadcast_arrays(*cfg.goal, x)[:2]))
     v = np.maximum.reduce(violations)
     if cfg.dynamics == "zoh":
         v = np.where(landed, np.minimum(v, UNLANDED), UNLANDED)
@@ -176,6 +190,55 @@ def _newton_landing(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd
             td, pd = td - np.where(ok, delta[..., 0], 0), pd - np.where(ok, delta[..., 1], 0)
         landed = np.linalg.norm(error(td, pd), axis=-1) <= 1e-9
     return td, pd, landed & np.isfinite(td) & np.isfinite(pd)
+
+
+def reference_arc(
+    cfg: Config, margins: ArcMargins, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd: Any
+) -> Any:
+    """The violation along a workspace zoh stage's arc, as ``solver.model.arc_violation``
+    defines it with the margins of ``arc_margins`` (the rule's constants), its points by RK4
+    here: the points between the ends that far inside the box, a bounded heading's extreme
+    where phi crosses 0 inside its bounds, each chord's clearance (``reference_depth``) with
+    the sag more; the stage's end in the box is the caller's."""
+    m = margins.arc_pieces
+    steps = -(-RK4_STEPS // m)
+    state = (x, y, psi, phi)
+    points = [state]
+    for _ in range(m):
+        h = cfg.dt_s / m / steps
+        for _ in range(steps):
+            k1 = _rates(cfg, state, td, pd)
+            k2 = _rates(cfg, _moved(cfg, h / 2, state, k1), td, pd)
+            k3 = _rates(cfg, _moved(cfg, h / 2, state, k2), td, pd)
+            k4 = _rates(cfg, _moved(cfg, h, state, k3), td, pd)
+            state = tuple(
+                s + h / 6 * (a + 2 * b + 2 * c + d)
+                for s, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)
+            )
+        points.append(state)
+    bx, by, bpsi, _ = cfg.state_bounds
+    worst = [np.full(np.shape(points[-1][0]), -np.inf)]
+    for px, py, _, _ in points[1:-1]:
+        worst += [_inside(px, bx, margins.arc_box_m), _inside(py, by, margins.arc_box_m)]
+    if not cfg.periodic_heading:  # where phi crosses 0 the heading turns back: its extreme
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(pd != 0, -phi / np.where(pd != 0, pd, 1.0), -1.0)
+        turning = (t > 0) & (t < cfg.dt_s)
+        t = np.where(turning, t, 0.0)
+        half = pd * t / 2  # psi(t) = psi - td*t*sin(phi + pd*t/2)*sinc(pd*t/2), integrated here
+        extreme = psi - td * t * np.sin(phi + half) * np.sinc(half / np.pi)
+        worst.append(np.where(turning, _violation(extreme, bpsi), -np.inf))
+    if cfg.room is not None and cfg.room.obstacles:
+        scale = max(b.width for b in cfg.state_bounds[:2])
+        for (ax, ay, _, _), (qx, qy, _, _) in zip(points, points[1:], strict=False):
+            depth = reference_depth(cfg, ax, ay, qx, qy) + margins.arc_sag_m
+            worst.append(depth / scale - BOUND_TOLERANCE)
+    return np.maximum.reduce(np.broadcast_arrays(*worst))
+
+
+def _inside(value: Any, bounds: Bounds, margin: float) -> Any:
+    lo, hi = bounds.lo + margin, bounds.hi - margin
+    return np.maximum(lo - value, value - hi) / bounds.width - BOUND_TOLERANCE
 
 
 def reference_clearance(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:

@@ -30,6 +30,7 @@ from solver.model import (
     pendulum_share,
     shaft_share,
     stage_cost,
+    stage_violation,
     step,
     terminal_penalty,
     violation,
@@ -42,7 +43,9 @@ def evaluate(t, k, x, y, psi, phi, td, pd):
     docs/algorithm.md, "exact mode"). Inlined: a call would copy the view per control."""
     p = t.problem
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
-    v_bound = max(moved_violation(x, y, x1, y1, p), angle_violation(psi1, phi1, p))
+    v_bound = max(
+        stage_violation(x, y, psi, phi, td, pd, x1, y1, p), angle_violation(psi1, phi1, p)
+    )
     if k == t.stages - 1:  # paper mode: terminal penalty, no terminal constraint
         v_tail = -1.0
         cost_next = terminal_penalty(x1, y1, p)

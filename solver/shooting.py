@@ -34,7 +34,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.model import step
+from solver.model import arc_points, step
 from solver.qp import matmul
 from solver.room import gap_bound, gap_rows, segment_gap
 
@@ -61,9 +61,16 @@ def bounds(p, n):
             lbg[k * per + r] = lo[rows[r]]
             ubg[k * per + r] = hi[rows[r]]
         i = room + k * per_room
+        if p.arc_pieces > 1:
+            # the least and largest x and y of the arc's points between the stage's ends
+            lbg[i], ubg[i] = p.x_lo + p.arc_box_m, np.inf
+            lbg[i + 1], ubg[i + 1] = -np.inf, p.x_hi - p.arc_box_m
+            lbg[i + 2], ubg[i + 2] = p.y_lo + p.arc_box_m, np.inf
+            lbg[i + 3], ubg[i + 3] = -np.inf, p.y_hi - p.arc_box_m
+            i += 4
         for o in range(p.obstacles.shape[0]):
             for _ in range(gap_rows(p.obstacles[o])):
-                lbg[i] = gap_bound(p.obstacles[o], p.clearance_m)
+                lbg[i] = gap_bound(p.obstacles[o], p.clearance_m + p.arc_sag_m)
                 ubg[i] = np.inf
                 i += 1
     lbg[n * per] = ubg[n * per] = lbg[n * per + 1] = ubg[n * per + 1] = 0.0
@@ -94,12 +101,17 @@ def evaluate(z, start, p):
     for k in range(n):
         td, pd = z[2 * k], z[2 * k + 1]
         cost += p.dt_s * (td * td + p.phi_dot_weight * pd * pd)
-        x0, y0 = x, y
+        x0, y0, psi0, phi0 = x, y, psi, phi
         x, y, psi, phi = step(x, y, psi, phi, td, pd, p)
         s = (x, y, psi, phi)
         for r in range(per):
             g[k * per + r] = s[rows[r]]
         i = room + k * per_room
+        if p.arc_pieces > 1:
+            points = np.empty((p.arc_pieces + 1, 3))
+            arc_points(x0, y0, psi0, phi0, td, pd, p, points)
+            _arc_rows(p, points, g, i)
+            continue
         for o in range(p.obstacles.shape[0]):
             for r in range(gap_rows(p.obstacles[o])):
                 g[i] = segment_gap(p.obstacles[o], r, x0, y0, x, y)[0]
@@ -222,6 +234,8 @@ def _forward(z, start, p):
     states[0] = start[:4]
     sens = np.zeros((n + 1, 4, 2 * n))  # d s_k / d z
     jacobians = np.empty((n, 4, 4))
+    arcs = np.empty((n if p.arc_pieces > 1 else 0, p.arc_pieces + 1, 3))
+    arc_sens = np.zeros((arcs.shape[0], p.arc_pieces + 1, 2, 2 * n))  # d (x, y) / d z
     g = np.empty(m)
     jac = np.zeros((m, 2 * n))
     gradient = np.empty(2 * n)
@@ -246,6 +260,11 @@ def _forward(z, start, p):
             g[k * per + r] = states[k + 1, rows[r]]
             jac[k * per + r] = sens[k + 1, rows[r]]
         i = room + k * per_room
+        if p.arc_pieces > 1:
+            _arc_sensitivities(p, s, td, pd, k, sens[k], arcs[k], arc_sens[k])
+            _arc_rows(p, arcs[k], g, i)
+            _arc_jacobian(p, arcs[k], arc_sens[k], jac, i)
+            continue
         for o in range(p.obstacles.shape[0]):
             for r in range(gap_rows(p.obstacles[o])):
                 g[i], da_x, da_y, db_x, db_y = segment_gap(
@@ -258,15 +277,113 @@ def _forward(z, start, p):
     g[n * per + 1] = states[n, 1] - p.goal_y_m
     jac[n * per] = sens[n, 0]
     jac[n * per + 1] = sens[n, 1]
-    return cost, gradient, g, jac, states, jacobians, sens
+    return cost, gradient, g, jac, states, jacobians, sens, arc_sens
 
 
 @numba.njit(cache=True, inline="always")
 def _gaps_per_stage(p):
+    """The room's rows per stage: each obstacle's ``gap_rows`` (of the segment, or of the
+    arc's nearest chord), and with arc pieces the extremes of the arc's points (``_arc_choice``)."""
     rows = 0
     for o in range(p.obstacles.shape[0]):
         rows += gap_rows(p.obstacles[o])
-    return rows
+    return rows if p.arc_pieces == 1 else rows + 4
+
+
+@numba.njit(cache=True)
+def _arc_choice(p, points):
+    """Which of a stage's arc points and chords its rows measure (``_arc_rows``): the points
+    between the ends of least and largest x and y (4), and per obstacle and ``gap_rows`` row
+    the chord of least gap. Each row is the extreme over the arc, smooth where one point or
+    chord holds it (at a point two chords share, their gradients agree)."""
+    m = p.arc_pieces
+    extremes = np.array([1, 1, 1, 1])
+    for c in range(2, m):
+        x, y = points[c, 0], points[c, 1]
+        if x < points[extremes[0], 0]:
+            extremes[0] = c
+        if x > points[extremes[1], 0]:
+            extremes[1] = c
+        if y < points[extremes[2], 1]:
+            extremes[2] = c
+        if y > points[extremes[3], 1]:
+            extremes[3] = c
+    chords = np.zeros(_gaps_per_stage(p) - 4, np.int64)
+    i = 0
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            least = np.inf
+            for c in range(m):
+                a, b = points[c], points[c + 1]
+                gap = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])[0]
+                if gap < least:
+                    least, chords[i] = gap, c
+            i += 1
+    return extremes, chords
+
+
+@numba.njit(cache=True, inline="always")
+def _arc_rows(p, points, g, i):
+    """g's rows of a stage's arc from row ``i`` (``solver.model.arc_violation``'s constraints,
+    ``_arc_choice``'s points and chords): the extremes of x and y between the ends, then per
+    obstacle its gaps of the nearest chords."""
+    extremes, chords = _arc_choice(p, points)
+    g[i], g[i + 1] = points[extremes[0], 0], points[extremes[1], 0]
+    g[i + 2], g[i + 3] = points[extremes[2], 1], points[extremes[3], 1]
+    i += 4
+    row = 0
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            a, b = points[chords[row]], points[chords[row] + 1]
+            g[i] = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])[0]
+            i += 1
+            row += 1
+
+
+@numba.njit(cache=True)
+def _arc_sensitivities(p, s, td, pd, k, sens_k, points, out):
+    """A stage's arc from state ``s`` (``solver.model.arc_points``) into ``points``, and each
+    point's d(x, y)/dz into ``out`` (m + 1, 2, 2n): the start's sensitivity ``sens_k`` moved
+    along by the points' derivatives in (psi, phi, theta_dot, phi_dot), by complex steps."""
+    arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
+    moved = np.empty(points.shape, np.complex128)
+    h = COMPLEX_STEP
+    for j in range(4):
+        arc_points(
+            complex(s[0], 0.0), complex(s[1], 0.0), complex(s[2], h if j == 0 else 0.0),
+            complex(s[3], h if j == 1 else 0.0), complex(td, h if j == 2 else 0.0),
+            complex(pd, h if j == 3 else 0.0), p, moved,
+        )  # fmt: skip
+        for i in range(points.shape[0]):
+            for c in range(2):
+                d = moved[i, c].imag / h
+                if j < 2:
+                    out[i, c] += d * sens_k[2 + j]
+                else:
+                    out[i, c, 2 * k + j - 2] += d
+    for i in range(points.shape[0]):
+        out[i, 0] += sens_k[0]
+        out[i, 1] += sens_k[1]
+
+
+@numba.njit(cache=True)
+def _arc_jacobian(p, points, sens, jac, i):
+    """g's Jacobian rows of a stage's arc from row ``i`` (``_arc_rows``), by the points'
+    sensitivities ``sens``."""
+    extremes, chords = _arc_choice(p, points)
+    for e in range(4):
+        jac[i + e] = sens[extremes[e], e // 2]
+    i += 4
+    row = 0
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            c = chords[row]
+            a, b = points[c], points[c + 1]
+            _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
+            jac[i] = da_x * sens[c, 0] + da_y * sens[c, 1] + db_x * sens[c + 1, 0]
+            jac[i] += db_y * sens[c + 1, 1]
+            i += 1
+            row += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -293,10 +410,96 @@ def _add_gap_curvature(hessian, obstacle, row, lam, a, b, sens_a, sens_b):
     hessian += matmul(sensitivity.T, matmul(curvature, sensitivity))
 
 
+@numba.njit(cache=True)
+def _arc_adjoint(p, s, td, pd, lam_g, i):
+    """What a stage's arc rows (from row ``i``, ``_arc_rows``) at their multipliers add to the
+    Lagrangian's derivatives through the arc's points P_c(s, w), w = (psi, phi, theta_dot,
+    phi_dot) of the stage: their weight on the stage's start s (``mu``'s four components)
+    and the Hessian in w of sum_c omega_c'P_c with omega_c the rows' weighted gradients at the
+    points (forward differences of complex steps, as ``_stage_hessian``); the rows' own
+    curvature is ``_add_arc_curvature``'s."""
+    m = p.arc_pieces
+    points = np.empty((m + 1, 3))
+    arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
+    omega = np.zeros((m + 1, 2))
+    extremes, chords = _arc_choice(p, points)
+    for e in range(4):
+        omega[extremes[e], e // 2] += lam_g[i + e]
+    i += 4
+    row = 0
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            lam = lam_g[i]
+            c = chords[row]
+            i += 1
+            row += 1
+            if lam != 0.0:
+                a, b = points[c], points[c + 1]
+                _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
+                omega[c, 0] += lam * da_x
+                omega[c, 1] += lam * da_y
+                omega[c + 1, 0] += lam * db_x
+                omega[c + 1, 1] += lam * db_y
+    weights = np.zeros(4)
+    block = np.zeros((4, 4))
+    if not np.any(omega != 0.0):
+        return weights, block
+    w = np.array([s[2], s[3], td, pd])
+    gradient = _weighted_point_gradient(p, s, w, omega)
+    weights[0], weights[1] = np.sum(omega[:, 0]), np.sum(omega[:, 1])
+    weights[2], weights[3] = gradient[0], gradient[1]
+    for j in range(4):
+        delta = SECOND_STEP * max(1.0, abs(w[j]))
+        moved = w.copy()
+        moved[j] += delta
+        block[:, j] = (_weighted_point_gradient(p, s, moved, omega) - gradient) / delta
+    return weights, 0.5 * (block + block.T)
+
+
+@numba.njit(cache=True)
+def _weighted_point_gradient(p, s, w, omega):
+    """d/dw of sum_c omega_c'P_c (``_arc_adjoint``) at w, by complex steps of the arc."""
+    h = COMPLEX_STEP
+    out = np.empty(4)
+    moved = np.empty((p.arc_pieces + 1, 3), np.complex128)
+    for j in range(4):
+        arc_points(
+            complex(s[0], 0.0), complex(s[1], 0.0), complex(w[0], h if j == 0 else 0.0),
+            complex(w[1], h if j == 1 else 0.0), complex(w[2], h if j == 2 else 0.0),
+            complex(w[3], h if j == 3 else 0.0), p, moved,
+        )  # fmt: skip
+        total = 0.0
+        for c in range(moved.shape[0]):
+            total += omega[c, 0] * moved[c, 0].imag + omega[c, 1] * moved[c, 1].imag
+        out[j] = total / h
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_arc_curvature(hessian, p, s, td, pd, sens, lam_g, i):
+    """hessian += the gap curvature of a stage's arc chords (``_add_gap_curvature``) at their
+    multipliers from row ``i`` (``_arc_rows``)."""
+    m = p.arc_pieces
+    points = np.empty((m + 1, 3))
+    arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
+    _, chords = _arc_choice(p, points)
+    i += 4
+    row = 0
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            lam = lam_g[i]
+            c = chords[row]
+            i += 1
+            row += 1
+            if lam != 0.0:
+                _add_gap_curvature(hessian, p.obstacles[o], r, lam, points[c], points[c + 1],
+                                   sens[c], sens[c + 1])  # fmt: skip
+
+
 @numba.njit(cache=True, nogil=True)
 def constraints(z, start, p):
     """g(z) and g's Jacobian, without the Hessian (the feasibility restoration's need)."""
-    _, _, g, jac, _, _, _ = _forward(z, start, p)
+    _, _, g, jac, _, _, _, _ = _forward(z, start, p)
     return g, jac
 
 
@@ -309,11 +512,17 @@ def derivatives(z, start, lam_g, p):
     per = 3 if p.psi_periodic else 4
     per_room = _gaps_per_stage(p)
     room = n * per + 2  # the first gap row
-    cost, gradient, g, jac, states, jacobians, sens = _forward(z, start, p)
+    cost, gradient, g, jac, states, jacobians, sens, arc_sens = _forward(z, start, p)
     hessian = np.zeros((2 * n, 2 * n))
     for k in range(n):
         hessian[2 * k, 2 * k] = 2.0 * p.dt_s
         hessian[2 * k + 1, 2 * k + 1] = 2.0 * p.dt_s * p.phi_dot_weight
+    arc_weights = np.zeros((n, 4))
+    arc_blocks = np.zeros((n, 4, 4))
+    for k in range(n if p.arc_pieces > 1 else 0):
+        arc_weights[k], arc_blocks[k] = _arc_adjoint(
+            p, states[k], z[2 * k], z[2 * k + 1], lam_g, room + k * per_room
+        )
     mu = np.zeros(4)  # the Lagrangian's weight on s_{k+1}, from the last stage back
     for k in range(n - 1, -1, -1):
         if k < n - 1:  # carried back through stage k+1: mu <- A_{k+1}' mu
@@ -328,8 +537,13 @@ def derivatives(z, start, lam_g, p):
         if k == n - 1:
             mu[0] += lam_g[n * per]
             mu[1] += lam_g[n * per + 1]
+        if p.arc_pieces > 1:  # the arcs' rows (``_arc_adjoint``)
+            if k + 1 < n:
+                mu += arc_weights[k + 1]
+            _add_arc_curvature(hessian, p, states[k], z[2 * k], z[2 * k + 1], arc_sens[k],
+                               lam_g, room + k * per_room)  # fmt: skip
         for j in (k, k + 1):  # the gaps of the segments that s_{k+1} ends and starts
-            if j == n:
+            if j == n or p.arc_pieces > 1:
                 continue
             i = room + j * per_room
             a, b = states[j], states[j + 1]
@@ -351,6 +565,8 @@ def derivatives(z, start, lam_g, p):
         s = states[k]
         w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
         block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)
+        if p.arc_pieces > 1:
+            block += arc_blocks[k]
         columns = 2 * k + 2  # w_k depends on the controls up to stage k's only
         sensitivity = np.zeros((4, columns))  # d w_k / d z
         sensitivity[0] = sens[k, 2, :columns]

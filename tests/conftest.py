@@ -139,6 +139,7 @@ def relative_config(
 ROOM_TEMPLATE = """
 kind = "workspace"
 mode = "{mode}"
+dynamics = "{dynamics}"
 
 [robot]
 radius_m = 0.2
@@ -197,9 +198,11 @@ def room_config(
     ntd: int = 5,
     npd: int = 5,
     solver: str = "",
+    dynamics: str = "euler",
 ) -> Config:
     """A small room (docs/algorithm.md, "Rooms"): 1.4 m x 1 m, a pillar and a cabinet, the
-    goal behind the cabinet, clearance 0.1 m, a periodic heading."""
+    goal behind the cabinet, clearance 0.1 m, a periodic heading; on Euler's dynamics or the
+    zero-order hold's."""
     fields = {k: v for k, v in locals().items() if k != "name"}
     return parse_config(ROOM_TEMPLATE.format(**fields), name=name)
 

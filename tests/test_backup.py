@@ -23,13 +23,17 @@ CASES = {
     "relative-paper": dict(kind="relative", mode="paper", solver="terminal_penalty = 50.0"),
     # zoh: 1 s stages, as on the served tables (with 2 s stages the landing's Newton
     # iteration may pick another root than the reference's where one is near the bounds)
-    "exact-zoh": dict(mode="exact", horizon_s=4.0, dynamics="zoh"),
+    # (the goal off the box's corner and a finer x-y grid: stages are judged along their arcs,
+    # whose points between the ends keep a margin inside the box, and on a coarse grid most
+    # nodes lie on its edge)
+    "exact-zoh": dict(mode="exact", horizon_s=4.0, gx=0.7, gy=0.9, nx=11, ny=11, dynamics="zoh"),
     "exact-long-zoh": dict(
         mode="exact", stages=6, horizon_s=6.0, gx=0.6, gy=0.8, nphi=5, npd=5, dynamics="zoh"
     ),
     "relative-exact-zoh": dict(kind="relative", stages=5, horizon_s=5.0, dynamics="zoh"),
     "room-exact": dict(kind="room"),
     "room-paper": dict(kind="room", mode="paper", solver="terminal_penalty = 50.0"),
+    "room-exact-zoh": dict(kind="room", dynamics="zoh", stages=6, horizon_s=6.0),  # (arcs)
 }
 
 

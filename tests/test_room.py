@@ -129,7 +129,6 @@ def _room_text(**changes: str) -> str:
         ("y_m = [0.0, 0.45]", "y_m = [0.0, 0.45]\nheight = 1", "unknown key room.rectangles"),
         ("radius_m = 0.12", "radius_m = 0", r"room.discs\[0\].radius_m: must be > 0"),
         ('psi_rad = "periodic"', 'psi_rad = "periodic"\nx_m = [0, 1]', "bounds.x_m: a room's box"),
-        ('mode = "exact"', 'mode = "exact"\ndynamics = "zoh"', "room: obstacles need dynamics"),
         ("psi = [-3.14", "psi = [-3.0", "grid.psi: a periodic heading's grid"),
         ("x_m = [0.0, 1.4]", "x_m = [0.0, 0.2]", "room.x_m: the room is 0.2 m wide"),
         ("radius_m = 0.12", "radius_m = 3.0", "covers the goal"),
