@@ -304,7 +304,7 @@ def stage_violation(x, y, psi, phi, theta_dot, phi_dot, x1, y1, p):
     return max(position_violation(x1, y1, p), along(x, y, psi, phi, theta_dot, phi_dot, p))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def along(x, y, psi, phi, theta_dot, phi_dot, p):
     """``arc_violation`` and ``turn_violation`` of the stage's arc from (x, y, psi, phi) under
     (theta_dot, phi_dot)."""
@@ -331,7 +331,7 @@ def turn_violation(psi, phi, theta_dot, phi_dot, p):
     return violation(psi - theta_dot * t * math.sin(phi + u) * sinc, p.psi_lo, p.psi_hi)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def arc_points(x, y, psi, phi, theta_dot, phi_dot, p, out):
     """The stage's arc (``arc_margins``): ``out[i]`` = (x, y, psi) after i of its
     ``arc_pieces`` pieces (the exact flow, ``held``), i = 0 .. arc_pieces."""
@@ -350,7 +350,7 @@ def inside_violation(value, lo, hi, margin):
     return max(lo + margin - value, value - hi + margin) / (hi - lo) - BOUND_TOLERANCE
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def arc_violation(points, p):
     """The violation along an arc (``arc_points``, rigorous by ``arc_margins``): its points
     between the ends ``arc_box_m`` inside the box, and each chord's clearance from the
@@ -363,7 +363,7 @@ def arc_violation(points, p):
     return max(v, arc_clearance(points, 0.0, 0.0, p))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def arc_clearance(points, x, y, p):
     """How far the arc ``points`` moved by (x, y) comes inside the obstacles' clearance, its
     chords' depths (``solver.room.obstacle_depth``) plus ``arc_sag_m``, in units of the box's

@@ -77,21 +77,11 @@ def _propagate(start, u, rho, dt_s, rk4_steps):
     """Forward Euler where ``rk4_steps`` is 0, else that many RK4 steps per stage."""
     n = u.shape[0]
     states = np.empty((n + 1, 4))
+    if rk4_steps:
+        return _dense(start, u, rho, dt_s, rk4_steps)[::rk4_steps].copy()
     states[0] = start
     for k in range(n):
-        s = states[k].copy()
-        td, pd = u[k, 0], u[k, 1]
-        if rk4_steps == 0:
-            states[k + 1] = s + dt_s * _rates(s, td, pd, rho)
-            continue
-        h = dt_s / rk4_steps
-        for _ in range(rk4_steps):
-            k1 = _rates(s, td, pd, rho)
-            k2 = _rates(s + 0.5 * h * k1, td, pd, rho)
-            k3 = _rates(s + 0.5 * h * k2, td, pd, rho)
-            k4 = _rates(s + h * k3, td, pd, rho)
-            s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        states[k + 1] = s
+        states[k + 1] = states[k] + dt_s * _rates(states[k], u[k, 0], u[k, 1], rho)
     return states
 
 

@@ -96,8 +96,13 @@ def reference_step(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd:
     """Eq. 10-11 in NumPy, or under ``zoh`` eq. 2 integrated over the stage by RK4."""
     if cfg.dynamics == "euler":
         return _moved(cfg, cfg.dt_s, (x, y, psi, phi), _rates(cfg, (x, y, psi, phi), td, pd))
-    state, h = (x, y, psi, phi), cfg.dt_s / RK4_STEPS
-    for _ in range(RK4_STEPS):
+    return _rk4(cfg, (x, y, psi, phi), td, pd, cfg.dt_s, RK4_STEPS)
+
+
+def _rk4(cfg: Config, state: Any, td: Any, pd: Any, duration: float, steps: int) -> Any:
+    """Eq. 2 from ``state`` over ``duration`` by ``steps`` classical Runge-Kutta steps."""
+    h = duration / steps
+    for _ in range(steps):
         k1 = _rates(cfg, state, td, pd)
         k2 = _rates(cfg, _moved(cfg, h / 2, state, k1), td, pd)
         k3 = _rates(cfg, _moved(cfg, h / 2, state, k2), td, pd)
@@ -205,16 +210,7 @@ def reference_arc(
     state = (x, y, psi, phi)
     points = [state]
     for _ in range(m):
-        h = cfg.dt_s / m / steps
-        for _ in range(steps):
-            k1 = _rates(cfg, state, td, pd)
-            k2 = _rates(cfg, _moved(cfg, h / 2, state, k1), td, pd)
-            k3 = _rates(cfg, _moved(cfg, h / 2, state, k2), td, pd)
-            k4 = _rates(cfg, _moved(cfg, h, state, k3), td, pd)
-            state = tuple(
-                s + h / 6 * (a + 2 * b + 2 * c + d)
-                for s, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)
-            )
+        state = _rk4(cfg, state, td, pd, cfg.dt_s / m, steps)
         points.append(state)
     bx, by, bpsi, _ = cfg.state_bounds
     worst = [np.full(np.shape(points[-1][0]), -np.inf)]

@@ -312,3 +312,28 @@ def assert_answers_while_held(
         assert not slow.done()  # still planning: the health check did not wait for it
         release.set()
         assert slow.result(timeout=10).status_code == 200
+
+
+def dop853_stage(cfg: Config, state: Any, td: float, pd: float, samples: int = 1) -> Any:
+    """One stage of eq. 2 with the control held, by SciPy's DOP853 (apart from solver.model):
+    the states at ``samples + 1`` evenly spaced times, (samples + 1, 4)."""
+    import math
+
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    rho = cfg.radius_m
+
+    def rates(_: float, s: Any) -> list[float]:
+        c = math.cos(s[3])
+        return [
+            rho * (-td * c * math.sin(s[2]) + pd * math.cos(s[2])),
+            rho * (td * c * math.cos(s[2]) + pd * math.sin(s[2])),
+            -td * math.sin(s[3]),
+            pd,
+        ]
+
+    times = np.linspace(0.0, cfg.dt_s, samples + 1)
+    out = solve_ivp(rates, (0.0, cfg.dt_s), state, method="DOP853", rtol=1e-12, atol=1e-12,
+                    t_eval=times)  # fmt: skip
+    return np.asarray(out.y.T)

@@ -8,10 +8,9 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 from solver.model import admissible, arc_points, moved_violation, problem_of, stage_violation, step
-from tests.conftest import room_config
+from tests.conftest import dop853_stage, room_config
 
 SAMPLES = 400
 
@@ -22,22 +21,8 @@ def cfg():  # type: ignore[no-untyped-def]
 
 
 def _dense(cfg, state, td: float, pd: float) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """The stage's trajectory by SciPy's DOP853 at SAMPLES + 1 times (apart from solver.model)."""
-    rho = cfg.radius_m
-
-    def rates(_: float, s: np.ndarray) -> list[float]:
-        c = math.cos(s[3])
-        return [
-            rho * (-td * c * math.sin(s[2]) + pd * math.cos(s[2])),
-            rho * (td * c * math.cos(s[2]) + pd * math.sin(s[2])),
-            -td * math.sin(s[3]),
-            pd,
-        ]
-
-    times = np.linspace(0.0, cfg.dt_s, SAMPLES + 1)
-    out = solve_ivp(rates, (0.0, cfg.dt_s), state, method="DOP853", rtol=1e-12, atol=1e-12,
-                    t_eval=times)  # fmt: skip
-    return np.asarray(out.y.T)
+    """The stage's trajectory at SAMPLES + 1 times, by DOP853 (apart from solver.model)."""
+    return dop853_stage(cfg, state, td, pd, SAMPLES)  # type: ignore[no-any-return]
 
 
 def _least_clearance(cfg, xy: np.ndarray) -> float:  # type: ignore[no-untyped-def]

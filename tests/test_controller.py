@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 from solver.build import build_table
 from solver.controller import control_toward
@@ -18,7 +17,7 @@ from solver.model import step
 from solver.policy import control_at
 from solver.relative import plan
 from solver.table import Table, open_table
-from tests.conftest import coarse_relative_config, room_config
+from tests.conftest import coarse_relative_config, dop853_stage, room_config
 
 GOAL = (0.4, -0.2)
 
@@ -36,20 +35,8 @@ def small_room(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 
 def _held(table: Table, state: np.ndarray, td: float, pd: float) -> np.ndarray:
-    """One stage of eq. 2 with the control held, by SciPy's DOP853 (apart from solver.model)."""
-    rho = table.cfg.radius_m
-
-    def rates(_: float, s: np.ndarray) -> list[float]:
-        c = math.cos(s[3])
-        return [
-            rho * (-td * c * math.sin(s[2]) + pd * math.cos(s[2])),
-            rho * (td * c * math.cos(s[2]) + pd * math.sin(s[2])),
-            -td * math.sin(s[3]),
-            pd,
-        ]
-
-    out = solve_ivp(rates, (0.0, table.cfg.dt_s), state, method="DOP853", rtol=1e-12, atol=1e-12)
-    return np.asarray(out.y[:, -1])
+    """One stage of eq. 2 with the control held, by DOP853 (apart from solver.model)."""
+    return dop853_stage(table.cfg, state, td, pd)[-1]  # type: ignore[no-any-return]
 
 
 def test_asking_at_every_stage_follows_the_plan(relative_zoh: Path) -> None:
