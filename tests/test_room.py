@@ -112,7 +112,17 @@ def test_room_config_derives_the_box_and_names_the_obstacles() -> None:
 
 def _room_text(**changes: str) -> str:
     text = ROOM_TEMPLATE.format(
-        mode="exact", horizon_s=6.0, stages=4, nx=13, ny=9, npsi=8, nphi=3, ntd=5, npd=5, solver=""
+        mode="exact",
+        horizon_s=6.0,
+        stages=4,
+        nx=13,
+        ny=9,
+        npsi=8,
+        nphi=3,
+        ntd=5,
+        npd=5,
+        solver="",
+        dynamics="euler",
     )
     for old, new in changes.items():
         assert old in text
