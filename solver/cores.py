@@ -20,8 +20,8 @@ _HELPERS = ThreadPoolExecutor(max_workers=max(CORES - 1, 1), thread_name_prefix=
 def each(function: Callable[[T], R], items: Sequence[T]) -> list[R]:
     """``[function(item) for item in items]``, in order, the calls spread over the cores: the
     caller and up to CORES - 1 helper threads each take the next item not yet taken until none
-    is left (no hand-off per item, and the caller works too: 63 restarts of the default table
-    1,598 -> 1,484 ms, medians of 8, against a thread pool's ``map``). The caller waits only
+    is left (no hand-off per item, and the caller works too, unlike a thread pool's ``map``).
+    The caller waits only
     for items a helper has begun, so a call from within a helper cannot deadlock; the first
     exception an item raised is raised once all are done."""
     if len(items) <= 1:

@@ -63,8 +63,7 @@ ALTERNATIVES = 16
 SHIFT_ROUNDS = 4
 # Where no polish passes at a start the table deems feasible or unreachable by less than
 # NEAR_MISS (its level set's units, m or rad), the table path's own manoeuvres are shifted
-# (``_shifted``; 200 room starts: 5 have 0 < V < 2 mm; at 1 cm 15 paid for it, none more
-# reached, the p50 15 -> 22 ms).
+# (``_shifted``; a wider gate makes more unreachable starts pay for rounds that reach none).
 NEAR_MISS = 0.002
 PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
@@ -149,16 +148,12 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     ``ALTERNATIVES`` other first controls followed by the rule (``solver.rollout.alternatives``)
     and ``PERTURBED`` seeded perturbations of the table's controls, and keeps the cheapest.
     Every plan, restarted or not, is then polished again from its manoeuvres moved one stage
-    earlier (``_earlier``), while that makes it cheaper (at most ``SHIFT_ROUNDS`` rounds;
-    1,500 default starts: gap p99 +4.63 -> +0.55 %, polish p50 0.4 -> 1.4 ms, p90 7.4 ->
-    7.7 ms); in a room, where a polish
-    costs ~10x more, a restarted plan only (every plan: room p50 15 -> 69 ms). Where no polish
-    passes and the table deems the start feasible or unreachable by less than ``NEAR_MISS``,
-    the table path's own manoeuvres are shifted (200 room starts: the last one the reference
-    reaches is reached, 169 -> 170 of 170; 1,500 default starts: 972 -> 973 of 976). Each of these
-    polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of the best plan so far (it
-    would end there: 170 restarts of the default table take 10 % less CPU and end at the same
-    plans, their costs within 1e-9). Without
+    earlier (``_earlier``), while that makes it cheaper (at most ``SHIFT_ROUNDS`` rounds: a
+    polish moves a manoeuvre within its stage, never across); in a room, where a polish costs
+    ~10x more, a restarted plan only. Where no polish passes and the table deems the start
+    feasible or unreachable by less than ``NEAR_MISS``, the table path's own manoeuvres are
+    shifted. Each of these polishes stops where it comes within ``solver.sqp.JOIN_RADIUS`` of
+    the best plan so far (it would end there: the same plans for less CPU). Without
     obstacles a restart's polishes go without the elastic SQP (``solver.sqp.PLAIN``), and only
     where none of them gives a plan either, the elastic SQP alone from the perturbed seeds (a
     feasibility search): on the 55 restarts of 500 default starts that kept every plan and
@@ -166,8 +161,8 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     that lost gains: there every polish keeps the elastic SQP as its last resort, and the
     candidates' and the alternatives' seeds are polished again with the obstacles grown from
     points (``grown_polish``), which finds ways through gaps the seeds' own polishes squeeze
-    shut (200 room starts: gap p90 against the reference 3.3 -> 2.0 %, max 39.6 -> 26.2 %;
-    the perturbed seeds too: 1.8 %, at 1.6x the restart's time)."""
+    shut (the perturbed seeds are not grown: little gain for much more time; the figures in
+    docs/benchmarks.md)."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)

@@ -411,13 +411,14 @@ def _add_gap_curvature(hessian, obstacle, row, lam, a, b, sens_a, sens_b):
 
 
 @numba.njit(cache=True)
-def _arc_adjoint(p, s, td, pd, lam_g, i):
+def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
     """What a stage's arc rows (from row ``i``, ``_arc_rows``) at their multipliers add to the
     Lagrangian's derivatives through the arc's points P_c(s, w), w = (psi, phi, theta_dot,
     phi_dot) of the stage: their weight on the stage's start s (``mu``'s four components)
     and the Hessian in w of sum_c omega_c'P_c with omega_c the rows' weighted gradients at the
-    points (forward differences of complex steps, as ``_stage_hessian``); the rows' own
-    curvature is ``_add_arc_curvature``'s."""
+    points (forward differences of complex steps, as ``_stage_hessian``); the gaps' own
+    curvature is added to ``hessian`` (``_add_gap_curvature``, the points' sensitivities
+    ``sens``)."""
     m = p.arc_pieces
     points = np.empty((m + 1, 3))
     arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
@@ -440,6 +441,7 @@ def _arc_adjoint(p, s, td, pd, lam_g, i):
                 omega[c, 1] += lam * da_y
                 omega[c + 1, 0] += lam * db_x
                 omega[c + 1, 1] += lam * db_y
+                _add_gap_curvature(hessian, p.obstacles[o], r, lam, a, b, sens[c], sens[c + 1])
     weights = np.zeros(4)
     block = np.zeros((4, 4))
     if not np.any(omega != 0.0):
@@ -476,27 +478,6 @@ def _weighted_point_gradient(p, s, w, omega):
 
 
 @numba.njit(cache=True, nogil=True)
-def _add_arc_curvature(hessian, p, s, td, pd, sens, lam_g, i):
-    """hessian += the gap curvature of a stage's arc chords (``_add_gap_curvature``) at their
-    multipliers from row ``i`` (``_arc_rows``)."""
-    m = p.arc_pieces
-    points = np.empty((m + 1, 3))
-    arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
-    _, chords = _arc_choice(p, points)
-    i += 4
-    row = 0
-    for o in range(p.obstacles.shape[0]):
-        for r in range(gap_rows(p.obstacles[o])):
-            lam = lam_g[i]
-            c = chords[row]
-            i += 1
-            row += 1
-            if lam != 0.0:
-                _add_gap_curvature(hessian, p.obstacles[o], r, lam, points[c], points[c + 1],
-                                   sens[c], sens[c + 1])  # fmt: skip
-
-
-@numba.njit(cache=True, nogil=True)
 def constraints(z, start, p):
     """g(z) and g's Jacobian, without the Hessian (the feasibility restoration's need)."""
     _, _, g, jac, _, _, _, _ = _forward(z, start, p)
@@ -521,7 +502,7 @@ def derivatives(z, start, lam_g, p):
     arc_blocks = np.zeros((n, 4, 4))
     for k in range(n if p.arc_pieces > 1 else 0):
         arc_weights[k], arc_blocks[k] = _arc_adjoint(
-            p, states[k], z[2 * k], z[2 * k + 1], lam_g, room + k * per_room
+            p, states[k], z[2 * k], z[2 * k + 1], lam_g, room + k * per_room, arc_sens[k], hessian
         )
     mu = np.zeros(4)  # the Lagrangian's weight on s_{k+1}, from the last stage back
     for k in range(n - 1, -1, -1):
@@ -537,11 +518,8 @@ def derivatives(z, start, lam_g, p):
         if k == n - 1:
             mu[0] += lam_g[n * per]
             mu[1] += lam_g[n * per + 1]
-        if p.arc_pieces > 1:  # the arcs' rows (``_arc_adjoint``)
-            if k + 1 < n:
-                mu += arc_weights[k + 1]
-            _add_arc_curvature(hessian, p, states[k], z[2 * k], z[2 * k + 1], arc_sens[k],
-                               lam_g, room + k * per_room)  # fmt: skip
+        if p.arc_pieces > 1 and k + 1 < n:  # the arcs' rows (``_arc_adjoint``)
+            mu += arc_weights[k + 1]
         for j in (k, k + 1):  # the gaps of the segments that s_{k+1} ends and starts
             if j == n or p.arc_pieces > 1:
                 continue

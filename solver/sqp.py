@@ -32,9 +32,8 @@ ARMIJO = 1e-4
 # The elastic SQP: the slacks' first price, and the relative decrease of the violation below
 # which a step is taken as none (a point of least violation): STATIONARY where it searches for
 # a plan (a restart's seeds), QUICK_STATIONARY in the first polish of the table's own paths,
-# where it gives up sooner (persisting there found no plan at any of 549 starts of `default`
-# and `room` the table calls unreachable; 200 room starts: p50 18.1 -> 12.3 ms, paired, the
-# same accuracy figures; 1 of their first polishes that converged now gives up, then restarts).
+# where it gives up sooner (persisting there found no plan at the starts the table calls
+# unreachable, and a restart follows where it gives up too early).
 ELASTIC_PENALTY = 100.0
 STATIONARY = 1e-2
 QUICK_STATIONARY = 0.05
@@ -190,7 +189,7 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
     (twice at most); the multipliers are corrected back to ``h``'s. Where no rho up to
     AUGMENTATION_LIMIT does, the QP is solved with ``h``'s eigenvalues below CURVATURE of the
     largest raised to it (not flipped: along negative curvature the step is then long and the
-    line search cuts it, where a flipped one crept: 1,104 -> 838 iterations on 60 room plans),
+    line search cuts it, where a flipped one crept, taking more iterations),
     the constraints active there join S, and the augmentation is tried again; else the raised
     step it is."""
     if cholesky(h)[1]:

@@ -204,7 +204,14 @@ def room_config(
     goal behind the cabinet, clearance 0.1 m, a periodic heading; on Euler's dynamics or the
     zero-order hold's."""
     fields = {k: v for k, v in locals().items() if k != "name"}
-    return parse_config(ROOM_TEMPLATE.format(**fields), name=name)
+    return parse_config(room_text(**fields), name=name)
+
+
+def room_text(**fields: object) -> str:
+    """``ROOM_TEMPLATE`` with ``room_config``'s defaults, ``fields`` over them."""
+    defaults = {"mode": "exact", "stages": 4, "horizon_s": 6.0, "nx": 13, "ny": 9, "npsi": 8,
+                "nphi": 3, "ntd": 5, "npd": 5, "solver": "", "dynamics": "euler"}  # fmt: skip
+    return ROOM_TEMPLATE.format(**(defaults | fields))
 
 
 def coarse_relative_config(name: str, dynamics: str = "euler") -> Config:

@@ -25,7 +25,7 @@ from solver.rollout import rollout, simulated
 from solver.room import DISC, obstacle_depth, point_segment_distance, segment_rectangle_distance
 from solver.shooting import derivatives
 from solver.table import Table
-from tests.conftest import ROOM_TEMPLATE, room_config, uvicorn_serving
+from tests.conftest import room_config, room_text, uvicorn_serving
 
 SAMPLES = 20001  # points per segment: a sampled distance is within length / 20000 of the truth
 
@@ -111,19 +111,7 @@ def test_room_config_derives_the_box_and_names_the_obstacles() -> None:
 
 
 def _room_text(**changes: str) -> str:
-    text = ROOM_TEMPLATE.format(
-        mode="exact",
-        horizon_s=6.0,
-        stages=4,
-        nx=13,
-        ny=9,
-        npsi=8,
-        nphi=3,
-        ntd=5,
-        npd=5,
-        solver="",
-        dynamics="euler",
-    )
+    text = room_text()
     for old, new in changes.items():
         assert old in text
         text = text.replace(old, new)
@@ -324,7 +312,9 @@ def test_the_service_serves_a_room(room_table: Table, tmp_path: Path) -> None:
         assert response.status_code == 422
         detail = response.json()["detail"][0]
         assert detail["loc"] == ["body", "start", "x"] and "obstacle 'pillar'" in detail["msg"]
-        response = httpx.get(f"{url}/v1/tables/room/control", params={**start, "x": 1.33})
+        response = httpx.get(
+            f"{url}/v1/tables/room/control", params={**start, "x": 1.33}, timeout=60
+        )
         body = response.json()  # within the recovery margin: the control that brings it back
         assert response.status_code == 200 and body["feasible"] is False
         assert [v["field"] for v in body["violations"]] == ["x"]
