@@ -56,6 +56,7 @@ ROOM_GUESSES = 48  # a room's paths are long and turn: more cold guesses (and th
 RESCUE_GUESSES = 160
 CACHE = FilePath(__file__).parent / "optima"
 REACHED_M = 1e-3
+SAVE_EVERY = 4  # optima computed between the cache's writes
 
 
 def _random_case(cfg: Config, rng: np.random.Generator) -> tuple[tuple[float, ...], Any]:
@@ -136,12 +137,16 @@ def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, 
     missing = [(k, s) for k, s in zip(keys, starts, strict=True) if k not in cached]
     if missing:
         print(f"  reference: {len(missing)} optima to compute ({workers} processes) ...")
-        with ProcessPoolExecutor(workers) as pool:
-            found = pool.map(_reference, [(file, s, GUESSES) for _, s in missing], chunksize=2)
-            for (k, _), value in zip(missing, found, strict=True):
-                cached[k] = value
         CACHE.mkdir(exist_ok=True)
-        path.write_text(json.dumps(cached, indent=0, sort_keys=True))
+        with ProcessPoolExecutor(workers) as pool:
+            found = pool.map(_reference, [(file, s, GUESSES) for _, s in missing])
+            for done, ((k, _), value) in enumerate(zip(missing, found, strict=True), 1):
+                cached[k] = value
+                if done % SAVE_EVERY == 0 or done == len(missing):  # an interrupted run resumes
+                    temporary = path.with_suffix(".part")
+                    temporary.write_text(json.dumps(cached, indent=0, sort_keys=True))
+                    temporary.replace(path)
+                    print(f"  reference: {done} of {len(missing)} computed", flush=True)
     return [cached[k] for k in keys]
 
 
@@ -213,6 +218,9 @@ def main() -> None:
     parser.add_argument(
         "--rotations", type=int, help="a relative table's frames per request (default: its own)"
     )
+    parser.add_argument(
+        "--references-only", action="store_true", help="compute and cache the optima, then stop"
+    )
     args = parser.parse_args()
     table = open_table(args.table)
     if args.rotations is not None:
@@ -235,6 +243,8 @@ def main() -> None:
         paper = _random_case(cfg, np.random.default_rng(args.seed + 1))
     cases = [paper] + [_random_case(cfg, rng) for _ in range(args.cases)]
     refs = _optima(args.table, cfg, [_goal_frame(s, g) for s, g in cases], args.seed, args.workers)
+    if args.references_only:
+        return
     plan(table, *cases[0])  # compile and build the polish's program outside the timings
 
     rows, table_ms, served_ms, polish_ms = [], [], [], []

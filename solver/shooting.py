@@ -6,13 +6,19 @@ the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``
 
     J(z)  = sum_k dt*(theta_dot_k^2 + w*phi_dot_k^2)                        (eq. 19)
     g(z)  = (the bounded components of s_1, ..., s_N; x_N - goal_x, y_N - goal_y;
-             in a room, each stage's segment's gap to each obstacle)
+             in a room, each stage's segment's gap to each obstacle; on arcs, the arc's
+             points and each chord's gaps)
 
 The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) where the
 heading is periodic; in a room, after the terminal rows, per stage k and obstacle o its
 ``gap_rows``: the gaps of the segment from (x_k, y_k) to (x_{k+1}, y_{k+1})
 (``solver.room.segment_gap``, squared distances, their gradients hand-derived) at least
-``gap_bound``. ``bounds`` gives the limits. ``derivatives`` returns J's gradient,
+``gap_bound``. A workspace zoh table's stage is its arc (``solver.model.arc_points``, the
+rigorous margins of ``solver.model.arc_margins``): per stage the (x, y) of each point between
+its ends ``arc_box_m`` inside the box, then per chord the obstacles' gap rows with
+``arc_sag_m`` more clearance, a row each (so each is smooth: a row of the extreme over the
+points or chords has a kink wherever the extreme moves, and the SQP then crawls).
+``bounds`` gives the limits. ``derivatives`` returns J's gradient,
 g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
 Jacobian alone):
 
@@ -61,18 +67,16 @@ def bounds(p, n):
             lbg[k * per + r] = lo[rows[r]]
             ubg[k * per + r] = hi[rows[r]]
         i = room + k * per_room
-        if p.arc_pieces > 1:
-            # the least and largest x and y of the arc's points between the stage's ends
-            lbg[i], ubg[i] = p.x_lo + p.arc_box_m, np.inf
-            lbg[i + 1], ubg[i + 1] = -np.inf, p.x_hi - p.arc_box_m
-            lbg[i + 2], ubg[i + 2] = p.y_lo + p.arc_box_m, np.inf
-            lbg[i + 3], ubg[i + 3] = -np.inf, p.y_hi - p.arc_box_m
-            i += 4
-        for o in range(p.obstacles.shape[0]):
-            for _ in range(gap_rows(p.obstacles[o])):
-                lbg[i] = gap_bound(p.obstacles[o], p.clearance_m + p.arc_sag_m)
-                ubg[i] = np.inf
-                i += 1
+        for _ in range(1, p.arc_pieces):  # the arc's points between the stage's ends
+            lbg[i], ubg[i] = p.x_lo + p.arc_box_m, p.x_hi - p.arc_box_m
+            lbg[i + 1], ubg[i + 1] = p.y_lo + p.arc_box_m, p.y_hi - p.arc_box_m
+            i += 2
+        for _ in range(p.arc_pieces):  # each chord (the segment without arc pieces)
+            for o in range(p.obstacles.shape[0]):
+                for _ in range(gap_rows(p.obstacles[o])):
+                    lbg[i] = gap_bound(p.obstacles[o], p.clearance_m + p.arc_sag_m)
+                    ubg[i] = np.inf
+                    i += 1
     lbg[n * per] = ubg[n * per] = lbg[n * per + 1] = ubg[n * per + 1] = 0.0
     lbx = np.empty(2 * n)
     ubx = np.empty(2 * n)
@@ -282,62 +286,30 @@ def _forward(z, start, p):
 
 @numba.njit(cache=True, inline="always")
 def _gaps_per_stage(p):
-    """The room's rows per stage: each obstacle's ``gap_rows`` (of the segment, or of the
-    arc's nearest chord), and with arc pieces the extremes of the arc's points (``_arc_choice``)."""
+    """The room's rows per stage: with arc pieces the (x, y) of each of the arc's points
+    between the stage's ends; then per chord (the segment, without arc pieces) each
+    obstacle's ``gap_rows``."""
     rows = 0
     for o in range(p.obstacles.shape[0]):
         rows += gap_rows(p.obstacles[o])
-    return rows if p.arc_pieces == 1 else rows + 4
-
-
-@numba.njit(cache=True)
-def _arc_choice(p, points):
-    """Which of a stage's arc points and chords its rows measure (``_arc_rows``): the points
-    between the ends of least and largest x and y (4), and per obstacle and ``gap_rows`` row
-    the chord of least gap. Each row is the extreme over the arc, smooth where one point or
-    chord holds it (at a point two chords share, their gradients agree)."""
-    m = p.arc_pieces
-    extremes = np.array([1, 1, 1, 1])
-    for c in range(2, m):
-        x, y = points[c, 0], points[c, 1]
-        if x < points[extremes[0], 0]:
-            extremes[0] = c
-        if x > points[extremes[1], 0]:
-            extremes[1] = c
-        if y < points[extremes[2], 1]:
-            extremes[2] = c
-        if y > points[extremes[3], 1]:
-            extremes[3] = c
-    chords = np.zeros(_gaps_per_stage(p) - 4, np.int64)
-    i = 0
-    for o in range(p.obstacles.shape[0]):
-        for r in range(gap_rows(p.obstacles[o])):
-            least = np.inf
-            for c in range(m):
-                a, b = points[c], points[c + 1]
-                gap = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])[0]
-                if gap < least:
-                    least, chords[i] = gap, c
-            i += 1
-    return extremes, chords
+    return 2 * (p.arc_pieces - 1) + p.arc_pieces * rows
 
 
 @numba.njit(cache=True, inline="always")
 def _arc_rows(p, points, g, i):
     """g's rows of a stage's arc from row ``i`` (``solver.model.arc_violation``'s constraints,
-    ``_arc_choice``'s points and chords): the extremes of x and y between the ends, then per
-    obstacle its gaps of the nearest chords."""
-    extremes, chords = _arc_choice(p, points)
-    g[i], g[i + 1] = points[extremes[0], 0], points[extremes[1], 0]
-    g[i + 2], g[i + 3] = points[extremes[2], 1], points[extremes[3], 1]
-    i += 4
-    row = 0
-    for o in range(p.obstacles.shape[0]):
-        for r in range(gap_rows(p.obstacles[o])):
-            a, b = points[chords[row]], points[chords[row] + 1]
-            g[i] = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])[0]
-            i += 1
-            row += 1
+    one row each, so each is smooth): the (x, y) of its points between the ends, then per
+    chord each obstacle's gaps."""
+    m = p.arc_pieces
+    for c in range(1, m):
+        g[i], g[i + 1] = points[c, 0], points[c, 1]
+        i += 2
+    for c in range(m):
+        a, b = points[c], points[c + 1]
+        for o in range(p.obstacles.shape[0]):
+            for r in range(gap_rows(p.obstacles[o])):
+                g[i] = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])[0]
+                i += 1
 
 
 @numba.njit(cache=True)
@@ -370,20 +342,19 @@ def _arc_sensitivities(p, s, td, pd, k, sens_k, points, out):
 def _arc_jacobian(p, points, sens, jac, i):
     """g's Jacobian rows of a stage's arc from row ``i`` (``_arc_rows``), by the points'
     sensitivities ``sens``."""
-    extremes, chords = _arc_choice(p, points)
-    for e in range(4):
-        jac[i + e] = sens[extremes[e], e // 2]
-    i += 4
-    row = 0
-    for o in range(p.obstacles.shape[0]):
-        for r in range(gap_rows(p.obstacles[o])):
-            c = chords[row]
-            a, b = points[c], points[c + 1]
-            _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
-            jac[i] = da_x * sens[c, 0] + da_y * sens[c, 1] + db_x * sens[c + 1, 0]
-            jac[i] += db_y * sens[c + 1, 1]
-            i += 1
-            row += 1
+    m = p.arc_pieces
+    for c in range(1, m):
+        jac[i] = sens[c, 0]
+        jac[i + 1] = sens[c, 1]
+        i += 2
+    for c in range(m):
+        a, b = points[c], points[c + 1]
+        for o in range(p.obstacles.shape[0]):
+            for r in range(gap_rows(p.obstacles[o])):
+                _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
+                jac[i] = da_x * sens[c, 0] + da_y * sens[c, 1] + db_x * sens[c + 1, 0]
+                jac[i] += db_y * sens[c + 1, 1]
+                i += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -423,19 +394,18 @@ def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
     points = np.empty((m + 1, 3))
     arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
     omega = np.zeros((m + 1, 2))
-    extremes, chords = _arc_choice(p, points)
-    for e in range(4):
-        omega[extremes[e], e // 2] += lam_g[i + e]
-    i += 4
-    row = 0
-    for o in range(p.obstacles.shape[0]):
-        for r in range(gap_rows(p.obstacles[o])):
-            lam = lam_g[i]
-            c = chords[row]
-            i += 1
-            row += 1
-            if lam != 0.0:
-                a, b = points[c], points[c + 1]
+    for c in range(1, m):
+        omega[c, 0] += lam_g[i]
+        omega[c, 1] += lam_g[i + 1]
+        i += 2
+    for c in range(m):
+        a, b = points[c], points[c + 1]
+        for o in range(p.obstacles.shape[0]):
+            for r in range(gap_rows(p.obstacles[o])):
+                lam = lam_g[i]
+                i += 1
+                if lam == 0.0:
+                    continue
                 _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
                 omega[c, 0] += lam * da_x
                 omega[c, 1] += lam * da_y

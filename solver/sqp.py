@@ -8,8 +8,9 @@ where that fails too the elastic SQP (each QP's violated rows relaxed by priced 
 Each iterate's QP has the Lagrangian's exact Hessian, made positive definite where it is not
 (``_step``), the linearised constraints and the control bounds (``solver.qp``); the step is cut
 back (halving) until the l1 merit f + mu*|violation|_1 falls below the highest of its last
-MERIT_MEMORY values by the Armijo margin, mu above 1.1 times the largest multiplier (an exact
-penalty).
+MERIT_MEMORY iterates' (at today's mu) by the Armijo margin, mu above 1.1 times the largest
+multiplier (an exact penalty) and, in the plain SQP, lowered halfway to that each iteration
+(Powell's rule).
 """
 
 from __future__ import annotations
@@ -246,7 +247,8 @@ def _sqp(z0, start, p, limits, elastic, known, stationary=STATIONARY):
     lam_g, lam_x = np.zeros(m), np.zeros(z.size)
     guess_rows, guess_bound = np.zeros(m, np.bool_), np.zeros(z.size, np.bool_)
     penalty = ELASTIC_PENALTY if elastic else 1.0
-    recalled = np.full(MERIT_MEMORY, -np.inf)
+    recalled_cost = np.full(MERIT_MEMORY, -np.inf)  # the last iterates' costs and violations
+    recalled_violation = np.zeros(MERIT_MEMORY)
     f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
     kkt, violation = np.inf, np.inf
     limit = ITERATIONS_PER_STAGE * (z0.size // 2)
@@ -270,8 +272,13 @@ def _sqp(z0, start, p, limits, elastic, known, stationary=STATIONARY):
         guess_rows, guess_bound = qp_lam_g != 0.0, qp_lam_x != 0.0
         if elastic and slack >= (1.0 - stationary) * total > 0.0:
             return z, f, LEAST_VIOLATION, iteration, kkt, violation
-        penalty = max(penalty, 1.1 * price)
-        recalled[iteration % MERIT_MEMORY] = f + penalty * total
+        # the penalty follows the multipliers down as well as up (halfway, Powell's rule; the
+        # elastic SQP's only up): one that early, far from feasible, multipliers raised would
+        # make the line search cut every later step for a violation of 1e-6
+        penalty = max(1.1 * price, 0.5 * (penalty + 1.1 * price) if not elastic else penalty)
+        recalled_cost[iteration % MERIT_MEMORY] = f
+        recalled_violation[iteration % MERIT_MEMORY] = total
+        reference = np.max(recalled_cost + penalty * recalled_violation)
         # the merit's first-order change along d: the linearised constraints hold at d, less
         # the slacks (elastic)
         slope = min(dot(gradient, d) - penalty * (total - slack), 0.0)
@@ -280,7 +287,7 @@ def _sqp(z0, start, p, limits, elastic, known, stationary=STATIONARY):
             trial = _clip(z + t * d, lbx, ubx)
             f_trial, g_trial = evaluate(trial, start, p)
             merit = f_trial + penalty * np.sum(_excess(g_trial, lbg, ubg))
-            if merit <= np.max(recalled) + ARMIJO * t * slope:
+            if merit <= reference + ARMIJO * t * slope:
                 break
             t *= 0.5
             if t < MIN_STEP:

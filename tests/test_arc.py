@@ -100,8 +100,8 @@ def test_a_stage_clear_on_its_chord_but_not_on_its_arc_is_refused(cfg) -> None: 
 
 
 def test_the_polish_rows_of_an_arc_have_their_derivatives(cfg) -> None:  # type: ignore[no-untyped-def]
-    """The polish's program on a zoh room (``solver.shooting``: per stage the extremes of the
-    arc's points and each obstacle's gaps of its nearest chords): g's Jacobian against central
+    """The polish's program on a zoh room (``solver.shooting``: per stage the arc's points
+    and each chord's gaps to each obstacle): g's Jacobian against central
     differences of g, and the Lagrangian's Hessian against central differences of its gradient,
     at seeded controls and multipliers on every row."""
     from solver.shooting import constraints, derivatives, evaluate
