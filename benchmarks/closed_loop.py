@@ -1,7 +1,7 @@
 """A robot that drives itself by the service (docs/benchmarks.md, "Closed loop").
 
     python benchmarks/closed_loop.py tables/relative.h5 [--cases 200] [--seed 0]
-    python benchmarks/closed_loop.py tables/room.h5 --method refined --noise both
+    python benchmarks/closed_loop.py tables/room.h5 --method refined --starts served
 
 Starts the real server (``python -m app``, one worker) on a loopback port, serving the table,
 and simulates robots on it: each robot measures its state, asks ``GET .../control`` at its
@@ -12,7 +12,9 @@ moves by its own integrator of the continuous kinematics (eq. 2): classical Rung
 rectangles, apart from ``solver.room``).
 
 Starts: the seeded cases of ``benchmarks/accuracy.py`` that its reference optimum (cached in
-``benchmarks/optima``; computed where missing) reaches, the first ``--cases`` of them. With
+``benchmarks/optima``; computed where missing) reaches, the first ``--cases`` of them (with
+``--starts served``, those whose served path reaches, for a table whose reference is not yet
+cached: no cost over the reference then). With
 noise, the robot measures its state with Gaussian errors (``SENSOR_M`` on x and y,
 ``SENSOR_RAD`` on the angles) and each rate it applies is the answer's scaled by
 ``1 + N(0, ACTUATION)``; the noise is seeded per start.
@@ -40,6 +42,7 @@ from accuracy import _goal_frame, _optima, _random_case  # type: ignore[import-n
 from service import Server  # type: ignore[import-not-found]
 
 from solver.config import Config
+from solver.relative import plan
 from solver.table import open_table
 
 SUBSTEPS = 256  # Runge-Kutta steps a stage: ~1e-10 m from the exact flow over 1.5 s stages
@@ -254,25 +257,34 @@ def main() -> None:
     parser.add_argument("--method", default=None, help="the control method (default: the API's)")
     parser.add_argument("--noise", choices=("none", "noisy", "both"), default="both")
     parser.add_argument("--workers", type=int, default=2, help="processes for missing optima")
+    parser.add_argument(
+        "--starts", choices=("reference", "served"), default="reference",
+        help="the cases driven: those the reference optimum reaches, or (where it has no cache "
+        "yet) those whose served path reaches, without the reference's cost",
+    )  # fmt: skip
     args = parser.parse_args()
     file = Path(args.table).resolve()
-    cfg = open_table(file).cfg
+    table = open_table(file)
+    cfg = table.cfg
     rng = np.random.default_rng(args.seed)
-    pool, budget = [], 3 * args.cases
-    while len(pool) < budget:
-        pool.append(_random_case(cfg, rng))
-        if len(pool) % args.cases == 0:
-            frames = [_goal_frame(s, g) for s, g in pool]
-            refs = _optima(str(file), cfg, frames, args.seed, args.workers)
-            if sum(r["feasible"] for r in refs) >= args.cases:
-                break
-    frames = [_goal_frame(s, g) for s, g in pool]
-    refs = _optima(str(file), cfg, frames, args.seed, args.workers)
-    chosen = [i for i, r in enumerate(refs) if r["feasible"]][: args.cases]
+    pool: list[tuple[Any, Any]] = []
+    reached: list[float | None] = []  # the reference's cost (served: 0) where it reaches
+    while sum(r is not None for r in reached) < args.cases and len(pool) < 3 * args.cases:
+        batch = [_random_case(cfg, rng) for _ in range(args.cases)]
+        pool += batch
+        if args.starts == "served":
+            reached += [0.0 if plan(table, s, g).feasible else None for s, g in batch]
+            continue
+        frames = [_goal_frame(s, g) for s, g in pool]
+        optima = _optima(str(file), cfg, frames, args.seed, args.workers)
+        reached = [r["cost"] if r["feasible"] else None for r in optima]
+    chosen = [i for i, r in enumerate(reached) if r is not None][: args.cases]
+    ref_cost = [r if (r := reached[i]) is not None and args.starts == "reference" else math.nan
+                for i in chosen]  # fmt: skip
     starts = [pool[i][0] for i in chosen]
     goals = [pool[i][1] for i in chosen]
-    ref_cost = [refs[i]["cost"] for i in chosen]
-    print(f"{cfg.name} ({cfg.dynamics}): {len(starts)} starts the reference reaches "
+    print(f"{cfg.name} ({cfg.dynamics}): {len(starts)} starts the "
+          f"{'reference' if args.starts == 'reference' else 'served path'} reaches "
           f"(of the first {chosen[-1] + 1} cases, seed {args.seed}), method "
           f"{args.method or 'the default'}; eq. 2 by RK4, {SUBSTEPS} steps a stage, "
           f"{SAMPLES} samples a stage")  # fmt: skip

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
@@ -17,16 +18,21 @@ CORES = os.cpu_count() or 1
 _HELPERS = ThreadPoolExecutor(max_workers=max(CORES - 1, 1), thread_name_prefix="sphere-dp")
 
 
-def each(function: Callable[[T], R], items: Sequence[T]) -> list[R]:
+def each(
+    function: Callable[[T], R], items: Sequence[T], deadline: float | None = None
+) -> list[R | None]:
     """``[function(item) for item in items]``, in order, the calls spread over the cores: the
     caller and up to CORES - 1 helper threads each take the next item not yet taken until none
     is left (no hand-off per item, and the caller works too, unlike a thread pool's ``map``).
-    The caller waits only
-    for items a helper has begun, so a call from within a helper cannot deadlock; the first
-    exception an item raised is raised once all are done."""
-    if len(items) <= 1:
-        return [function(item) for item in items]
+    An item not begun by ``deadline`` (``time.monotonic()``; None: none) is not run: None in
+    its place. The caller waits only for items a helper has begun, so a call from within a
+    helper cannot deadlock; the first exception an item raised is raised once all are done."""
     results: list[R | None] = [None] * len(items)
+    if len(items) <= 1:
+        for i, item in enumerate(items):
+            if deadline is None or time.monotonic() < deadline:
+                results[i] = function(item)
+        return results
     errors: list[BaseException] = []
     lock = threading.Lock()
     done = threading.Event()
@@ -41,7 +47,8 @@ def each(function: Callable[[T], R], items: Sequence[T]) -> list[R]:
             if i >= len(items):
                 return
             try:
-                results[i] = function(items[i])
+                if deadline is None or time.monotonic() < deadline:
+                    results[i] = function(items[i])
             except BaseException as error:  # noqa: BLE001 - raised in the caller
                 errors.append(error)
             with lock:
@@ -55,4 +62,4 @@ def each(function: Callable[[T], R], items: Sequence[T]) -> list[R]:
     done.wait()
     if errors:
         raise errors[0]
-    return results  # type: ignore[return-value]
+    return results

@@ -26,6 +26,8 @@ bounds); a polish that does not converge or fails that check leaves the table's 
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
@@ -71,6 +73,7 @@ PERTURBATION_SEED = 20261216
 # A room's restart also polishes each seed with the obstacles grown from points: these scales
 # first (``grown_polish``).
 GROWTH = (0.0, 0.25, 0.5, 0.75)
+PAST_DEADLINE = "the request's planning time was spent"
 
 
 @dataclass(frozen=True)
@@ -86,14 +89,25 @@ class Polished:
     status: str
 
 
-def grown_polish(p: Problem, start: State, controls: np.ndarray) -> Polished:
+def grown_polish(
+    p: Problem, start: State, controls: np.ndarray, deadline: float | None = None
+) -> Polished:
     """``polish`` with a room's obstacles (and their clearance) first shrunk about their
     centres to each scale of ``GROWTH`` in turn, each polish from the last one's controls,
     then as they are: a continuation that finds a manoeuvre where there is room and squeezes
-    it into the room as it is."""
+    it into the room as it is. It stops, not converged, where a step would begin past
+    ``deadline`` (``time.monotonic()``)."""
     for scale in GROWTH:
+        if _past(deadline):
+            break
         controls = polish(_shrunk(p, scale), start, controls).controls
+    if _past(deadline):
+        return Polished(controls, math.inf, False, 0, math.inf, math.inf, PAST_DEADLINE)
     return polish(p, start, controls)
+
+
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and time.monotonic() >= deadline
 
 
 def _shrunk(p: Problem, scale: float) -> Problem:
@@ -135,7 +149,7 @@ def polish(
     )  # fmt: skip
 
 
-def polished(table: Table, candidates: list[Path]) -> Path:
+def polished(table: Table, candidates: list[Path], deadline: float | None = None) -> Path:
     """The cheapest of ``candidates`` (closed loops from one start in ``table``'s frame, the
     table's answer first) polished (module docstring) that converges and passes the exact
     re-check, with the first's cost as ``table_cost``; else the first, with the reason. Either
@@ -162,7 +176,8 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     candidates' and the alternatives' seeds are polished again with the obstacles grown from
     points (``grown_polish``), which finds ways through gaps the seeds' own polishes squeeze
     shut (the perturbed seeds are not grown: little gain for much more time; the figures in
-    docs/benchmarks.md)."""
+    docs/benchmarks.md). The restarts and shifts begin no polish past ``deadline``
+    (``time.monotonic()``; None: none): the answer is the best plan by then."""
     first = candidates[0]
     kept = replace(first, table_cost=first.cost, feasible=first.good)  # the verdict: as shown
     stage = table.cfg.stages - len(first.theta_dot)
@@ -180,20 +195,22 @@ def polished(table: Table, candidates: list[Path]) -> Path:
         perturbed = _distinct(_perturbed(table.problem, _controls(first)), seeds + others)
         elastic = restart_elastic(table.problem)
         restart = partial(polish, elastic=elastic, known=_known(best))
-        again, _, _ = _best(table, first, others + perturbed, restart)
+        again, _, _ = _best(table, first, others + perturbed, restart, deadline)
         if again is None and best is None and elastic == PLAIN:
-            again, _, _ = _best(table, first, perturbed, partial(polish, elastic=ELASTIC))
+            feasibility = partial(polish, elastic=ELASTIC)
+            again, _, _ = _best(table, first, perturbed, feasibility, deadline)
         if again is not None and (best is None or again.cost < best.cost):
             best = again
         if elastic == LAST_RESORT:  # a room: the rule's and the alternatives' seeds, grown
-            grown, _, _ = _best(table, first, seeds + others, grown_polish)
+            grow = partial(grown_polish, deadline=deadline)
+            grown, _, _ = _best(table, first, seeds + others, grow, deadline)
             if grown is not None and (best is None or grown.cost < best.cost):
                 best = grown
     # where nothing passed, the table path's manoeuvres if the table (nearly) calls the start
     # reachable; else the best plan's, in a room a restarted one's only
     obstacles = table.problem.obstacles.shape[0] > 0
     if (v <= NEAR_MISS) if best is None else (restarted or not obstacles):
-        best = _shifted(table, first, best)
+        best = _shifted(table, first, best, deadline)
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:
@@ -201,7 +218,7 @@ def polished(table: Table, candidates: list[Path]) -> Path:
     return best
 
 
-def _shifted(table: Table, first: Path, best: Path | None) -> Path | None:
+def _shifted(table: Table, first: Path, best: Path | None, deadline: float | None) -> Path | None:
     """``best`` polished again from its manoeuvres moved one stage earlier (``_earlier``),
     round after round while that makes it cheaper (at most ``SHIFT_ROUNDS``), each polish
     stopping where it joins ``best``; where ``best`` is None (no polish passed), the first
@@ -212,7 +229,7 @@ def _shifted(table: Table, first: Path, best: Path | None) -> Path | None:
         elastic = PLAIN if best is None else restart_elastic(table.problem)
         shifted = partial(polish, elastic=elastic, known=_known(best))
         seeds = _distinct(_earlier(_controls(first if best is None else best)))
-        earlier, _, _ = _best(table, first, seeds, shifted)
+        earlier, _, _ = _best(table, first, seeds, shifted, deadline)
         if earlier is None or (best is not None and earlier.cost >= best.cost):
             break
         best = earlier
@@ -281,15 +298,18 @@ def _best(
     first: Path,
     seeds: list[np.ndarray],
     polish_one: Callable[[Problem, State, np.ndarray], Polished],
+    deadline: float | None = None,
 ) -> tuple[Path | None, dict[str, Any] | None, str]:
     """The cheapest polish by ``polish_one`` (``polish`` or ``grown_polish``) from ``seeds``
-    (controls from ``first``'s start) that converges and passes the exact re-check, as a
-    refined path; the first seed's optimality; the reason the last one failed, for an answer
-    with none."""
+    (controls from ``first``'s start; those not begun by ``deadline`` skipped) that converges
+    and passes the exact re-check, as a refined path; the first seed's optimality; the reason
+    the last one failed, for an answer with none."""
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     best, optimality, note = None, None, "the polish did not converge"
-    polishes = each(lambda seed: polish_one(table.problem, start, seed), seeds)
+    polishes = each(lambda seed: polish_one(table.problem, start, seed), seeds, deadline)
     for i, result in enumerate(polishes):
+        if result is None:  # past the deadline
+            continue
         report = {
             "converged": result.converged,
             "iterations": result.iterations,

@@ -21,6 +21,7 @@ frame.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 from solver.config import STATE_AXES, check_finite
@@ -28,6 +29,10 @@ from solver.errors import InputError
 from solver.polish import polished
 from solver.rollout import Path, State, improved, rollout
 from solver.table import Table
+
+# A path request's planning time (``refined``): past it no restart or shift begins (on arcs a
+# room's polish costs ~10x an Euler one's; its hardest starts took a minute of restarts).
+PLANNING_TIME_S = 2.0
 
 Goal = tuple[float, float]
 
@@ -106,13 +111,16 @@ def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tu
     not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
     polished instead, or returned as it is where it reaches and no polish of it passes: a
     polish never answers worse than the table's path (relative, 1,500 seeded pairs: 9 starts
-    the table's path reaches and the rule's polish did not)."""
+    the table's path reaches and the rule's polish did not). Past ``PLANNING_TIME_S`` from the
+    call no restart or shift of a polish begins (``solver.polish.polished``); the search for a
+    first plan where none is in hand (the rollouts' rescue) is not cut short."""
+    deadline = time.monotonic() + PLANNING_TIME_S
     a, paths = _table_paths(table, start, goal, stage, improve=False)
-    path = polished(table, paths)
+    path = polished(table, paths, deadline)
     if path.refined or path.good:
         return a, path
     a_answer, answers = _table_paths(table, start, goal, stage, improve=True)
-    return (a_answer, polished(table, answers)) if answers[0].good else (a, path)
+    return (a_answer, polished(table, answers, deadline)) if answers[0].good else (a, path)
 
 
 def _table_paths(

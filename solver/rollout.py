@@ -221,7 +221,8 @@ def alternatives(table: Table, path: Path, count: int) -> list[np.ndarray]:
     own = (path.theta_dot[0], path.phi_dot[0])
     tried = [u for u in ranked(table, first, start)[: count + 1] if u != own][:count]
     view = table.view
-    return each(lambda u: closed_loop_after(view, first, *start, *u), tried)
+    loops = each(lambda u: closed_loop_after(view, first, *start, *u), tried)
+    return [u for u in loops if u is not None]  # (none is: no deadline)
 
 
 def simulated(table: Table, path: Path, controls: list[tuple[float, float]]) -> Path:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import solver.polish
+import solver.relative
 from solver.build import build_table
 from solver.controller import control_toward
 from solver.model import Problem, step
@@ -212,6 +213,31 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
     np.testing.assert_array_equal(last_resort.controls, plain.controls)
 
 
+def test_no_restart_begins_past_the_planning_time(
+    small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A start whose polish restarts (the test below) with no planning time left
+    (``solver.relative.PLANNING_TIME_S``): only the table's own plans are polished, and the
+    answer is still a checked one (the first polish's plan, or the table's path with its
+    reason)."""
+    start = (0.81, 0.66, 0.35, -0.32)
+    calls: list[int] = []
+    original = solver.polish.polish
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(solver.polish, "polish", counted)
+    unbounded = plan(small_exact_table, start)
+    restarted = len(calls)
+    calls.clear()
+    monkeypatch.setattr(solver.relative, "PLANNING_TIME_S", 0.0)
+    cut = plan(small_exact_table, start)
+    assert len(calls) == 1 < restarted  # the rule's path alone (a workspace table's one seed)
+    assert cut.feasible == (cut.refined or cut.good) and cut.cost >= unbounded.cost - 1e-9
+
+
 @pytest.mark.parametrize("start", [(0.81, 0.66, 0.35, -0.32), (0.87, 0.74, -0.94, -0.43)])
 def test_a_restart_polishes_without_the_elastic_sqp(
     small_exact_table: Table, start: State, monkeypatch: pytest.MonkeyPatch
@@ -224,7 +250,7 @@ def test_a_restart_polishes_without_the_elastic_sqp(
     best = solver.polish._best
     found_so_far: list[np.ndarray] = []
 
-    def recorded(table, first, seeds, polish_one):  # type: ignore[no-untyped-def]
+    def recorded(table, first, seeds, polish_one, deadline=None):  # type: ignore[no-untyped-def]
         assert polish_one.func is polish  # never grown: no obstacles
         options = polish_one.keywords
         assert options.get("stationary", STATIONARY) == (
@@ -235,7 +261,7 @@ def test_a_restart_polishes_without_the_elastic_sqp(
             assert (known is None) == (not found_so_far)
             if known is not None:
                 np.testing.assert_array_equal(known, min(found_so_far, key=lambda u: u[1])[0])
-        found = best(table, first, seeds, polish_one)
+        found = best(table, first, seeds, polish_one, deadline)
         batches.append((options.get("elastic", LAST_RESORT), len(seeds), found[0] is not None))
         if found[0] is not None:
             found_so_far.append((_controls(found[0]), found[0].cost))

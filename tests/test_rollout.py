@@ -382,3 +382,21 @@ def test_each_keeps_the_order_and_runs_on_every_core() -> None:
 
     nested = each(lambda i: sum(each(lambda j: i * j, list(range(4)))), list(range(8)))
     assert nested == [6 * i for i in range(8)]
+
+
+def test_each_begins_no_item_past_its_deadline() -> None:
+    """``solver.cores.each`` with a deadline: an item not begun by then is not run (None in
+    its place); items begun before it finish."""
+    ran: list[int] = []
+
+    def slow(i: int) -> int:
+        ran.append(i)
+        time.sleep(0.05)
+        return i
+
+    assert each(slow, list(range(6)), deadline=time.monotonic() - 1.0) == [None] * 6
+    assert each(slow, [7], deadline=time.monotonic() - 1.0) == [None] and not ran
+    cut = each(slow, list(range(40)), deadline=time.monotonic() + 0.12)
+    begun = [r for r in cut if r is not None]
+    assert begun == sorted(ran) and 0 < len(begun) < 40
+    assert cut[: len(begun)] == begun  # taken in order: the first ones ran
