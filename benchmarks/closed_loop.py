@@ -24,7 +24,8 @@ along the sampled trajectory (beyond ``TOLERANCE`` of a bound's width), stranded
 answer other than 200, and the first such answers' messages), the worst excess over the box,
 the heading's and the pendulum's bounds and into a clearance zone, the cost of the controls
 applied over the start's polished plan (``POST .../path`` from the start, asked after all the
-runs) and over the reference optimum, signed, and the control requests' latency at the client.
+runs) and over the reference optimum, signed, and the latency at the client of the control
+requests and of those path requests.
 """
 
 from __future__ import annotations
@@ -207,16 +208,21 @@ def _percentiles(values: list[float] | np.ndarray, unit: str, scale: float = 1.0
     )
 
 
-def _plans(client: httpx.Client, name: str, starts: list, goals: list) -> list[float]:
-    """The polished plan's cost from each start (inf where it does not reach)."""
-    costs = []
+def _plans(
+    client: httpx.Client, name: str, starts: list, goals: list
+) -> tuple[list[float], list[float]]:
+    """The polished plan's cost from each start (inf where it does not reach) and each
+    request's latency (ms)."""
+    costs, latency = [], []
     for start, goal in zip(starts, goals, strict=True):
         body: dict[str, Any] = {"start": dict(zip(("x", "y", "psi", "phi"), start, strict=True))}
         if goal is not None:
             body["goal"] = {"x": goal[0], "y": goal[1]}
+        t0 = time.perf_counter()
         path = client.post(f"/v1/tables/{name}/path", json=body).json()
+        latency.append((time.perf_counter() - t0) * 1e3)
         costs.append(path["cost"] if path.get("reached") and path.get("feasible") else math.inf)
-    return costs
+    return costs, latency
 
 
 def report(label: str, run: dict, n: int, plan_cost: list[float], ref_cost: list[float]) -> None:
@@ -298,7 +304,7 @@ def main() -> None:
             conditions = {"none": [False], "noisy": [True], "both": [False, True]}[args.noise]
             runs = {noisy: fleet.drive(starts, goals, noisy) for noisy in conditions}
             latency = list(fleet.latency_ms)
-            plan_cost = _plans(client, cfg.name, starts, goals)
+            plan_cost, path_ms = _plans(client, cfg.name, starts, goals)
         finally:
             server.stop()
     for noisy, run in runs.items():
@@ -311,6 +317,9 @@ def main() -> None:
         report(label, run, len(starts), plan_cost, ref_cost)
     q = np.percentile(latency, [50, 90, 99])
     print(f"  control requests ({len(latency)}, method {fleet.method}): p50 {q[0]:.1f} / "
+          f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
+    q = np.percentile(path_ms, [50, 90, 99])
+    print(f"  POST .../path from each start, after the runs ({len(path_ms)}): p50 {q[0]:.1f} / "
           f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
 
 
