@@ -210,7 +210,7 @@ def polished(table: Table, candidates: list[Path], deadline: float | None = None
     # reachable; else the best plan's, in a room a restarted one's only
     obstacles = table.problem.obstacles.shape[0] > 0
     if (v <= NEAR_MISS) if best is None else (restarted or not obstacles):
-        best = _shifted(table, first, best, deadline)
+        best = _shifted(table, first, best, None if best is None else deadline)  # (a search)
     if best is None:
         return replace(kept, refined=False, refine_note=note)
     if first.good and best.cost > first.cost:

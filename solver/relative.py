@@ -31,7 +31,7 @@ from solver.rollout import Path, State, improved, rollout
 from solver.table import Table
 
 # A path request's planning time (``refined``): past it no restart or shift begins (on arcs a
-# room's polish costs ~10x an Euler one's; its hardest starts took a minute of restarts).
+# room's polish iteration costs ~13x an Euler one's; its hardest starts took a minute of restarts).
 PLANNING_TIME_S = 2.0
 
 Goal = tuple[float, float]

@@ -289,10 +289,7 @@ def _gaps_per_stage(p):
     """The room's rows per stage: with arc pieces the (x, y) of each of the arc's points
     between the stage's ends; then per chord (the segment, without arc pieces) each
     obstacle's ``gap_rows``."""
-    rows = 0
-    for o in range(p.obstacles.shape[0]):
-        rows += gap_rows(p.obstacles[o])
-    return 2 * (p.arc_pieces - 1) + p.arc_pieces * rows
+    return 2 * (p.arc_pieces - 1) + p.arc_pieces * _gaps_per_chord(p)
 
 
 @numba.njit(cache=True, inline="always")
@@ -381,6 +378,37 @@ def _add_gap_curvature(hessian, obstacle, row, lam, a, b, sens_a, sens_b):
     hessian += matmul(sensitivity.T, matmul(curvature, sensitivity))
 
 
+@numba.njit(cache=True, inline="always")
+def _gaps_per_chord(p):
+    """The obstacles' gap rows of one chord (or segment)."""
+    rows = 0
+    for o in range(p.obstacles.shape[0]):
+        rows += gap_rows(p.obstacles[o])
+    return rows
+
+
+@numba.njit(cache=True, nogil=True)
+def _chord_adjoint(p, a, b, lam_g, i, sens_a, sens_b, hessian, curvature):
+    """The gradients in the ends a and b of the chord a-b's gap rows (from row ``i``) weighted
+    by their multipliers, and with ``curvature`` their own curvature added to ``hessian``
+    (``_add_gap_curvature``, the ends' sensitivities ``sens_a``, ``sens_b``)."""
+    at_a, at_b = np.zeros(2), np.zeros(2)
+    for o in range(p.obstacles.shape[0]):
+        for r in range(gap_rows(p.obstacles[o])):
+            lam = lam_g[i]
+            i += 1
+            if lam == 0.0:
+                continue
+            _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
+            at_a[0] += lam * da_x
+            at_a[1] += lam * da_y
+            at_b[0] += lam * db_x
+            at_b[1] += lam * db_y
+            if curvature:
+                _add_gap_curvature(hessian, p.obstacles[o], r, lam, a, b, sens_a, sens_b)
+    return at_a, at_b
+
+
 @numba.njit(cache=True)
 def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
     """What a stage's arc rows (from row ``i``, ``_arc_rows``) at their multipliers add to the
@@ -399,19 +427,12 @@ def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
         omega[c, 1] += lam_g[i + 1]
         i += 2
     for c in range(m):
-        a, b = points[c], points[c + 1]
-        for o in range(p.obstacles.shape[0]):
-            for r in range(gap_rows(p.obstacles[o])):
-                lam = lam_g[i]
-                i += 1
-                if lam == 0.0:
-                    continue
-                _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
-                omega[c, 0] += lam * da_x
-                omega[c, 1] += lam * da_y
-                omega[c + 1, 0] += lam * db_x
-                omega[c + 1, 1] += lam * db_y
-                _add_gap_curvature(hessian, p.obstacles[o], r, lam, a, b, sens[c], sens[c + 1])
+        at_a, at_b = _chord_adjoint(
+            p, points[c], points[c + 1], lam_g, i, sens[c], sens[c + 1], hessian, True
+        )
+        omega[c] += at_a
+        omega[c + 1] += at_b
+        i += _gaps_per_chord(p)
     weights = np.zeros(4)
     block = np.zeros((4, 4))
     if not np.any(omega != 0.0):
@@ -493,23 +514,11 @@ def derivatives(z, start, lam_g, p):
         for j in (k, k + 1):  # the gaps of the segments that s_{k+1} ends and starts
             if j == n or p.arc_pieces > 1:
                 continue
-            i = room + j * per_room
-            a, b = states[j], states[j + 1]
-            for o in range(p.obstacles.shape[0]):
-                for r in range(gap_rows(p.obstacles[o])):
-                    lam = lam_g[i]
-                    i += 1
-                    if lam == 0.0:
-                        continue
-                    _, da_x, da_y, db_x, db_y = segment_gap(
-                        p.obstacles[o], r, a[0], a[1], b[0], b[1]
-                    )
-                    mu[0] += lam * (db_x if j == k else da_x)
-                    mu[1] += lam * (db_y if j == k else da_y)
-                    if j == k:
-                        _add_gap_curvature(
-                            hessian, p.obstacles[o], r, lam, a, b, sens[k], sens[k + 1]
-                        )
+            at_a, at_b = _chord_adjoint(
+                p, states[j], states[j + 1], lam_g, room + j * per_room, sens[j], sens[j + 1],
+                hessian, j == k,
+            )  # fmt: skip
+            mu[:2] += at_b if j == k else at_a
         s = states[k]
         w = np.array([s[2], s[3], z[2 * k], z[2 * k + 1]])
         block = _stage_hessian(s[0], s[1], w, mu, jacobians[k], p)

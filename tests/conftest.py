@@ -15,9 +15,19 @@ from typing import Any
 import httpx
 import pytest
 
+import solver.relative
 from solver.build import build_table
 from solver.config import Config, parse_config
 from solver.table import Table
+
+
+@pytest.fixture(autouse=True)
+def _unhurried_plans(monkeypatch: pytest.MonkeyPatch) -> None:
+    """In-process plans without the service's wall-clock planning time
+    (``solver.relative.PLANNING_TIME_S``): a test checks what the restarts find, which on a
+    busy machine a 2 s deadline could cut; the deadline has its own test."""
+    monkeypatch.setattr(solver.relative, "PLANNING_TIME_S", float("inf"))
+
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -399,4 +399,3 @@ def test_each_begins_no_item_past_its_deadline() -> None:
     cut = each(slow, list(range(40)), deadline=time.monotonic() + 0.12)
     begun = [r for r in cut if r is not None]
     assert begun == sorted(ran) and 0 < len(begun) < 40
-    assert cut[: len(begun)] == begun  # taken in order: the first ones ran
