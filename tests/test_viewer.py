@@ -37,7 +37,9 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
     build_table(paper, directory / "paper.h5")
     relative = coarse_relative_config("relative", dynamics="zoh")  # as tables/relative.toml
     build_table(relative, directory / "relative.h5")
-    room = room_config("room", stages=6, horizon_s=9.0, nx=25, ny=17, npsi=16, nphi=5, ntd=9, npd=9)
+    room = room_config(  # on the robot's dynamics, as tables/room.toml
+        "room", stages=6, horizon_s=9.0, nx=25, ny=17, npsi=16, nphi=5, ntd=9, npd=9, dynamics="zoh"
+    )
     build_table(room, directory / "room.h5")
     with uvicorn_serving(directory) as served:
         yield served
@@ -115,6 +117,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         page.fill("#phi", "0")
         _press_and_drag(page, 0.03, 0.03, 0, -60)
         page.wait_for_selector("body[data-paths='3']")
+        assert page.evaluate("document.body.dataset.tracePoints") == "11"  # Euler: chords
         page.screenshot(path=str(tmp_path / "paper.png"))
 
         # a relative table: click sets the goal, then a start 0.44 m from it heading at it
@@ -133,6 +136,7 @@ def test_viewer_draws_paths(url: str, tmp_path: Path) -> None:
         page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
         assert page.locator("#end-point").inner_text() == goal
         assert page.locator("#status").inner_text().startswith("reached")
+        assert float(page.evaluate("document.body.dataset.traceGap")) < 1e-6  # zoh: arcs
         page.screenshot(path=str(tmp_path / "relative.png"))
         # beyond the range: refused, naming it (the browser logs the 422 it was answered)
         assert errors == []
@@ -161,19 +165,37 @@ def test_the_api_docs_render_with_no_network(url: str) -> None:
 
 
 def test_viewer_draws_a_room(url: str, tmp_path: Path) -> None:
-    """A room's walls, obstacles and clearance zones are drawn; a path goes round the pillar
-    and the cabinet to the goal; a start within an obstacle's clearance is refused, naming it."""
+    """A room's walls, obstacles and clearance zones are drawn with the plane's axes in metres
+    and the cost-to-go's colour scale; a path goes round the pillar and the cabinet to the goal,
+    each stage drawn as the arc of eq. 2 the robot rolls (the page's own RK4, ending on the
+    server's next state); a robot driven from the start by the control endpoint arrives at the
+    plan's cost; a start within an obstacle's clearance is refused, naming it."""
     errors: list[str] = []
     with _viewer(url, errors) as page:
         page.select_option("#table", "room")
         page.wait_for_selector("body[data-obstacles='2']")
+        assert "zoh dynamics" in page.locator("#status").inner_text()
         view = (1.4, 0.0)  # the room's walls: 1.4 m x 1 m from the origin
+        assert page.evaluate("document.body.dataset.axes") == (
+            "x 0 0.2 0.4 0.6 0.8 1 1.2 1.4; y 0 0.2 0.4 0.6 0.8 1 1.2 1.4"
+        )
+        assert page.evaluate("document.body.dataset.costScale").startswith("0 … ")
         _press_and_drag(page, 0.3, 0.8, 60, 0, view)  # dragged right: psi = -pi/2
         page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
         assert page.locator("#status").inner_text().startswith("reached")
         assert page.locator("#end-point").inner_text() == "(1.2000, 0.3500)"
         assert page.evaluate("document.body.dataset.refined") == "true"
+        assert page.evaluate("document.body.dataset.tracePoints") == str(6 * 16 + 1)
+        assert float(page.evaluate("document.body.dataset.traceGap")) < 1e-6
         page.screenshot(path=str(tmp_path / "room.png"))
+
+        page.click("#drive")
+        page.wait_for_selector("body[data-driven=done]", timeout=60_000)
+        assert page.locator("#status").inner_text().startswith("driven by the control endpoint")
+        assert float(page.evaluate("document.body.dataset.driveError")) < 1e-3
+        planned = float(page.locator("#cost").inner_text().split()[0])
+        assert abs(float(page.evaluate("document.body.dataset.driveCost")) / planned - 1) < 1e-3
+        page.screenshot(path=str(tmp_path / "room-driven.png"))
         assert errors == []
         _press_and_drag(page, 0.55, 0.4, 60, 0, view)  # beside the pillar, within its clearance
         page.wait_for_selector("#status:text-matches('^refused')")

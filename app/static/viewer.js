@@ -5,13 +5,19 @@
 // A relative table serves any goal: "click sets goal" moves it (world coordinates), the dashed
 // circle is the table's range around it. A room's walls and obstacles are drawn solid, the
 // clearance the contact point keeps from them dashed (GET /v1/tables/{name}: "room").
+// On a zoh table each stage is drawn as the robot moves under the held control: the arc of
+// eq. 2, integrated here by RK4 (on Euler's eq. 10-11 a stage is its chord). "drive" runs a
+// robot from the start by GET /v1/tables/{name}/control at every stage, on this integrator.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const plane = $("plane");
 const ctx = plane.getContext("2d");
-const COLORS = { closed_loop: "#1f6feb", table: "#8250df", open_loop: "#d1242f", grid: "#2da44e" };
+const COLORS = {
+  closed_loop: "#1f6feb", table: "#8250df", open_loop: "#d1242f", grid: "#2da44e", driven: "#e16f24",
+};
 const COST_CELLS = 24;
+const ARC_STEPS = 16; // RK4 steps per stage drawn (a stage's error ~1e-9 m)
 
 let tables = [];
 let meta = null;
@@ -20,6 +26,7 @@ let drag = null;
 let paths = {};
 let costMap = null;
 let goal = null; // {x, y}: the table's fixed goal, or the one chosen for a relative table
+let driven = null; // a robot driven by the control endpoint: {points, stages, recovered, cost}
 
 async function getJSON(url, options) {
   const response = await fetch(url, options);
@@ -81,10 +88,55 @@ function headingOf(dx, dy) {
   return Math.atan2(-dx, dy);
 }
 
+// ---------------------------------------------------------------- dynamics
+
+// eq. 2: the state's time derivative at (x, y, psi, phi) under the rates (theta_dot, phi_dot)
+function rates([, , psi, phi], td, pd) {
+  const rho = meta.model.radius_m;
+  const roll = td * Math.cos(phi);
+  return [rho * (pd * Math.cos(psi) - roll * Math.sin(psi)), rho * (pd * Math.sin(psi) + roll * Math.cos(psi)),
+    -td * Math.sin(phi), pd];
+}
+
+// one stage under the held control: the states along it, ARC_STEPS RK4 steps of eq. 2 on a
+// zoh table, or the one Euler step of eq. 10-11 (the stage's chord is then the model)
+function stageStates(state, td, pd) {
+  const dt = meta.dt_s;
+  const step = (s, h, d) => s.map((v, i) => v + h * d[i]);
+  if (meta.dynamics !== "zoh") return [state, step(state, dt, rates(state, td, pd))];
+  const h = dt / ARC_STEPS;
+  const out = [state];
+  let s = state;
+  for (let i = 0; i < ARC_STEPS; i += 1) {
+    const k1 = rates(s, td, pd);
+    const k2 = rates(step(s, h / 2, k1), td, pd);
+    const k3 = rates(step(s, h / 2, k2), td, pd);
+    const k4 = rates(step(s, h, k3), td, pd);
+    s = s.map((v, j) => v + (h / 6) * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]));
+    out.push(s);
+  }
+  return out;
+}
+
+// a path's positions as the robot moves: each stage from its state under its control; and the
+// largest distance from a stage's drawn end to the path's next point (the server's model)
+function pathTrace(path) {
+  const points = [[path.x[0], path.y[0]]];
+  let gap = 0;
+  path.theta_dot.forEach((td, k) => {
+    const stage = stageStates([path.x[k], path.y[k], path.psi[k], path.phi[k]], td, path.phi_dot[k]);
+    for (const s of stage.slice(1)) points.push([s[0], s[1]]);
+    const end = stage.at(-1);
+    gap = Math.max(gap, Math.hypot(end[0] - path.x[k + 1], end[1] - path.y[k + 1]));
+  });
+  return { points, gap };
+}
+
 // ---------------------------------------------------------------- drawing
 
 function draw() {
   ctx.clearRect(0, 0, plane.width, plane.height);
+  drawCostScale();
   if (!meta) return;
   if (costMap) drawCostMap();
   ctx.setLineDash([6, 4]);
@@ -106,8 +158,10 @@ function draw() {
   document.body.dataset.obstacles = String(meta.room ? meta.room.obstacles.length : 0);
   const shown = ["grid", "open_loop", ...($("show-table-path").checked ? ["table"] : []), "closed_loop"];
   for (const mode of shown) {
-    if (paths[mode]) drawPath(paths[mode], COLORS[mode], mode !== "closed_loop");
+    if (paths[mode]) drawPath(paths[mode], COLORS[mode], mode !== "closed_loop", mode !== "grid");
   }
+  if (driven) drawTrace(driven.points, COLORS.driven, false);
+  drawAxes();
   drawGoal();
   if (start) drawArrow(start.x, start.y, start.psi, "#000");
 }
@@ -121,12 +175,7 @@ function drawCostMap() {
     const y = ys[index % ys.length];
     const [px0, py0] = toCanvas(x - dx, y + dy);
     const [px1, py1] = toCanvas(x + dx, y - dy);
-    if (value === null) {
-      ctx.fillStyle = "#d8d8d8";
-    } else {
-      const level = Math.sqrt(value / max); // light = cheap, dark = dear
-      ctx.fillStyle = `hsl(${210 - 180 * level}, 70%, ${92 - 45 * level}%)`;
-    }
+    ctx.fillStyle = value === null ? "#d8d8d8" : costColour(value, max);
     ctx.fillRect(px0, py0, px1 - px0 + 0.5, py1 - py0 + 0.5);
   });
 }
@@ -191,15 +240,114 @@ function drawGoal() {
   ctx.fill();
 }
 
-function drawPath(path, color, dashed) {
+// a path as the robot moves (pathTrace: arcs on a zoh table; the paper's grid path node to
+// node), an arrow at each stage's start
+function drawPath(path, color, dashed, moved) {
+  const trace = moved ? pathTrace(path) : { points: path.x.map((x, k) => [x, path.y[k]]), gap: 0 };
+  drawTrace(trace.points, color, dashed);
+  path.x.forEach((x, k) => drawArrow(x, path.y[k], path.psi[k], color, 0.035));
+  if (path === paths.closed_loop) {
+    document.body.dataset.tracePoints = String(trace.points.length);
+    document.body.dataset.traceGap = String(trace.gap);
+  }
+}
+
+function drawTrace(points, color, dashed) {
   ctx.strokeStyle = color;
   ctx.lineWidth = 2;
   ctx.setLineDash(dashed ? [5, 4] : []);
   ctx.beginPath();
-  path.x.forEach((x, k) => ctx.lineTo(...toCanvas(x, path.y[k])));
+  for (const [x, y] of points) ctx.lineTo(...toCanvas(x, y));
   ctx.stroke();
   ctx.setLineDash([]);
-  path.x.forEach((x, k) => drawArrow(x, path.y[k], path.psi[k], color, 0.035));
+}
+
+// a tick step of 1, 2 or 5 times a power of ten: at most 10 ticks over the span
+function tickStep(span) {
+  const unit = 10 ** Math.floor(Math.log10(span / 10));
+  return [1, 2, 5, 10].map((m) => m * unit).find((step) => span / step <= 10);
+}
+
+// the plane's axes in metres, in the margin below and left of the shown square
+function drawAxes() {
+  const f = frame();
+  const step = tickStep(f.size);
+  const ticks = (lo) => {
+    const out = [];
+    for (let v = Math.ceil(lo / step) * step; v <= lo + f.size + 1e-9; v += step) out.push(Number(v.toFixed(6)));
+    return out;
+  };
+  const digits = Math.max(0, -Math.floor(Math.log10(step)));
+  ctx.fillStyle = "#555";
+  ctx.strokeStyle = "#999";
+  ctx.lineWidth = 1;
+  ctx.font = "10px system-ui";
+  ctx.textAlign = "center";
+  const xs = ticks(f.x0);
+  for (const v of xs) {
+    const px = toCanvas(v, f.y0)[0];
+    ctx.beginPath();
+    ctx.moveTo(px, plane.height);
+    ctx.lineTo(px, plane.height - 5);
+    ctx.stroke();
+    ctx.fillText(v.toFixed(digits), px, plane.height - 8);
+  }
+  ctx.textAlign = "left";
+  const ys = ticks(f.y0);
+  for (const v of ys) {
+    const py = toCanvas(f.x0, v)[1];
+    ctx.beginPath();
+    ctx.moveTo(0, py);
+    ctx.lineTo(5, py);
+    ctx.stroke();
+    ctx.fillText(v.toFixed(digits), 7, py + 3);
+  }
+  ctx.fillText("y [m]", 7, 12);
+  ctx.textAlign = "right";
+  ctx.fillText("x [m]", plane.width - 4, plane.height - 20);
+  ctx.textAlign = "left";
+  document.body.dataset.axes = `x ${xs.join(" ")}; y ${ys.join(" ")}`;
+}
+
+// the cost-to-go's colour (light: cheap, dark: dear), by the square root of its share of max
+function costColour(value, max) {
+  const level = Math.sqrt(value / max);
+  return `hsl(${210 - 180 * level}, 70%, ${92 - 45 * level}%)`;
+}
+
+// the colour scale beside the cost-to-go picture: J* from 0 to its largest value shown
+function drawCostScale() {
+  const canvas = $("cost-scale");
+  const c = canvas.getContext("2d");
+  c.clearRect(0, 0, canvas.width, canvas.height);
+  canvas.hidden = !costMap;
+  if (!costMap) return;
+  const { max } = costMap;
+  const [left, right, top, height] = [8, canvas.width - 96, 4, 12];
+  for (let px = left; px < right; px += 1) {
+    c.fillStyle = costColour(max * ((px - left) / (right - left)) ** 2, max);
+    c.fillRect(px, top, 1, height);
+  }
+  c.fillStyle = "#d8d8d8";
+  c.fillRect(right + 10, top, 14, height);
+  c.fillStyle = "#555";
+  c.font = "10px system-ui";
+  c.fillText("unreachable", right + 28, top + 10);
+  c.strokeStyle = "#999";
+  c.textAlign = "center";
+  const values = [0, 0.1, 0.25, 0.5, 1].map((share) => share * max);
+  for (const v of values) {
+    const px = left + (right - left) * Math.sqrt(v / max);
+    c.beginPath();
+    c.moveTo(px, top + height);
+    c.lineTo(px, top + height + 4);
+    c.stroke();
+    c.fillText(v.toFixed(2), Math.min(Math.max(px, left + 10), right - 10), top + height + 14);
+  }
+  c.textAlign = "left";
+  c.fillText(`cost-to-go J* at stage 0 (psi ${costMap.psi.toFixed(2)}, phi ${costMap.phi.toFixed(2)} rad)`,
+    left, canvas.height - 3);
+  document.body.dataset.costScale = `0 … ${max.toFixed(4)}`;
 }
 
 function drawArrow(x, y, psi, color, length = 0.08) {
@@ -315,7 +463,7 @@ async function loadCostMap(psi) {
   const costs = body.cost_to_go.values();
   const values = cells.map(([x, y]) => (blocked(x, y) ? null : costs.next().value));
   const finite = values.filter((c) => c !== null);
-  costMap = { xs, ys, values, max: Math.max(1e-9, ...finite) };
+  costMap = { xs, ys, values, max: Math.max(1e-9, ...finite), psi, phi };
 }
 
 async function requestPaths() {
@@ -330,11 +478,52 @@ async function requestPaths() {
     document.body.dataset.paths = String(modes.length);
     await loadCostMap(start.psi);
     report(paths.closed_loop);
+    $("drive").disabled = false;
   } catch (error) {
     paths = {};
     document.body.dataset.pathPoints = "0";
     setStatus(`refused: ${error.message}`, "bad");
   }
+  draw();
+}
+
+// a robot driven from the start by the control endpoint: at each stage it asks
+// GET /v1/tables/{name}/control for its state (method refined: the plan's control), holds the
+// answer for the stage on eq. 2 (stageStates) and asks again; drawn stage by stage
+async function drive() {
+  if (!start) return;
+  $("drive").disabled = true;
+  let state = [start.x, start.y, start.psi, start.phi];
+  driven = { points: [[state[0], state[1]]], stages: 0, recovered: 0, cost: 0 };
+  document.body.dataset.driven = "running";
+  const w = meta.model.phi_dot_weight;
+  try {
+    for (let k = 0; k < meta.N; k += 1) {
+      setStatus(`driving by GET …/control: stage ${k + 1} of ${meta.N}`, "");
+      const query = new URLSearchParams({ x: state[0], y: state[1], psi: state[2], phi: state[3], stage: k, method: "refined" });
+      if (meta.kind === "relative") query.set("goal_x", goal.x), query.set("goal_y", goal.y);
+      const answer = await getJSON(`/v1/tables/${meta.name}/control?${query}`);
+      if (answer.violations.length) driven.recovered += 1;
+      const stage = stageStates(state, answer.theta_dot, answer.phi_dot);
+      for (const s of stage.slice(1)) driven.points.push([s[0], s[1]]);
+      state = stage.at(-1);
+      driven.cost += meta.dt_s * (answer.theta_dot ** 2 + w * answer.phi_dot ** 2);
+      driven.stages = k + 1;
+      draw();
+    }
+    const error = Math.hypot(state[0] - goal.x, state[1] - goal.y);
+    $("driven").textContent = `${fmt(error * 1000, 3)} mm from the goal, J ${fmt(driven.cost)}`;
+    const recovered = driven.recovered ? `, ${driven.recovered} answers bringing it back` : "";
+    setStatus(`driven by the control endpoint: ${driven.stages} stages, ended ${fmt(error * 1000, 3)} mm from the goal${recovered}`,
+      error <= meta.goal_tolerance_m ? "ok" : "bad");
+    document.body.dataset.driveError = String(error);
+    document.body.dataset.driveCost = String(driven.cost);
+    document.body.dataset.driven = "done";
+  } catch (error) {
+    setStatus(`stranded at stage ${driven.stages}: ${error.message}`, "bad");
+    document.body.dataset.driven = "stranded";
+  }
+  $("drive").disabled = false;
   draw();
 }
 
@@ -344,6 +533,8 @@ async function selectTable() {
   Object.assign($("phi"), { min: lo.toFixed(3), max: hi.toFixed(3) });
   start = null;
   paths = {};
+  driven = null;
+  $("drive").disabled = true;
   goal = { x: meta.goal.x, y: meta.goal.y };
   const relative = meta.kind === "relative";
   $("role-label").hidden = !relative;
@@ -369,6 +560,8 @@ plane.addEventListener("mousedown", (event) => {
   }
   drag = { x, y };
   start = { x, y, psi: 0, phi: Number($("phi").value) };
+  driven = null;
+  $("driven").textContent = "–";
   draw();
 });
 
@@ -386,6 +579,7 @@ window.addEventListener("mouseup", () => {
 });
 
 $("table").addEventListener("change", selectTable);
+$("drive").addEventListener("click", drive);
 $("show-table-path").addEventListener("change", draw);
 $("show-cost").addEventListener("change", async () => {
   await loadCostMap(start ? start.psi : 0);
