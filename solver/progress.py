@@ -31,23 +31,31 @@ class StageProgress:
         self.delay_s = delay_s
         self.width = width
         self.started = time.perf_counter()
+        self.last = (0, self.started)  # stages done and when, at the last call
         self.shown = False
         self.redraw = stream.isatty() if redraw is None else redraw
 
     def __call__(self, done: int, total: int) -> None:
-        elapsed = time.perf_counter() - self.started
+        now = time.perf_counter()
+        (before, then), self.last = self.last, (done, now)
+        elapsed = now - self.started
         if elapsed < self.delay_s and not self.shown:
             return
         self.shown = True
-        rate = sum(self.stage_evaluations[:done]) / elapsed
-        eta = elapsed / done * (total - done)
         filled = round(self.width * done / total)
         bar = "#" * filled + "." * (self.width - filled)
-        line = (
-            f"{self.label}: stage {done}/{total} [{bar}] {rate:.3g} evaluations/s, ETA {eta:.1f} s"
-        )
+        line = f"{self.label}: stage {done}/{total} [{bar}] " + self._rate(before, done, now - then)
         if self.redraw:
             self.stream.write("\r" + line + ("\n" if done == total else ""))
         else:
             self.stream.write(line + "\n")
         self.stream.flush()
+
+    def _rate(self, before: int, done: int, seconds: float) -> str:
+        """The rate of the stages since the last call (``before`` of them were done then,
+        ``seconds`` ago) and the ETA of the evaluations left at that rate: not from the first
+        stage, which includes compiling the kernels where their cache is cold."""
+        if done < 2 or seconds <= 0 or done <= before:
+            return "ETA after the next stage"
+        rate = sum(self.stage_evaluations[before:done]) / seconds
+        return f"{rate:.3g} evaluations/s, ETA {sum(self.stage_evaluations[done:]) / rate:.1f} s"
