@@ -30,17 +30,12 @@ import re
 import shutil
 import tempfile
 import uuid
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from solver.config import Axis
-from solver.policy import TABLE_METHODS, control_at
-from solver.polish import polish
-from solver.rollout import rollout
-from solver.table import StageArrays, Table, TableError, open_table, verify_checksums
+from solver.table import Table, TableError, open_table, verify_checksums
+from solver.warmup import warm_up
 
 log = logging.getLogger("app.registry")
 
@@ -141,7 +136,8 @@ class Registry:
                 raise TableError(f"{path.name}: not a regular file")
             shutil.copyfile(path, copy)
             table = open_table(copy, verify=verify, name=path.stem)
-            _warm_up(table)
+            log.info("table %r: loading its compiled code (minutes if not cached)", path.stem)
+            log.info("table %r: compiled code ready in %.1f s", path.stem, warm_up(table.cfg))
         except (TableError, OSError) as exc:
             copy.unlink(missing_ok=True)
             message = str(exc).replace(str(copy), path.name)
@@ -173,25 +169,3 @@ class Registry:
     @property
     def ready(self) -> bool:
         return bool(self.tables)
-
-
-def _warm_up(table: Table) -> None:
-    """A control by each method, a path and a polish on a 2x2x2x2 stand-in with the table's
-    config and array types (read-only float32), so numba's compiled code is loaded (or
-    compiled: the polish's takes ~2 minutes on an empty cache) before the first request,
-    without touching the table's own pages."""
-    x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in table.cfg.state_grid)
-    cfg = replace(table.cfg, state_grid=(x, y, psi, phi))
-    arrays = StageArrays.allocate(cfg)
-    arrays.feasibility.fill(-1.0)
-    for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
-        array.fill(0.0)
-    for array in (arrays.cost_to_go, arrays.feasibility, arrays.theta_dot, arrays.phi_dot):
-        array.flags.writeable = False
-    stand_in = Table(cfg, arrays)
-    # at the goal (clear of a room's obstacles), the angles mid-range
-    state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
-    for method in TABLE_METHODS:
-        control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
-    rollout(stand_in, state)  # type: ignore[arg-type]
-    polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]

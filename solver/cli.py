@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -30,6 +31,7 @@ from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
 from solver.table import Table, TableError, build_digest, open_table, stage_evaluations
+from solver.warmup import warm_up_all
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -138,13 +140,38 @@ def _build(args: argparse.Namespace) -> int:
             print(f"{cfg.name}: {out} is current, not rebuilt")
             continue
         jobs.append((cfg, out))
-    if args.scheduler:
-        return _build_on_cluster(jobs, args.scheduler)
-    for cfg, out in jobs:
-        started = time.perf_counter()
-        table = build_table(cfg, out, StageProgress(cfg.name, stage_evaluations(cfg)))
-        _report(table, out, time.perf_counter() - started)
-    return EXIT_OK
+    warming = _warm_up_beside([cfg for cfg, _ in jobs])
+    try:
+        if args.scheduler:
+            status = _build_on_cluster(jobs, args.scheduler)
+        else:
+            for cfg, out in jobs:
+                started = time.perf_counter()
+                table = build_table(cfg, out, StageProgress(cfg.name, stage_evaluations(cfg)))
+                _report(table, out, time.perf_counter() - started)
+            status = EXIT_OK
+    except BaseException:
+        if warming is not None:
+            warming.terminate()
+        raise
+    if warming is not None:
+        if warming.is_alive():
+            print("waiting for the service's compiled code ...", flush=True)
+        warming.join()
+    return status
+
+
+def _warm_up_beside(configs: list[Config]) -> Any:
+    """A process that compiles the service's code for the tables being built
+    (``solver.warmup``) while they build, into numba's on-disk cache, so that the service's
+    first start loads it instead of compiling for minutes; None when nothing is built."""
+    if not configs:
+        return None
+    process = multiprocessing.get_context("spawn").Process(
+        target=warm_up_all, args=(configs,), daemon=True
+    )
+    process.start()
+    return process
 
 
 def _build_on_cluster(jobs: list[tuple[Config, Path]], address: str) -> int:

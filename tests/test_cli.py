@@ -37,6 +37,8 @@ def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert result.returncode == 0, result.stderr
     assert "a: 840 states x 20 controls x 4 stages" in result.stdout
     assert "evaluations/s" in result.stdout and "MB -> tables/b.h5" in result.stdout
+    for name in "ab":  # the service's code compiled beside the backups (solver/warmup.py)
+        assert f"{name}: the service's compiled code ready in" in result.stdout
     return work
 
 
@@ -59,6 +61,7 @@ def test_if_missing_rebuilds_what_other_code_or_another_config_built(tmp_path: P
     assert run("build", cwd=tmp_path).returncode == 0
     kept = run("build", "--if-missing", cwd=tmp_path)
     assert kept.returncode == 0 and "is current, not rebuilt" in kept.stdout
+    assert "compiled code" not in kept.stdout  # nothing built: nothing compiled beside
     with h5py.File(tmp_path / "tables" / "a.h5", "r+") as f:
         assert len(f.attrs["build_digest"]) == 16
         f.attrs["build_digest"] = "0123456789abcdef"  # as an older solver would have left it

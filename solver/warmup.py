@@ -1,0 +1,47 @@
+"""The service's compiled code for a config, compiled (or loaded from numba's on-disk cache)
+ahead of the first request: by the build command beside its backups, so that a fresh install's
+first start does not compile for minutes, and by the service as it opens each table."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from solver.config import Axis, Config
+from solver.policy import TABLE_METHODS, control_at
+from solver.polish import polish
+from solver.rollout import rollout
+from solver.table import StageArrays, Table
+
+
+def warm_up(cfg: Config) -> float:
+    """A control by each method, a path and a polish on a 2x2x2x2 stand-in with ``cfg`` and the
+    table's array types (read-only float32), so numba's code for them is compiled or loaded;
+    the seconds it took."""
+    started = time.perf_counter()
+    x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in cfg.state_grid)
+    cfg = replace(cfg, state_grid=(x, y, psi, phi))
+    arrays = StageArrays.allocate(cfg)
+    arrays.feasibility.fill(-1.0)
+    for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
+        array.fill(0.0)
+    for array in (arrays.cost_to_go, arrays.feasibility, arrays.theta_dot, arrays.phi_dot):
+        array.flags.writeable = False
+    stand_in = Table(cfg, arrays)
+    # at the goal (clear of a room's obstacles), the angles mid-range
+    state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
+    for method in TABLE_METHODS:
+        control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
+    rollout(stand_in, state)  # type: ignore[arg-type]
+    polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
+    return time.perf_counter() - started
+
+
+def warm_up_all(configs: Sequence[Config]) -> None:
+    """``warm_up`` for each config, one line each on stdout (the build command runs it in a
+    process of its own beside the backups)."""
+    for cfg in configs:
+        print(f"{cfg.name}: the service's compiled code ready in {warm_up(cfg):.1f} s", flush=True)
