@@ -94,15 +94,18 @@ def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
     file, start, guesses = args
     cfg = open_table(file).cfg
     guesses = ROOM_GUESSES if cfg.room is not None else guesses
-    best = optimum(cfg, start, guesses=guesses)
-    found = {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
-    if cfg.room is not None:  # the cold multi-start alone, without the routed guesses
-        cold = optimum(cfg, start, guesses=guesses, routed=False)
-        found |= {"cold_feasible": cold.feasible, "cold_cost": cold.cost if cold.feasible else None}
-        if not best.feasible:
-            found |= _rescued(cfg, start)
-        found = _grown(cfg, start, found)
-    return found
+    if cfg.room is None:
+        best = optimum(cfg, start, guesses=guesses)
+        return {"feasible": best.feasible, "cost": best.cost if best.feasible else None}
+    cold = optimum(cfg, start, guesses=guesses, routed=False)  # the cold multi-start alone
+    best = min(cold, optimum(cfg, start, guesses=0), key=lambda o: o.cost)  # and the routed
+    found = {
+        "feasible": best.feasible, "cost": best.cost if best.feasible else None,
+        "cold_feasible": cold.feasible, "cold_cost": cold.cost if cold.feasible else None,
+    }  # fmt: skip
+    if not best.feasible:
+        found |= _rescued(cfg, start)
+    return _grown(cfg, start, found)
 
 
 def _grown(cfg: Config, start: tuple[float, ...], found: dict[str, Any]) -> dict[str, Any]:

@@ -19,6 +19,8 @@ separating lines then hold at samples of the trajectory within each stage too (o
 stage and obstacle for the whole sampled arc: a stage that would wrap round an obstacle is
 refused, a reference more cautious than the product there), and ``replay`` checks the
 trajectory at every one of its RK4 steps.
+Under ``zoh`` a guess is solved on a coarse program first (``SCREEN_RK4_STEPS``) and, where
+IPOPT solves it, finished on the fine one from its solution (a continuation in the step).
 Solved as a multiple-shooting program (the states are variables too, the model an equality
 per stage) by IPOPT, from cold initial
 guesses only (constant, straight to the goal, seeded random; never from a plan under test),
@@ -47,6 +49,10 @@ FEASIBILITY_TOLERANCE = 1e-7
 PROGRAM_RK4_STEPS = 32
 PROGRAM_SAMPLE_EVERY = 2  # zoh workspace tables: 15 samples within each stage
 REPLAY_RK4_STEPS = 128
+# Under ``zoh``, each guess is solved first on a coarse program (this many RK4 steps a stage,
+# the samples at each: its error ~1e-5 m a stage) and only a coarse solution IPOPT calls
+# solved is finished on the fine program, from it.
+SCREEN_RK4_STEPS = 4
 # How far beyond an obstacle's clearance zone a routed guess passes (m).
 ROUTE_MARGIN_M = 0.1
 # The obstacles' scales (their clearance zones' sizes about their centres) in turn of a grown
@@ -289,20 +295,36 @@ def local_optimum(
     states ``states`` (N + 1, 4), else those ``u0`` gives), checked by ``replay``: a local
     optimum, for tests of another solver's local convergence from the same point (a
     benchmark's reference is ``optimum``, from cold guesses only). ``grown``: solved at each
-    obstacle scale of ``GROWTH`` in turn, each from the last one's solution."""
-    solver, lbx, ubx, lbg, ubg = _multiple_shooting(cfg, max_iterations)
+    obstacle scale of ``GROWTH`` in turn, each from the last one's solution. Under ``zoh``
+    each solve is on the coarse program and the last one, where IPOPT solved it, finished on
+    the fine program (module docstring)."""
+    fine = _multiple_shooting(cfg, max_iterations, PROGRAM_RK4_STEPS, PROGRAM_SAMPLE_EVERY)
+    coarse = cfg.dynamics == "zoh"
+    program = _multiple_shooting(cfg, max_iterations, SCREEN_RK4_STEPS, 1) if coarse else fine
     n = cfg.stages
     if states is None:
         states = _trajectory(cfg, start, u0)
     z = np.concatenate([u0.ravel(), states[1:].ravel(), _separations(cfg, states)])
     for scale in GROWTH if grown and cfg.room is not None else (1.0,):
-        found = solver(x0=z, p=[*start, scale], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        z = np.asarray(found["x"]).ravel()
+        z, solved = _solved(program, z, [*start, scale])
+    if coarse and solved:
+        z, _ = _solved(fine, z, [*start, 1.0])
+    lbx, ubx = fine[1], fine[2]
     u = np.clip(z[: 2 * n].reshape(n, 2), lbx[: 2 * n].reshape(n, 2), ubx[: 2 * n].reshape(n, 2))
     error, over = replay(cfg, start, u)
     cost = float(cfg.dt_s * np.sum(u[:, 0] ** 2 + cfg.phi_dot_weight * u[:, 1] ** 2))
     feasible = error <= FEASIBILITY_TOLERANCE and over <= FEASIBILITY_TOLERANCE
     return Optimum(feasible, cost if feasible else float("inf"), u, 1)
+
+
+def _solved(
+    program: tuple[Any, ...], z: np.ndarray, parameters: list[float]
+) -> tuple[np.ndarray, bool]:
+    """IPOPT's solution of one of ``_multiple_shooting``'s programs from ``z``, and whether
+    IPOPT reports it solved."""
+    solver, lbx, ubx, lbg, ubg = program
+    found = solver(x0=z, p=parameters, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    return np.asarray(found["x"]).ravel(), bool(solver.stats()["success"])
 
 
 def _separations(cfg: Config, states: np.ndarray) -> np.ndarray:
@@ -325,15 +347,16 @@ def _separations(cfg: Config, states: np.ndarray) -> np.ndarray:
 
 @functools.cache
 def _multiple_shooting(
-    cfg: Config, max_iterations: int
+    cfg: Config, max_iterations: int, rk4_steps: int, sample_every: int
 ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IPOPT on the multiple-shooting program: the N controls and the N states after the start
     are the variables (and in a room each stage's separating lines, ``_separations``' order),
     the model (written out here with CasADi) an equality per stage, every bound a variable
     bound, the last position fixed on the goal, each separation an inequality (module
     docstring); its parameters the start and the obstacles' scale (1: as they are; a disc's
-    radius and a rectangle's half-sides, their clearance too, times it). Returns the solver
-    and the bounds of the variables and of the constraints."""
+    radius and a rectangle's half-sides, their clearance too, times it). Under ``zoh`` a stage
+    is ``rk4_steps`` RK4 steps with samples every ``sample_every``. Returns the solver and the
+    bounds of the variables and of the constraints."""
     import casadi as ca
 
     n = cfg.stages
@@ -354,7 +377,7 @@ def _multiple_shooting(
         if cfg.dynamics == "euler":
             following = previous + dt * _symbolic_rates(cfg, previous, td, pd)
         else:
-            following, samples = _rk4_stage(cfg, previous, td, pd)
+            following, samples = _rk4_stage(cfg, previous, td, pd, rk4_steps, sample_every)
         defects.append((s[k, :] - following).T)
         if not cfg.relative:  # zoh: the box at the trajectory's samples within the stage
             for p in samples:
@@ -408,19 +431,21 @@ def _multiple_shooting(
     return solver, lbx, ubx, lbg, ubg
 
 
-def _rk4_stage(cfg: Config, state: Any, td: Any, pd: Any) -> tuple[Any, list[Any]]:
-    """Eq. 2 over one stage by ``PROGRAM_RK4_STEPS`` RK4 steps, on CasADi expressions: the
-    stage's end, and its states every ``PROGRAM_SAMPLE_EVERY`` steps before the end (where a
-    workspace table's box and a room's clearance are held along the trajectory)."""
-    h = cfg.dt_s / PROGRAM_RK4_STEPS
+def _rk4_stage(
+    cfg: Config, state: Any, td: Any, pd: Any, steps: int, every: int
+) -> tuple[Any, list[Any]]:
+    """Eq. 2 over one stage by ``steps`` RK4 steps, on CasADi expressions: the stage's end,
+    and its states every ``every`` steps before the end (where a workspace table's box and a
+    room's clearance are held along the trajectory)."""
+    h = cfg.dt_s / steps
     samples = []
-    for i in range(1, PROGRAM_RK4_STEPS + 1):
+    for i in range(1, steps + 1):
         k1 = _symbolic_rates(cfg, state, td, pd)
         k2 = _symbolic_rates(cfg, state + h / 2 * k1, td, pd)
         k3 = _symbolic_rates(cfg, state + h / 2 * k2, td, pd)
         k4 = _symbolic_rates(cfg, state + h * k3, td, pd)
         state = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        if i % PROGRAM_SAMPLE_EVERY == 0 and i < PROGRAM_RK4_STEPS:
+        if i % every == 0 and i < steps:
             samples.append(state)
     return state, samples
 
