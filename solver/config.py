@@ -207,7 +207,8 @@ class Config:
         may swing wider) within the grid's extent.
 
         With ``recover`` (a control request: SPEC section 11), a state outside the box, an
-        angle's bound or an obstacle's clearance zone by at most the recovery margin
+        angle's bound, a relative table's range or an obstacle's clearance zone by at most the
+        recovery margin
         (``recovery_margin_m``, ``recovery_margin_rad``; a clearance zone up to the obstacle's
         outline) is not refused: its excursions are returned, each naming the field, the
         bound and the excess. Without ``recover`` none is (and the result is empty)."""
@@ -260,6 +261,9 @@ class Config:
                         else ""
                     ),
                 )
+            if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
+                range_m = self.range_m
+                excursions.append(Excursion("x", f"range {range_m:g} m", distance - range_m))  # type: ignore[operator]
         return tuple(excursions)
 
 

@@ -155,7 +155,7 @@ def _recovered(
     if stage == cfg.stages - 1:  # the exact landing from the state itself
         td, pd, v, v_tail, total = recovery(view, stage, *here)
     else:
-        back = projected(cfg, state)
+        back = projected(cfg, state, goal if stage == 0 else None)
         planned = _answer(table, back, stage, method, goal)
         td = planned.theta_dot
         pd = _clipped(cfg, planned.phi_dot + (back[3] - state[3]) / cfg.dt_s)
@@ -168,17 +168,22 @@ def _recovered(
     return _kept(cfg, state, answer)
 
 
-def projected(cfg: Config, state: State) -> State:
+def projected(cfg: Config, state: State, goal: Goal | None = None) -> State:
     """The admissible state nearest to ``state`` (one within the recovery margin outside the
-    region): each bounded component clamped into its bounds, then, in a room, the position
-    pushed out of each obstacle's clearance zone along the outline's normal (and clamped
-    again)."""
+    region): each bounded component clamped into its bounds; on a relative table with the
+    world ``goal`` of a start, the position pulled toward it onto the table's range; in a
+    room, the position pushed out of each obstacle's clearance zone along the outline's normal
+    (and clamped again)."""
     x, y, psi, phi = state
     (bx, by, bpsi, bphi) = cfg.state_bounds
     phi = min(max(phi, bphi.lo), bphi.hi)
     if not cfg.periodic_heading:
         psi = min(max(psi, bpsi.lo), bpsi.hi)
     if cfg.relative:
+        distance = math.hypot(x - goal[0], y - goal[1]) if goal is not None else 0.0
+        if goal is not None and distance > cfg.range_m:  # type: ignore[operator]
+            pulled = cfg.range_m * (1 - 1e-9) / distance  # type: ignore[operator]
+            x, y = goal[0] + (x - goal[0]) * pulled, goal[1] + (y - goal[1]) * pulled
         return x, y, psi, phi
     x, y = min(max(x, bx.lo), bx.hi), min(max(y, by.lo), by.hi)
     room = cfg.room

@@ -88,6 +88,25 @@ def test_a_state_past_the_pendulum_bound_is_brought_back(relative_zoh: Path) -> 
         control_toward(table, (*state[:3], hi + 0.06), 2, "refined", GOAL)
 
 
+def test_a_start_past_the_range_is_brought_back(relative_zoh: Path) -> None:
+    """A relative table's start 1 cm beyond its range (sensor noise at the range's edge), within
+    the margin: feasible false, the range named with its excess, and a control whose next
+    state is within the range; past the margin a 422's error naming it."""
+    table = open_table(relative_zoh)
+    reach = table.cfg.range_m
+    assert reach is not None
+    state = (GOAL[0] + reach + 0.01, GOAL[1], math.pi / 2, 0.0)  # heading toward the goal
+    for method in ("refined", "reoptimised", "nearest"):
+        c = control_toward(table, state, 0, method, GOAL)
+        assert not c.feasible
+        assert [e.bound for e in c.excursions] == [f"range {reach:g} m"]
+        assert c.excursions[0].excess == pytest.approx(0.01, abs=1e-9)
+        x1, y1, _, _ = step(*state, c.theta_dot, c.phi_dot, table.problem)
+        assert math.hypot(x1 - GOAL[0], y1 - GOAL[1]) <= reach
+    with pytest.raises(InputError, match="recovery margin"):
+        control_toward(table, (GOAL[0] + reach + 0.06, *state[1:]), 0, "refined", GOAL)
+
+
 def test_a_state_in_a_clearance_zone_is_brought_out(small_room: Table) -> None:
     """Inside the pillar's clearance zone (not its outline) and past the box: feasible false,
     the excursions named, and the control's next state clear of the pillar and in the box
