@@ -194,10 +194,13 @@ def test_request_errors_name_the_field(table: Table) -> None:
 
 
 def test_a_state_under_way_may_lie_beyond_the_range(table: Table) -> None:
-    """The range bounds a start; later a path may swing wider, within the grid's extent."""
-    wide = (GOAL[0] + 0.65, GOAL[1], 0.3, 0.0)  # range 0.6 m, extent +-0.8 m
-    with pytest.raises(InputError, match="beyond the table's range of 0.6 m"):
-        control_toward(table, wide, 0, "reoptimised", GOAL)
+    """The range bounds a start (within the recovery margin past it, brought back); later a
+    path may swing wider, within the grid's extent."""
+    wide = (GOAL[0] + 0.65, GOAL[1], 0.3, 0.0)  # range 0.6 m, margin 0.05 m, extent +-0.8 m
+    start = control_toward(table, wide, 0, "reoptimised", GOAL)
+    assert not start.feasible and [e.bound for e in start.excursions] == ["range 0.6 m"]
+    with pytest.raises(InputError, match="beyond the table's range of 0.6 m and the recovery"):
+        control_toward(table, (GOAL[0] + 0.7, *wide[1:]), 0, "reoptimised", GOAL)
     c = control_toward(table, wide, 2, "reoptimised", GOAL)
     assert c.stage == 2 and math.isfinite(c.theta_dot)
     _, path = rotation(table, wide, GOAL, 2)
