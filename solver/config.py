@@ -261,9 +261,9 @@ class Config:
                         else ""
                     ),
                 )
-            if distance > self.range_m * (1 + 1e-12):  # type: ignore[operator]
-                range_m = self.range_m
-                excursions.append(Excursion("x", f"range {range_m:g} m", distance - range_m))  # type: ignore[operator]
+            range_m = self.range_m or math.inf
+            if distance > range_m * (1 + 1e-12):  # within the margin (beyond it: raised above)
+                excursions.append(Excursion("x", f"range {range_m:g} m", distance - range_m))
         return tuple(excursions)
 
 

@@ -180,9 +180,9 @@ def projected(cfg: Config, state: State, goal: Goal | None = None) -> State:
     if not cfg.periodic_heading:
         psi = min(max(psi, bpsi.lo), bpsi.hi)
     if cfg.relative:
-        distance = math.hypot(x - goal[0], y - goal[1]) if goal is not None else 0.0
-        if goal is not None and distance > cfg.range_m:  # type: ignore[operator]
-            pulled = cfg.range_m * (1 - 1e-9) / distance  # type: ignore[operator]
+        reach = cfg.range_m or math.inf
+        if goal is not None and (distance := math.hypot(x - goal[0], y - goal[1])) > reach:
+            pulled = reach * (1 - 1e-9) / distance
             x, y = goal[0] + (x - goal[0]) * pulled, goal[1] + (y - goal[1]) * pulled
         return x, y, psi, phi
     x, y = min(max(x, bx.lo), bx.hi), min(max(y, by.lo), by.hi)
