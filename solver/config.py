@@ -37,7 +37,7 @@ _GRID_SLACK = 1e-9
 # (``solver.model.violation``; a request's state is judged by the same rule).
 BOUND_TOLERANCE = 1e-6
 # How far outside the admissible region a control request's state may lie and still be
-# answered with the control that brings it back (SPEC section 11): what sensor noise and model
+# answered with the control that brings it back (docs/http-api.md): what sensor noise and model
 # mismatch produce (``bounds.recovery_margin_m``, ``bounds.recovery_margin_rad``).
 RECOVERY_MARGIN_M = 0.05
 RECOVERY_MARGIN_RAD = 0.05
@@ -206,7 +206,7 @@ class Config:
         heading: at stage 0 (a start) within ``range_m`` of the goal; later (a path under way
         may swing wider) within the grid's extent.
 
-        With ``recover`` (a control request: SPEC section 11), a state outside the box, an
+        With ``recover`` (a control request: docs/http-api.md), a state outside the box, an
         angle's bound, a relative table's range or an obstacle's clearance zone by at most the
         recovery margin
         (``recovery_margin_m``, ``recovery_margin_rad``; a clearance zone up to the obstacle's

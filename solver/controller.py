@@ -1,4 +1,4 @@
-"""The control endpoint as a controller (SPEC section 11; docs/algorithm.md, "The control
+"""The control endpoint as a controller (docs/http-api.md; docs/algorithm.md, "The control
 endpoint").
 
 A robot measures its state, asks for the control at its stage, holds it for the stage and asks

@@ -1,4 +1,4 @@
-"""The plans a process served, so that asking at every stage follows them (SPEC section 11).
+"""The plans a process served, so that asking at every stage follows them (docs/http-api.md).
 
 A robot on a plan asks for the control at each stage from the state the plan's last control
 led to. The plan from there is the tail of the one it is on (Bellman's principle: the tail of

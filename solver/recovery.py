@@ -1,4 +1,4 @@
-"""The control that brings a state back into the admissible region (SPEC section 11), compiled.
+"""The control that brings a state back into the admissible region (docs/http-api.md), compiled.
 
 A robot's measured state may lie a little outside the region the table covers: past the box or
 an angle's bound, or inside an obstacle's clearance zone (sensor noise, model mismatch). The

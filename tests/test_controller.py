@@ -1,4 +1,4 @@
-"""The control endpoint as a controller (solver.controller, SPEC section 11): asking at every
+"""The control endpoint as a controller (solver.controller, docs/http-api.md): asking at every
 stage follows the plan, a state a little outside the region is brought back, and every answer
 keeps the pendulum's bound at the next state."""
 
