@@ -161,7 +161,7 @@ def _build(args: argparse.Namespace) -> int:
     return status
 
 
-def _warm_up_beside(configs: list[Config]) -> Any:
+def _warm_up_beside(configs: list[Config]) -> multiprocessing.process.BaseProcess | None:
     """A process that compiles the service's code for the tables being built
     (``solver.warmup``) while they build, into numba's on-disk cache, so that the service's
     first start loads it instead of compiling for minutes; None when nothing is built."""
