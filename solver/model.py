@@ -192,11 +192,11 @@ def step(x, y, psi, phi, theta_dot, phi_dot, p):
         dx_td, dy_td, dpsi = shaft_share(theta_dot, s_psi, c_psi, np.sin(phi), np.cos(phi), p)
         dx_pd, dy_pd, dphi = pendulum_share(phi_dot, s_psi, c_psi, p)
         return x + (dx_td + dx_pd), y + (dy_td + dy_pd), psi + dpsi, phi + dphi
-    return held(x, y, psi, phi, theta_dot, phi_dot, p.dt_s, p.zoh_pieces, p)
+    return held(x, y, psi, phi, theta_dot, phi_dot, p.dt_s, p.zoh_pieces, p.radius_m)
 
 
-@numba.njit(cache=True, inline="always")
-def held(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, p):
+@numba.njit(cache=True)
+def held(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, radius_m):
     """The zero-order hold's exact flow of eq. 2 over ``duration`` (module docstring), in
     ``pieces`` pieces of ``ZOH_NODES`` Gauss-Legendre nodes each."""
     # on a piece of length h from (psi_m, phi_m),
@@ -222,8 +222,8 @@ def held(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, p):
                 s_psi = np.sin(psi_t)
                 dx = dx + ZOH_WEIGHTS[i] * (-speed * s_psi + phi_dot * c_psi)
                 dy = dy + ZOH_WEIGHTS[i] * (speed * c_psi + phi_dot * s_psi)
-        x1 = x1 + p.radius_m * h * dx
-        y1 = y1 + p.radius_m * h * dy
+        x1 = x1 + radius_m * h * dx
+        y1 = y1 + radius_m * h * dy
         psi1, phi1 = psi_t, phi_t
     return x1, y1, psi1, phi1
 
@@ -340,7 +340,7 @@ def arc_points(x, y, psi, phi, theta_dot, phi_dot, p, out):
     sub = max(1, -(-p.zoh_pieces // m))
     out[0, 0], out[0, 1], out[0, 2] = x, y, psi
     for i in range(1, m + 1):
-        x, y, psi, phi = held(x, y, psi, phi, theta_dot, phi_dot, h, sub, p)
+        x, y, psi, phi = held(x, y, psi, phi, theta_dot, phi_dot, h, sub, p.radius_m)
         out[i, 0], out[i, 1], out[i, 2] = x, y, psi
 
 
@@ -431,7 +431,7 @@ def control_violation(theta_dot, phi_dot, p):
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def exact_last_control(x, y, psi, phi, p):
     """The control that lands the last stage exactly on the goal (docs/algorithm.md, "exact
     mode"), and whether it was found: ``(theta_dot, phi_dot, landed)``.

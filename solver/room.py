@@ -88,7 +88,7 @@ def segment_rectangle_distance(ax, ay, bx, by, x0, y0, x1, y1):
     return _rectangle_distance_along(ax, ay, dx, dy, _reciprocal(dx * dx + dy * dy), x0, y0, x1, y1)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _rectangle_distance_along(ax, ay, dx, dy, inverse_length2, x0, y0, x1, y1):
     """``segment_rectangle_distance`` of the segment from a along (dx, dy)."""
     bx = ax + dx

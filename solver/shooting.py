@@ -125,7 +125,7 @@ def evaluate(z, start, p):
     return cost, g
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _imaginary(x, y, w0, w1, w2, w3, j, p):
     """The stage's derivative along w_j (w = psi, phi, theta_dot, phi_dot) at (x, y, w) by a
     complex step: its four components."""
@@ -426,9 +426,11 @@ def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
         omega[c, 0] += lam_g[i]
         omega[c, 1] += lam_g[i + 1]
         i += 2
+    curvature = m > 0  # always: a comparison, as ``derivatives`` passes (a literal True would
+    # compile ``_chord_adjoint`` a second time)
     for c in range(m):
         at_a, at_b = _chord_adjoint(
-            p, points[c], points[c + 1], lam_g, i, sens[c], sens[c + 1], hessian, True
+            p, points[c], points[c + 1], lam_g, i, sens[c], sens[c + 1], hessian, curvature
         )
         omega[c] += at_a
         omega[c + 1] += at_b

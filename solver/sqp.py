@@ -87,22 +87,37 @@ def _clip(z, lo, hi):
 @numba.njit(cache=True, nogil=True)
 def _qp(h, q, a, z, g, limits, penalty, elastic):
     """The step's QP, ``h`` positive definite: min 1/2 d'hd + q'd, lbx - z <= d <= ubx - z,
-    lbg - g <= a d <= ubg - g (``limits`` = (lbg, ubg, lbx, ubx)). ``elastic``: the rows
-    violated at z and the equalities relaxed by a slack each, s_i >= 0 priced at ``penalty``
-    (a_i d + s_i >= lbg_i - g_i, a_i d - s_i <= ubg_i - g_i; the other rows hold at d = 0):
-    feasible from any point, its step a descent direction of the l1 merit.
+    lbg - g <= a d <= ubg - g (``limits`` = (lbg, ubg, lbx, ubx)); ``elastic``: relaxed
+    (``_elastic_qp``), else as it is (``_plain_qp``).
 
     Whether it was solved; the step; the multipliers of the constraints and of the bounds (at
     the solution h d + q + a'lam_g + lam_x = 0); the slacks' sum (the l1 violation left to first
     order, 0 unless elastic); the largest multiplier of a row without slack (the least exact
     penalty)."""
+    if elastic:
+        return _elastic_qp(h, q, a, z, g, limits, penalty)
+    return _plain_qp(h, q, a, z, g, limits)
+
+
+@numba.njit(cache=True, nogil=True)
+def _plain_qp(h, q, a, z, g, limits):
+    """``_qp`` as it is."""
     lbg, ubg, lbx, ubx = limits
     n, m = z.size, g.size
-    if not elastic:
-        d, lam_g, lam_x, status = solve_qp(h, q, a, lbg - g, ubg - g, lbx - z, ubx - z)
-        if status != SOLVED:
-            return False, d, np.zeros(m), np.zeros(n), 0.0, 0.0
-        return True, d, lam_g, lam_x, 0.0, np.max(np.abs(lam_g)) if m else 0.0
+    d, lam_g, lam_x, status = solve_qp(h, q, a, lbg - g, ubg - g, lbx - z, ubx - z)
+    if status != SOLVED:
+        return False, d, np.zeros(m), np.zeros(n), 0.0, 0.0
+    return True, d, lam_g, lam_x, 0.0, np.max(np.abs(lam_g)) if m else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _elastic_qp(h, q, a, z, g, limits, penalty):
+    """``_qp`` relaxed: the rows violated at z and the equalities relaxed by a slack each,
+    s_i >= 0 priced at ``penalty`` (a_i d + s_i >= lbg_i - g_i, a_i d - s_i <= ubg_i - g_i; the
+    other rows hold at d = 0): feasible from any point, its step a descent direction of the l1
+    merit."""
+    lbg, ubg, lbx, ubx = limits
+    n, m = z.size, g.size
     slack_of = np.full(m, -1)  # each soft row's slack column; its upper side a row of its own
     k = 0
     for i in range(m):
@@ -235,7 +250,7 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sqp(z0, start, p, limits, elastic, known, stationary=STATIONARY):
+def _sqp(z0, start, p, limits, elastic, known, stationary):
     """The SQP (module docstring) from controls ``z0``: the controls it ended at, their cost,
     the status, the iterations, the KKT residual and the largest constraint violation.
     ``elastic``: the QPs' violated rows relaxed (``_qp``), priced from ELASTIC_PENALTY; it
@@ -334,9 +349,7 @@ def _restored(z0, start, p, limits):
                 kept_g[s], kept_lbg[s], kept_ubg[s] = g[i], lbg[i], ubg[i]
                 s += 1
         h = gram(a) + PROXIMITY * np.eye(n)
-        found = _qp(
-            h, matvec(a.T, distance), kept, z, kept_g, (kept_lbg, kept_ubg, lbx, ubx), 0.0, False
-        )
+        found = _plain_qp(h, matvec(a.T, distance), kept, z, kept_g, (kept_lbg, kept_ubg, lbx, ubx))
         if not found[0]:
             return z, False
         d, t, total = found[1], 1.0, np.sum(excess)
@@ -362,13 +375,17 @@ def solve(z0, start, p, limits, elastic, known, stationary=STATIONARY):
     where it joins the ``known`` optimum's controls (``_sqp``; none where empty); the elastic
     SQP at a point of least violation by ``stationary``. The controls, cost, status,
     iterations, KKT residual and violation of the last one run."""
-    if elastic == ELASTIC:
-        return _sqp(z0, start, p, limits, True, known, stationary)
-    result = _sqp(z0, start, p, limits, False, known)
+    # each SQP's ``elastic`` flag a comparison, never a literal True or False: numba compiles a
+    # function once per literal it is called with, and the SQP is the largest code here
+    only = elastic == ELASTIC
+    if only:
+        return _sqp(z0, start, p, limits, only, known, stationary)
+    result = _sqp(z0, start, p, limits, only, known, stationary)
     if result[2] == QP_FAILED:
         restored, found = _restored(z0, start, p, limits)
         if found:
-            result = _sqp(restored, start, p, limits, False, known)
-    if elastic == LAST_RESORT and result[2] not in (CONVERGED, JOINED):
-        result = _sqp(z0, start, p, limits, True, known, stationary)
+            result = _sqp(restored, start, p, limits, only, known, stationary)
+    last = elastic == LAST_RESORT
+    if last and result[2] not in (CONVERGED, JOINED):
+        result = _sqp(z0, start, p, limits, last, known, stationary)
     return result

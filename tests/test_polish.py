@@ -41,7 +41,13 @@ def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) 
     that ``polish`` adds."""
     limits = bounds(p, len(controls))
     z, cost, status, iterations, kkt, violation = compiled_sqp(
-        np.ravel(controls).astype(float), np.array(start, float), p, limits, elastic, np.empty(0)
+        np.ravel(controls).astype(float),
+        np.array(start, float),
+        p,
+        limits,
+        elastic,
+        np.empty(0),
+        STATIONARY,
     )
     return Polished(
         z.reshape(-1, 2), cost, status == CONVERGED, iterations, kkt, violation, STATUS[status]
