@@ -21,7 +21,9 @@ from solver.config import Config
 from solver.table import (
     StageArrays,
     Table,
+    TableError,
     arrays_of,
+    build_digest,
     create_datasets,
     fsync_dir,
     map_datasets,
@@ -74,3 +76,14 @@ def build_table(
         tmp.unlink(missing_ok=True)
         raise
     return open_table(path)
+
+
+def is_current(file: Path, config_text: str) -> bool:
+    """Whether ``file`` is a valid table of this config text built by this code (the same
+    ``build_digest``): what ``python -m solver build --if-missing`` keeps."""
+    try:
+        table = open_table(file)
+    except TableError:
+        return False
+    same_code = table.attrs.get("build_digest") == build_digest()
+    return table.cfg.source_toml == config_text and same_code

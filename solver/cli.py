@@ -11,12 +11,13 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from solver.build import build_table
+from solver.build import build_table, is_current
 from solver.cluster import (
     DEFAULT_TIMEOUT_S,
     SCHEDULER_ENV,
@@ -30,7 +31,7 @@ from solver.errors import ConfigError, InputError
 from solver.progress import StageProgress
 from solver.relative import plan
 from solver.rollout import MODES as PATH_MODES
-from solver.table import Table, TableError, build_digest, open_table, stage_evaluations
+from solver.table import Table, TableError, open_table, stage_evaluations
 from solver.warmup import warm_up_all
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
@@ -84,6 +85,12 @@ def _parser() -> argparse.ArgumentParser:
         f"tcp://10.0.0.5:8786 (default: ${SCHEDULER_ENV}; none: build here); waits at most "
         f"${TIMEOUT_ENV} seconds (default {DEFAULT_TIMEOUT_S:g}) for any task",
     )
+    build.add_argument(
+        "--no-warm-up",
+        action="store_true",
+        help="do not compile the service's code beside the builds (the caller does: "
+        "python -m app --build-missing)",
+    )
     build.set_defaults(run=_build)
 
     info = sub.add_parser("info", help="print a table's metadata")
@@ -129,6 +136,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _build(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, _terminated)  # a stopped build removes its temporary file
     configs = args.configs or sorted(Path("tables").glob("*.toml"))
     if not configs:
         raise ConfigError("no configs given and no tables/*.toml found")
@@ -136,11 +144,11 @@ def _build(args: argparse.Namespace) -> int:
     jobs = []
     for path, cfg in zip(configs, loaded, strict=True):
         out = (args.out or path.parent) / f"{cfg.name}.h5"
-        if args.if_missing and _is_current(out, cfg.source_toml):
+        if args.if_missing and is_current(out, cfg.source_toml):
             print(f"{cfg.name}: {out} is current, not rebuilt")
             continue
         jobs.append((cfg, out))
-    warming = _warm_up_beside([cfg for cfg, _ in jobs])
+    warming = None if args.no_warm_up else _warm_up_beside([cfg for cfg, _ in jobs])
     try:
         if args.scheduler:
             status = _build_on_cluster(jobs, args.scheduler)
@@ -159,6 +167,12 @@ def _build(args: argparse.Namespace) -> int:
             print("waiting for the service's compiled code ...", flush=True)
         warming.join()
     return status
+
+
+def _terminated(signum: int, _frame: object) -> None:
+    """SIGTERM raised as ``SystemExit`` (status 128 + 15): ``build_table`` then removes its
+    temporary file, and the warm-up beside is stopped."""
+    raise SystemExit(128 + signum)
 
 
 def _warm_up_beside(configs: list[Config]) -> multiprocessing.process.BaseProcess | None:
@@ -197,17 +211,6 @@ def _report(table: Table, out: Path, wall: float, where: str = "") -> None:
         f"({meta['evaluations'] / meta['build_seconds']:.3g} evaluations/s; "
         f"{wall:.2f} s with I/O), {meta['size_bytes'] / 1e6:.1f} MB -> {out}"
     )
-
-
-def _is_current(file: Path, config_text: str) -> bool:
-    """Whether ``file`` is a valid table of this config text built by this code (the same
-    ``build_digest``): what ``--if-missing`` keeps."""
-    try:
-        table = open_table(file)
-    except TableError:
-        return False
-    same_code = table.attrs.get("build_digest") == build_digest()
-    return table.cfg.source_toml == config_text and same_code
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -7,7 +7,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -260,18 +260,22 @@ def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 @contextmanager
 def uvicorn_serving(
-    directory: Path, output: list[str] | None = None, **settings: str
+    directory: Path,
+    output: list[str] | None = None,
+    arguments: Sequence[str] = (),
+    **settings: str,
 ) -> Iterator[str]:
-    """A real server process (``python -m app``) on a free loopback port serving ``directory``
-    (and ``settings``, e.g. ``reload_interval_s="0.2"``, as ``SPHERE_DP_`` variables); yields
-    its URL. Once it has stopped, its output's lines are appended to ``output``."""
+    """A real server process (``python -m app`` with ``arguments``) on a free loopback port
+    serving ``directory`` (and ``settings``, e.g. ``reload_interval_s="0.2"``, as
+    ``SPHERE_DP_`` variables); yields its URL once it is ready. Once it has stopped, its
+    output's lines are appended to ``output``."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
     env = {**os.environ, "SPHERE_DP_TABLES_DIR": str(directory), "PYTHONPATH": str(ROOT)}
     env |= {f"SPHERE_DP_{key.upper()}": value for key, value in settings.items()}
     env |= {"SPHERE_DP_HOST": "127.0.0.1", "SPHERE_DP_PORT": str(port)}
-    command = [sys.executable, "-m", "app"]  # as the Docker image runs it
+    command = [sys.executable, "-m", "app", *arguments]  # as the Docker image runs it
     process = subprocess.Popen(
         command, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
     )

@@ -17,7 +17,7 @@ from solver.build import build_table
 from solver.relative import plan
 from solver.rollout import rollout
 from solver.table import open_table
-from tests.conftest import small_config, uvicorn_serving
+from tests.conftest import config_text, room_text, small_config, uvicorn_serving
 
 
 @pytest.fixture(scope="module")
@@ -131,3 +131,24 @@ def test_slow_clients_are_cut_off_and_the_worker_answers_meanwhile(tmp_path: Pat
     head, _, body = answer.partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 408") and b"not received within 0.5 s" in body
     assert 0.4 < waited < 5
+
+
+def test_the_main_command_serves_each_table_as_its_build_ends(tmp_path: Path) -> None:
+    """``python -m app --build-missing``: the service starts once its compiled code is ready,
+    serves the smaller table while the larger one still builds, and, stopped then, stops that
+    build and leaves no temporary file behind."""
+    large = {"nx": 21, "ny": 13, "npsi": 18, "nphi": 11, "ntd": 25, "npd": 21}  # ~35 s to build
+    (tmp_path / "large.toml").write_text(
+        room_text(dynamics="zoh", stages=40, horizon_s=60.0, **large)
+    )
+    (tmp_path / "small.toml").write_text(config_text(horizon_s=8.0))
+    output: list[str] = []
+    with uvicorn_serving(tmp_path, output, ["--build-missing"], reload_interval_s="0.2") as url:
+        served = httpx.get(f"{url}/readyz", timeout=10).json()["tables"]
+        assert list(served) == ["small"]  # the smaller build first; the larger still running
+        start = {"x": 0.2, "y": 0.3, "psi": -0.2, "phi": 0.1}
+        answer = httpx.post(f"{url}/v1/tables/small/path", json={"start": start}, timeout=30)
+        assert answer.status_code == 200
+        assert answer.json()["reached"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["large.toml", "small.h5", "small.toml"]
+    assert any("building small, large beside the service" in line for line in output)

@@ -1,0 +1,102 @@
+"""The main command's builds (``python -m app --build-missing``): the tables of the tables
+directory's configs whose files are missing or stale, built beside the service, which serves
+each one as it appears.
+
+The service's compiled code is compiled first, in a process of its own (``solver.warmup``),
+while the builds run in another (``python -m solver build --if-missing``, the smallest table
+first); the service starts once that code is in numba's cache, so that no worker compiles it
+(a worker that compiles holds its memory), and its hot reload then serves each table that the
+build renames into place. Stopping the service stops the build with SIGTERM, on which a build
+removes its temporary file: nothing half-written is ever left in the directory.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from solver.build import is_current
+from solver.config import Config, load_config
+from solver.table import evaluations
+from solver.warmup import warm_up_all
+
+log = logging.getLogger("app.builder")
+
+STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary file
+
+
+def stale_configs(directory: Path) -> list[tuple[Path, Config]]:
+    """The configs (``directory/*.toml``) whose tables (``NAME.h5`` beside them) are missing
+    or stale (``solver.build.is_current``), the smallest build first; ``ConfigError`` for a
+    config that is not valid, before anything is built."""
+    loaded = [(path, load_config(path)) for path in sorted(directory.glob("*.toml"))]
+    stale = [
+        (path, cfg)
+        for path, cfg in loaded
+        if not is_current(directory / f"{cfg.name}.h5", cfg.source_toml)
+    ]
+    return sorted(stale, key=lambda item: evaluations(item[1]))
+
+
+@contextmanager
+def building(directory: Path) -> Iterator[None]:
+    """Build the stale tables of ``directory`` beside the service (module docstring): enters
+    once the service's compiled code is ready, and on exit stops a build still running."""
+    stale = stale_configs(directory)
+    if not stale:
+        yield
+        return
+    names = ", ".join(cfg.name for _, cfg in stale)
+    command = [sys.executable, "-m", "solver", "build", "--if-missing", "--no-warm-up"]
+    build = subprocess.Popen([*command, "--out", str(directory), *(str(p) for p, _ in stale)])
+    warming = multiprocessing.get_context("spawn").Process(
+        target=warm_up_all, args=([cfg for _, cfg in stale],), daemon=True
+    )
+    # uvicorn, stopped by SIGTERM, raises it again once it has shut down: as an exit, so that
+    # the build is stopped below rather than left running
+    previous = signal.signal(signal.SIGTERM, _exit)
+    try:
+        started = time.perf_counter()
+        print(
+            f"building {names} beside the service; compiling the service's code first "
+            "(minutes on a fresh install, seconds after) ...",
+            flush=True,
+        )
+        warming.start()
+        warming.join()
+        if warming.exitcode != 0:
+            log.error("compiling the service's code failed; each worker compiles it itself")
+        print(
+            f"the service starts ({time.perf_counter() - started:.0f} s); it serves each table "
+            "as its build ends",
+            flush=True,
+        )
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if warming.is_alive():
+            warming.terminate()
+        _stop(build)
+
+
+def _exit(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop(build: subprocess.Popen[bytes]) -> None:
+    """Stop ``build`` if it still runs: SIGTERM (its temporary file removed), then SIGKILL."""
+    if build.poll() is not None:
+        return
+    build.terminate()
+    try:
+        build.wait(timeout=STOP_WAIT_S)
+    except subprocess.TimeoutExpired:
+        build.kill()
+        build.wait()
