@@ -11,16 +11,19 @@ from dataclasses import replace
 import numpy as np
 
 from solver.config import Axis, Config
+from solver.errors import InputError
 from solver.policy import TABLE_METHODS, control_at
 from solver.polish import polish
-from solver.rollout import rollout
+from solver.relative import plan
+from solver.rollout import MODES, rollout
 from solver.table import StageArrays, Table
 
 
 def warm_up(cfg: Config) -> float:
-    """A control by each method, a path and a polish on a 2x2x2x2 stand-in with ``cfg`` and the
-    table's array types (read-only float32), so numba's code for them is compiled or loaded;
-    the seconds it took."""
+    """A control by each method, a path in each mode, a path request's polished plan (its
+    restarts included) and the polish on a 2x2x2x2 stand-in with ``cfg`` and the table's array
+    types (read-only float32), so numba's code for them is compiled or loaded; the seconds it
+    took."""
     started = time.perf_counter()
     x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in cfg.state_grid)
     cfg = replace(cfg, state_grid=(x, y, psi, phi))
@@ -35,7 +38,9 @@ def warm_up(cfg: Config) -> float:
     state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
     for method in TABLE_METHODS:
         control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
-    rollout(stand_in, state)  # type: ignore[arg-type]
+    for mode in MODES:
+        rollout(stand_in, state, mode)  # type: ignore[arg-type]
+    _plan_away(stand_in, cfg)
     polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
     return time.perf_counter() - started
 
@@ -45,3 +50,17 @@ def warm_up_all(configs: Sequence[Config]) -> None:
     process of its own beside the backups)."""
     for cfg in configs:
         print(f"{cfg.name}: the service's compiled code ready in {warm_up(cfg):.1f} s", flush=True)
+
+
+def _plan_away(stand_in: Table, cfg: Config) -> None:
+    """A path request's plan on ``stand_in`` from the first admissible start of a few spread
+    over the box (on a relative table, toward a goal beside the start): its zero cost-to-go
+    breaks the polished plan's promise, so the restarts' code is compiled too."""
+    for fraction in (0.25, 0.75, 0.5):
+        start = tuple(b.lo + fraction * (b.hi - b.lo) for b in cfg.state_bounds)
+        goal = (start[0] + 0.1, start[1]) if cfg.relative else None
+        try:
+            plan(stand_in, start, goal)  # type: ignore[arg-type]
+            return
+        except InputError:  # in an obstacle's clearance, say
+            continue
