@@ -21,12 +21,15 @@ from solver.table import StageArrays, Table
 
 def warm_up(cfg: Config) -> float:
     """A control by each method, a path in each mode, a path request's polished plan (its
-    restarts included) and the polish on a 2x2x2x2 stand-in with ``cfg`` and the table's array
-    types (read-only float32), so numba's code for them is compiled or loaded; the seconds it
-    took."""
+    restarts included) and the polish on a 2x2x2x2, two-stage stand-in with ``cfg`` and the
+    table's array types (read-only float32), so numba's code for them is compiled or loaded;
+    the seconds it took."""
     started = time.perf_counter()
     x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in cfg.state_grid)
-    cfg = replace(cfg, state_grid=(x, y, psi, phi))
+    # two stages of the config's own length: the same compiled code, and the stand-in's plans
+    # (a room's restarts polish dozens of them) cost milliseconds
+    stages = min(cfg.stages, 2)
+    cfg = replace(cfg, state_grid=(x, y, psi, phi), stages=stages, horizon_s=stages * cfg.dt_s)
     arrays = StageArrays.allocate(cfg)
     arrays.feasibility.fill(-1.0)
     for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
