@@ -17,7 +17,9 @@ runs its kernel on one numba thread: the worker's threads are the parallelism, w
 threading layer is thread-safe (OpenMP, as in the image, or TBB; else they take turns).
 
 A worker lost mid-build costs nothing but time: the scheduler re-runs its tasks elsewhere
-(the scattered arrays live on every worker). Every wait has a timeout (``TIMEOUT_ENV``):
+(the scattered arrays live on every worker), and a stage whose work the cluster dropped all the
+same (cancelled its tasks: seen once in a test that kills a worker) is solved once more from a
+fresh scatter while the scheduler answers. Every wait has a timeout (``TIMEOUT_ENV``):
 a build during which no task finishes for that long, a scheduler that cannot be reached or is
 lost, fails with a ``ClusterError`` that says so, and leaves no file under the final name.
 """
@@ -55,6 +57,11 @@ ProgressFor = Callable[[Config], Callable[[int, int], None] | None]
 
 class ClusterError(Exception):
     """A cluster build that could not run or finish: the message says why."""
+
+
+class WorkDropped(ClusterError):
+    """Work the cluster cancelled: its scheduler was lost or restarted, or a task's input was
+    lost with a worker."""
 
 
 def timeout_from_env() -> float:
@@ -111,6 +118,18 @@ class ClusterStages:
         return solve(cfg, out, progress, solve_one=self)
 
     def __call__(
+        self, cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage
+    ) -> None:
+        """Solve stage ``work`` into ``out``; a stage whose work the cluster dropped is solved
+        once more, from a fresh scatter, where the scheduler still answers (else the
+        ``ClusterError`` of asking it)."""
+        try:
+            self._stage(cfg, work, next_stage, out)
+        except WorkDropped:
+            _threads(self.client, self.timeout_s)
+            self._stage(cfg, work, next_stage, out)
+
+    def _stage(
         self, cfg: Config, work: StageWork, next_stage: NextStage | None, out: Stage
     ) -> None:
         started = time.perf_counter()
@@ -309,7 +328,7 @@ def _call(fn: Callable[[], Any], what: str, timeout_s: float) -> Any:
             "scheduler up, and has it workers?"
         ) from None
     except CancelledError:
-        raise ClusterError(
+        raise WorkDropped(
             f"{what}: the cluster dropped the work (its scheduler was lost or restarted)"
         ) from None
     except OSError as exc:
