@@ -3,11 +3,12 @@ directory's configs whose files are missing or stale, built beside the service, 
 each one as it appears.
 
 The service's compiled code is compiled first, in a process of its own (``solver.warmup``),
-while the builds run in another (``python -m solver build --if-missing``, the smallest table
-first); the service starts once that code is in numba's cache, so that no worker compiles it
-(a worker that compiles holds its memory), and its hot reload then serves each table that the
-build renames into place. Stopping the service stops the build with SIGTERM, on which a build
-removes its temporary file: nothing half-written is ever left in the directory.
+while the builds run in another (``python -m solver build --if-missing``, the cheapest first:
+``build_work``); the service starts once that code is in numba's cache, so that no worker
+compiles it (a worker that compiles holds its memory), and its hot reload then serves each
+table that the build renames into place. Stopping the service stops the build with SIGTERM,
+on which a build removes its temporary file: nothing half-written is ever left in the
+directory.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 from solver.build import is_current
 from solver.config import Config, load_config
+from solver.model import problem_of
 from solver.table import evaluations
 from solver.warmup import warm_up_all
 
@@ -34,15 +36,22 @@ STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary 
 
 def stale_configs(directory: Path) -> list[tuple[Path, Config]]:
     """The configs (``directory/*.toml``) whose tables (``NAME.h5`` beside them) are missing
-    or stale (``solver.build.is_current``), the smallest build first; ``ConfigError`` for a
-    config that is not valid, before anything is built."""
+    or stale (``solver.build.is_current``), the cheapest build first (``build_work``);
+    ``ConfigError`` for a config that is not valid, before anything is built."""
     loaded = [(path, load_config(path)) for path in sorted(directory.glob("*.toml"))]
     stale = [
         (path, cfg)
         for path, cfg in loaded
         if not is_current(directory / f"{cfg.name}.h5", cfg.source_toml)
     ]
-    return sorted(stale, key=lambda item: evaluations(item[1]))
+    return sorted(stale, key=lambda item: build_work(item[1]))
+
+
+def build_work(cfg: Config) -> int:
+    """A build's work: its evaluations, each checking the stage's arc on ``arc_pieces``
+    chords in a room on ``zoh`` (the default tables' backups: default 45 s, relative 58 s,
+    room 150 s, in that order here; by evaluations alone the room came second)."""
+    return evaluations(cfg) * problem_of(cfg).arc_pieces
 
 
 @contextmanager
