@@ -3,7 +3,7 @@ directory's configs whose files are missing or stale, built beside the service, 
 each one as it appears.
 
 The service's compiled code is compiled first, in a process of its own (``solver.warmup``),
-while the builds run in another (``python -m solver build --if-missing``, the cheapest first:
+while the builds run in another (``python -m solver build``, the cheapest first:
 ``build_work``); the service starts once that code is in numba's cache, so that no worker
 compiles it (a worker that compiles holds its memory), and its hot reload then serves each
 table that the build renames into place. Stopping the service stops the build with SIGTERM,
@@ -63,7 +63,7 @@ def building(directory: Path) -> Iterator[None]:
         yield
         return
     names = ", ".join(cfg.name for _, cfg in stale)
-    command = [sys.executable, "-m", "solver", "build", "--if-missing", "--no-warm-up"]
+    command = [sys.executable, "-m", "solver", "build", "--no-warm-up"]  # the stale ones only
     build = subprocess.Popen([*command, "--out", str(directory), *(str(p) for p, _ in stale)])
     warming = multiprocessing.get_context("spawn").Process(
         target=warm_up_all, args=([cfg for _, cfg in stale],), daemon=True

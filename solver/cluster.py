@@ -125,8 +125,7 @@ class ClusterStages:
         ``ClusterError`` of asking it)."""
         try:
             self._stage(cfg, work, next_stage, out)
-        except WorkDropped:
-            _threads(self.client, self.timeout_s)
+        except WorkDropped:  # ``_stage`` first asks the scheduler for its workers
             self._stage(cfg, work, next_stage, out)
 
     def _stage(
