@@ -26,7 +26,7 @@ RUN mkdir -p /var/cache/numba \
 
 FROM python:3.11-slim AS runtime
 # OpenMP, for numba's thread-safe threading layer: a dask worker's threads run kernels at once
-# (solver/cluster.py; without it numba falls back to a layer on which they must take turns).
+# (solver/dp/cluster.py; without it numba falls back to a layer on which they must take turns).
 # hadolint ignore=DL3008
 RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
     && rm -rf /var/lib/apt/lists/*
@@ -41,7 +41,7 @@ COPY --from=build /srv/tables /srv/tables
 # files: with the build stage's cache alone the container took 164 s to be ready (numba checks
 # each source file's modification time before using its cache); a worker starts warm too.
 RUN python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
-    && python -c "from solver.backup import compile_kernels; from solver.config import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
+    && python -c "from solver.dp.backup import compile_kernels; from solver.model.config import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
     && chown -R 10001:10001 /var/cache/numba
 USER 10001:10001
 EXPOSE 8000

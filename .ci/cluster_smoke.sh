@@ -54,9 +54,9 @@ from pathlib import Path
 import distributed
 import h5py
 
-from solver.build import build_table
-from solver.cluster import build_on_cluster
-from solver.config import load_config
+from solver.dp.build import build_table
+from solver.dp.cluster import build_on_cluster
+from solver.model.config import load_config
 
 work, port = Path(sys.argv[1]), sys.argv[2]
 address = f"tcp://127.0.0.1:{port}"

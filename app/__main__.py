@@ -8,7 +8,7 @@ from contextlib import AbstractContextManager, nullcontext
 
 from app.server import run
 from app.settings import Settings
-from solver.errors import ConfigError
+from solver.model.errors import ConfigError
 
 parser = argparse.ArgumentParser(prog="python -m app", description="serve the tables")
 parser.add_argument(

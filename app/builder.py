@@ -23,10 +23,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from solver.build import is_current
-from solver.config import Config, load_config
-from solver.model import problem_of
-from solver.table import evaluations
+from solver.dp.build import is_current
+from solver.dp.table import evaluations
+from solver.model.config import Config, load_config
+from solver.model.dynamics import problem_of
 from solver.warmup import warm_up_all
 
 log = logging.getLogger("app.builder")
@@ -36,7 +36,7 @@ STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary 
 
 def stale_configs(directory: Path) -> list[tuple[Path, Config]]:
     """The configs (``directory/*.toml``) whose tables (``NAME.h5`` beside them) are missing
-    or stale (``solver.build.is_current``), the cheapest build first (``build_work``);
+    or stale (``solver.dp.build.is_current``), the cheapest build first (``build_work``);
     ``ConfigError`` for a config that is not valid, before anything is built."""
     loaded = [(path, load_config(path)) for path in sorted(directory.glob("*.toml"))]
     stale = [

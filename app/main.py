@@ -1,8 +1,8 @@
 """The HTTP service (docs/http-api.md): maps the tables at start, serves controls and paths.
 
 ``uvicorn app.main:app`` serves every valid table in ``SPHERE_DP_TABLES_DIR``. The rollouts
-and lookups are the solver's own (``solver.policy``, ``solver.rollout``); nothing here builds
-tables. Errors are JSON: 404 for an unknown table, 413 for a batch or body over its limit,
+and lookups are the solver's own (``solver.plan.policy``, ``solver.plan.rollout``); nothing here
+builds tables. Errors are JSON: 404 for an unknown table, 413 for a batch or body over its limit,
 422 naming the field and the bound for any bad input. A state inside the admissible region
 that cannot reach the goal in time is a 200 with ``feasible: false``.
 """

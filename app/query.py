@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 from urllib.parse import parse_qsl
 
-from solver.policy import METHODS
+from solver.plan.policy import METHODS
 
 _FLOATS = (("x", "[m]", True), ("y", "[m]", True), ("psi", "[rad]", True), ("phi", "[rad]", True))
 _GOAL = ("goal_x", "goal_y")

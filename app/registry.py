@@ -1,6 +1,6 @@
 """The tables served: every valid ``*.h5`` in the tables directory, memory-mapped.
 
-Each file is validated by ``solver.table.open_table`` (schema version, embedded config,
+Each file is validated by ``solver.dp.table.open_table`` (schema version, embedded config,
 dataset presence, dtype, shape, contiguous layout, extent within the file) and mapped
 read-only with numpy after its h5py handle is closed. A file that fails is skipped with a log
 line naming it and the reason. Checksums are checked after start, in the background
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from solver.table import Table, TableError, open_table, verify_checksums
+from solver.dp.table import Table, TableError, open_table, verify_checksums
 from solver.warmup import warm_up
 
 log = logging.getLogger("app.registry")

@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-# solver.policy.METHODS and solver.rollout.MODES, spelled out for the type checker (a test
+# solver.plan.policy.METHODS and solver.plan.rollout.MODES, spelled out for the type checker (a test
 # checks that they agree)
 Method = Literal["nearest", "interpolated", "reoptimised", "refined"]
 PathMode = Literal["closed_loop", "open_loop", "grid"]
@@ -106,7 +106,7 @@ class PathRequest(_Strict):
 
 class Optimality(BaseModel):
     """How a polish ended (the SQP on the discrete problem from the table's path, and where its
-    QP failed the restoration or the elastic SQP: solver/sqp.py)."""
+    QP failed the restoration or the elastic SQP: solver/nlp/sqp.py)."""
 
     converged: bool
     iterations: int

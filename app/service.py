@@ -16,7 +16,7 @@ from app.heavy import HeavyWork
 from app.middleware import Metrics
 from app.registry import Registry
 from app.settings import Settings
-from solver.table import Table
+from solver.dp.table import Table
 
 log = logging.getLogger("app")
 

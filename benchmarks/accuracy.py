@@ -9,13 +9,13 @@ Cases: seeded random admissible starts (uniform in the state bounds); on a relat
 around it, any heading, phi uniform in its bounds; in a room, starts uniform in the box with
 the contact point clear of every obstacle, any heading. For each, the service's path (``plan``:
 polished) and the table's path (``refine=False``), both replayed by the reference's own model
-(``solver.optimum.replay``), against the reference optimum (``solver.optimum``: IPOPT on a
+(``references.optimum.replay``), against the reference optimum (``references.optimum``: IPOPT on a
 multiple-shooting program with its own model, from 16 cold guesses, never from a plan; a
 relative pair's optimum in the goal's frame, no box, periodic heading; in a room, with the
-guesses routed round each side of every obstacle too, ``solver.optimum.routed_guesses``,
+guesses routed round each side of every obstacle too, ``references.optimum.routed_guesses``,
 where none of those reaches, from ``RESCUE_GUESSES`` more cold guesses (another seed), and
 from the same cold and routed guesses each solved by growing the obstacles from points
-(``solver.optimum.GROWTH``); and without the routed ones as well, to count the starts a cold
+(``references.optimum.GROWTH``); and without the routed ones as well, to count the starts a cold
 multi-start alone fails on or solves worse than the served path). Gaps are signed: a
 negative gap means the reference missed the optimum.
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -42,12 +43,14 @@ from typing import Any
 
 import numpy as np
 
-from solver.config import Config
-from solver.optimum import optimum, replay
-from solver.polish import polished
-from solver.relative import plan
-from solver.rollout import rollout
-from solver.table import open_table
+from solver.dp.table import open_table
+from solver.model.config import Config
+from solver.plan.relative import plan
+from solver.plan.rollout import rollout
+from solver.plan.strategy import polished
+
+sys.path.insert(0, str(FilePath(__file__).resolve().parents[1]))  # references/: not installed
+from references.optimum import optimum, replay  # noqa: E402
 
 GUESSES = 16
 ROOM_GUESSES = 48  # a room's paths are long and turn: more cold guesses (and the routed ones)
@@ -110,7 +113,7 @@ def _reference(args: tuple[str, tuple[float, ...], int]) -> dict[str, Any]:
 
 def _grown(cfg: Config, start: tuple[float, ...], found: dict[str, Any]) -> dict[str, Any]:
     """A room start's reference ``found`` and the same cold and routed guesses each solved by
-    growing the obstacles from points (``solver.optimum.GROWTH``): the cheaper of the two, and
+    growing the obstacles from points (``references.optimum.GROWTH``): the cheaper of the two, and
     the grown solve's cost as ``grown_cost`` (``ungrown_cost``: ``found``'s)."""
     grown = optimum(cfg, start, guesses=ROOM_GUESSES, grown=True)
     before = {"grown_cost": grown.cost if grown.feasible else None, "ungrown_cost": found["cost"]}

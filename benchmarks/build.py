@@ -6,7 +6,7 @@ Prints, in one run:
 - evaluations/s of the numba kernel on the config (median of repeats; one evaluation per
   state, per control, per stage), and under the other dynamics (``euler``, ``zoh``) on the
   same grid, with the ratio of the two;
-- evaluations/s of the plain vectorised-NumPy backup (``solver.reference``) on a grid small
+- evaluations/s of the plain vectorised-NumPy backup (``references.backup``) on a grid small
   enough to finish in seconds, and the ratio of the two;
 - JIT compile time with an empty numba cache, and the load time from a warm cache;
 - wall time, peak resident memory and file size of ``python -m solver build`` of the config.
@@ -24,10 +24,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from solver.backup import solve
-from solver.config import load_config, parse_config
-from solver.reference import reference_solve
-from solver.table import StageArrays, evaluations
+from solver.dp.backup import solve
+from solver.dp.table import StageArrays, evaluations
+from solver.model.config import load_config, parse_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # references/: not installed
+from references.backup import reference_solve  # noqa: E402
 
 SMALL_GRID = {"x": 7, "y": 7, "psi": 7, "phi": 5}
 
@@ -45,7 +47,7 @@ def _small_config(text: str) -> str:
 
 def _compile_seconds(cache_dir: str) -> float:
     code = (
-        "import time; from solver.config import load_config; from solver.backup import "
+        "import time; from solver.model.config import load_config; from solver.dp.backup import "
         "compile_kernels; print(compile_kernels(load_config('tables/default.toml')))"
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}

@@ -7,9 +7,9 @@ Starts the real server (``python -m app``, one worker) on a loopback port, servi
 and simulates robots on it: each robot measures its state, asks ``GET .../control`` at its
 stage, holds the answer for the stage and asks again; no plan is fetched up front. The robot
 moves by its own integrator of the continuous kinematics (eq. 2): classical Runge-Kutta with
-``SUBSTEPS`` steps a stage, written here apart from ``solver.model``, the states sampled
+``SUBSTEPS`` steps a stage, written here apart from ``solver.model.dynamics``, the states sampled
 ``SAMPLES`` times a stage for the bounds and the clearance (own distances to discs and
-rectangles, apart from ``solver.room``).
+rectangles, apart from ``solver.model.room``).
 
 Starts: the seeded cases of ``benchmarks/accuracy.py`` that its reference optimum (cached in
 ``benchmarks/optima``; computed where missing) reaches, the first ``--cases`` of them (with
@@ -42,13 +42,13 @@ import numpy as np
 from accuracy import _goal_frame, _optima, _random_case  # type: ignore[import-not-found]
 from service import Server  # type: ignore[import-not-found]
 
-from solver.config import Config
-from solver.relative import plan
-from solver.table import open_table
+from solver.dp.table import open_table
+from solver.model.config import Config
+from solver.plan.relative import plan
 
 SUBSTEPS = 256  # Runge-Kutta steps a stage: ~1e-10 m from the exact flow over 1.5 s stages
 SAMPLES = 64  # states a stage checked against the bounds and the clearance
-TOLERANCE = 1e-6  # of a bound's width, as the model's (solver.model.BOUND_TOLERANCE)
+TOLERANCE = 1e-6  # of a bound's width, as the model's (solver.model.dynamics.BOUND_TOLERANCE)
 SENSOR_M = 0.002
 SENSOR_RAD = 0.002
 ACTUATION = 0.02

@@ -5,7 +5,7 @@
 For each config, in one run on this machine: the local build (numba on every core, as
 ``python -m solver build``) and on one core, then the same config on a
 ``distributed.LocalCluster`` of 1 and of 2 single-threaded worker processes, and of one worker
-with 2 threads (``solver.cluster``; each task's kernel on one numba thread); every build once
+with 2 threads (``solver.dp.cluster``; each task's kernel on one numba thread); every build once
 in each of ``--repeats`` rounds. Prints per build the medians of the wall time of the backup,
 evaluations/s, evaluations/s per core and its ratio to the local build's of the same round
 (the efficiency, with its range), and, per stage, the bytes scattered to the workers and
@@ -29,11 +29,11 @@ import h5py
 import numba
 import numpy as np
 
-from solver.backup import compile_kernels, next_stage_of
-from solver.build import build_table
-from solver.cluster import ClusterStages, connect
-from solver.config import Config, load_config
-from solver.table import DATASETS, evaluations, stage_evaluations
+from solver.dp.backup import compile_kernels, next_stage_of
+from solver.dp.build import build_table
+from solver.dp.cluster import ClusterStages, connect
+from solver.dp.table import DATASETS, evaluations, stage_evaluations
+from solver.model.config import Config, load_config
 
 
 def _bitwise_equal(a: Path, b: Path) -> bool:

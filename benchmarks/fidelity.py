@@ -29,12 +29,12 @@ import numpy as np
 from accuracy import REACHED_M, _random_case  # type: ignore[import-not-found]
 from scipy.integrate import solve_ivp
 
-from solver.config import Config
-from solver.relative import plan
-from solver.table import open_table
+from solver.dp.table import open_table
+from solver.model.config import Config
+from solver.plan.relative import plan
 
 SAMPLES = 64
-TOLERANCE = 1e-6  # of a bound's width, as the model's (solver.model.BOUND_TOLERANCE)
+TOLERANCE = 1e-6  # of a bound's width, as the model's (solver.model.dynamics.BOUND_TOLERANCE)
 
 
 def continuous(cfg: Config, start: tuple[float, ...], controls: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Which solver polishes: the product's SQP (``solver.polish``), IPOPT (CasADi's, an interior
+"""Which solver polishes: the product's SQP (``solver.nlp.polish``), IPOPT (CasADi's, an interior
 point method with exact derivatives of its own) and SciPy's SLSQP (with the product's
 derivatives) on the same plans and the same program.
 
@@ -9,7 +9,7 @@ rule's closed loop, as the service polishes it) is polished by each solver. Prin
 over the starts the table deems feasible: the share that converged to a point within 1e-8 of
 every constraint, the median and p90 time per polish, the median iterations, and the cost
 against the best of them at the same start (median and p90 excess, and how often it is within
-1e-6 of the best). IPOPT's program is CasADi's own expressions of ``solver.model.step``'s
+1e-6 of the best). IPOPT's program is CasADi's own expressions of ``solver.model.dynamics.step``'s
 Python source and that of the compiled functions it calls (numpy's sin and cos on CasADi
 symbols), differentiated by CasADi.
 """
@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-import solver.model
-from solver.model import Problem
-from solver.polish import polish
-from solver.rollout import rollout
-from solver.shooting import bounds, derivatives, evaluate
-from solver.table import open_table
+import solver.model.dynamics
+from solver.dp.table import open_table
+from solver.model.dynamics import Problem
+from solver.nlp.polish import polish
+from solver.nlp.shooting import bounds, derivatives, evaluate
+from solver.plan.rollout import rollout
 
 FEASIBLE = 1e-8
 IPOPT_OPTIONS = {
@@ -43,10 +43,10 @@ IPOPT_OPTIONS = {
 
 
 def _python_step() -> Callable[..., Any]:
-    """``solver.model.step`` as plain Python: the source of each compiled function of the
+    """``solver.model.dynamics.step`` as plain Python: the source of each compiled function of the
     module, calling one another's plain versions (so that CasADi's symbols flow through)."""
-    namespace = dict(vars(solver.model))
-    for name, value in vars(solver.model).items():
+    namespace = dict(vars(solver.model.dynamics))
+    for name, value in vars(solver.model.dynamics).items():
         if hasattr(value, "py_func"):  # a numba dispatcher
             namespace[name] = types.FunctionType(value.py_func.__code__, namespace, name)
     return namespace["step"]  # type: ignore[no-any-return]

@@ -1,18 +1,17 @@
-"""Where the polish's tail goes: its restarts, seed by seed (docs/benchmarks.md, "Where the
+"""Where the polish's tail goes: its restarts, stage by stage (docs/benchmarks.md, "Where the
 figures fall short").
 
     python benchmarks/restarts.py [tables/default.h5] [--cases 500] [--seed 0]
 
 For seeded random admissible starts of a workspace table (the accuracy benchmark's), the
-table's closed loop is polished as the service polishes it (``solver.polish.polished``'s
-steps, seeds and elastic SQP policy, each polish timed, one at a time): a start restarts
-where ``solver.polish.broke_promise`` says (the shifted manoeuvres, which the service repeats
-while they gain and, without obstacles, runs for every plan, are timed here as one round from
-the restart's best). Prints how many starts restart, the median time a
-restart takes and its parts (the alternatives' closed loops and the polishes from each kind of
-seed), its time as served (``polished``: the loops and polishes spread over the cores), how
-many restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for
-looser triggers, how many starts would restart and how many gains would be lost.
+table's closed loop is polished as the service polishes it: ``solver.plan.strategy.polished``
+itself, its observer timing every polish (``Attempt``) in each stage of
+``solver.plan.strategy.STRATEGY``. A start restarts where the rule's stage broke the table's
+promise (``broke_promise``). Prints how many starts restart, the median time a restart takes as
+served (the polishes spread over the cores) and the median polish time of each stage (summed
+over the cores: CPU time, not wall time), the alternatives' closed loops timed alone, how many
+restarts lower the cost by more than 0.1 %, change nothing or find no plan, and, for looser
+triggers, how many starts would restart and how many gains would be lost.
 """
 
 from __future__ import annotations
@@ -20,62 +19,14 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from collections.abc import Callable
-from functools import partial
-from typing import Any
 
 import numpy as np
 from accuracy import _random_case  # type: ignore[import-not-found]
 
-from solver.model import Problem
-from solver.policy import reoptimised
-from solver.polish import (
-    ALTERNATIVES,
-    SUSPECT,
-    Polished,
-    _controls,
-    _earlier,
-    _perturbed,
-    broke_promise,
-    grown_polish,
-    polish,
-    polished,
-    restart_elastic,
-)
-from solver.rollout import Path, State, alternatives, rollout, simulated
-from solver.sqp import ELASTIC, LAST_RESORT, PLAIN
-from solver.table import Table, open_table
-
-KINDS = ("rule", "alternative", "perturbed", "elastic", "grown", "earlier")
-
-
-def _polishes(
-    table: Table,
-    first: Path,
-    seeds: list[np.ndarray],
-    kind: str,
-    polish_one: Callable[[Problem, State, np.ndarray], Polished] = polish,
-) -> list[dict[str, Any]]:
-    """Each seed polished by ``polish_one`` (``solver.polish.polish`` or ``grown_polish``) and
-    re-checked as the service does: kind, time, cost (None unless it converges and reaches in
-    bounds), controls."""
-    start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
-    out = []
-    for seed in seeds:
-        began = time.perf_counter()
-        result = polish_one(table.problem, start, seed)
-        ms = (time.perf_counter() - began) * 1e3
-        cost = None
-        if result.converged:
-            path = simulated(table, first, [(float(a), float(b)) for a, b in result.controls])
-            cost = path.cost if path.good else None
-        out.append({"kind": kind, "ms": ms, "cost": cost, "controls": result.controls})
-    return out
-
-
-def _best(polishes: list[dict[str, Any]], kinds: tuple[str, ...] = KINDS) -> float:
-    costs = [p["cost"] for p in polishes if p["cost"] is not None and p["kind"] in kinds]
-    return min(costs, default=np.inf)
+from solver.dp.table import open_table
+from solver.plan.policy import reoptimised
+from solver.plan.rollout import alternatives, rollout
+from solver.plan.strategy import ALTERNATIVES, STRATEGY, SUSPECT, Attempt, broke_promise, polished
 
 
 def main() -> None:
@@ -87,40 +38,24 @@ def main() -> None:
     table = open_table(args.table)
     rng = np.random.default_rng(args.seed)
     starts = [_random_case(table.cfg, rng)[0] for _ in range(args.cases)]
-    polished_once = rollout(table, starts[0], improve=False)
-    polish(table.problem, starts[0], _controls(polished_once))  # compile outside the timings
+    polished(table, [rollout(table, starts[0], improve=False)])  # compile outside the timings
+    names = [stage.name for stage in STRATEGY]
     restarts = []
     for start in starts:
         first = rollout(table, start, improve=False)
-        _, _, estimate, v = reoptimised(table, 0, start)
-        done = _polishes(table, first, [_controls(first)], "rule")
-        rule = _best(done)
-        if not broke_promise(v, estimate, None if rule == np.inf else rule):
-            continue
+        attempts: list[Attempt] = []
         began = time.perf_counter()
-        others = alternatives(table, first, ALTERNATIVES)
-        loops_ms = (time.perf_counter() - began) * 1e3
-        elastic = restart_elastic(table.problem)
-        known = None if rule == np.inf else min(done, key=lambda p: p["cost"])["controls"]
-        restart = partial(polish, elastic=elastic, known=known)
-        perturbed = _perturbed(table.problem, _controls(first))
-        done += _polishes(table, first, others, "alternative", restart)
-        done += _polishes(table, first, perturbed, "perturbed", restart)
-        if elastic == PLAIN and all(p["cost"] is None for p in done):
-            done += _polishes(table, first, perturbed, "elastic", partial(polish, elastic=ELASTIC))
-        if elastic == LAST_RESORT:  # a room: the rule's and the alternatives' seeds, grown
-            seeds = [_controls(first), *others]
-            done += _polishes(table, first, seeds, "grown", grown_polish)
-        found = [p for p in done if p["cost"] is not None]
-        if found:
-            best = min(found, key=lambda p: p["cost"])
-            restart = partial(polish, elastic=elastic, known=best["controls"])
-            done += _polishes(table, first, _earlier(best["controls"]), "earlier", restart)
-        began = time.perf_counter()
-        polished(table, [first])  # as served: the closed loops and polishes on every core
+        polished(table, [first], observe=attempts.append)
         served_ms = (time.perf_counter() - began) * 1e3
+        _, _, estimate, v = reoptimised(table, 0, start)
+        rule = _best(attempts, "rule")
+        if not broke_promise(v, estimate, None if rule == np.inf else rule):
+            continue  # the rule's stage kept the table's promise: no restart
+        began = time.perf_counter()
+        alternatives(table, first, ALTERNATIVES)
+        loops_ms = (time.perf_counter() - began) * 1e3
         restarts.append(
-            {"estimate": estimate, "loops_ms": loops_ms, "polishes": done, "served_ms": served_ms}
+            {"estimate": estimate, "loops_ms": loops_ms, "served": served_ms, "attempts": attempts}
         )
 
     n = len(restarts)
@@ -130,19 +65,20 @@ def main() -> None:
     )
     if not n:
         return
-    total = [r["loops_ms"] + sum(p["ms"] for p in r["polishes"]) for r in restarts]
-    parts = [f"closed loops {np.median([r['loops_ms'] for r in restarts]):.1f} ms"]
-    for kind in KINDS:
-        ms = [sum(p["ms"] for p in r["polishes"] if p["kind"] == kind) for r in restarts]
-        parts.append(f"{kind} polishes {np.median(ms):.1f} ms")
-    print(f"  a restart, median: {np.median(total):.1f} ms ({', '.join(parts)})")
-    served = [r["served_ms"] for r in restarts]
+    served = [r["served"] for r in restarts]
     print(
-        f"  as served (the closed loops and polishes spread over {os.cpu_count()} cores): "
+        f"  a restart as served (the polishes spread over {os.cpu_count()} cores): "
         f"median {np.median(served):.1f} ms, fastest {min(served):.1f} ms"
     )
-    rule = np.array([_best(r["polishes"], ("rule",)) for r in restarts])
-    full = np.array([_best(r["polishes"]) for r in restarts])
+    loops = np.median([r["loops_ms"] for r in restarts])
+    parts = [f"the alternatives' closed loops alone {loops:.1f} ms"]
+    for name in names:
+        ms = [sum(a.seconds for a in r["attempts"] if a.stage == name) * 1e3 for r in restarts]
+        ran = sum(any(a.stage == name for a in r["attempts"]) for r in restarts)
+        parts.append(f"{name} {np.median(ms):.1f} ms ({ran} ran it)")
+    print(f"  polish time per stage, median over the restarts: {', '.join(parts)}")
+    rule = np.array([_best(r["attempts"], "rule") for r in restarts])
+    full = np.array([_best(r["attempts"]) for r in restarts])
     none = ~np.isfinite(full)
     gained = np.isfinite(full) & (~np.isfinite(rule) | (rule > full * 1.001))
     print(
@@ -158,6 +94,12 @@ def main() -> None:
             f"  trigger {looser:.0%} instead of {SUSPECT:.0%}: {int(kept.sum())} restarts "
             f"({kept.sum() / args.cases:.1%}), {int(lost.sum())} gains lost (up to {worst:.1%})"
         )
+
+
+def _best(attempts: list[Attempt], stage: str | None = None) -> float:
+    """The cheapest re-checked plan's cost among ``attempts`` (of ``stage`` only, if given)."""
+    costs = [a.plan.cost for a in attempts if a.plan is not None and stage in (None, a.stage)]
+    return min(costs, default=np.inf)
 
 
 if __name__ == "__main__":

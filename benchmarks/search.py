@@ -1,4 +1,4 @@
-"""The re-optimised control's search (``solver.policy.reoptimise``): how often and how fast.
+"""The re-optimised control's search (``solver.plan.policy.reoptimise``): how often and how fast.
 
     python benchmarks/search.py [tables/default.h5 ...] [--states 1000] [--seed 0]
 
@@ -27,9 +27,9 @@ from typing import Any
 import numba
 import numpy as np
 
-from solver.policy import reoptimise
-from solver.scoring import scores
-from solver.table import Table, TableView, open_table
+from solver.dp.table import Table, TableView, open_table
+from solver.plan.policy import reoptimise
+from solver.plan.scoring import scores
 
 SERVICE_STATE = (0.31, 0.22, 0.1, 0.05)  # benchmarks/service.py's control request, stage 0
 REPEATS = 200

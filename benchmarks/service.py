@@ -39,7 +39,7 @@ import httpx
 
 from app.main import create_app
 from app.settings import Settings
-from solver.policy import METHODS
+from solver.plan.policy import METHODS
 
 CONTROL = "/v1/tables/default/control?x=0.31&y=0.22&psi=0.1&phi=0.05"
 PATH_BODY = {"start": {"x": 0.0, "y": 0.0, "psi": 0.0, "phi": 0.0}}
@@ -188,7 +188,7 @@ def _random_starts(url: str, file: Path, count: int = 200) -> None:
     import numpy as np
     from accuracy import _random_case  # type: ignore[import-not-found]
 
-    from solver.table import open_table
+    from solver.dp.table import open_table
 
     cfg = open_table(file).cfg
     rng = np.random.default_rng(0)

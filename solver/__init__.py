@@ -16,10 +16,11 @@ def _numba_cache_by_source() -> None:
     if "NUMBA_CACHE_DIR" in os.environ:
         return
     digest = hashlib.sha256()
-    for source in sorted(Path(__file__).parent.glob("*.py")):
+    package = Path(__file__).parent
+    for source in sorted(package.rglob("*.py")):
         text = source.read_bytes()
         if b"\nimport numba\n" in text:
-            digest.update(source.name.encode() + b"\0" + text)
+            digest.update(source.relative_to(package).as_posix().encode() + b"\0" + text)
     try:
         home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     except RuntimeError:  # no home directory: numba's own place (beside the sources)

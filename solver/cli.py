@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from solver.build import build_table, is_current
-from solver.cluster import (
+from solver.dp.build import build_table, is_current
+from solver.dp.cluster import (
     DEFAULT_TIMEOUT_S,
     SCHEDULER_ENV,
     TIMEOUT_ENV,
@@ -26,12 +26,12 @@ from solver.cluster import (
     build_on_cluster,
     timeout_from_env,
 )
-from solver.config import Config, load_config
-from solver.errors import ConfigError, InputError
-from solver.progress import StageProgress
-from solver.relative import plan
-from solver.rollout import MODES as PATH_MODES
-from solver.table import Table, TableError, open_table, stage_evaluations
+from solver.dp.progress import StageProgress
+from solver.dp.table import Table, TableError, open_table, stage_evaluations
+from solver.model.config import Config, load_config
+from solver.model.errors import ConfigError, InputError
+from solver.plan.relative import plan
+from solver.plan.rollout import MODES as PATH_MODES
 from solver.warmup import warm_up_all
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2

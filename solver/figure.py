@@ -9,9 +9,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from solver.relative import plan
-from solver.rollout import rollout
-from solver.table import Table
+from solver.dp.table import Table
+from solver.plan.relative import plan
+from solver.plan.rollout import rollout
 
 PAPER_START = (0.0, 0.0, 0.0, 0.0)
 PAPER_GRID_END = (0.9919, 1.0012)

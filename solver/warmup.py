@@ -10,13 +10,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from solver.config import Axis, Config
-from solver.errors import InputError
-from solver.policy import TABLE_METHODS, control_at
-from solver.polish import polish
-from solver.relative import plan
-from solver.rollout import MODES, rollout
-from solver.table import StageArrays, Table
+from solver.dp.table import StageArrays, Table
+from solver.model.config import Axis, Config
+from solver.model.errors import InputError
+from solver.nlp.polish import polish
+from solver.plan.policy import TABLE_METHODS, control_at
+from solver.plan.relative import plan
+from solver.plan.rollout import MODES, rollout
 
 
 def warm_up(cfg: Config) -> float:

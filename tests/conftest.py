@@ -15,18 +15,18 @@ from typing import Any
 import httpx
 import pytest
 
-import solver.relative
-from solver.build import build_table
-from solver.config import Config, parse_config
-from solver.table import Table
+import solver.plan.relative
+from solver.dp.build import build_table
+from solver.dp.table import Table
+from solver.model.config import Config, parse_config
 
 
 @pytest.fixture(autouse=True)
 def _unhurried_plans(monkeypatch: pytest.MonkeyPatch) -> None:
     """In-process plans without the service's wall-clock planning time
-    (``solver.relative.PLANNING_TIME_S``): a test checks what the restarts find, which on a
+    (``solver.plan.relative.PLANNING_TIME_S``): a test checks what the restarts find, which on a
     busy machine a 2 s deadline could cut; the deadline has its own test."""
-    monkeypatch.setattr(solver.relative, "PLANNING_TIME_S", float("inf"))
+    monkeypatch.setattr(solver.plan.relative, "PLANNING_TIME_S", float("inf"))
 
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -336,8 +336,8 @@ def assert_answers_while_held(
 
 
 def dop853_stage(cfg: Config, state: Any, td: float, pd: float, samples: int = 1) -> Any:
-    """One stage of eq. 2 with the control held, by SciPy's DOP853 (apart from solver.model):
-    the states at ``samples + 1`` evenly spaced times, (samples + 1, 4)."""
+    """One stage of eq. 2 with the control held, by SciPy's DOP853 (apart from
+    solver.model.dynamics): the states at ``samples + 1`` evenly spaced times, (samples + 1, 4)."""
     import math
 
     import numpy as np

@@ -21,11 +21,11 @@ from app import schemas
 from app.main import create_app
 from app.routes.controls import RequestRoute
 from app.settings import Settings
-from solver.build import build_table
-from solver.policy import METHODS, control_at
-from solver.relative import plan
-from solver.rollout import MODES, rollout
-from solver.table import Table, open_table
+from solver.dp.build import build_table
+from solver.dp.table import Table, open_table
+from solver.plan.policy import METHODS, control_at
+from solver.plan.relative import plan
+from solver.plan.rollout import MODES, rollout
 from tests.conftest import (
     DETOUR_START,
     RESCUED_START,

@@ -1,4 +1,4 @@
-"""A workspace zoh stage's arc (solver.model.arc_margins, arc_violation): the bound holds
+"""A workspace zoh stage's arc (solver.model.dynamics.arc_margins, arc_violation): the bound holds
 against dense sampling of an independent integrator of eq. 2, and a stage whose chord is clear
 but whose arc is not is refused."""
 
@@ -9,7 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from solver.model import admissible, arc_points, moved_violation, problem_of, stage_violation, step
+from solver.model.dynamics import (
+    admissible,
+    arc_points,
+    moved_violation,
+    problem_of,
+    stage_violation,
+    step,
+)
 from tests.conftest import dop853_stage, room_config
 
 SAMPLES = 400
@@ -21,7 +28,7 @@ def cfg():  # type: ignore[no-untyped-def]
 
 
 def _dense(cfg, state, td: float, pd: float) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """The stage's trajectory at SAMPLES + 1 times, by DOP853 (apart from solver.model)."""
+    """The stage's trajectory at SAMPLES + 1 times, by DOP853 (apart from solver.model.dynamics)."""
     return dop853_stage(cfg, state, td, pd, SAMPLES)  # type: ignore[no-any-return]
 
 
@@ -100,11 +107,11 @@ def test_a_stage_clear_on_its_chord_but_not_on_its_arc_is_refused(cfg) -> None: 
 
 
 def test_the_polish_rows_of_an_arc_have_their_derivatives(cfg) -> None:  # type: ignore[no-untyped-def]
-    """The polish's program on a zoh room (``solver.shooting``: per stage the arc's points
+    """The polish's program on a zoh room (``solver.nlp.shooting``: per stage the arc's points
     and each chord's gaps to each obstacle): g's Jacobian against central
     differences of g, and the Lagrangian's Hessian against central differences of its gradient,
     at seeded controls and multipliers on every row."""
-    from solver.shooting import constraints, derivatives, evaluate
+    from solver.nlp.shooting import constraints, derivatives, evaluate
 
     p = problem_of(cfg)
     rng = np.random.default_rng(4)

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver.backup import NextStage, Stage, backup_stage, solve
-from solver.config import Config
-from solver.grid import grid_of
-from solver.model import problem_of
-from solver.reference import reference_solve
-from solver.table import StageArrays
+from references.backup import reference_solve
+from solver.dp.backup import NextStage, Stage, backup_stage, solve
+from solver.dp.table import StageArrays
+from solver.model.config import Config
+from solver.model.dynamics import problem_of
+from solver.model.grid import grid_of
 from tests.conftest import relative_config, room_config, small_config
 
 CASES = {
@@ -100,7 +100,7 @@ def test_a_float32_verdict_too_close_to_call_is_the_float64_one() -> None:
     V linear in x, ``A*(x - c)`` with c a hair (1e-11 to 2e-10 m) either side of the
     successor's x, so that the float32 blend's error (~1e-10) exceeds the value. The stored
     verdict is the sign of the float64 interpolation of the stored float32 values at every
-    such c (the kernel settles a V that close in float64, ``solver.backup.BORDER``)."""
+    such c (the kernel settles a V that close in float64, ``solver.dp.backup.BORDER``)."""
     cfg = small_config(mode="paper", nx=6, ny=7, npsi=5, nphi=4)
     g, p = grid_of(cfg), problem_of(cfg)
     td, pd = np.array([0.0]), np.array([0.05])  # one control: psi kept, x moves by 0.01 m at psi 0

@@ -1,4 +1,4 @@
-"""Builds on a real dask.distributed cluster on loopback (solver.cluster): a LocalCluster of
+"""Builds on a real dask.distributed cluster on loopback (solver.dp.cluster): a LocalCluster of
 two worker processes, and, for the faults, a scheduler and workers run as their own processes
 (``dask scheduler``, ``dask worker``), killed for real."""
 
@@ -19,10 +19,10 @@ import h5py
 import numpy as np
 import pytest
 
-from solver.build import build_table
-from solver.cluster import ClusterError, ClusterStages, build_on_cluster, connect
-from solver.config import Config, load_config
-from solver.table import DATASETS
+from solver.dp.build import build_table
+from solver.dp.cluster import ClusterError, ClusterStages, build_on_cluster, connect
+from solver.dp.table import DATASETS
+from solver.model.config import Config, load_config
 from tests.conftest import ROOT, coarse_relative_config, config_text, room_config, small_config
 
 distributed = pytest.importorskip("distributed")  # the '.[cluster]' extra, in '.[dev]' too

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from solver.config import load_config, parse_config
-from solver.errors import ConfigError
+from solver.model.config import load_config, parse_config
+from solver.model.errors import ConfigError
 from tests.conftest import ROOT, config_text
 
 

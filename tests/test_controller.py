@@ -1,4 +1,4 @@
-"""The control endpoint as a controller (solver.controller, docs/http-api.md): asking at every
+"""The control endpoint as a controller (solver.plan.controller, docs/http-api.md): asking at every
 stage follows the plan, a state a little outside the region is brought back, and every answer
 keeps the pendulum's bound at the next state."""
 
@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solver.build import build_table
-from solver.controller import control_toward
-from solver.errors import InputError
-from solver.model import step
-from solver.policy import control_at
-from solver.relative import plan
-from solver.table import Table, open_table
+from solver.dp.build import build_table
+from solver.dp.table import Table, open_table
+from solver.model.dynamics import step
+from solver.model.errors import InputError
+from solver.plan.controller import control_toward
+from solver.plan.memory import plans_of
+from solver.plan.policy import control_at
+from solver.plan.relative import plan
 from tests.conftest import coarse_relative_config, dop853_stage, room_config
 
 GOAL = (0.4, -0.2)
@@ -35,7 +36,7 @@ def small_room(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 
 def _held(table: Table, state: np.ndarray, td: float, pd: float) -> np.ndarray:
-    """One stage of eq. 2 with the control held, by DOP853 (apart from solver.model)."""
+    """One stage of eq. 2 with the control held, by DOP853 (apart from solver.model.dynamics)."""
     return dop853_stage(table.cfg, state, td, pd)[-1]  # type: ignore[no-any-return]
 
 
@@ -65,7 +66,7 @@ def test_asking_at_every_stage_follows_the_plan(relative_zoh: Path) -> None:
         planned = np.column_stack([path.theta_dot, path.phi_dot])
         assert applied == pytest.approx(planned, abs=1e-6)
         assert math.hypot(state[0] - GOAL[0], state[1] - GOAL[1]) < 1e-6
-        assert len(table.plans.candidates(0, GOAL)) == 1
+        assert len(plans_of(table).candidates(0, GOAL)) == 1
         followed += 1
     assert followed >= 6
 

@@ -8,11 +8,13 @@ import json
 import re
 import shlex
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
 
-from solver.build import build_table
+from solver.dp.build import build_table
+from solver.model.config import _SCHEMA
 from tests.conftest import ROOT, relative_config, small_config, uvicorn_serving
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -75,3 +77,38 @@ def test_each_example_answers(server: str, file: str, command: str) -> None:
     assert response.status_code == 200, (file, command, response.text)
     assert json.loads(response.text)
     assert not re.search(r"Traceback|\.py\b", response.text)
+
+
+def test_every_file_the_docs_name_exists() -> None:
+    """A path of this repository's code in the README or docs/ (``solver/...``, ``app/...``,
+    ``references/...``, ``benchmarks/...``, ``tests/...``) names a file or folder that exists,
+    and a dotted module name (``solver.nlp.polish``) a module that exists (a config key such
+    as ``solver.lookup`` aside)."""
+    missing = []
+    for file in DOCS:
+        text = file.read_text()
+        for path in re.findall(r"\b((?:solver|app|references|benchmarks|tests)/[\w/.-]*\w)", text):
+            if not (ROOT / path).exists():
+                missing.append(f"{file.name}: {path}")
+        for dotted in re.findall(r"`((?:solver|app|references)(?:\.[a-z_]+)+)", text):
+            parts = dotted.split(".")
+            if parts[0] == "solver" and parts[1] in _SCHEMA["solver"]:
+                continue  # a config key ([solver] lookup), not a module
+            found = any(
+                (ROOT / Path(*parts[:i])).with_suffix(".py").exists()
+                or (ROOT / Path(*parts[:i]) / "__init__.py").exists()
+                for i in range(len(parts), 1, -1)
+            )
+            if not found:
+                missing.append(f"{file.name}: {dotted}")
+    assert not missing, "\n".join(missing)
+
+
+def test_the_algorithm_lists_the_polish_strategy_as_declared() -> None:
+    """docs/algorithm.md explains the stages of ``STRATEGY`` in the order they run."""
+    from solver.plan.strategy import STRATEGY
+
+    text = (ROOT / "docs" / "algorithm.md").read_text()
+    section = text[text.index("**The polish strategy**") :]
+    listed = re.findall(r"^  \d\. `(\w+)`:", section, re.M)
+    assert listed == [stage.name for stage in STRATEGY]

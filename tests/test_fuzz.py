@@ -21,7 +21,7 @@ from schemathesis.errors import FailureGroup
 
 from app.main import create_app
 from app.settings import Settings
-from solver.build import build_table
+from solver.dp.build import build_table
 from tests.conftest import small_config
 
 # schemathesis parametrizes at import time, so the served table is built here

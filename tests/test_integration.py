@@ -13,10 +13,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-from solver.build import build_table
-from solver.relative import plan
-from solver.rollout import rollout
-from solver.table import open_table
+from solver.dp.build import build_table
+from solver.dp.table import open_table
+from solver.plan.relative import plan
+from solver.plan.rollout import rollout
 from tests.conftest import config_text, room_text, small_config, uvicorn_serving
 
 

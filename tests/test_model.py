@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from solver.model import (
+from solver.model.dynamics import (
     Problem,
     exact_last_control,
     last_stage,

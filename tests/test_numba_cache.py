@@ -1,6 +1,6 @@
 """numba's cache folder is named by the compiled modules' sources (``solver/__init__.py``): an
-edit to any of them (one whose code others inline) leads to a fresh folder, so no stale compiled
-code is run; an edit elsewhere keeps the folder and its compiled code."""
+edit to any of them (one whose code others inline) or a move leads to a fresh folder, so no stale
+compiled code is run; an edit elsewhere keeps the folder and its compiled code."""
 
 from __future__ import annotations
 
@@ -40,11 +40,15 @@ def test_an_edit_to_compiled_code_is_never_served_from_the_old_cache(tmp_path: P
     assert first.startswith(str(cache_home / "sphere-dp" / "numba"))
     assert _cache_dir(tmp_path, cache_home) == first  # the same sources: the same folder
 
-    with (tmp_path / "solver" / "progress.py").open("a") as f:  # no compiled code in it
+    with (tmp_path / "solver" / "dp" / "progress.py").open("a") as f:  # no compiled code in it
         f.write("\n# an edit\n")
     assert _cache_dir(tmp_path, cache_home) == first
 
-    with (tmp_path / "solver" / "model.py").open("a") as f:  # inlined into the kernels
+    with (tmp_path / "solver" / "model" / "dynamics.py").open("a") as f:  # inlined into the kernels
         f.write("\n# an edit\n")
     edited = _cache_dir(tmp_path, cache_home)
     assert edited != first and Path(edited).parent == Path(first).parent
+
+    nlp = tmp_path / "solver" / "nlp"
+    (nlp / "sqp.py").rename(nlp / "moved.py")  # the same code at another path
+    assert _cache_dir(tmp_path, cache_home) not in (first, edited)

@@ -1,4 +1,4 @@
-"""The polish (solver/polish.py): exact derivatives, polished paths that hold every bound and
+"""The polish (solver/nlp/polish.py): exact derivatives, polished paths that hold every bound and
 reach when replayed by an independent model, detours made optimal, failures that fall back."""
 
 from __future__ import annotations
@@ -8,18 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import solver.polish
-import solver.relative
-from solver.build import build_table
-from solver.controller import control_toward
-from solver.model import Problem, step
-from solver.optimum import local_optimum, optimum, replay
-from solver.policy import closed_loop, reoptimised
-from solver.polish import NEAR_MISS, PERTURBED, SUSPECT, Polished, _controls, polish
-from solver.relative import plan
-from solver.rollout import State, alternatives, rollout
-from solver.shooting import bounds, derivatives, evaluate
-from solver.sqp import (
+import solver.plan.relative
+import solver.plan.strategy
+from references.optimum import local_optimum, optimum, replay
+from solver.dp.build import build_table
+from solver.dp.table import Table, open_table
+from solver.model.dynamics import Problem, step
+from solver.nlp.polish import Polished, polish
+from solver.nlp.shooting import bounds, derivatives, evaluate
+from solver.nlp.sqp import (
     CONVERGED,
     ELASTIC,
     JOIN_RADIUS,
@@ -31,13 +28,17 @@ from solver.sqp import (
     STATIONARY,
     STATUS,
 )
-from solver.sqp import _sqp as compiled_sqp
-from solver.table import Table, open_table
+from solver.nlp.sqp import _sqp as compiled_sqp
+from solver.plan.controller import control_toward
+from solver.plan.policy import closed_loop, reoptimised
+from solver.plan.relative import plan
+from solver.plan.rollout import State, alternatives, rollout
+from solver.plan.strategy import NEAR_MISS, PERTURBED, SUSPECT, Attempt, controls_of, polished
 from tests.conftest import DETOUR_START, coarse_relative_config, small_config
 
 
 def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) -> Polished:
-    """The SQP alone (``solver.sqp``: plain or elastic), without the restoration and fallback
+    """The SQP alone (``solver.nlp.sqp``: plain or elastic), without the restoration and fallback
     that ``polish`` adds."""
     limits = bounds(p, len(controls))
     z, cost, status, iterations, kkt, violation = compiled_sqp(
@@ -55,7 +56,8 @@ def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) 
 
 
 def _numeric_constraints(p: Problem, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
-    """The polish's constraint rows computed by ``solver.model.step`` alone: the bounded state
+    """The polish's constraint rows computed by ``solver.model.dynamics.step`` alone: the bounded
+    state
     components at stages 1..N, then the last position less the goal."""
     state, rows = start, []
     for k in range(len(z) // 2):
@@ -200,7 +202,7 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
     gives up sooner, at a larger violation, with ``QUICK_STATIONARY``."""
     p = small_exact_table.problem
     start = (0.0, 0.95, -1.5, 0.5)  # no plan reaches from here (the test above)
-    plan_controls = _controls(rollout(small_exact_table, start, improve=False))
+    plan_controls = controls_of(rollout(small_exact_table, start, improve=False))
     elastic = _sqp(p, start, plan_controls, elastic=True)
     plain = polish(p, start, plan_controls, PLAIN)
     assert not plain.converged and plain.status != STATUS[LEAST_VIOLATION]
@@ -212,7 +214,7 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
     assert quick.status == STATUS[LEAST_VIOLATION]  # it gives up sooner: 3 iterations, not 16
     assert quick.iterations < result.iterations and result.max_violation < quick.max_violation
     reachable = (0.3, 0.2, 0.5, 0.1)  # where the plain SQP converges, the last resort is unused
-    reachable_controls = _controls(rollout(small_exact_table, reachable, improve=False))
+    reachable_controls = controls_of(rollout(small_exact_table, reachable, improve=False))
     plain = polish(p, reachable, reachable_controls, PLAIN)
     last_resort = polish(p, reachable, reachable_controls, LAST_RESORT)
     assert plain.converged and last_resort.iterations == plain.iterations
@@ -223,64 +225,55 @@ def test_no_restart_begins_past_the_planning_time(
     small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A start whose polish restarts (the test below) with no planning time left
-    (``solver.relative.PLANNING_TIME_S``): only the table's own plans are polished, and the
+    (``solver.plan.relative.PLANNING_TIME_S``): only the table's own plans are polished, and the
     answer is still a checked one (the first polish's plan, or the table's path with its
     reason)."""
     start = (0.81, 0.66, 0.35, -0.32)
     calls: list[int] = []
-    original = solver.polish.polish
+    original = solver.plan.strategy.polish
 
     def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(solver.polish, "polish", counted)
+    monkeypatch.setattr(solver.plan.strategy, "polish", counted)
     unbounded = plan(small_exact_table, start)
     restarted = len(calls)
     calls.clear()
-    monkeypatch.setattr(solver.relative, "PLANNING_TIME_S", 0.0)
+    monkeypatch.setattr(solver.plan.relative, "PLANNING_TIME_S", 0.0)
     cut = plan(small_exact_table, start)
     assert len(calls) == 1 < restarted  # the rule's path alone (a workspace table's one seed)
     assert cut.feasible == (cut.refined or cut.good) and cut.cost >= unbounded.cost - 1e-9
 
 
 @pytest.mark.parametrize("start", [(0.81, 0.66, 0.35, -0.32), (0.87, 0.74, -0.94, -0.43)])
-def test_a_restart_polishes_without_the_elastic_sqp(
-    small_exact_table: Table, start: State, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """``polished`` on a table without obstacles: the table's plan polished with the elastic
-    SQP as its last resort (quick to give up: QUICK_STATIONARY), the restart's seeds and the
-    earlier manoeuvres without it, and the elastic SQP alone (persistent: STATIONARY) from the
-    perturbed seeds only where nothing else gave a plan."""
-    batches: list[tuple[int, int, bool]] = []
-    best = solver.polish._best
-    found_so_far: list[np.ndarray] = []
-
-    def recorded(table, first, seeds, polish_one, deadline=None):  # type: ignore[no-untyped-def]
-        assert polish_one.func is polish  # never grown: no obstacles
-        options = polish_one.keywords
-        assert options.get("stationary", STATIONARY) == (
-            QUICK_STATIONARY if not batches else STATIONARY
-        )
-        if options.get("elastic") == PLAIN:
-            known = options["known"]  # the best plan's so far: its polishes stop there
-            assert (known is None) == (not found_so_far)
-            if known is not None:
-                np.testing.assert_array_equal(known, min(found_so_far, key=lambda u: u[1])[0])
-        found = best(table, first, seeds, polish_one, deadline)
-        batches.append((options.get("elastic", LAST_RESORT), len(seeds), found[0] is not None))
-        if found[0] is not None:
-            found_so_far.append((_controls(found[0]), found[0].cost))
-        return found
-
-    monkeypatch.setattr(solver.polish, "_best", recorded)
-    plan(small_exact_table, start)
-    assert batches[0][0] == LAST_RESORT and len(batches) >= 2  # these starts restart
-    assert batches[1][0] == PLAIN
-    fallback = not batches[0][2] and not batches[1][2]
-    if fallback:
-        assert batches[2][:2] == (ELASTIC, PERTURBED)
-    assert all(mode == PLAIN for mode, _, _ in batches[2 + fallback :])
+def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, start: State) -> None:
+    """``polished`` on a table without obstacles, as its observer sees it: the table's plan
+    polished with the elastic SQP as its last resort (quick to give up: QUICK_STATIONARY), the
+    restart's seeds and the earlier manoeuvres without it (stopping at the best plan so far),
+    and the elastic SQP alone (persistent: STATIONARY) from the perturbed seeds only where
+    nothing else gave a plan."""
+    attempts: list[Attempt] = []
+    first = rollout(small_exact_table, start, improve=False)
+    polished(small_exact_table, [first], observe=attempts.append)
+    stages = list(dict.fromkeys(a.stage for a in attempts))  # in the order they ran
+    assert stages[:2] == ["rule", "restart"]  # these starts restart
+    of = {name: [a for a in attempts if a.stage == name] for name in stages}
+    assert of["rule"][0].polisher.keywords == {"stationary": QUICK_STATIONARY}  # LAST_RESORT
+    for attempt in attempts[len(of["rule"]) :]:
+        assert attempt.polisher.func is polish  # never grown: no obstacles
+        options = attempt.polisher.keywords
+        expected = ELASTIC if attempt.stage == "feasibility" else PLAIN
+        assert options["elastic"] == expected and "stationary" not in options  # STATIONARY
+    rule_plans = [a.plan for a in of["rule"] if a.plan is not None]
+    known = of["restart"][0].polisher.keywords["known"]  # the best plan's so far
+    assert (known is None) == (not rule_plans)
+    if rule_plans:
+        np.testing.assert_array_equal(known, controls_of(min(rule_plans, key=lambda p: p.cost)))
+    nothing = not any(a.plan is not None for a in of["rule"] + of["restart"])
+    assert ("feasibility" in stages) == nothing
+    if nothing:
+        assert len(of["feasibility"]) == PERTURBED and stages[2] == "feasibility"
 
 
 def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table) -> None:
@@ -290,7 +283,7 @@ def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table)
     elsewhere is not stopped by it."""
     p = small_exact_table.problem
     start = (0.0, 0.0, 0.0, 0.0)
-    seed = _controls(rollout(small_exact_table, start, improve=False))
+    seed = controls_of(rollout(small_exact_table, start, improve=False))
     alone = polish(p, start, seed, PLAIN)
     assert alone.converged and alone.iterations >= 2
     for mode in (PLAIN, LAST_RESORT):
@@ -299,8 +292,8 @@ def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table)
         assert 0 < joined.iterations < alone.iterations
         assert np.max(np.abs(joined.controls - alone.controls)) < JOIN_RADIUS
     other = (0.3, 0.2, 0.5, 0.1)
-    elsewhere = polish(p, other, _controls(rollout(small_exact_table, other, improve=False)))
-    not_stopped = polish(p, other, _controls(rollout(small_exact_table, other, improve=False)),
+    elsewhere = polish(p, other, controls_of(rollout(small_exact_table, other, improve=False)))
+    not_stopped = polish(p, other, controls_of(rollout(small_exact_table, other, improve=False)),
                          PLAIN, known=alone.controls)  # fmt: skip
     assert not_stopped.converged and not_stopped.cost == elsewhere.cost
 
@@ -338,7 +331,7 @@ def test_the_verdict_is_what_the_answer_shows(small_exact_table: Table) -> None:
 
 def test_ipopt_cannot_improve_the_sqp_locally(small_exact_table: Table) -> None:
     """From table plans the SQP converges to a KKT point that IPOPT (an interior-point method,
-    on the reference's multiple-shooting program with its own model: ``solver.optimum``),
+    on the reference's multiple-shooting program with its own model: ``references.optimum``),
     started there, cannot improve: the SQP does not stop short of a local optimum."""
     p = small_exact_table.problem
     for start in [(0.0, 0.0, 0.0, 0.0), (0.3, 0.2, 0.5, 0.1), (0.6, 0.1, 1.0, -0.3)]:
@@ -390,7 +383,7 @@ def test_a_start_unreachable_by_a_hair_is_polished_from_the_tables_shifted_manoe
     assert error <= 1e-3 and over == 0.0
     best = optimum(small_exact_table.cfg, start, guesses=16)
     assert best.feasible and served.cost <= best.cost * 1.001
-    monkeypatch.setattr(solver.polish, "NEAR_MISS", 0.0)
+    monkeypatch.setattr(solver.plan.strategy, "NEAR_MISS", 0.0)
     without = plan(small_exact_table, start)
     assert not without.refined and not without.feasible
 

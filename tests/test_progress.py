@@ -1,4 +1,4 @@
-"""The build's progress line (``solver.progress``): its ETA comes from the stages done, not from
+"""The build's progress line (``solver.dp.progress``): its ETA comes from the stages done, not from
 the first stage's compile."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import io
 
 import pytest
 
-from solver import progress
+from solver.dp import progress
 
 
 def test_the_eta_is_not_inflated_by_the_first_stage_compile(

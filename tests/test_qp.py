@@ -1,4 +1,4 @@
-"""The polish's dense linear algebra (``solver.qp``) checked by NumPy's own: random strictly
+"""The polish's dense linear algebra (``solver.nlp.qp``) checked by NumPy's own: random strictly
 convex QPs against their KKT conditions, the eigensolver against ``numpy.linalg.eigh``."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver.qp import SOLVED, cholesky, solve_qp, symmetric_eigen
+from solver.nlp.qp import SOLVED, cholesky, solve_qp, symmetric_eigen
 
 
 def _random_qp(rng: np.random.Generator, n: int, equalities: int, rows: int):

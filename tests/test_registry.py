@@ -17,8 +17,8 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.registry import Registry
 from app.settings import Settings
-from solver.build import build_table
-from solver.table import SCHEMA_VERSION, Table
+from solver.dp.build import build_table
+from solver.dp.table import SCHEMA_VERSION, Table
 from tests.conftest import small_config
 
 

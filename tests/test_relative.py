@@ -14,15 +14,15 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from solver.build import build_table
-from solver.config import parse_config
-from solver.controller import control_toward
-from solver.errors import ConfigError, InputError
-from solver.optimum import optimum, replay
-from solver.policy import control_at, reoptimised
-from solver.polish import polished
-from solver.reference import reference_step
-from solver.relative import (
+from references.backup import reference_step
+from references.optimum import optimum, replay
+from solver.dp.build import build_table
+from solver.dp.table import Table
+from solver.model.config import parse_config
+from solver.model.errors import ConfigError, InputError
+from solver.plan.controller import control_toward
+from solver.plan.policy import control_at, reoptimised
+from solver.plan.relative import (
     plan,
     rotation,
     rotation_candidates,
@@ -30,8 +30,8 @@ from solver.relative import (
     to_table_frame,
     to_world,
 )
-from solver.rollout import rollout
-from solver.table import Table
+from solver.plan.rollout import rollout
+from solver.plan.strategy import polished
 from tests.conftest import RELATIVE_TEMPLATE, assert_answers_while_held, coarse_relative_config
 
 GOAL = (-0.87, -1.14)
@@ -107,7 +107,7 @@ def test_plan_obeys_the_model_in_world_coordinates_and_reaches_the_goal(table: T
 
 def test_moving_and_turning_the_world_moves_and_turns_the_plan(table: Table) -> None:
     """The model is invariant under translation and rotation (module docstring of
-    ``solver.relative``): the same pair moved and turned gets the same controls and cost."""
+    ``solver.plan.relative``): the same pair moved and turned gets the same controls and cost."""
     base = plan(table, START, GOAL)
     b, shift = 0.9, (2.0, -1.0)
     c, s = math.cos(b), math.sin(b)

@@ -10,16 +10,16 @@ import time
 import numpy as np
 import pytest
 
-from solver.backup import solve
-from solver.candidates import bound_controls, landing_controls, ranked
-from solver.cores import CORES, each
-from solver.grid import excluded_by_floor, level_floor, locate_psi, lookup
-from solver.optimum import optimum
-from solver.policy import control_at, reoptimise
-from solver.reference import reference_step
-from solver.rollout import RESCUE_CANDIDATES, rollout
-from solver.scoring import scores, searched
-from solver.table import StageArrays, Table
+from references.backup import reference_step
+from references.optimum import optimum
+from solver.dp.backup import solve
+from solver.dp.table import StageArrays, Table
+from solver.model.grid import excluded_by_floor, level_floor, locate_psi, lookup
+from solver.plan.candidates import bound_controls, landing_controls, ranked
+from solver.plan.cores import CORES, each
+from solver.plan.policy import control_at, reoptimise
+from solver.plan.rollout import RESCUE_CANDIDATES, rollout
+from solver.plan.scoring import scores, searched
 from tests.conftest import RESCUED_START, relative_config, small_config
 
 START = (0.0, 0.0, 0.0, 0.0)
@@ -350,7 +350,7 @@ def test_reoptimised_on_a_control_grid_of_one_heading_rate() -> None:
 
 
 def test_each_keeps_the_order_and_runs_on_every_core() -> None:
-    """``solver.cores.each``: the results in the items' order; several items run in the
+    """``solver.plan.cores.each``: the results in the items' order; several items run in the
     caller's thread and the helpers' (on a machine with more than one core), one in the
     caller's; an item's exception is raised in the caller after the others ran; a call from
     within an item does not deadlock."""
@@ -385,7 +385,7 @@ def test_each_keeps_the_order_and_runs_on_every_core() -> None:
 
 
 def test_each_begins_no_item_past_its_deadline() -> None:
-    """``solver.cores.each`` with a deadline: an item not begun by then is not run (None in
+    """``solver.plan.cores.each`` with a deadline: an item not begun by then is not run (None in
     its place); items begun before it finish."""
     ran: list[int] = []
 

@@ -12,19 +12,24 @@ import httpx
 import numpy as np
 import pytest
 
-import solver.optimum
-from solver.build import build_table
-from solver.config import Config, parse_config
-from solver.errors import ConfigError, InputError
-from solver.model import Problem, clearance_violation, problem_of, step
-from solver.optimum import _trajectory, initial_guesses, local_optimum, optimum
-from solver.polish import _shrunk, grown_polish
-from solver.reference import _point_to_segments, reference_clearance
-from solver.rollout import Path as Plan
-from solver.rollout import rollout, simulated
-from solver.room import DISC, obstacle_depth, point_segment_distance, segment_rectangle_distance
-from solver.shooting import derivatives
-from solver.table import Table
+import references.optimum
+from references.backup import _point_to_segments, reference_clearance
+from references.optimum import _trajectory, initial_guesses, local_optimum, optimum
+from solver.dp.build import build_table
+from solver.dp.table import Table
+from solver.model.config import Config, parse_config
+from solver.model.dynamics import Problem, clearance_violation, problem_of, step
+from solver.model.errors import ConfigError, InputError
+from solver.model.room import (
+    DISC,
+    obstacle_depth,
+    point_segment_distance,
+    segment_rectangle_distance,
+)
+from solver.nlp.polish import _shrunk, grown_polish
+from solver.nlp.shooting import derivatives
+from solver.plan.rollout import Path as Plan
+from solver.plan.rollout import rollout, simulated
 from tests.conftest import room_config, room_text, uvicorn_serving
 
 SAMPLES = 20001  # points per segment: a sampled distance is within length / 20000 of the truth
@@ -79,8 +84,8 @@ def test_obstacle_depth_is_clearance_less_outline_distance() -> None:
 
 
 def test_clearance_violation_equals_the_independent_reference() -> None:
-    """``solver.model.clearance_violation`` (numba: Liang-Barsky and corner distances) and
-    ``solver.reference.reference_clearance`` (NumPy: edge-by-edge segment distances) agree
+    """``solver.model.dynamics.clearance_violation`` (numba: Liang-Barsky and corner distances) and
+    ``references.backup.reference_clearance`` (NumPy: edge-by-edge segment distances) agree
     on random segments over the small room, near its obstacles and far from them."""
     cfg = room_config()
     p = problem_of(cfg)
@@ -212,9 +217,9 @@ def test_a_path_cutting_a_corner_between_stage_points_is_refused(room_table: Tab
 
 
 def _room_rows(p: Problem, cfg: Config, start: tuple[float, ...], z: np.ndarray) -> np.ndarray:
-    """The polish's constraint rows in a room from ``solver.model.step`` and the reference's
-    distances (``solver.reference``): x, y, phi per stage, the last position less the goal,
-    then per segment its squared distance to each disc's centre, and for each rectangle the
+    """The polish's constraint rows in a room from ``solver.model.dynamics.step`` and the
+    reference's distances (``references.backup``): x, y, phi per stage, the last position less the
+    goal, then per segment its squared distance to each disc's centre, and for each rectangle the
     squared distance from its end point to the rectangle and from each corner to it."""
     room = cfg.room
     assert room is not None
@@ -348,7 +353,7 @@ def test_the_room_figure_draws_a_dozen_starts(room_table: Table, tmp_path: Path)
 def test_the_references_grown_solve_keeps_every_segment_clear(
     room_table: Table, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The accuracy reference's continuation (``solver.optimum``, ``grown``: the obstacles
+    """The accuracy reference's continuation (``references.optimum``, ``grown``: the obstacles
     grown from points to their size, each solve from the last one's solution) ends on plans
     that reach the goal with every segment clear of the obstacles by dense sampling, from
     starts with the pillar or the cabinet in the way; stopped at points (scale 0), its plan
@@ -360,7 +365,7 @@ def test_the_references_grown_solve_keeps_every_segment_clear(
         states = _trajectory(cfg, start, best.controls)
         assert _segments_clear(room_table, SimpleNamespace(x=states[:, 0], y=states[:, 1]))
         assert np.hypot(*(states[-1, :2] - np.array(cfg.goal))) < 1e-6
-    monkeypatch.setattr(solver.optimum, "GROWTH", (0.0,))
+    monkeypatch.setattr(references.optimum, "GROWTH", (0.0,))
     start = (0.3, 0.8, -2.0, 0.0)
     straight = initial_guesses(cfg, start, 4, 0)[3]
     shrunk = local_optimum(cfg, start, straight, grown=True)
@@ -371,7 +376,7 @@ def test_the_references_grown_solve_keeps_every_segment_clear(
 
 
 def test_grown_polish_shrinks_about_centres_and_ends_clear(room_table: Table) -> None:
-    """The product's continuation (``solver.polish.grown_polish``): its obstacles at half
+    """The product's continuation (``solver.nlp.polish.grown_polish``): its obstacles at half
     scale have half their radius, half-sides (about the centre) and clearance; from the
     table's plan round the cabinet it ends on a converged plan whose segments clear every
     obstacle by dense sampling."""

@@ -10,7 +10,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-PATHS = ["app", "solver", "tests", "benchmarks"]
+PATHS = ["app", "solver", "references", "tests", "benchmarks"]
 
 
 def _run(*command: str) -> subprocess.CompletedProcess[str]:
@@ -37,8 +37,8 @@ def test_hadolint() -> None:
 def test_the_app_never_imports_what_builds_tables() -> None:
     code = (
         "import sys, app.main\n"
-        "bad = [m for m in ('solver.backup', 'solver.build', 'solver.reference', 'solver.optimum')"
-        " if m in sys.modules]\n"
+        "bad = [m for m in sys.modules if m.startswith('references')"
+        " or m in ('solver.dp.backup', 'solver.dp.build')]\n"
         "assert not bad, bad\n"
     )
     result = _run(sys.executable, "-c", code)
@@ -48,11 +48,14 @@ def test_the_app_never_imports_what_builds_tables() -> None:
 def test_compiled_code_needs_no_scipy() -> None:
     """The service and the image install no SciPy, and numba compiles ``@``, ``np.dot`` and
     ``np.linalg`` into calls to BLAS and LAPACK that it finds through SciPy (the image's build
-    failed on it once): the modules of compiled code use none of them (``solver.qp`` has the
+    failed on it once): the modules of compiled code use none of them (``solver.nlp.qp`` has the
     loops they need)."""
     import ast
 
-    for name in ("backup", "grid", "model", "policy", "qp", "rollout", "shooting", "sqp"):
+    for name in (
+        "dp/backup", "model/grid", "model/dynamics", "plan/policy", "nlp/qp", "plan/rollout",
+        "nlp/shooting", "nlp/sqp",
+    ):  # fmt: skip
         tree = ast.parse((ROOT / "solver" / f"{name}.py").read_text())
         for node in ast.walk(tree):
             assert not isinstance(node, ast.BinOp | ast.AugAssign) or not isinstance(

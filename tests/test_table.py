@@ -14,11 +14,11 @@ import h5py
 import numpy as np
 import pytest
 
-from solver import backup, build
-from solver.backup import solve
-from solver.build import build_table
-from solver.grid import level_floor
-from solver.table import DATASETS, SCHEMA_VERSION, StageArrays, Table, TableError, open_table
+from solver.dp import backup, build
+from solver.dp.backup import solve
+from solver.dp.build import build_table
+from solver.dp.table import DATASETS, SCHEMA_VERSION, StageArrays, Table, TableError, open_table
+from solver.model.grid import level_floor
 from tests.conftest import ROOT, small_config
 
 CFG = small_config("tiny", mode="exact", horizon_s=8.0)
@@ -200,7 +200,7 @@ def test_verifying_checksums_does_not_make_the_table_resident(
 def test_the_level_floor_is_read_without_making_the_table_resident(
     small_exact_table: Table, tmp_path: Path
 ) -> None:
-    """A table's view reads V for its floor (``solver.grid.level_floor``) with plain reads:
+    """A table's view reads V for its floor (``solver.model.grid.level_floor``) with plain reads:
     the same floor as through the mapping, none of V's pages resident; where the file was
     replaced since it was opened, the floor of the mapped arrays."""
     assert small_exact_table.path is not None

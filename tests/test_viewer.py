@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, sync_playwright
 
-from solver.build import build_table
-from solver.table import Table
+from solver.dp.build import build_table
+from solver.dp.table import Table
 from tests.conftest import coarse_relative_config, room_config, small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"

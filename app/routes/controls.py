@@ -18,12 +18,12 @@ from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
 from app.settings import Settings
-from solver.config import STATE_AXES
-from solver.controller import control_toward
-from solver.errors import InputError
-from solver.policy import Control
-from solver.relative import Goal
-from solver.table import Table
+from solver.dp.table import Table
+from solver.model.config import STATE_AXES
+from solver.model.errors import InputError
+from solver.plan.controller import control_toward
+from solver.plan.policy import Control
+from solver.plan.relative import Goal
 
 
 class RequestRoute(APIRoute):

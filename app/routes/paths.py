@@ -9,9 +9,9 @@ from app import schemas
 from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
-from solver.errors import InputError
-from solver.relative import plan
-from solver.rollout import improvable, improved
+from solver.model.errors import InputError
+from solver.plan.relative import plan
+from solver.plan.rollout import improvable, improved
 
 
 async def path(name: str, body: schemas.PathRequest, request: Request) -> Response:

@@ -1,8 +1,8 @@
 """Controls to try beyond the table's own choice: the grid's controls ranked by their scores,
 a finer patch around a control, and the controls that land the next state exactly on a bound.
 
-``solver.policy.reoptimise`` scores the patch and the bound landings after its grid search;
-the rollouts (``solver.rollout``) and the polish's restarts try the ranked ones.
+``solver.plan.policy.reoptimise`` scores the patch and the bound landings after its grid search;
+the rollouts (``solver.plan.rollout``) and the polish's restarts try the ranked ones.
 """
 
 from __future__ import annotations
@@ -12,11 +12,10 @@ import math
 import numba
 import numpy as np
 
-from solver.model import pendulum_share, shaft_share
-from solver.scoring import scores
-from solver.table import Table
-
-State = tuple[float, float, float, float]
+from solver.dp.table import Table
+from solver.model.config import State
+from solver.model.dynamics import pendulum_share, shaft_share
+from solver.plan.scoring import scores
 
 
 @numba.njit(cache=True)
@@ -46,8 +45,8 @@ def patch(td0, pd0, td_values, pd_values, refine):
 @numba.njit(cache=True)
 def landing_controls(x, y, psi, phi, p, td_values, pd_values):
     """Controls that put the next state exactly on a bound (eq. 10-11 solved for one control,
-    from ``solver.model``'s shares): phi on each of its bounds (with each grid theta_dot); on
-    a workspace table x or y on each side of the box (for each grid theta_dot, the phi_dot
+    from ``solver.model.dynamics``'s shares): phi on each of its bounds (with each grid theta_dot);
+    on a workspace table x or y on each side of the box (for each grid theta_dot, the phi_dot
     that does it) and psi on each of its bounds (for each grid phi_dot). Only those within
     the control bounds; as (td, pd) arrays.
 
@@ -109,7 +108,7 @@ def bound_controls(table: Table, state: State) -> list[tuple[float, float]]:
 
 def ranked(table: Table, stage: int, state: State) -> list[tuple[float, float]]:
     """The table's feasible grid controls at the true state, cheapest total first (the whole
-    grid's scores, ``solver.scoring.scores``; equals in grid order)."""
+    grid's scores, ``solver.plan.scoring.scores``; equals in grid order)."""
     _, total = scores(table.view, stage, *state)
     order = np.argsort(total, axis=None, kind="stable")
     order = order[np.isfinite(total.flat[order])]

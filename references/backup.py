@@ -1,6 +1,6 @@
-"""A plain vectorised-NumPy backup: the independent reference for ``solver.backup``.
+"""A plain vectorised-NumPy backup: the independent reference for ``solver.dp.backup``.
 
-It writes the recursion of ``solver.backup`` (paper eq. 3-4, 10-11, 19; docs/algorithm.md)
+It writes the recursion of ``solver.dp.backup`` (paper eq. 3-4, 10-11, 19; docs/algorithm.md)
 again from the equations, over all nodes and controls of a stage at once, with none of the kernel's
 structure (no plane blending, no numba, no shared dynamics code), so that tests can compare
 the two on tiny grids and benchmarks can measure the kernel against it. Not used by builds.
@@ -9,7 +9,7 @@ Under ``zoh`` dynamics its stage is classical Runge-Kutta on eq. 2 (``RK4_STEPS`
 model's is a closed form and Gauss-Legendre quadrature), its landing Newton's method on that
 with a central-difference Jacobian, and stage N-2 interpolates stage N-1 as the kernel does.
 A workspace zoh table's stages are judged along their arcs (``reference_arc``): the rule and its
-margins are ``solver.model.arc_margins``'s, the arc's points RK4's here.
+margins are ``solver.model.dynamics.arc_margins``'s, the arc's points RK4's here.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from solver.config import Bounds, Config
-from solver.model import BOUND_TOLERANCE, ArcMargins, arc_margins
+from solver.model.config import Bounds, Config
+from solver.model.dynamics import BOUND_TOLERANCE, ArcMargins, arc_margins
 
 Arrays = dict[str, np.ndarray]
 
@@ -31,7 +31,7 @@ UNLANDED = 0.25  # a zoh landing's violation at most, and that where none is fou
 
 
 def reference_solve(cfg: Config) -> Arrays:
-    """All stages, arrays shaped (N, npsi, nphi, nx, ny) like ``solver.table.StageArrays``,
+    """All stages, arrays shaped (N, npsi, nphi, nx, ny) like ``solver.dp.table.StageArrays``,
     and ``q`` (N, npsi, nphi, nx, ny, ntd*npd): the cost of each grid control (td-major),
     inf where it is infeasible (stage N-1 of exact mode: all inf, its control is continuous)."""
     x, y, psi, phi = (np.array(a.values()) for a in cfg.state_grid)
@@ -200,7 +200,7 @@ def _newton_landing(cfg: Config, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd
 def reference_arc(
     cfg: Config, margins: ArcMargins, x: Any, y: Any, psi: Any, phi: Any, td: Any, pd: Any
 ) -> Any:
-    """The violation along a workspace zoh stage's arc, as ``solver.model.arc_violation``
+    """The violation along a workspace zoh stage's arc, as ``solver.model.dynamics.arc_violation``
     defines it with the margins of ``arc_margins`` (the rule's constants), its points by RK4
     here: the points between the ends that far inside the box, a bounded heading's extreme
     where phi crosses 0 inside its bounds, each chord's clearance (``reference_depth``) with
@@ -239,15 +239,15 @@ def _inside(value: Any, bounds: Bounds, margin: float) -> Any:
 
 def reference_clearance(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
     """The room's clearance violation of the segments from (x, y) to (x1, y1), as
-    ``solver.model.clearance_violation`` defines it: ``reference_depth`` in units of the box's
-    larger width, less the bounds' tolerance."""
+    ``solver.model.dynamics.clearance_violation`` defines it: ``reference_depth`` in units of the
+    box's larger width, less the bounds' tolerance."""
     scale = max(b.width for b in cfg.state_bounds[:2])
     return reference_depth(cfg, x, y, x1, y1) * (1.0 / scale) - BOUND_TOLERANCE
 
 
 def reference_depth(cfg: Config, x: Any, y: Any, x1: Any, y1: Any) -> Any:
     """How far (m) the segments from (x, y) to (x1, y1) come inside the room's clearance
-    zones, as ``solver.room.obstacle_depth`` defines it, written again: a disc's depth from
+    zones, as ``solver.model.room.obstacle_depth`` defines it, written again: a disc's depth from
     the point-segment distance to its centre; a rectangle's as the clearance less the least
     distance from the segment to the rectangle's four edges (segment-segment distances by
     orientation tests), the clearance where an end point lies inside; each obstacle's only

@@ -27,12 +27,13 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from solver.candidates import landing_controls, patch
-from solver.config import Excursion
-from solver.errors import InputError
-from solver.grid import locate, locate_psi, lookup, nearest_node
-from solver.model import last_stage, step
-from solver.scoring import (
+from solver.dp.table import Table
+from solver.model.config import Excursion
+from solver.model.dynamics import last_stage, step
+from solver.model.errors import InputError
+from solver.model.grid import locate, locate_psi, lookup, nearest_node
+from solver.plan.candidates import landing_controls, patch
+from solver.plan.scoring import (
     axis_control,
     axis_terms,
     closed_control,
@@ -43,10 +44,9 @@ from solver.scoring import (
     per_axis,
     searched,
 )
-from solver.table import Table
 
 # What ``control_at`` reads from a table; ``refined`` (the first control of the polished plan
-# from the state) is planned by ``solver.controller.control_toward``.
+# from the state) is planned by ``solver.plan.controller.control_toward``.
 TABLE_METHODS = ("nearest", "interpolated", "reoptimised")
 METHODS = (*TABLE_METHODS, "refined")
 
@@ -59,7 +59,7 @@ class Control:
     cost_to_go: float
     feasible: bool
     method: str
-    excursions: tuple[Excursion, ...] = ()  # a state outside the region (solver.controller)
+    excursions: tuple[Excursion, ...] = ()  # a state outside the region (solver.plan.controller)
 
 
 @numba.njit(cache=True)
@@ -72,7 +72,7 @@ def descend(t, k, x, y, psi, phi):
     over the 3 x 3 neighbouring grid controls until none is cheaper. The best of all controls
     evaluated (the first in grid order among equals) is returned: the grid's argmin where the
     total cost is unimodal around the seeds (``benchmarks/search.py`` measures how often).
-    Controls are scored as ``solver.scoring.scores`` scores them. Multilinear lookups
+    Controls are scored as ``solver.plan.scoring.scores`` scores them. Multilinear lookups
     only: a nearest-node lookup makes the cost flat over runs of controls, where a descent
     stalls."""
     g, td_values, pd_values = t.grid, t.td_values, t.pd_values
@@ -143,12 +143,12 @@ def reoptimise(t, k, x, y, psi, phi):
     """Best control at the true state at stage k: (theta_dot, phi_dot, cost_to_go, V).
 
     Searches the table's control grid by the local search ``descend``, seeded with the
-    controls stored around the state, and over the whole grid (``solver.scoring.searched``;
+    controls stored around the state, and over the whole grid (``solver.plan.scoring.searched``;
     the first in grid order among equals) where that finds nothing feasible or the lookup is
     ``nearest``.
     Then, with ``t.refine > 1``, a finer set: a patch around the winner spanning one grid step
     either way at ``1/refine`` of the grid step, and the controls that put the next state
-    exactly on a bound (``solver.candidates``). V is the least V among the controls tried:
+    exactly on a bound (``solver.plan.candidates``). V is the least V among the controls tried:
     <= 0 exactly when a feasible one was found.
     """
     p, td_values, pd_values = t.problem, t.td_values, t.pd_values
@@ -186,7 +186,7 @@ def reoptimise(t, k, x, y, psi, phi):
 @numba.njit(cache=True, nogil=True)
 def closed_loop(t, first, x, y, psi, phi):
     """The feedback rule from (x, y, psi, phi) at stage ``first``: ``reoptimise`` at the true
-    state of every stage, its control applied by ``solver.model.step``. The states
+    state of every stage, its control applied by ``solver.model.dynamics.step``. The states
     (N - first + 1, 4), the controls (N - first, 2), and the cost-to-go and V that
     ``reoptimise`` finds at the start (the table's estimate and verdict there)."""
     n = t.stages - first

@@ -1,5 +1,5 @@
 """A small dense strictly convex QP, by Goldfarb and Idnani's dual active-set method
-(Math. Programming 27, 1983): the polish's step (``solver.sqp``); and the little dense linear
+(Math. Programming 27, 1983): the polish's step (``solver.nlp.sqp``); and the little dense linear
 algebra the polish needs, as loops (numba's ``@``, ``np.dot`` and ``np.linalg`` call BLAS and
 LAPACK through SciPy, which the service does not install; for matrices this small loops are as
 fast).

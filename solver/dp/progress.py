@@ -8,8 +8,8 @@ from typing import TextIO
 
 
 class StageProgress:
-    """Callable ``(done, total)`` for ``solver.backup.solve``, given each stage's evaluations in
-    the order they are solved (``solver.table.stage_evaluations``); silent for builds under a
+    """Callable ``(done, total)`` for ``solver.dp.backup.solve``, given each stage's evaluations in
+    the order they are solved (``solver.dp.table.stage_evaluations``); silent for builds under a
     moment.
 
     On a terminal the bar redraws in place (unless ``redraw`` is False: builds at once);

@@ -4,13 +4,13 @@ Two levels of parallelism, both on the cluster's own scheduler:
 
 - several configs at once: each build is driven by a thread of the client, all submitting to
   the same cluster; a table of at most ``WHOLE_BELOW`` state-control evaluations is solved
-  whole by one task (``solver.backup.solve`` on the worker);
+  whole by one task (``solver.dp.backup.solve`` on the worker);
 - within a larger table's stage the heading rows are independent given the next stage
-  (``solver.backup.solve_stage``), so each stage scatters the next stage's arrays to every
+  (``solver.dp.backup.solve_stage``), so each stage scatters the next stage's arrays to every
   worker once, solves blocks of rows as tasks (``BLOCKS_PER_THREAD`` per worker thread, for
   balance) and gathers the blocks into the file being built.
 
-Either way the client writes the file, atomically, as a local build does (``solver.build``),
+Either way the client writes the file, atomically, as a local build does (``solver.dp.build``),
 and the table is bitwise the local one: a row's bits depend only on the next stage, never on
 which process or thread solved it (on workers whose CPUs compile numba's code alike). A task
 runs its kernel on one numba thread: the worker's threads are the parallelism, where numba's
@@ -41,10 +41,10 @@ from typing import Any
 import numba
 import numpy as np
 
-from solver.backup import NextStage, Stage, StageWork, solve, solve_stage
-from solver.build import Progress, build_table
-from solver.config import Config
-from solver.table import DATASETS, TABLE_DTYPE, StageArrays, Table, evaluations
+from solver.dp.backup import NextStage, Stage, StageWork, solve, solve_stage
+from solver.dp.build import Progress, build_table
+from solver.dp.table import DATASETS, TABLE_DTYPE, StageArrays, Table, evaluations
+from solver.model.config import Config
 
 SCHEDULER_ENV = "SPHERE_DP_SCHEDULER"
 TIMEOUT_ENV = "SPHERE_DP_CLUSTER_TIMEOUT"
@@ -103,7 +103,7 @@ class Transfers:
 
 
 class ClusterStages:
-    """``solver.backup.StageSolver`` on a cluster: each stage's heading rows in blocks, one
+    """``solver.dp.backup.StageSolver`` on a cluster: each stage's heading rows in blocks, one
     task each (module docstring); ``transfers`` counts what moved."""
 
     def __init__(self, client: Any, timeout_s: float, blocks: int | None = None) -> None:
@@ -113,7 +113,7 @@ class ClusterStages:
         self.transfers = Transfers()
 
     def solve(self, cfg: Config, out: StageArrays, progress: Progress | None) -> float:
-        """``solver.backup.solve`` with each stage solved on the cluster (``build_table``'s
+        """``solver.dp.backup.solve`` with each stage solved on the cluster (``build_table``'s
         solver)."""
         return solve(cfg, out, progress, solve_one=self)
 
@@ -172,7 +172,7 @@ class ClusterStages:
 
 
 def solve_whole(client: Any, timeout_s: float) -> Callable[..., float]:
-    """``solver.backup.solve``'s signature, solved by one task on the cluster: the arrays
+    """``solver.dp.backup.solve``'s signature, solved by one task on the cluster: the arrays
     come back to the client (for tables of at most ``WHOLE_BELOW`` evaluations)."""
 
     def run(cfg: Config, out: StageArrays, progress: Callable[[int, int], None] | None) -> float:

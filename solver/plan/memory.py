@@ -3,8 +3,8 @@
 A robot on a plan asks for the control at each stage from the state the plan's last control
 led to. The plan from there is the tail of the one it is on (Bellman's principle: the tail of
 an optimal plan is optimal), so the control endpoint answers from the plans it has served
-(``solver.controller``): the same plan's control where the state is on it, a polish of its
-tail where the state is near it. Each table's memory (``Table.plans``) holds the last
+(``solver.plan.controller``): the same plan's control where the state is on it, a polish of its
+tail where the state is near it. Each table's memory (``plans_of``) holds the last
 ``MEMORY_PLANS`` plans, in the table's frame; a reloaded table starts with none.
 """
 
@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+
+from solver.dp.table import Table
 
 MEMORY_PLANS = 256
 
@@ -24,7 +27,7 @@ MEMORY_PLANS = 256
 class Plan:
     """A polished plan from stage ``first``: its states (n + 1, 4) and controls (n, 2) in the
     table's frame, the world goal it was planned toward (None on a workspace table) and the
-    rotation of its frame (``solver.relative``)."""
+    rotation of its frame (``solver.plan.relative``)."""
 
     first: int
     states: np.ndarray
@@ -79,3 +82,18 @@ class PlanMemory:
         with self._lock:
             if key in self._plans:
                 self._plans.move_to_end(key)
+
+
+_MEMORIES: dict[int, PlanMemory] = {}  # by the table's id, dropped with the table
+_MEMORIES_LOCK = threading.Lock()
+
+
+def plans_of(table: Table) -> PlanMemory:
+    """The plans served from ``table`` in this process: its own memory, created on first use
+    and dropped with the table."""
+    with _MEMORIES_LOCK:
+        key = id(table)
+        if key not in _MEMORIES:
+            _MEMORIES[key] = PlanMemory()
+            weakref.finalize(table, _MEMORIES.pop, key, None)
+        return _MEMORIES[key]

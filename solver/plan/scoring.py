@@ -6,11 +6,11 @@ a room's obstacles along the stage's segment and of the next stage's level set, 
 stage cost (eq. 19) plus the next stage's cost-to-go at the next state; the total is inf
 where V > 0. The next stage is the exact last stage in closed form where ``exact`` mode's
 stage N-2 allows it (Euler dynamics), the terminal penalty at the last stage of ``paper``
-mode, and the next stage's table interpolated elsewhere. ``solver.policy`` searches these
-scores; ``solver.candidates`` ranks them (``scores``: the whole grid's, callable from Python,
+mode, and the next stage's table interpolated elsewhere. ``solver.plan.policy`` searches these
+scores; ``solver.plan.candidates`` ranks them (``scores``: the whole grid's, callable from Python,
 releasing the GIL).
 
-The kernels take a ``solver.table.TableView`` (``Table.view``): a table's arrays and numbers in
+The kernels take a ``solver.dp.table.TableView`` (``Table.view``): a table's arrays and numbers in
 one argument.
 """
 
@@ -21,8 +21,7 @@ import math
 import numba
 import numpy as np
 
-from solver.grid import excluded_by_floor, interpolate, locate, locate_psi, lookup
-from solver.model import (
+from solver.model.dynamics import (
     angle_violation,
     euler_last_stage,
     last_stage,
@@ -35,6 +34,7 @@ from solver.model import (
     terminal_penalty,
     violation,
 )
+from solver.model.grid import excluded_by_floor, interpolate, locate, locate_psi, lookup
 
 
 @numba.njit(cache=True, inline="always")
@@ -79,7 +79,7 @@ def closed_tail(t, k):
 @numba.njit(cache=True, inline="always")
 def axis_terms(t, x, y, psi, phi, td_values, pd_values):
     """What one control axis alone decides at the true state, once per given value (eq. 10-11,
-    19; ``solver.model.shaft_share``, ``pendulum_share``): per theta_dot the next heading's
+    19; ``solver.model.dynamics.shaft_share``, ``pendulum_share``): per theta_dot the next heading's
     cell (ip0, ip1, wp) and violation, its share of the displacement and of the stage cost;
     per phi_dot the same for the pendulum's angle."""
     g, p, nearest = t.grid, t.problem, t.nearest
@@ -139,7 +139,7 @@ def closed_terms(t, psi, phi, td_values, pd_values, closed):
 def _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed):
     """The score of control (a, b) from ``_moved``'s next position and violation, the tail
     the exact last stage (``closed_terms``): ``evaluate``'s arithmetic operation for operation
-    (``solver.model.last_stage``, then the pair's stage cost), the same scores bitwise."""
+    (``solver.model.dynamics.last_stage``, then the pair's stage cost), the same scores bitwise."""
     td_of, psi1, s_psi1, c_psi1 = td_closed
     pd_of, phi1, s_phi1, c_phi1 = pd_closed
     _, _, cost_tail, v_tail = euler_last_stage(
@@ -272,7 +272,7 @@ def searched(t, k, x, y, psi, phi):
     scores are per axis, a control whose V is surely positive and no less than the least V
     so far can be neither, and its successor is not scored: where the violation without the
     next stage's (``_moved``) says so, or, the next stage interpolated, its floor there
-    (``solver.grid.level_floor``; together about 3/4 of the grid where none is feasible)."""
+    (``solver.model.grid.level_floor``; together about 3/4 of the grid where none is feasible)."""
     n_td, n_pd = t.td_values.size, t.pd_values.size
     if not per_axis(t, k):
         v_of, total_of = scores(t, k, x, y, psi, phi)

@@ -1,4 +1,4 @@
-"""The polish's solver, compiled: an SQP on the single-shooting program of ``solver.shooting``
+"""The polish's solver, compiled: an SQP on the single-shooting program of ``solver.nlp.shooting``
 (docs/algorithm.md, "Polish"), one numba call per polish that releases the GIL.
 
 ``solve`` runs the SQP (``_sqp``) from a plan's controls; where a step's QP is inconsistent
@@ -6,7 +6,7 @@
 where that fails too the elastic SQP (each QP's violated rows relaxed by priced slacks).
 
 Each iterate's QP has the Lagrangian's exact Hessian, made positive definite where it is not
-(``_step``), the linearised constraints and the control bounds (``solver.qp``); the step is cut
+(``_step``), the linearised constraints and the control bounds (``solver.nlp.qp``); the step is cut
 back (halving) until the l1 merit f + mu*|violation|_1 falls below the highest of its last
 MERIT_MEMORY iterates' (at today's mu) by the Armijo margin, mu above 1.1 times the largest
 multiplier (an exact penalty) and, in the plain SQP, lowered halfway to that each iteration
@@ -18,8 +18,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, symmetric_eigen
-from solver.shooting import constraints, derivatives, evaluate
+from solver.nlp.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, symmetric_eigen
+from solver.nlp.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
 # constraints (m, rad); the iteration limit per stage of the plan (from a table's plan it

@@ -30,7 +30,7 @@ all rollouts and the polish: this is the one implementation of the dynamics. An 
 is the sum of one share per control (``shaft_share``, ``pendulum_share``), from which the
 search scores a whole control grid and the backup's closed form evaluates its landings.
 ``step`` is analytic in its arguments and has no branch on their values, so the polish
-differentiates it exactly by complex steps (``solver.shooting``).
+differentiates it exactly by complex steps (``solver.nlp.shooting``).
 """
 
 from __future__ import annotations
@@ -41,13 +41,13 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from solver.config import BOUND_TOLERANCE, Config
-from solver.room import NO_OBSTACLES, near, obstacle_depth
+from solver.model.config import BOUND_TOLERANCE, Config
+from solver.model.room import NO_OBSTACLES, near, obstacle_depth
 
 
 class Problem(NamedTuple):
     """The model's numbers in a form numba compiles (floats, and the room's obstacles as an
-    array of rows, ``solver.room``)."""
+    array of rows, ``solver.model.room``)."""
 
     dt_s: float
     radius_m: float
@@ -70,7 +70,7 @@ class Problem(NamedTuple):
     psi_periodic: bool  # the heading is not bounded (relative tables, periodic rooms)
     zoh: bool  # the zero-order hold's exact flow, else forward Euler
     zoh_pieces: int  # the stage's pieces, each integrated by ZOH_NODES Gauss-Legendre nodes
-    obstacles: np.ndarray  # (n, 5): a room's obstacles (solver.room), none outside a room
+    obstacles: np.ndarray  # (n, 5): a room's obstacles (solver.model.room), none outside a room
     clearance_m: float  # what a stage's segment keeps from every obstacle's outline
     arc_pieces: int  # a workspace zoh stage's arc is checked on this many chords (else 1)
     arc_sag_m: float  # how far the arc may stray from its chords (``arc_margins``)
@@ -153,7 +153,7 @@ def arc_margins(cfg: Config) -> ArcMargins:
 
 
 def obstacle_rows(cfg: Config) -> np.ndarray:
-    """The config's obstacles as ``Problem.obstacles`` rows (``solver.room``), (n, 5)."""
+    """The config's obstacles as ``Problem.obstacles`` rows (``solver.model.room``), (n, 5)."""
     if cfg.room is None or not cfg.room.obstacles:
         return NO_OBSTACLES
     return np.array([o.row for o in cfg.room.obstacles])
@@ -183,7 +183,7 @@ def zoh_pieces(dt_s: float, fastest_rad_s: float) -> int:
 def step(x, y, psi, phi, theta_dot, phi_dot, p):
     """One stage of the table's dynamics (module docstring): the next state. The same source
     runs compiled on floats and on complex numbers (the polish's derivatives by complex steps,
-    ``solver.shooting``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
+    ``solver.nlp.shooting``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
     numpy's sin and cos, no branch on the values, calls only to this module's functions of
     that kind."""
     if not p.zoh:  # eq. 10-11: the sum of the two controls' shares
@@ -258,7 +258,7 @@ def stage_cost(theta_dot, phi_dot, p):
 @numba.njit(cache=True, inline="always")
 def violation(value, lo, hi):
     """Signed distance outside [lo, hi] in units of its width, less ``BOUND_TOLERANCE`` (the
-    fraction of a width within which bounds hold, ``solver.config``):
+    fraction of a width within which bounds hold, ``solver.model.config``):
     <= 0 inside, > 0 outside."""
     return max(lo - value, value - hi) / (hi - lo) - BOUND_TOLERANCE
 
@@ -277,7 +277,7 @@ def position_violation(x, y, p):
 @numba.njit(cache=True, inline="always")
 def clearance_violation(x, y, x1, y1, p):
     """How far the stage's segment from (x, y) to (x1, y1) comes inside the clearance of the
-    room's obstacles near it (``solver.room.near``), in units of the box's larger width, less
+    room's obstacles near it (``solver.model.room.near``), in units of the box's larger width, less
     ``BOUND_TOLERANCE``: <= 0 clear; -inf where no obstacle is near."""
     depth = -math.inf
     for i in range(p.obstacles.shape[0]):
@@ -366,7 +366,7 @@ def arc_violation(points, p):
 @numba.njit(cache=True)
 def arc_clearance(points, x, y, p):
     """How far the arc ``points`` moved by (x, y) comes inside the obstacles' clearance, its
-    chords' depths (``solver.room.obstacle_depth``) plus ``arc_sag_m``, in units of the box's
+    chords' depths (``solver.model.room.obstacle_depth``) plus ``arc_sag_m``, in units of the box's
     larger width, less ``BOUND_TOLERANCE``: <= 0 clear; -inf where no obstacle is near."""
     depth = -math.inf
     reach = p.clearance_m + p.arc_sag_m
@@ -553,7 +553,7 @@ def last_stage(x, y, psi, phi, p):
 @numba.njit(cache=True, inline="always")
 def euler_last_stage(x, y, psi, phi, s_psi, c_psi, s_phi, c_phi, p):
     """``last_stage`` under Euler, the angles' sines and cosines given (a search scores many
-    states that share them: ``solver.scoring``): the closed-form landing
+    states that share them: ``solver.plan.scoring``): the closed-form landing
     (``euler_landing``), its next angles by the shares of eq. 10-11."""
     rdt = p.radius_m * p.dt_s
     dx, dy = (p.goal_x_m - x) / rdt, (p.goal_y_m - y) / rdt

@@ -1,6 +1,6 @@
 """``build_table``: solve a config straight into a new table file, atomically (docs/tables.md).
 
-The arrays are computed in place in the file's memory-mapped datasets (``solver.table``
+The arrays are computed in place in the file's memory-mapped datasets (``solver.dp.table``
 writes the empty file and maps it), so a build holds one copy of the table; the file is built
 under a temporary name in the target directory, fsynced and renamed over the final name.
 """
@@ -16,9 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from solver.backup import solve
-from solver.config import Config
-from solver.table import (
+from solver.dp.backup import solve
+from solver.dp.table import (
     StageArrays,
     Table,
     TableError,
@@ -31,6 +30,7 @@ from solver.table import (
     sha256_of,
     table_shape,
 )
+from solver.model.config import Config
 
 Progress = Callable[[int, int], None]
 
@@ -44,8 +44,8 @@ def build_table(
     """Solve ``cfg`` straight into a new table file at ``path``, atomically (module docstring).
 
     The arrays are computed in place in the file's memory-mapped datasets, so a build holds
-    one copy of the table; ``solver`` fills them (default: ``solver.backup.solve``, here;
-    ``solver.cluster`` passes one that runs on a cluster). On any failure the temporary file
+    one copy of the table; ``solver`` fills them (default: ``solver.dp.backup.solve``, here;
+    ``solver.dp.cluster`` passes one that runs on a cluster). On any failure the temporary file
     is removed and ``path`` is left as it was.
     """
     path = Path(path)

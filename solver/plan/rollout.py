@@ -1,7 +1,7 @@
 """Paths from a start through a table, in the three modes of docs/http-api.md.
 
 - ``closed_loop``: feedback; at every stage the control is re-chosen at the true state
-  (``solver.policy.reoptimise``), the last stage exact in ``exact`` mode (docs/algorithm.md,
+  (``solver.plan.policy.reoptimise``), the last stage exact in ``exact`` mode (docs/algorithm.md,
   "Closed loop");
   ``feasible`` is the table's verdict at the true start (the re-optimised V at stage 0 is
   <= 0), or the path itself proves it (it reaches the goal with admissible controls and
@@ -19,8 +19,8 @@
   apply the control stored there; the path lists the start node and then each ``f(node, u)``.
   For ``grid`` and ``open_loop``, ``feasible`` is the verdict stored at the start node.
 
-Every step goes through ``solver.model.step`` (eq. 10-11); the cost is eq. 19 and the energy
-``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13. ``admissible``
+Every step goes through ``solver.model.dynamics.step`` (eq. 10-11); the cost is eq. 19 and the
+energy ``sum dt*(omega_shaft^2 + omega_pendulum^2)`` with the motor speeds of eq. 13. ``admissible``
 says whether every state and control of the path is inside its bounds (and, in a room, every
 stage's segment clear of the obstacles).
 """
@@ -33,14 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from solver.candidates import bound_controls, ranked
-from solver.config import STATE_AXES
-from solver.cores import each
-from solver.errors import InputError
-from solver.grid import nearest_node, node_values
-from solver.model import admissible, plan_cost, replay, step
-from solver.policy import closed_loop, closed_loop_after, reoptimised
-from solver.table import Table
+from solver.dp.table import Table
+from solver.model.config import STATE_AXES, State
+from solver.model.dynamics import admissible, plan_cost, replay, step
+from solver.model.errors import InputError
+from solver.model.grid import nearest_node, node_values
+from solver.plan.candidates import bound_controls, ranked
+from solver.plan.cores import each
+from solver.plan.policy import closed_loop, closed_loop_after, reoptimised
 
 MODES = ("closed_loop", "open_loop", "grid")
 # How many of the table's best-ranked controls a rescue tries at each stage.
@@ -68,7 +68,7 @@ class Path:
     feasible: bool
     admissible: bool
     deviates_at: int | None = None  # closed loop: where the (table's) path first left the rule
-    refined: bool = False  # polished by solver.polish
+    refined: bool = False  # polished by solver.nlp.polish
     table_cost: float | None = None  # the table's path's cost, where a polish was tried
     optimality: dict[str, Any] | None = None  # the polish's convergence, where one was tried
     refine_note: str | None = None  # why a tried polish was not kept
@@ -80,9 +80,6 @@ class Path:
 
     def to_dict(self, table: str) -> dict[str, Any]:
         return {"table": table, **asdict(self)}
-
-
-State = tuple[float, float, float, float]
 
 
 def rollout(
@@ -166,8 +163,8 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
     admissible), each of the ``candidates`` controls of lowest table cost
-    (``solver.candidates.ranked``) and, in a ``rescue``, each control that lands on a bound
-    (``solver.candidates.bound_controls``: detours that ride a bound the table's grid misses),
+    (``solver.plan.candidates.ranked``) and, in a ``rescue``, each control that lands on a bound
+    (``solver.plan.candidates.bound_controls``: detours that ride a bound the table's grid misses),
     followed by the feedback rule from the next state, replaces the path if it reaches the goal
     admissibly and the path does not, or does so more cheaply. A path that does not reach thus
     leaves the rule at the earliest stage where that reaches.
@@ -211,9 +208,9 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
 
 def alternatives(table: Table, path: Path, count: int) -> list[np.ndarray]:
     """The controls (n, 2) of the feedback rule's closed loops from ``path``'s start after each
-    of the ``count`` cheapest-ranked first controls there (``solver.candidates.ranked``) other
+    of the ``count`` cheapest-ranked first controls there (``solver.plan.candidates.ranked``) other
     than the path's own: the same start's other basins, as the table sees them (the polish's
-    restarts); the loops run on every core (``solver.cores``)."""
+    restarts); the loops run on every core (``solver.plan.cores``)."""
     first = table.cfg.stages - len(path.theta_dot)
     start = (path.x[0], path.y[0], path.psi[0], path.phi[0])
     if first == table.cfg.stages - 1:  # one control left: the closed form's, no basins
@@ -261,7 +258,7 @@ def _grid(
 
 def _admissible(table: Table, states: list[State], controls: list[tuple[float, float]]) -> bool:
     """Whether every state and control is in bounds and, in a room, every segment between
-    consecutive states clear of the obstacles (``solver.model.admissible``)."""
+    consecutive states clear of the obstacles (``solver.model.dynamics.admissible``)."""
     return bool(
         admissible(
             np.array(states, dtype=np.float64).reshape(-1, 4),

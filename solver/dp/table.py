@@ -31,7 +31,7 @@ import h5py
 import numpy as np
 
 from solver import __version__
-from solver.config import (
+from solver.model.config import (
     CONTROL_AXES,
     CONTROL_BOUND_KEYS,
     STATE_AXES,
@@ -39,10 +39,9 @@ from solver.config import (
     Config,
     parse_config,
 )
-from solver.errors import ConfigError
-from solver.grid import Grid, control_values, grid_of, level_floor
-from solver.memory import PlanMemory
-from solver.model import Problem, problem_of
+from solver.model.dynamics import Problem, problem_of
+from solver.model.errors import ConfigError
+from solver.model.grid import Grid, control_values, grid_of, level_floor
 
 SCHEMA_VERSION = 1
 DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
@@ -74,7 +73,7 @@ def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
 def stage_evaluations(cfg: Config) -> list[int]:
     """The state-control evaluations a build performs per stage, in the order it solves them
     (N-1 first): one per state and control, except exact mode's last stage, solved in closed
-    form once per state (``solver.backup``)."""
+    form once per state (``solver.dp.backup``)."""
     states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
     last = states if cfg.mode == "exact" else states * controls
     return [last] + [states * controls] * (cfg.stages - 1)
@@ -97,14 +96,14 @@ class TableError(Exception):
 
 
 class TableView(NamedTuple):
-    """A table as the compiled search reads it (``Table.view``: ``solver.scoring``,
-    ``solver.policy``)."""
+    """A table as the compiled search reads it (``Table.view``: ``solver.plan.scoring``,
+    ``solver.plan.policy``)."""
 
     stages: int
     exact: bool  # the config's mode is ``exact``
     nearest: bool  # nearest-node lookups, else multilinear
     feasibility: np.ndarray  # V, (N, npsi, nphi, nx, ny)
-    floor: np.ndarray  # V's lower bound per x-y cell (``solver.grid.level_floor``)
+    floor: np.ndarray  # V's lower bound per x-y cell (``solver.model.grid.level_floor``)
     cost_to_go: np.ndarray
     theta_dot: np.ndarray  # the stored controls
     phi_dot: np.ndarray
@@ -136,11 +135,6 @@ class Table:
     def controls(self) -> tuple[np.ndarray, np.ndarray]:
         """The control grid's values (theta_dot, phi_dot)."""
         return control_values(self.cfg)
-
-    @cached_property
-    def plans(self) -> PlanMemory:
-        """The plans served from this table in this process (``solver.memory``)."""
-        return PlanMemory()
 
     @cached_property
     def view(self) -> TableView:
@@ -239,18 +233,21 @@ def _room_metadata(cfg: Config) -> dict[str, Any] | None:
 
 
 # ----------------------------------------------------------------------------- writing
-# (``solver.build`` solves into these; the reader below never needs the solver)
+# (``solver.dp.build`` solves into these; the reader below never needs the solver)
 
 
 # The modules whose code decides what a table holds: a file built by other code is stale.
-BUILD_SOURCES = ("backup.py", "build.py", "config.py", "grid.py", "model.py", "room.py", "table.py")
+BUILD_SOURCES = (
+    "dp/backup.py", "dp/build.py", "dp/table.py",
+    "model/config.py", "model/dynamics.py", "model/grid.py", "model/room.py",
+)  # fmt: skip
 
 
 def build_digest() -> str:
-    """The first 16 hex digits of the SHA-256 of ``BUILD_SOURCES`` (this package's files)."""
+    """The first 16 hex digits of the SHA-256 of ``BUILD_SOURCES`` (files of ``solver``)."""
     digest = hashlib.sha256()
     for name in BUILD_SOURCES:
-        digest.update((Path(__file__).parent / name).read_bytes())
+        digest.update((Path(__file__).parents[1] / name).read_bytes())
     return digest.hexdigest()[:16]
 
 
@@ -322,7 +319,7 @@ def open_table(path: str | Path, verify: bool = False, name: str | None = None) 
 
 
 def _floor_of(table: Table) -> np.ndarray:
-    """``solver.grid.level_floor`` of the table's V. From a table file, V is read stage by
+    """``solver.model.grid.level_floor`` of the table's V. From a table file, V is read stage by
     stage with plain reads, not through the mapping (as ``verify_checksums`` reads it), so that
     the floor does not make V's pages resident in the process; through the mapping where the
     table has no file or its file was replaced since it was opened."""

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from solver.config import Config
+from solver.model.config import Config
 
 
 class Grid(NamedTuple):
@@ -108,7 +108,7 @@ def level_floor(feasibility: np.ndarray) -> np.ndarray:
     covered). Interpolated weights are a convex combination, so V at any state whose heading
     nodes include ``ip`` and whose x-y point lies in the cell is at least
     ``min(floor[ip0], floor[ip1])`` there, up to the rounding of the weights' sum
-    (``FLOOR_ROUNDING``). The whole-grid search prunes by it (``solver.scoring.searched``)."""
+    (``FLOOR_ROUNDING``). The whole-grid search prunes by it (``solver.plan.scoring.searched``)."""
     least = feasibility.min(axis=2)  # over phi: (N, npsi, nx, ny), exact in float32
     cells = np.minimum(
         np.minimum(least[..., :-1, :-1], least[..., 1:, :-1]),

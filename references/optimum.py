@@ -4,7 +4,7 @@ Decision variables: the N controls, continuous within their bounds. Objective: e
 Constraints: every state after stage 0 inside the state bounds, and the last position exactly
 on the goal. For a relative table only phi is bounded: no box, a periodic heading (its goal is
 the origin of the frame the start is given in). In a room, every stage's segment keeps the
-clearance from every obstacle, written as a separating line (apart from ``solver.room``'s
+clearance from every obstacle, written as a separating line (apart from ``solver.model.room``'s
 distances, which it checks): per stage and obstacle a unit normal n (an angle) with the
 segment's end points at least the clearance beyond the obstacle's support in n (a disc:
 n'(p - c) >= r + clearance; a rectangle: n'p >= h + clearance with n'corner <= h at its four
@@ -25,7 +25,7 @@ Solved as a multiple-shooting program (the states are variables too, the model a
 per stage) by IPOPT, from cold initial
 guesses only (constant, straight to the goal, seeded random; never from a plan under test),
 each result replayed by this module's own model and the best feasible kept. The model is
-written out again here, apart from ``solver.model``, which it checks. Used by the tests and
+written out again here, apart from ``solver.model.dynamics``, which it checks. Used by the tests and
 the accuracy benchmark, never by builds or the service.
 """
 
@@ -39,9 +39,9 @@ from typing import Any
 import numba
 import numpy as np
 
-from solver.config import Config
-from solver.model import BOUND_TOLERANCE
-from solver.reference import reference_depth
+from references.backup import reference_depth
+from solver.model.config import Config
+from solver.model.dynamics import BOUND_TOLERANCE
 
 FEASIBILITY_TOLERANCE = 1e-7
 # Under ``zoh`` dynamics: RK4 steps per stage in the program (its error ~1e-9 m per stage) and
@@ -121,7 +121,7 @@ def _rates(s, td, pd, rho):
 def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[float, float]:
     """A plan checked by this module's own model: the distance (m) from its last position to
     the goal, and its largest bound violation (m or rad; the states' bounds as the optimum's,
-    the controls' too, a room's clearance along every segment by ``solver.reference``'s
+    the controls' too, a room's clearance along every segment by ``references.backup``'s
     distances; a workspace table on ``zoh``: the box and the clearance along the trajectory,
     at each of ``REPLAY_RK4_STEPS`` steps a stage and the chords between them), 0 when every
     state and control is inside."""
@@ -150,7 +150,7 @@ def replay(cfg: Config, start: Sequence[float], controls: np.ndarray) -> tuple[f
 
 def _state_bounds(cfg: Config) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The bounded state axes (a relative table: only phi) and their bounds, widened by the
-    model's tolerance (``solver.model.violation``)."""
+    model's tolerance (``solver.model.dynamics.violation``)."""
     bounded = [3] if cfg.relative else [0, 1, 3] if cfg.periodic_heading else [0, 1, 2, 3]
     b = [cfg.state_bounds[i] for i in bounded]
     lo = np.array([v.lo - BOUND_TOLERANCE * v.width for v in b])

@@ -1,5 +1,5 @@
 """The polish's nonlinear program by single shooting, with exact derivatives from
-``solver.model.step`` itself (docs/algorithm.md, "Polish").
+``solver.model.dynamics.step`` itself (docs/algorithm.md, "Polish").
 
 The variables are a plan's N controls ``z = (theta_dot_0, phi_dot_0, theta_dot_1, ...)``;
 the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``s_0``:
@@ -12,10 +12,10 @@ the states are functions of them, ``s_{k+1} = step(s_k, u_k)`` from the start ``
 The rows of g per stage are (x, y, psi, phi) on a workspace table and (x, y, phi) where the
 heading is periodic; in a room, after the terminal rows, per stage k and obstacle o its
 ``gap_rows``: the gaps of the segment from (x_k, y_k) to (x_{k+1}, y_{k+1})
-(``solver.room.segment_gap``, squared distances, their gradients hand-derived) at least
-``gap_bound``. A workspace zoh table's stage is its arc (``solver.model.arc_points``, the
-rigorous margins of ``solver.model.arc_margins``): per stage the (x, y) of each point between
-its ends ``arc_box_m`` inside the box, then per chord the obstacles' gap rows with
+(``solver.model.room.segment_gap``, squared distances, their gradients hand-derived) at least
+``gap_bound``. A workspace zoh table's stage is its arc (``solver.model.dynamics.arc_points``, the
+rigorous margins of ``solver.model.dynamics.arc_margins``): per stage the (x, y) of each point
+between its ends ``arc_box_m`` inside the box, then per chord the obstacles' gap rows with
 ``arc_sag_m`` more clearance, a row each (so each is smooth: a row of the extreme over the
 points or chords has a kink wherever the extreme moves, and the SQP then crawls).
 ``bounds`` gives the limits. ``derivatives`` returns J's gradient,
@@ -40,9 +40,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.model import arc_points, step
-from solver.qp import matmul
-from solver.room import gap_bound, gap_rows, segment_gap
+from solver.model.dynamics import arc_points, step
+from solver.model.room import gap_bound, gap_rows, segment_gap
+from solver.nlp.qp import matmul
 
 COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
@@ -294,9 +294,9 @@ def _gaps_per_stage(p):
 
 @numba.njit(cache=True, inline="always")
 def _arc_rows(p, points, g, i):
-    """g's rows of a stage's arc from row ``i`` (``solver.model.arc_violation``'s constraints,
-    one row each, so each is smooth): the (x, y) of its points between the ends, then per
-    chord each obstacle's gaps."""
+    """g's rows of a stage's arc from row ``i`` (``solver.model.dynamics.arc_violation``'s
+    constraints, one row each, so each is smooth): the (x, y) of its points between the ends, then
+    per chord each obstacle's gaps."""
     m = p.arc_pieces
     for c in range(1, m):
         g[i], g[i + 1] = points[c, 0], points[c, 1]
@@ -311,8 +311,8 @@ def _arc_rows(p, points, g, i):
 
 @numba.njit(cache=True)
 def _arc_sensitivities(p, s, td, pd, k, sens_k, points, out):
-    """A stage's arc from state ``s`` (``solver.model.arc_points``) into ``points``, and each
-    point's d(x, y)/dz into ``out`` (m + 1, 2, 2n): the start's sensitivity ``sens_k`` moved
+    """A stage's arc from state ``s`` (``solver.model.dynamics.arc_points``) into ``points``, and
+    each point's d(x, y)/dz into ``out`` (m + 1, 2, 2n): the start's sensitivity ``sens_k`` moved
     along by the points' derivatives in (psi, phi, theta_dot, phi_dot), by complex steps."""
     arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
     moved = np.empty(points.shape, np.complex128)

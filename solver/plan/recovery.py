@@ -4,11 +4,11 @@ A robot's measured state may lie a little outside the region the table covers: p
 an angle's bound, or inside an obstacle's clearance zone (sensor noise, model mismatch). The
 control it gets is chosen by "least violation first, then the goal", over the table's control
 grid with ``FINER`` steps between its values: each control's next state
-(``solver.model.step``) is scored first by the largest violation of its bounds and of the
+(``solver.model.dynamics.step``) is scored first by the largest violation of its bounds and of the
 clearance at that point (the start's own violation left out: it is the one being corrected),
 then by the next stage's level set there (eq. 3-4's rule), and among those that violate
 neither, by its stage cost plus the next stage's cost-to-go. At the last stage the next state
-is the goal's: the exact landing (``solver.model.exact_last_control``), clipped to the
+is the goal's: the exact landing (``solver.model.dynamics.exact_last_control``), clipped to the
 control bounds.
 """
 
@@ -18,8 +18,7 @@ import math
 
 import numba
 
-from solver.grid import lookup
-from solver.model import (
+from solver.model.dynamics import (
     angle_violation,
     clearance_violation,
     exact_last_control,
@@ -27,6 +26,7 @@ from solver.model import (
     stage_cost,
     step,
 )
+from solver.model.grid import lookup
 
 # The search's grid: the table's control grid with FINER steps between its values (a
 # correction of a few centimetres needs rates between the table's).

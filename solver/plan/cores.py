@@ -1,6 +1,6 @@
 """Independent compiled calls on every core at once: a restart's closed loops and polishes
-(``solver.rollout.alternatives``, ``solver.polish``), each one numba call that releases the
-GIL."""
+(``solver.plan.rollout.alternatives``, ``solver.nlp.polish``), each one numba call that releases
+the GIL."""
 
 from __future__ import annotations
 

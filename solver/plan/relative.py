@@ -1,7 +1,7 @@
 """Plans between world positions through a relative table (docs/algorithm.md, "Any start,
 any goal").
 
-``plan`` is the entry point for a path request to any table (``solver.controller`` answers
+``plan`` is the entry point for a path request to any table (``solver.plan.controller`` answers
 control requests): a workspace table has its goal fixed and is planned as is.
 
 A relative table is solved in the goal's frame: the goal is its origin and the heading axis is
@@ -24,11 +24,11 @@ import math
 import time
 from dataclasses import replace
 
-from solver.config import STATE_AXES, check_finite
-from solver.errors import InputError
-from solver.polish import polished
-from solver.rollout import Path, State, improved, rollout
-from solver.table import Table
+from solver.dp.table import Table
+from solver.model.config import STATE_AXES, check_finite
+from solver.model.errors import InputError
+from solver.plan.rollout import Path, State, improved, rollout
+from solver.plan.strategy import polished
 
 # A path request's planning time (``refined``): past it no restart or shift begins (on arcs a
 # room's polish iteration costs ~13x an Euler one's; its hardest starts took a minute of restarts).
@@ -69,7 +69,7 @@ def rotation_candidates(
     The model is exactly rotation-invariant but the table's interpolation is not, so each
     candidate (``rotations``) is a different, exactly simulated plan of the same problem. The
     one kept reaches the goal with admissible states and controls at the least cost under the
-    feedback rule alone, and is then improved by rollouts (``solver.rollout``) if ``improve``;
+    feedback rule alone, and is then improved by rollouts (``solver.plan.rollout``) if ``improve``;
     if none reaches, the first candidate whose start the table deems feasible is kept (rescued
     by rollouts if ``improve``: the polish rescues it otherwise), and failing that the one that
     ends nearest to the goal. Ties go to the earlier candidate.
@@ -107,13 +107,13 @@ def rotation_candidates(
 def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tuple[float, Path]:
     """The polished closed loop from ``start`` at ``stage`` and the rotation ``a`` of its frame
     (0 on a workspace table, ``goal`` None): the feedback rule's path (a relative table's
-    frames') polished (``solver.polish.polished``). Where no polish passes and that path does
+    frames') polished (``solver.plan.strategy.polished``). Where no polish passes and that path does
     not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
     polished instead, or returned as it is where it reaches and no polish of it passes: a
     polish never answers worse than the table's path (relative, 1,500 seeded pairs: 9 starts
     the table's path reaches and the rule's polish did not). Past ``PLANNING_TIME_S`` from the
-    call no restart or shift of a polish begins (``solver.polish.polished``); the search for a
-    first plan where none is in hand (the rollouts' rescue) is not cut short."""
+    call no restart or shift of a polish begins (``solver.plan.strategy.polished``); the search
+    for a first plan where none is in hand (the rollouts' rescue) is not cut short."""
     deadline = time.monotonic() + PLANNING_TIME_S
     a, paths = _table_paths(table, start, goal, stage, improve=False)
     path = polished(table, paths, deadline)
@@ -185,7 +185,7 @@ def plan(
     """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
     coordinates, with the answer's states, start and goal in world coordinates; on a workspace
     table to its fixed goal (``goal`` omitted or equal to it). A closed loop is the feedback
-    rule's path polished (``solver.polish``, whose restarts make rollouts redundant) if
+    rule's path polished (``solver.nlp.polish``, whose restarts make rollouts redundant) if
     ``refine``, else the rule's path improved by rollouts if ``improve``. ``InputError`` on bad
     input, a start beyond a relative table's range included."""
     start, world_goal = checked(table, start, goal, 0)

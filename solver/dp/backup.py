@@ -2,20 +2,21 @@
 
 For every stage k = N-1, ..., 0, every node s and every control u of the grid (paper eq. 3-4):
 
-    s'        = f(s, u)                                   (eq. 10-11, ``solver.model.step``)
-    v(s, u)   = max(bound violation of s', V_{k+1}(s'))   (level-set feasibility)
-    V_k(s)    = min_u v(s, u)
+    s'        = f(s, u)                                   (eq. 10-11,
+    ``solver.model.dynamics.step``) v(s, u)   = max(bound violation of s', V_{k+1}(s'))   (level-set
+    feasibility) V_k(s)    = min_u v(s, u)
     J_k(s)    = min over u with v(s, u) <= 0 of  L(u) + J_{k+1}(s')     (eq. 3-4, 19)
 
 ``V_{k+1}`` is interpolated multilinearly and ``J_{k+1}`` from feasible nodes only
-(``solver.grid``). The two modes differ only at the end of the horizon:
+(``solver.model.grid``). The two modes differ only at the end of the horizon:
 
 - ``paper``: ``J_N`` is the terminal penalty at the nodes, ``V_N = -1`` (no terminal
   constraint), next-state lookup nearest-node or linear as configured;
-- ``exact``: stage N-1 is solved in closed form at every node (``solver.model.last_stage``),
-  and, under Euler dynamics, stage N-2 evaluates that closed form at the true next state
-  instead of interpolating it (under ``zoh`` the landing is a Newton iteration, ~80 times an
-  Euler landing's cost: too dear for every node and control; stage N-1 is interpolated).
+- ``exact``: stage N-1 is solved in closed form at every node
+  (``solver.model.dynamics.last_stage``), and, under Euler dynamics, stage N-2 evaluates that
+  closed form at the true next state instead of interpolating it (under ``zoh`` the landing is
+  a Newton iteration, ~80 times an Euler landing's cost: too dear for every node and control;
+  stage N-1 is interpolated).
 
 The model does not depend on x and y, so for one (psi, phi, u) the next state's offset and the
 (psi', phi') interpolation weights are the same over the whole x-y plane. Per cell (psi, phi) and
@@ -38,9 +39,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from solver.config import Config
-from solver.grid import Grid, control_values, grid_of, locate, locate_psi, multilinear
-from solver.model import (
+from solver.dp.table import TABLE_DTYPE, StageArrays
+from solver.model.config import Config
+from solver.model.dynamics import (
     BOUND_TOLERANCE,
     Problem,
     angle_violation,
@@ -59,8 +60,8 @@ from solver.model import (
     turn_violation,
     violation,
 )
-from solver.room import depth_along, near, point_segment_distance, reach_box
-from solver.table import TABLE_DTYPE, StageArrays
+from solver.model.grid import Grid, control_values, grid_of, locate, locate_psi, multilinear
+from solver.model.room import depth_along, near, point_segment_distance, reach_box
 
 ProgressCallback = Callable[[int, int], None]
 
@@ -107,7 +108,7 @@ def stage_order(cfg: Config) -> list[StageWork]:
 
 
 # How a build solves one stage into its arrays: ``(cfg, work, next_stage, out)``, with
-# ``next_stage`` None unless ``work.kind`` is "interpolated" (``solver.cluster`` splits it
+# ``next_stage`` None unless ``work.kind`` is "interpolated" (``solver.dp.cluster`` splits it
 # among workers; ``solve_stage`` is the local one).
 StageSolver = Callable[[Config, StageWork, "NextStage | None", Stage], None]
 
@@ -159,7 +160,7 @@ def solve_stage(
     ``(rows, nphi, nx, ny)`` float32; all rows by default), all their cells in parallel.
 
     A row's result depends only on the next stage, so any split of the rows gives the same
-    bits: the unit of work ``solver.cluster`` hands to its workers.
+    bits: the unit of work ``solver.dp.cluster`` hands to its workers.
     """
     g, p = grid_of(cfg), problem_of(cfg)
     td, pd = control_values(cfg)
@@ -271,7 +272,7 @@ def _check_arrays(
 @numba.njit(cache=True, parallel=True, nogil=True)
 def _last_stage_nodes(g, p, first_psi, out):
     """Exact stage N-1 at every node of the heading rows ``first_psi ..`` that ``out`` holds
-    (``solver.model.last_stage``)."""
+    (``solver.model.dynamics.last_stage``)."""
     out_v, out_cost, out_td, out_pd = out  # (see ``PARALLEL_BODIES``)
     for row in numba.prange(out_v.shape[0]):
         ip = first_psi + row
@@ -692,7 +693,7 @@ def _accumulate(
 
 @numba.njit(cache=True)
 def _settle(v_next, at, i0, a, columns, v_x, v_row):
-    """V again, by the float64 lookup (``solver.grid.multilinear``), at the nodes of a row
+    """V again, by the float64 lookup (``solver.model.grid.multilinear``), at the nodes of a row
     whose float32 V was too close to 0 to trust its sign (``v_row`` NaN there)."""
     for j in range(columns.iy0.size):
         if v_row[j] != v_row[j]:
@@ -705,8 +706,8 @@ def _settle(v_next, at, i0, a, columns, v_x, v_row):
 @numba.njit(cache=True)
 def _clearance_row(p, x, y, dx, dy, v_row):
     """Raise ``v_row[j]`` to the obstacles' clearance violation of the segment from node
-    (x, y[j]) by (dx, dy) (``solver.model.clearance_violation``): at the nodes whose segment
-    is ``near`` an obstacle, found among the row's nodes in the y range where it may be."""
+    (x, y[j]) by (dx, dy) (``solver.model.dynamics.clearance_violation``): at the nodes whose
+    segment is ``near`` an obstacle, found among the row's nodes in the y range where it may be."""
     ny = y.size
     hy = y[1] - y[0] if ny > 1 else 1.0
     per_width = 1.0 / max(p.x_hi - p.x_lo, p.y_hi - p.y_lo)
@@ -730,11 +731,11 @@ def _clearance_row(p, x, y, dx, dy, v_row):
 
 
 class Arc(NamedTuple):
-    """A workspace zoh stage's arc for one control from a cell (``solver.model.arc_points``,
-    from the origin): its points (m + 1, 3), each chord's 1 / length^2 (m), and its extent
-    (``_trace_arc``): the least and largest x and y of the points between the ends, the
-    largest distance of any point from the chord between the ends plus the arc's sag, and
-    0."""
+    """A workspace zoh stage's arc for one control from a cell
+    (``solver.model.dynamics.arc_points``, from the origin): its points (m + 1, 3), each chord's 1 /
+    length^2 (m), and its extent (``_trace_arc``): the least and largest x and y of the points
+    between the ends, the largest distance of any point from the chord between the ends plus the
+    arc's sag, and 0."""
 
     points: np.ndarray
     inverse_length2: np.ndarray
@@ -744,7 +745,7 @@ class Arc(NamedTuple):
 @numba.njit(cache=True)
 def _trace_arc(psi, phi, td, pd, p, arc):
     """Fill ``arc`` for control (td, pd) from the cell's angles; return the violation of a
-    bounded heading within the stage (``solver.model.turn_violation``)."""
+    bounded heading within the stage (``solver.model.dynamics.turn_violation``)."""
     points = arc.points
     arc_points(0.0, 0.0, psi, phi, td, pd, p, points)
     m = points.shape[0] - 1
@@ -768,7 +769,7 @@ def _trace_arc(psi, phi, td, pd, p, arc):
 def _extent_violation(node, extent, end, lo, hi, p):
     """The violation of [lo, hi] along an arc from ``node`` (one coordinate): its points
     between the ends ``arc_box_m`` inside (their least and largest offsets ``extent``), its
-    ``end`` as it is (``solver.model.arc_violation``'s, in units of the width)."""
+    ``end`` as it is (``solver.model.dynamics.arc_violation``'s, in units of the width)."""
     v = violation(end, lo, hi)
     v = max(v, inside_violation(node + extent[0], lo, hi, p.arc_box_m))
     return max(v, inside_violation(node + extent[1], lo, hi, p.arc_box_m))
@@ -776,9 +777,10 @@ def _extent_violation(node, extent, end, lo, hi, p):
 
 @numba.njit(cache=True)
 def _arc_clearance_row(p, x, y, arc, v_row):
-    """``_clearance_row`` along the arcs from node (x, y[j]) (``solver.model.arc_clearance``):
-    at the nodes whose arc's box meets an obstacle's zone, where the chord between the arc's
-    ends bounds its depth above (by ``arc.extent[4]``: every point of the arc is that close to
+    """``_clearance_row`` along the arcs from node (x, y[j])
+    (``solver.model.dynamics.arc_clearance``): at the nodes whose arc's box meets an obstacle's
+    zone, where the chord between the arc's ends bounds its depth above (by ``arc.extent[4]``: every
+    point of the arc is that close to
     it) by more than ``v_row[j]``, the arc's chords one by one."""
     points = arc.points
     m = points.shape[0] - 1
@@ -891,7 +893,7 @@ class Landing(NamedTuple):
 @numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def _backup_analytic(g, p, td_values, pd_values, first_psi, out):
     """Stage N-2 of exact mode: the next stage is the exact last stage, evaluated in closed
-    form (``solver.model.last_stage``) at the true next state. The trigonometry of the next
+    form (``solver.model.dynamics.last_stage``) at the true next state. The trigonometry of the next
     angles is the same over the x-y plane and taken out of the node loops; the arithmetic is
     ``last_stage``'s, operation for operation; at the heading rows ``first_psi ..`` that
     ``out`` holds."""
@@ -962,7 +964,7 @@ def _analytic_cell(ip, iq, g, p, td_values, pd_values, out, row):
 @numba.njit(cache=True, error_model="numpy", fastmath={"arcp", "contract"})
 def _accumulate_analytic(p, landing, cost_here, u, keeps, v_row, total_row):
     """One control at every node of a cell, the next stage in closed form: per row, V and
-    the cost (``solver.model.last_stage``'s arithmetic: ``euler_landing`` and the shares of
+    the cost (``solver.model.dynamics.last_stage``'s arithmetic: ``euler_landing`` and the shares of
     eq. 10-11, with the next angles' trigonometry given), then the least-violating keep,
     then, in a row with a feasible node, the cheapest keep; three loops, each vectorised.
     In a room, V is raised by the obstacles' clearance violation along both segments, the

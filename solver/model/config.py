@@ -16,14 +16,15 @@ from typing import Any
 
 import numpy as np
 
-from solver.errors import ConfigError, InputError
-from solver.room import DISC, RECTANGLE, obstacle_depth
+from solver.model.errors import ConfigError, InputError
+from solver.model.room import DISC, RECTANGLE, obstacle_depth
 
 MODES = ("paper", "exact")
-DYNAMICS = ("euler", "zoh")  # solver.model: forward Euler (eq. 10-11), the zero-order hold
+DYNAMICS = ("euler", "zoh")  # solver.model.dynamics: forward Euler (eq. 10-11), the zero-order hold
 KINDS = ("workspace", "relative")
 LOOKUPS = ("nearest", "linear")
 STATE_AXES = ("x", "y", "psi", "phi")
+State = tuple[float, float, float, float]  # (x, y, psi, phi): a state of the robot
 CONTROL_AXES = ("theta_dot", "phi_dot")
 
 # Bounds are given under these keys, units in the name.
@@ -34,7 +35,7 @@ CONTROL_BOUND_KEYS = ("theta_dot_rad_s", "phi_dot_rad_s")
 _GRID_SLACK = 1e-9
 # Bounds hold to this fraction of their width: a state computed on a bound up to rounding
 # (a node on the box's edge moved along it, say) stays feasible however the sum was ordered
-# (``solver.model.violation``; a request's state is judged by the same rule).
+# (``solver.model.dynamics.violation``; a request's state is judged by the same rule).
 BOUND_TOLERANCE = 1e-6
 # How far outside the admissible region a control request's state may lie and still be
 # answered with the control that brings it back (docs/http-api.md): what sensor noise and model
@@ -82,7 +83,7 @@ class Bounds:
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A room's obstacle by its physical outline (``solver.room``): a disc, ``numbers`` =
+    """A room's obstacle by its physical outline (``solver.model.room``): a disc, ``numbers`` =
     ``(cx, cy, r, 0)``, or an axis-aligned rectangle, ``(x0, y0, x1, y1)``."""
 
     name: str
@@ -96,7 +97,7 @@ class Obstacle:
 
     @cached_property
     def row(self) -> np.ndarray:
-        """The obstacle as a row of ``Problem.obstacles`` (``solver.room``)."""
+        """The obstacle as a row of ``Problem.obstacles`` (``solver.model.room``)."""
         return np.array([DISC if self.shape == "disc" else RECTANGLE, *self.numbers])
 
 
@@ -158,10 +159,10 @@ class Config:
     rollout_refine: int
     source_toml: str
     range_m: float | None = None  # relative tables: the largest start-goal distance served
-    rotations: int = 1  # relative tables: frames tried per request (solver.relative)
-    rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.rollout)
-    dynamics: str = "euler"  # the stage map (solver.model): "euler" (eq. 10-11) or "zoh"
-    room: Room | None = None  # workspace tables: walls, obstacles and clearance (solver.room)
+    rotations: int = 1  # relative tables: frames tried per request (solver.plan.relative)
+    rollout_candidates: int = 0  # closed loop: controls simulated per stage (solver.plan.rollout)
+    dynamics: str = "euler"  # the stage map (solver.model.dynamics): "euler" (eq. 10-11) or "zoh"
+    room: Room | None = None  # workspace tables: walls, obstacles and clearance (solver.model.room)
     recovery_margin_m: float = RECOVERY_MARGIN_M  # a control request's state beyond the box
     recovery_margin_rad: float = RECOVERY_MARGIN_RAD  # ... and beyond an angle's bound
 
@@ -368,7 +369,7 @@ def parse_config(text: str, name: str) -> Config:
         raise ConfigError("solver.terminal_penalty: only paper mode uses a terminal penalty")
     rollout_refine = _integer(solver, "solver.rollout_refine", minimum=1, default=1)
     rollout_candidates = _integer(solver, "solver.rollout_candidates", minimum=0, default=0)
-    # two frames: on a square grid, a quarter turn apart repeat (solver.relative.rotations)
+    # two frames: on a square grid, a quarter turn apart repeat (solver.plan.relative.rotations)
     default_rotations = min(2, state_grid[2].n) if kind == "relative" else 1
     rotations = _integer(solver, "solver.rotations", minimum=1, default=default_rotations)
     if kind != "relative" and rotations != 1:

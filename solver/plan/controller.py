@@ -5,22 +5,22 @@ A robot measures its state, asks for the control at its stage, holds it for the 
 again. ``control_toward`` answers for any table, by ``method``:
 
 - ``refined``: the first control of the polished plan from the state over the remaining
-  stages (receding horizon), answered from the plans this process served (``solver.memory``)
+  stages (receding horizon), answered from the plans this process served (``solver.plan.memory``)
   where it can: a state within ``FOLLOW_M`` / ``FOLLOW_RAD`` of a plan's state at its stage gets
   that plan's control (asking at every stage follows the plan); a state within ``TRACK_M`` /
-  ``TRACK_RAD`` of one gets that plan's tail polished from the state (``solver.polish.polish``,
+  ``TRACK_RAD`` of one gets that plan's tail polished from the state (``solver.nlp.polish.polish``,
   the plain SQP: the same basin from a good guess); any other the full polish
-  (``solver.relative.refined``: the table's closed loop polished, with its restarts). Each new
+  (``solver.plan.relative.refined``: the table's closed loop polished, with its restarts). Each new
   plan that reaches is remembered.
-- the table's methods (``solver.policy.control_at``); ``reoptimised`` on a relative table is
+- the table's methods (``solver.plan.policy.control_at``); ``reoptimised`` on a relative table is
   the first control of the feedback rule's closed loop in the frame ``rotation`` picks.
 
 A state outside the admissible region by at most the recovery margin (``Config.check_state``
 with ``recover``) is answered with ``feasible: false``, its excursions, and the control that
-brings it back: the better (``solver.recovery.better``: least violation at the next state,
+brings it back: the better (``solver.plan.recovery.better``: least violation at the next state,
 then cost) of the control planned from the nearest admissible state (``projected``), its
 phi_dot corrected to reach the same next pendulum angle, and the recovery search's
-(``solver.recovery.recovery``).
+(``solver.plan.recovery.recovery``).
 
 Every answer keeps the pendulum's bound at the next state where the control bounds allow
 (``phi' = phi + dt*phi_dot`` under both dynamics): a plan may ride a bound within the model's
@@ -34,15 +34,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from solver.config import Config, Excursion
-from solver.memory import Plan, distance
-from solver.policy import Control, control_at
-from solver.polish import polish
-from solver.recovery import better, recovery, scored
-from solver.relative import Goal, checked, refined, rotation, rotations, to_table_frame
-from solver.rollout import State, applied
-from solver.sqp import PLAIN
-from solver.table import Table
+from solver.dp.table import Table
+from solver.model.config import Config, Excursion
+from solver.nlp.polish import polish
+from solver.nlp.sqp import PLAIN
+from solver.plan.memory import Plan, distance, plans_of
+from solver.plan.policy import Control, control_at
+from solver.plan.recovery import better, recovery, scored
+from solver.plan.relative import Goal, checked, refined, rotation, rotations, to_table_frame
+from solver.plan.rollout import State, applied
 
 # A state this close to a remembered plan's state at its stage is on that plan (the robot's
 # integration of the same controls differs from the model's by ~1e-10).
@@ -95,7 +95,7 @@ def _frame(state: State, goal: Goal | None, a: float) -> State:
 def _followed(table: Table, state: State, stage: int, goal: Goal | None) -> Control:
     """``refined``'s control (module docstring): from a remembered plan the state is on, a
     polish of one it is near, or a new plan."""
-    cfg, memory = table.cfg, table.plans
+    cfg, memory = table.cfg, plans_of(table)
     near: tuple[float, Plan, State] | None = None
     for key, plan in memory.candidates(stage, goal):
         here = _frame(state, goal, plan.rotation)
@@ -133,7 +133,7 @@ def _tracked(table: Table, plan: Plan, here: State, stage: int) -> Plan | None:
 
 def _remembered(table: Table, plan: Plan) -> Control:
     """Remember ``plan`` and answer its first control."""
-    table.plans.add(plan)
+    plans_of(table).add(plan)
     cfg = table.cfg
     td, pd = plan.controls[0]
     cost = plan.cost_from(plan.first, cfg.phi_dot_weight, cfg.dt_s)

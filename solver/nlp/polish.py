@@ -1,0 +1,115 @@
+"""A polish: a plan's controls made locally optimal by a nonlinear program (docs/algorithm.md,
+"Polish").
+
+The table's path is a point in the right basin (which side of the box, when to swing the
+pendulum, when to turn). From its controls, the same discrete problem is solved locally:
+
+    minimise    J = sum_k dt*(theta_dot_k^2 + w*phi_dot_k^2)               (eq. 19)
+    subject to  s_{k+1} = step(s_k, u_k)                                    (eq. 10-11 or 2)
+                every state bound of the table at stages 1..N (box and heading on a workspace
+                table, the grid's extent on a relative one; the pendulum's angle on both),
+                in a room each stage's segment clear of the obstacles (``solver.model.room``),
+                the control bounds, and the last position equal to the goal
+
+over the continuous controls (single shooting, ``solver.nlp.shooting``: exact derivatives of
+``solver.model.dynamics.step`` itself), by ``solver.nlp.sqp``: an SQP with the Lagrangian's exact
+Hessian and each step's QP by ``solver.nlp.qp``, ~3-6 iterations from a table's plan; where its
+linearised constraints are inconsistent (far from feasible), a feasibility restoration and
+the elastic SQP. It is one compiled call that releases the GIL. ``benchmarks/polish.py``
+compares it with IPOPT and SciPy's SLSQP on the same plans.
+
+``solver.plan.strategy`` decides which seeds are polished and how, and re-checks each result
+exactly (re-simulated by ``solver.model.dynamics.step``: goal within tolerance, every state and
+control in bounds).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from solver.model.config import State
+from solver.model.dynamics import Problem
+from solver.model.room import DISC
+from solver.nlp.shooting import bounds
+from solver.nlp.sqp import CONVERGED, LAST_RESORT, STATIONARY, STATUS, solve
+
+# ``grown_polish``: the obstacles first grown from points at these scales.
+GROWTH = (0.0, 0.25, 0.5, 0.75)
+PAST_DEADLINE = "the request's planning time was spent"
+
+
+@dataclass(frozen=True)
+class Polished:
+    """A polish's result: the controls (n, 2) it ended at and how it got there."""
+
+    controls: np.ndarray
+    cost: float
+    converged: bool
+    iterations: int
+    kkt_residual: float
+    max_violation: float
+    status: str
+
+
+def grown_polish(
+    p: Problem, start: State, controls: np.ndarray, deadline: float | None = None
+) -> Polished:
+    """``polish`` with a room's obstacles (and their clearance) first shrunk about their
+    centres to each scale of ``GROWTH`` in turn, each polish from the last one's controls,
+    then as they are: a continuation that finds a manoeuvre where there is room and squeezes
+    it into the room as it is. It stops, not converged, where a step would begin past
+    ``deadline`` (``time.monotonic()``)."""
+    for scale in GROWTH:
+        if _past(deadline):
+            break
+        controls = polish(_shrunk(p, scale), start, controls).controls
+    if _past(deadline):
+        return Polished(controls, math.inf, False, 0, math.inf, math.inf, PAST_DEADLINE)
+    return polish(p, start, controls)
+
+
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and time.monotonic() >= deadline
+
+
+def _shrunk(p: Problem, scale: float) -> Problem:
+    """``p`` with each obstacle's clearance zone scaled about its centre by ``scale``."""
+    rows = p.obstacles.copy()
+    for row in rows:
+        if row[0] == DISC:
+            row[3] *= scale
+            continue
+        for lo, hi in ((1, 3), (2, 4)):
+            centre = (row[lo] + row[hi]) / 2
+            row[lo] = centre + (row[lo] - centre) * scale
+            row[hi] = centre + (row[hi] - centre) * scale
+    return p._replace(obstacles=rows, clearance_m=p.clearance_m * scale)
+
+
+def polish(
+    p: Problem,
+    start: State,
+    controls: np.ndarray,
+    elastic: int = LAST_RESORT,
+    known: np.ndarray | None = None,
+    stationary: float = STATIONARY,
+) -> Polished:
+    """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
+    ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
+    ``solver.nlp.sqp.solve`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
+    converged, where it comes close to the ``known`` optimum's controls; its elastic SQP at a
+    point of least violation by ``stationary``)."""
+    z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
+    limits = bounds(p, len(controls))
+    joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
+    z, cost, status, iterations, kkt, violation = solve(
+        z0, np.asarray(start, float), p, limits, elastic, joined, stationary
+    )
+    return Polished(
+        z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),
+        float(violation), STATUS[status],
+    )  # fmt: skip
