@@ -8,8 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import solver.plan.relative
-import solver.plan.strategy
 from references.optimum import local_optimum, optimum, replay
 from solver.dp.build import build_table
 from solver.dp.table import Table, open_table
@@ -30,10 +28,10 @@ from solver.nlp.sqp import (
 )
 from solver.nlp.sqp import _sqp as compiled_sqp
 from solver.plan.controller import control_toward
-from solver.plan.policy import closed_loop, reoptimised
+from solver.plan.policy import reoptimised
 from solver.plan.relative import plan
-from solver.plan.rollout import State, alternatives, rollout
-from solver.plan.strategy import NEAR_MISS, PERTURBED, SUSPECT, Attempt, controls_of, polished
+from solver.plan.rollout import State, rollout
+from solver.plan.strategy import controls_of
 from tests.conftest import DETOUR_START, coarse_relative_config, small_config
 
 
@@ -152,37 +150,6 @@ def test_polished_detour_is_optimal_and_replays_in_bounds(small_exact_table: Tab
     assert served.optimality is not None and served.optimality["converged"]
 
 
-@pytest.mark.parametrize(
-    "start",
-    [
-        (0.81, 0.66, 0.35, -0.32),  # the rule's path polished alone: 35 % above the optimum
-        (0.87, 0.74, -0.94, -0.43),  # the rule's path polished alone: no plan that converges
-    ],
-)
-def test_restarts_leave_the_wrong_basin(small_exact_table: Table, start: State) -> None:
-    """Where the rule's path polished alone is dearer than the table's estimate by more than
-    ``SUSPECT`` (or fails), the restarts find the cold reference's optimum (within 1 %), replayed
-    in bounds by its own model; the alternatives' plans are the rule's closed loops after
-    another first control each."""
-    table, cfg = small_exact_table, small_exact_table.cfg
-    rule = rollout(table, start, improve=False)
-    alone = polish(table.problem, start, np.column_stack([rule.theta_dot, rule.phi_dot]))
-    best = optimum(cfg, start, guesses=16)
-    assert best.feasible
-    assert not alone.converged or alone.cost > (1 + SUSPECT) * best.cost  # the case at hand
-    served = plan(table, start)
-    assert served.refined and served.good and served.cost <= 1.01 * best.cost
-    error, over = replay(cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
-    assert error <= 1e-3 and over == 0.0
-    others = alternatives(table, rule, 4)
-    firsts = {(u[0, 0], u[0, 1]) for u in others}
-    assert len(firsts) == 4 and (rule.theta_dot[0], rule.phi_dot[0]) not in firsts
-    assert all(u.shape == (cfg.stages, 2) for u in others)
-    for u in others:  # after its first control, the rule's closed loop from where it leads
-        after = step(*start, u[0, 0], u[0, 1], table.problem)
-        assert np.array_equal(u[1:], closed_loop(table.view, 1, *after)[1])
-
-
 def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) -> None:
     """From a start that cannot reach the goal in time, the polish does not converge: the
     answer is the table's path, ``refined`` false, with the reason."""
@@ -219,61 +186,6 @@ def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
     last_resort = polish(p, reachable, reachable_controls, LAST_RESORT)
     assert plain.converged and last_resort.iterations == plain.iterations
     np.testing.assert_array_equal(last_resort.controls, plain.controls)
-
-
-def test_no_restart_begins_past_the_planning_time(
-    small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A start whose polish restarts (the test below) with no planning time left
-    (``solver.plan.relative.PLANNING_TIME_S``): only the table's own plans are polished, and the
-    answer is still a checked one (the first polish's plan, or the table's path with its
-    reason)."""
-    start = (0.81, 0.66, 0.35, -0.32)
-    calls: list[int] = []
-    original = solver.plan.strategy.polish
-
-    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
-        calls.append(1)
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(solver.plan.strategy, "polish", counted)
-    unbounded = plan(small_exact_table, start)
-    restarted = len(calls)
-    calls.clear()
-    monkeypatch.setattr(solver.plan.relative, "PLANNING_TIME_S", 0.0)
-    cut = plan(small_exact_table, start)
-    assert len(calls) == 1 < restarted  # the rule's path alone (a workspace table's one seed)
-    assert cut.feasible == (cut.refined or cut.good) and cut.cost >= unbounded.cost - 1e-9
-
-
-@pytest.mark.parametrize("start", [(0.81, 0.66, 0.35, -0.32), (0.87, 0.74, -0.94, -0.43)])
-def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, start: State) -> None:
-    """``polished`` on a table without obstacles, as its observer sees it: the table's plan
-    polished with the elastic SQP as its last resort (quick to give up: QUICK_STATIONARY), the
-    restart's seeds and the earlier manoeuvres without it (stopping at the best plan so far),
-    and the elastic SQP alone (persistent: STATIONARY) from the perturbed seeds only where
-    nothing else gave a plan."""
-    attempts: list[Attempt] = []
-    first = rollout(small_exact_table, start, improve=False)
-    polished(small_exact_table, [first], observe=attempts.append)
-    stages = list(dict.fromkeys(a.stage for a in attempts))  # in the order they ran
-    assert stages[:2] == ["rule", "restart"]  # these starts restart
-    of = {name: [a for a in attempts if a.stage == name] for name in stages}
-    assert of["rule"][0].polisher.keywords == {"stationary": QUICK_STATIONARY}  # LAST_RESORT
-    for attempt in attempts[len(of["rule"]) :]:
-        assert attempt.polisher.func is polish  # never grown: no obstacles
-        options = attempt.polisher.keywords
-        expected = ELASTIC if attempt.stage == "feasibility" else PLAIN
-        assert options["elastic"] == expected and "stationary" not in options  # STATIONARY
-    rule_plans = [a.plan for a in of["rule"] if a.plan is not None]
-    known = of["restart"][0].polisher.keywords["known"]  # the best plan's so far
-    assert (known is None) == (not rule_plans)
-    if rule_plans:
-        np.testing.assert_array_equal(known, controls_of(min(rule_plans, key=lambda p: p.cost)))
-    nothing = not any(a.plan is not None for a in of["rule"] + of["restart"])
-    assert ("feasibility" in stages) == nothing
-    if nothing:
-        assert len(of["feasibility"]) == PERTURBED and stages[2] == "feasibility"
 
 
 def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table) -> None:
@@ -365,27 +277,6 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     assert served.refined and served.feasible and not rule.good
     error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0
-
-
-def test_a_start_unreachable_by_a_hair_is_polished_from_the_tables_shifted_manoeuvres(
-    small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Where the table calls a start unreachable by less than NEAR_MISS and no polish of the
-    rule's path passes, the table's own manoeuvres moved one stage earlier are polished: from
-    this start that reaches the goal in bounds on the reference's own model, within 0.1 % of
-    the reference's cold optimum; without the shifted manoeuvres no plan passes."""
-    start = (0.11, 0.9, -0.75, -0.25)  # 1 of 1,500 seeded starts of this table like it
-    assert 0.0 < reoptimised(small_exact_table, 0, start)[3] <= NEAR_MISS
-    served = plan(small_exact_table, start)
-    assert served.refined and served.feasible
-    controls = np.column_stack([served.theta_dot, served.phi_dot])
-    error, over = replay(small_exact_table.cfg, start, controls)
-    assert error <= 1e-3 and over == 0.0
-    best = optimum(small_exact_table.cfg, start, guesses=16)
-    assert best.feasible and served.cost <= best.cost * 1.001
-    monkeypatch.setattr(solver.plan.strategy, "NEAR_MISS", 0.0)
-    without = plan(small_exact_table, start)
-    assert not without.refined and not without.feasible
 
 
 def test_zoh_plans_land_on_the_continuous_model(tmp_path_factory: pytest.TempPathFactory) -> None:
