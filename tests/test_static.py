@@ -52,10 +52,13 @@ def test_compiled_code_needs_no_scipy() -> None:
     loops they need)."""
     import ast
 
-    for name in (
-        "dp/backup", "model/grid", "model/dynamics", "plan/policy", "nlp/qp", "plan/rollout",
-        "nlp/shooting", "nlp/sqp",
-    ):  # fmt: skip
+    compiled = [
+        path.relative_to(ROOT / "solver").with_suffix("").as_posix()
+        for path in sorted((ROOT / "solver").rglob("*.py"))
+        if "\nimport numba\n" in path.read_text()
+    ]
+    assert "dp/interpolated" in compiled and "nlp/sqp" in compiled
+    for name in compiled:
         tree = ast.parse((ROOT / "solver" / f"{name}.py").read_text())
         for node in ast.walk(tree):
             assert not isinstance(node, ast.BinOp | ast.AugAssign) or not isinstance(

@@ -238,7 +238,8 @@ def _room_metadata(cfg: Config) -> dict[str, Any] | None:
 
 # The modules whose code decides what a table holds: a file built by other code is stale.
 BUILD_SOURCES = (
-    "dp/backup.py", "dp/build.py", "dp/table.py",
+    "dp/analytic.py", "dp/arcs.py", "dp/backup.py", "dp/build.py", "dp/cell.py",
+    "dp/interpolated.py", "dp/table.py",
     "model/config.py", "model/dynamics.py", "model/grid.py", "model/room.py",
 )  # fmt: skip
 
