@@ -41,7 +41,7 @@ COPY --from=build /srv/tables /srv/tables
 # files: with the build stage's cache alone the container took 164 s to be ready (numba checks
 # each source file's modification time before using its cache); a worker starts warm too.
 RUN python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
-    && python -c "from solver.dp.backup import compile_kernels; from solver.model.config import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
+    && python -c "from solver.dp.backup import compile_kernels; from solver.model.parse import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
     && chown -R 10001:10001 /var/cache/numba
 USER 10001:10001
 EXPOSE 8000

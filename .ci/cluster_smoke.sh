@@ -56,7 +56,7 @@ import h5py
 
 from solver.dp.build import build_table
 from solver.dp.cluster import build_on_cluster
-from solver.model.config import load_config
+from solver.model.parse import load_config
 
 work, port = Path(sys.argv[1]), sys.argv[2]
 address = f"tcp://127.0.0.1:{port}"

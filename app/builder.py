@@ -25,8 +25,9 @@ from pathlib import Path
 
 from solver.dp.build import is_current
 from solver.dp.table import evaluations
-from solver.model.config import Config, load_config
+from solver.model.config import Config
 from solver.model.dynamics import problem_of
+from solver.model.parse import load_config
 from solver.warmup import warm_up_all
 
 log = logging.getLogger("app.builder")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from solver.dp.backup import solve
 from solver.dp.table import StageArrays, evaluations
-from solver.model.config import load_config, parse_config
+from solver.model.parse import load_config, parse_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # references/: not installed
 from references.backup import reference_solve  # noqa: E402
@@ -47,7 +47,7 @@ def _small_config(text: str) -> str:
 
 def _compile_seconds(cache_dir: str) -> float:
     code = (
-        "import time; from solver.model.config import load_config; from solver.dp.backup import "
+        "import time; from solver.model.parse import load_config; from solver.dp.backup import "
         "compile_kernels; print(compile_kernels(load_config('tables/default.toml')))"
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}

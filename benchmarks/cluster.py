@@ -33,7 +33,8 @@ from solver.dp.backup import compile_kernels, next_stage_of
 from solver.dp.build import build_table
 from solver.dp.cluster import ClusterStages, connect
 from solver.dp.table import DATASETS, evaluations, stage_evaluations
-from solver.model.config import Config, load_config
+from solver.model.config import Config
+from solver.model.parse import load_config
 
 
 def _bitwise_equal(a: Path, b: Path) -> bool:

@@ -28,8 +28,9 @@ from solver.dp.cluster import (
 )
 from solver.dp.progress import StageProgress
 from solver.dp.table import Table, TableError, open_table, stage_evaluations
-from solver.model.config import Config, load_config
+from solver.model.config import Config
 from solver.model.errors import ConfigError, InputError
+from solver.model.parse import load_config
 from solver.plan.relative import plan
 from solver.plan.rollout import MODES as PATH_MODES
 from solver.warmup import warm_up_all

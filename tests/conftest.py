@@ -18,7 +18,8 @@ import pytest
 import solver.plan.relative
 from solver.dp.build import build_table
 from solver.dp.table import Table
-from solver.model.config import Config, parse_config
+from solver.model.config import Config
+from solver.model.parse import parse_config
 
 
 @pytest.fixture(autouse=True)

@@ -22,7 +22,8 @@ import pytest
 from solver.dp.build import build_table
 from solver.dp.cluster import ClusterError, ClusterStages, build_on_cluster, connect
 from solver.dp.table import DATASETS
-from solver.model.config import Config, load_config
+from solver.model.config import Config
+from solver.model.parse import load_config
 from tests.conftest import ROOT, coarse_relative_config, config_text, room_config, small_config
 
 distributed = pytest.importorskip("distributed")  # the '.[cluster]' extra, in '.[dev]' too

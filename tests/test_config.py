@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from solver.model.config import load_config, parse_config
 from solver.model.errors import ConfigError
+from solver.model.parse import load_config, parse_config
 from tests.conftest import ROOT, config_text
 
 

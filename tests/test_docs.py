@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from solver.dp.build import build_table
-from solver.model.config import _SCHEMA
+from solver.model.parse import SCHEMA
 from tests.conftest import ROOT, relative_config, small_config, uvicorn_serving
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -92,7 +92,7 @@ def test_every_file_the_docs_name_exists() -> None:
                 missing.append(f"{file.name}: {path}")
         for dotted in re.findall(r"`((?:solver|app|references)(?:\.[a-z_]+)+)", text):
             parts = dotted.split(".")
-            if parts[0] == "solver" and parts[1] in _SCHEMA["solver"]:
+            if parts[0] == "solver" and parts[1] in SCHEMA["solver"]:
                 continue  # a config key ([solver] lookup), not a module
             found = any(
                 (ROOT / Path(*parts[:i])).with_suffix(".py").exists()

@@ -18,8 +18,8 @@ from references.backup import reference_step
 from references.optimum import optimum, replay
 from solver.dp.build import build_table
 from solver.dp.table import Table
-from solver.model.config import parse_config
 from solver.model.errors import ConfigError, InputError
+from solver.model.parse import parse_config
 from solver.plan.controller import control_toward
 from solver.plan.policy import control_at, reoptimised
 from solver.plan.relative import (

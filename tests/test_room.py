@@ -17,9 +17,10 @@ from references.backup import _point_to_segments, reference_clearance
 from references.optimum import _trajectory, initial_guesses, local_optimum, optimum
 from solver.dp.build import build_table
 from solver.dp.table import Table
-from solver.model.config import Config, parse_config
+from solver.model.config import Config
 from solver.model.dynamics import Problem, clearance_violation, problem_of, step
 from solver.model.errors import ConfigError, InputError
+from solver.model.parse import parse_config
 from solver.model.room import (
     DISC,
     obstacle_depth,

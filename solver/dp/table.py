@@ -37,11 +37,11 @@ from solver.model.config import (
     STATE_AXES,
     STATE_BOUND_KEYS,
     Config,
-    parse_config,
 )
 from solver.model.dynamics import Problem, problem_of
 from solver.model.errors import ConfigError
 from solver.model.grid import Grid, control_values, grid_of, level_floor
+from solver.model.parse import parse_config
 
 SCHEMA_VERSION = 1
 DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
@@ -240,7 +240,7 @@ def _room_metadata(cfg: Config) -> dict[str, Any] | None:
 BUILD_SOURCES = (
     "dp/analytic.py", "dp/arcs.py", "dp/backup.py", "dp/build.py", "dp/cell.py",
     "dp/interpolated.py", "dp/table.py",
-    "model/config.py", "model/dynamics.py", "model/grid.py", "model/room.py",
+    "model/config.py", "model/dynamics.py", "model/grid.py", "model/parse.py", "model/room.py",
 )  # fmt: skip
 
 
