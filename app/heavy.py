@@ -36,9 +36,9 @@ class HeavyWork:
     rollouts (a rescue: tens of milliseconds): on the loop they would stall every other
     request of this worker; the numba entry points release the GIL, so they also run beside
     them. The rest (a workspace control ~20 µs, a path under the feedback rule ~1 ms) stays on
-    the loop: a hand-off to a thread and back costs 0.4-0.8 ms on a 2-core machine, and under
-    load the threads' contention for the GIL cost a third of the throughput
-    (benchmarks/load.py). The count lives on the event loop's thread: no lock.
+    the loop: a hand-off to a thread and back costs more than such a request, and under load
+    the threads' contention for the GIL costs throughput (docs/benchmarks.md, "Service";
+    benchmarks/load.py). The count lives on the event loop's thread: no lock.
     """
 
     def __init__(self, limit: int, threads: int, max_wait_s: float) -> None:

@@ -47,7 +47,8 @@ def main() -> None:
         began = time.perf_counter()
         polished(table, [first], observe=attempts.append)
         served_ms = (time.perf_counter() - began) * 1e3
-        _, _, estimate, v = reoptimised(table, 0, start)
+        here = reoptimised(table, 0, start)
+        estimate, v = here.cost, here.v
         rule = _best(attempts, "rule")
         if not broke_promise(v, estimate, None if rule == np.inf else rule):
             continue  # the rule's stage kept the table's promise: no restart

@@ -268,7 +268,7 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     build_table(small_config("coarse", horizon_s=8.0), file)
     table = open_table(file)
     start = (0.2, 0.3, -0.2, 0.1)
-    assert reoptimised(table, 0, start)[3] > 0.0  # unreachable, says the table
+    assert reoptimised(table, 0, start).v > 0.0  # unreachable, says the table
     rule = rollout(table, start, improve=False)
     u = np.column_stack([rule.theta_dot, rule.phi_dot])
     assert _sqp(table.problem, start, u).status == "the QP failed"

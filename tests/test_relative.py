@@ -238,7 +238,7 @@ def test_rollout_candidates_improve_plans_dearer_than_the_estimate(table: Table)
         if not (rule.reached and rule.admissible):
             continue
         assert path.reached and path.admissible and path.cost <= rule.cost
-        if rule.cost <= reoptimised(improving, 0, start)[2]:
+        if rule.cost <= reoptimised(improving, 0, start).cost:
             assert path == rule
         if path.deviates_at is not None:
             k = path.deviates_at

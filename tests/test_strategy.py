@@ -126,7 +126,7 @@ def test_a_start_unreachable_by_a_hair_is_polished_from_the_tables_shifted_manoe
     this start that reaches the goal in bounds on the reference's own model, within 0.1 % of
     the reference's cold optimum; without the shifted manoeuvres no plan passes."""
     start = (0.11, 0.9, -0.75, -0.25)  # 1 of 1,500 seeded starts of this table like it
-    assert 0.0 < reoptimised(small_exact_table, 0, start)[3] <= NEAR_MISS
+    assert 0.0 < reoptimised(small_exact_table, 0, start).v <= NEAR_MISS
     served = plan(small_exact_table, start)
     assert served.refined and served.feasible
     controls = np.column_stack([served.theta_dot, served.phi_dot])
@@ -153,6 +153,6 @@ def test_each_stage_runs_where_its_condition_holds(small_exact_table: Table, sta
     order = [stage.name for stage in STRATEGY]
     assert ran == sorted(ran, key=order.index) and ran[0] == "rule"
     rule = [a.plan.cost for a in attempts if a.stage == "rule" and a.plan is not None]
-    _, _, estimate, v = reoptimised(small_exact_table, 0, start)
-    assert ("restart" in ran) == broke_promise(v, estimate, min(rule, default=None))
+    here = reoptimised(small_exact_table, 0, start)
+    assert ("restart" in ran) == broke_promise(here.v, here.cost, min(rule, default=None))
     assert "grown" not in ran  # no obstacles

@@ -35,7 +35,7 @@ from solver.model.config import State
 from solver.model.dynamics import Problem
 from solver.model.room import DISC
 from solver.nlp.shooting import bounds
-from solver.nlp.sqp import CONVERGED, LAST_RESORT, STATIONARY, STATUS, solve
+from solver.nlp.sqp import CONVERGED, LAST_RESORT, STATIONARY, STATUS, optimise
 
 # ``grown_polish``: the obstacles first grown from points at these scales.
 GROWTH = (0.0, 0.25, 0.5, 0.75)
@@ -100,13 +100,13 @@ def polish(
 ) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
-    ``solver.nlp.sqp.solve`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
+    ``solver.nlp.sqp.optimise`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
     converged, where it comes close to the ``known`` optimum's controls; its elastic SQP at a
     point of least violation by ``stationary``)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
     joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
-    z, cost, status, iterations, kkt, violation = solve(
+    z, cost, status, iterations, kkt, violation = optimise(
         z0, np.asarray(start, float), p, limits, elastic, joined, stationary
     )
     return Polished(

@@ -1,7 +1,7 @@
 """The polish's solver, compiled: an SQP on the single-shooting program of ``solver.nlp.shooting``
 (docs/algorithm.md, "Polish"), one numba call per polish that releases the GIL.
 
-``solve`` runs the SQP (``_sqp``) from a plan's controls; where a step's QP is inconsistent
+``optimise`` runs the SQP (``_sqp``) from a plan's controls; where a step's QP is inconsistent
 (far from feasible) it restores feasibility (``_restored``) and runs it again from there, and
 where that fails too the elastic SQP (each QP's violated rows relaxed by priced slacks).
 
@@ -50,11 +50,10 @@ AUGMENTATION_LIMIT = 1e6
 CURVATURE = 1e-4
 NEAR = 1e-8
 # An iterate within JOIN_RADIUS (each control, rad/s) of a ``known`` optimum stops: it would
-# end there (of 4,201 restart polishes of the default table that came so close, 2 ended
-# elsewhere, neither cheaper; 14 % of their iterations saved).
+# end there (docs/algorithm.md, "The polish strategy": how rarely it would not).
 JOIN_RADIUS = 1e-2
 
-# How ``solve`` uses the elastic SQP: never, where the SQP fails (its last resort), or alone.
+# How ``optimise`` uses the elastic SQP: never, where the SQP fails (its last resort), or alone.
 PLAIN, LAST_RESORT, ELASTIC = range(3)
 CONVERGED, QP_FAILED, LINE_SEARCH_FAILED, ITERATION_LIMIT, LEAST_VIOLATION, JOINED = range(6)
 STATUS = (
@@ -368,7 +367,7 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def solve(z0, start, p, limits, elastic, known, stationary=STATIONARY):
+def optimise(z0, start, p, limits, elastic, known, stationary=STATIONARY):
     """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
     again from a restored feasible point; where it still fails and ``elastic`` is
     LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that alone). Each stops

@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
 from solver.dp.table import Table
-from solver.model.config import Excursion
+from solver.model.config import Excursion, State
 from solver.model.dynamics import last_stage, step
 from solver.model.errors import InputError
 from solver.model.grid import locate, locate_psi, lookup, nearest_node
@@ -39,9 +40,9 @@ from solver.plan.scoring import (
     closed_control,
     closed_tail,
     closed_terms,
-    evaluate,
     improved_pick,
     per_axis,
+    score,
     searched,
 )
 
@@ -124,7 +125,7 @@ def descend(t, k, x, y, psi, phi):
                                 td_terms, pd_terms,
                             )  # fmt: skip
                         else:
-                            v, total = evaluate(t, k, x, y, psi, phi, td_values[i], pd_values[j])
+                            v, total = score(t, k, x, y, psi, phi, td_values[i], pd_values[j])
                             total = total if v <= 0.0 else math.inf
                         total_of[i, j] = total
                         least_v = min(least_v, v)
@@ -215,11 +216,18 @@ def closed_loop_after(t, first, x, y, psi, phi, td, pd):
     return controls
 
 
-def reoptimised(
-    table: Table, stage: int, state: tuple[float, float, float, float]
-) -> tuple[float, float, float, float]:
-    """``reoptimise`` for a table: (theta_dot, phi_dot, cost_to_go, V) at the true state."""
-    return reoptimise(table.view, stage, *state)
+class Choice(NamedTuple):
+    """The control ``reoptimised`` chose at a true state, and the table's view of that state."""
+
+    theta_dot: float
+    phi_dot: float
+    cost: float  # the cost-to-go estimate there
+    v: float  # the level set there (<= 0: the table deems the state feasible)
+
+
+def reoptimised(table: Table, stage: int, state: State) -> Choice:
+    """``reoptimise`` for a table, at the true state."""
+    return Choice(*reoptimise(table.view, stage, *state))
 
 
 def control_at(

@@ -110,8 +110,7 @@ def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tu
     frames') polished (``solver.plan.strategy.polished``). Where no polish passes and that path does
     not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
     polished instead, or returned as it is where it reaches and no polish of it passes: a
-    polish never answers worse than the table's path (relative, 1,500 seeded pairs: 9 starts
-    the table's path reaches and the rule's polish did not). Past ``PLANNING_TIME_S`` from the
+    polish never answers worse than the table's path. Past ``PLANNING_TIME_S`` from the
     call no restart or shift of a polish begins (``solver.plan.strategy.polished``); the search
     for a first plan where none is in hand (the rollouts' rescue) is not cut short."""
     deadline = time.monotonic() + PLANNING_TIME_S

@@ -121,8 +121,8 @@ def _candidates(table: Table, path: Path, feasible: bool, estimate: float) -> in
 def _scored(table: Table, path: Path) -> tuple[bool, float]:
     """The table's verdict and cost-to-go estimate at a closed loop's start (one search)."""
     stage = table.cfg.stages - len(path.theta_dot)
-    _, _, estimate, v = reoptimised(table, stage, (path.x[0], path.y[0], path.psi[0], path.phi[0]))
-    return bool(v <= 0.0), float(estimate)
+    here = reoptimised(table, stage, (path.x[0], path.y[0], path.psi[0], path.phi[0]))
+    return bool(here.v <= 0.0), float(here.cost)
 
 
 def improvable(table: Table, path: Path) -> bool:

@@ -38,7 +38,7 @@ from solver.model.grid import excluded_by_floor, interpolate, locate, locate_psi
 
 
 @numba.njit(cache=True, inline="always")
-def evaluate(t, k, x, y, psi, phi, td, pd):
+def score(t, k, x, y, psi, phi, td, pd):
     """(V, total cost) of control (td, pd) at the true state at stage k (eq. 3;
     docs/algorithm.md, "exact mode"). Inlined: a call would copy the view per control."""
     p = t.problem
@@ -60,11 +60,11 @@ def evaluate(t, k, x, y, psi, phi, td, pd):
 
 @numba.njit(cache=True, inline="always")
 def per_axis(t, k):
-    """Whether ``evaluate``'s score at stage k is made from terms of one control axis each
+    """Whether ``score``'s score at stage k is made from terms of one control axis each
     (``axis_terms``): under Euler dynamics, where the next stage is the table (interpolated)
     or the exact last stage (``closed_tail``), since the next heading depends on theta_dot
     alone, the next pendulum angle on phi_dot alone and the displacement is a sum of a
-    theta_dot and a phi_dot term; not under zoh nor at paper mode's last stage (``evaluate``
+    theta_dot and a phi_dot term; not under zoh nor at paper mode's last stage (``score``
     scores each control)."""
     return not (k == t.stages - 1 or t.problem.zoh)
 
@@ -72,7 +72,7 @@ def per_axis(t, k):
 @numba.njit(cache=True, inline="always")
 def closed_tail(t, k):
     """Whether stage k's successor is scored by the exact last stage in closed form
-    (``evaluate``; with ``per_axis``: from ``closed_terms``)."""
+    (``score``; with ``per_axis``: from ``closed_terms``)."""
     return t.exact and k == t.stages - 2 and not t.problem.zoh
 
 
@@ -138,7 +138,7 @@ def closed_terms(t, psi, phi, td_values, pd_values, closed):
 @numba.njit(cache=True, inline="always")
 def _closed_scored(a, b, x1, y1, bound, p, td_closed, pd_closed):
     """The score of control (a, b) from ``_moved``'s next position and violation, the tail
-    the exact last stage (``closed_terms``): ``evaluate``'s arithmetic operation for operation
+    the exact last stage (``closed_terms``): ``score``'s arithmetic operation for operation
     (``solver.model.dynamics.last_stage``, then the pair's stage cost), the same scores bitwise."""
     td_of, psi1, s_psi1, c_psi1 = td_closed
     pd_of, phi1, s_phi1, c_phi1 = pd_closed
@@ -194,13 +194,13 @@ def _scored(a, b, x1, y1, bound, nearest, v_next, cost_next, g, td_terms, pd_ter
 def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
     """``pick``, the cheapest feasible control and the least-violating one found so far at
     the true state (cost, td, pd, V, td, pd), updated by each control (td_of[i], pd_of[i])
-    in turn as ``evaluate`` scores it: a cheaper feasible one replaces the first, a less
+    in turn as ``score`` scores it: a cheaper feasible one replaces the first, a less
     violating one the second. A control whose V is surely positive and no less than the
     least so far changes neither and is not scored (as in ``searched``)."""
     best_cost, best_td, best_pd, least_v, least_td, least_pd = pick
     if not per_axis(t, k):
         for i in range(td_of.size):
-            v, total = evaluate(t, k, x, y, psi, phi, td_of[i], pd_of[i])
+            v, total = score(t, k, x, y, psi, phi, td_of[i], pd_of[i])
             if v < least_v:
                 least_v, least_td, least_pd = v, td_of[i], pd_of[i]
             if v <= 0.0 and total < best_cost:
@@ -233,7 +233,7 @@ def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
 
 @numba.njit(cache=True, nogil=True)
 def scores(t, k, x, y, psi, phi):
-    """``evaluate`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
+    """``score`` over the whole control grid: V and total cost, arrays (n_td, n_pd); the
     total is inf where V > 0. Where the scores are per axis (``per_axis``), what depends on one
     control axis is computed once per value (``axis_terms``, ``closed_terms``)."""
     td_values, pd_values = t.td_values, t.pd_values
@@ -243,7 +243,7 @@ def scores(t, k, x, y, psi, phi):
     if not per_axis(t, k):
         for a in range(n_td):
             for b in range(n_pd):
-                v, total = evaluate(t, k, x, y, psi, phi, td_values[a], pd_values[b])
+                v, total = score(t, k, x, y, psi, phi, td_values[a], pd_values[b])
                 v_of[a, b], total_of[a, b] = v, (total if v <= 0.0 else math.inf)
         return v_of, total_of
     v_next, cost_next = t.feasibility[k + 1], t.cost_to_go[k + 1]

@@ -2,12 +2,13 @@
 on its way to a path request's answer, declared once (``STRATEGY``) and run by ``polished`` for
 the service, the benchmarks and the tests alike.
 
-Each ``Stage`` names where its seeds come from, how each seed is polished (``solver.nlp.polish``
-and its options), the condition that triggers it and its purpose. A ``Run`` holds what the
-stages share: the start, the table's verdict there, what each stage found and the best plan so
-far. ``polished`` runs the stages in order, the seeds of a stage spread over the cores, and keeps
-the cheapest plan that converges and passes the exact re-check; its ``observe`` callback sees
-every polish as an ``Attempt`` (``benchmarks/restarts.py`` times them so).
+Each ``PolishStage`` names where its seeds come from, how each seed is polished
+(``solver.nlp.polish`` and its options), the condition that triggers it and its purpose. A
+``Run`` holds what the stages share: the start, the table's verdict there, what each stage found
+and the best plan so far. ``polished`` runs the stages in order, the seeds of a stage spread over
+the cores, and keeps the cheapest plan that converges and passes the exact re-check; its
+``observe`` callback sees every polish as an ``Attempt`` (``benchmarks/restarts.py`` times them
+so).
 """
 
 from __future__ import annotations
@@ -93,7 +94,7 @@ class Run:
 
 
 @dataclass(frozen=True)
-class Stage:
+class PolishStage:
     """One stage of the strategy: ``seeds(run)`` polished by ``polisher(run)`` (computed as the
     stage begins) where ``when(run)``; past ``deadline(run)`` no polish of it begins. A stage of
     several ``rounds`` runs again, from seeds of the new best plan, while a round lowers the
@@ -144,8 +145,8 @@ def _shifts(run: Run) -> bool:
     return run.restarted or not run.in_room
 
 
-STRATEGY: tuple[Stage, ...] = (
-    Stage(
+STRATEGY: tuple[PolishStage, ...] = (
+    PolishStage(
         "rule",
         "the table's own closed loops (its answer, then the rule's path) polished: the plan in "
         "the basin the table found, its elastic SQP quick to give up",
@@ -154,7 +155,7 @@ STRATEGY: tuple[Stage, ...] = (
         polisher=lambda run: partial(polish, stationary=QUICK_STATIONARY),
         deadline=lambda run: None,
     ),
-    Stage(
+    PolishStage(
         "restart",
         "where that plan breaks the table's promise (or none passes at a start it deems "
         "feasible): other basins, from other first controls followed by the rule and from "
@@ -163,7 +164,7 @@ STRATEGY: tuple[Stage, ...] = (
         seeds=lambda run: run.alternative_seeds + run.perturbed_seeds,
         polisher=_restart_polisher,
     ),
-    Stage(
+    PolishStage(
         "feasibility",
         "without obstacles, where the restarts found no plan either: the elastic SQP alone from "
         "the perturbed seeds, a search for any feasible plan",
@@ -171,7 +172,7 @@ STRATEGY: tuple[Stage, ...] = (
         seeds=lambda run: run.perturbed_seeds,
         polisher=lambda run: partial(polish, elastic=ELASTIC),
     ),
-    Stage(
+    PolishStage(
         "grown",
         "in a room, a restart's rule and alternative seeds polished with the obstacles grown "
         "from points: ways through gaps that the seeds' own polishes squeeze shut",
@@ -179,7 +180,7 @@ STRATEGY: tuple[Stage, ...] = (
         seeds=lambda run: run.rule_seeds + run.alternative_seeds,
         polisher=lambda run: partial(grown_polish, deadline=run.deadline),
     ),
-    Stage(
+    PolishStage(
         "earlier",
         "the best plan's manoeuvres (where none passed, the table path's) moved one stage "
         "earlier, round after round while that lowers the cost: a polish moves a manoeuvre "
@@ -208,8 +209,8 @@ def polished(
     first = candidates[0]
     start = (first.x[0], first.y[0], first.psi[0], first.phi[0])
     stage_k = table.cfg.stages - len(first.theta_dot)
-    _, _, estimate, v = reoptimised(table, stage_k, start)
-    run = Run(table, candidates, deadline, estimate, v)
+    here = reoptimised(table, stage_k, start)
+    run = Run(table, candidates, deadline, here.cost, here.v)
     for stage in STRATEGY:
         if stage.when(run):
             _run_stage(run, stage, observe)
@@ -223,7 +224,7 @@ def polished(
     return run.best
 
 
-def _run_stage(run: Run, stage: Stage, observe: Callable[[Attempt], None] | None) -> None:
+def _run_stage(run: Run, stage: PolishStage, observe: Callable[[Attempt], None] | None) -> None:
     """``stage``'s rounds: each polishes the stage's seeds and keeps a cheaper plan as the
     best; a later round only after one that lowered the cost."""
     deadline = stage.deadline(run)
@@ -237,7 +238,7 @@ def _run_stage(run: Run, stage: Stage, observe: Callable[[Attempt], None] | None
 
 def _polish_seeds(
     run: Run,
-    stage: Stage,
+    stage: PolishStage,
     polisher: PolishOne,
     seeds: list[np.ndarray],
     deadline: float | None,
