@@ -1,12 +1,14 @@
-"""The polish's dense linear algebra (``solver.nlp.qp``) checked by NumPy's own: random strictly
-convex QPs against their KKT conditions, the eigensolver against ``numpy.linalg.eigh``."""
+"""The polish's QP and linear algebra (``solver.nlp.qp``, ``solver.nlp.linalg``) checked by
+NumPy's own: random strictly convex QPs against their KKT conditions, the eigensolver against
+``numpy.linalg.eigh``."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from solver.nlp.qp import SOLVED, cholesky, solve_qp, symmetric_eigen
+from solver.nlp.linalg import cholesky, symmetric_eigen
+from solver.nlp.qp import SOLVED, solve_qp
 
 
 def _random_qp(rng: np.random.Generator, n: int, equalities: int, rows: int):

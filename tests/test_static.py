@@ -48,8 +48,8 @@ def test_the_app_never_imports_what_builds_tables() -> None:
 def test_compiled_code_needs_no_scipy() -> None:
     """The service and the image install no SciPy, and numba compiles ``@``, ``np.dot`` and
     ``np.linalg`` into calls to BLAS and LAPACK that it finds through SciPy (the image's build
-    failed on it once): the modules of compiled code use none of them (``solver.nlp.qp`` has the
-    loops they need)."""
+    failed on it once): the modules of compiled code use none of them (``solver.nlp.linalg``
+    has the loops they need)."""
     import ast
 
     compiled = [

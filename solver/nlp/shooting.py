@@ -42,7 +42,7 @@ import numpy as np
 
 from solver.model.dynamics import arc_points, step
 from solver.model.room import gap_bound, gap_rows, segment_gap
-from solver.nlp.qp import matmul
+from solver.nlp.linalg import matmul
 
 COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation

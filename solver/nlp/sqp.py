@@ -18,7 +18,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.nlp.qp import SOLVED, cholesky, dot, gram, matmul, matvec, solve_qp, symmetric_eigen
+from solver.nlp.linalg import cholesky, dot, gram, matmul, matvec, symmetric_eigen
+from solver.nlp.qp import SOLVED, solve_qp
 from solver.nlp.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
