@@ -13,7 +13,7 @@ from fastapi.routing import APIRoute
 
 from app import schemas
 from app.heavy import INLINE_BATCH
-from app.query import PARAMETERS, QueryError, parse_control_query
+from app.query import PARAMETERS, ControlQuery, QueryError, parse_control_query
 from app.responses import json_response, problem
 from app.routes import OVERLOADED, problems
 from app.service import service_of
@@ -58,11 +58,21 @@ def _finite_or_none(value: float) -> float | None:
 
 async def control(request: Request) -> Response:
     """The optimal control for one state at ``stage`` (0 <= stage <= N-1)."""
-    service = service_of(request)
     name = request.path_params["name"]
-    table = service.table(name)
+    table = service_of(request).table(name)
     try:
         query = parse_control_query(request.scope["query_string"])
+    except QueryError as exc:
+        return problem(422, ["query", exc.field], str(exc), exc.kind)
+    return await answer_control(request, name, table, query)
+
+
+async def answer_control(
+    request: Request, name: str, table: Table, query: ControlQuery
+) -> Response:
+    """``control``'s answer to its parsed query."""
+    service = service_of(request)
+    try:
         c = await service.heavy_work.compute(
             table.cfg.relative or query.method == "refined",
             control_toward,
@@ -72,8 +82,6 @@ async def control(request: Request) -> Response:
             query.method,
             query.goal,
         )
-    except QueryError as exc:
-        return problem(422, ["query", exc.field], str(exc), exc.kind)
     except InputError as exc:
         return problem(422, ["query", "goal_x" if exc.field == "goal" else exc.field], str(exc))
     x, y, psi, phi = query.state
