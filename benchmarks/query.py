@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Literal
 
+from asgi import asgi_get  # type: ignore[import-not-found]
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import Response
 from fastapi.routing import APIRoute
@@ -73,23 +74,7 @@ async def _medians(tables: Path, repeats: int, rounds: int) -> dict[str, list[fl
     _with_modelled_route(app)
 
     async def get(path: str, query: str) -> int:
-        scope = {
-            "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
-            "scheme": "http", "path": path, "raw_path": path.encode(), "root_path": "",
-            "query_string": query.encode(), "headers": [(b"host", b"127.0.0.1")],
-            "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
-        }  # fmt: skip
-        status = []
-
-        async def receive() -> dict[str, object]:
-            return {"type": "http.request", "body": b"", "more_body": False}
-
-        async def send(message: dict[str, object]) -> None:
-            if message["type"] == "http.response.start":
-                status.append(message["status"])
-
-        await app(scope, receive, send)
-        return status[0]
+        return await asgi_get(app, path, query)
 
     cases = {
         f"{route} {method}": (f"/{prefix}/tables/default/control", f"{STATE}&method={method}")

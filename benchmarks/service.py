@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import httpx
+from asgi import asgi_get  # type: ignore[import-not-found]
 
 from app.main import create_app
 from app.settings import Settings
@@ -149,23 +150,7 @@ async def _asgi_medians(
 
     async def get(url: str) -> int:
         path, _, query = url.partition("?")
-        scope = {
-            "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
-            "scheme": "http", "path": path, "raw_path": path.encode(), "root_path": "",
-            "query_string": query.encode(), "headers": [(b"host", b"127.0.0.1")],
-            "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
-        }  # fmt: skip
-        status = []
-
-        async def receive() -> dict[str, object]:
-            return {"type": "http.request", "body": b"", "more_body": False}
-
-        async def send(message: dict[str, object]) -> None:
-            if message["type"] == "http.response.start":
-                status.append(message["status"])
-
-        await app(scope, receive, send)
-        return status[0]
+        return await asgi_get(app, path, query)
 
     medians = {}
     async with app.router.lifespan_context(app):
