@@ -19,8 +19,8 @@ from the same cold and routed guesses each solved by growing the obstacles from 
 multi-start alone fails on or solves worse than the served path). Gaps are signed: a
 negative gap means the reference missed the optimum.
 
-The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config,
-seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
+The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config's
+contents, its comments aside, seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
 terminal error and gap; how many cases the reference reaches and how many of those each path
 reaches within 1 mm with every state and control in bounds; the gap's median, p90, p95, p99,
 max and the shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
@@ -36,6 +36,7 @@ import hashlib
 import json
 import sys
 import time
+import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path as FilePath
@@ -131,7 +132,8 @@ def _rescued(cfg: Config, start: tuple[float, ...]) -> dict[str, Any]:
 
 def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
     """The reference's optimum at each start in its frame, from the cache where it has it."""
-    digest = hashlib.sha256(cfg.source_toml.encode()).hexdigest()[:12]
+    problem = json.dumps(tomllib.loads(cfg.source_toml), sort_keys=True)  # not its comments
+    digest = hashlib.sha256(problem.encode()).hexdigest()[:12]
     guesses, routed = (
         (ROOM_GUESSES, f"-routed-rescue{RESCUE_GUESSES}-grown")
         if cfg.room is not None
