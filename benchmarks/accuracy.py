@@ -20,9 +20,10 @@ multi-start alone fails on or solves worse than the served path). Gaps are signe
 negative gap means the reference missed the optimum.
 
 The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config's
-contents, its comments aside, seed and guess count; deleted to rebuild), so reruns take a minute. Prints the paper start's
-terminal error and gap; how many cases the reference reaches and how many of those each path
-reaches within 1 mm with every state and control in bounds; the gap's median, p90, p95, p99,
+contents, its comments aside, seed and guess count; deleted to rebuild), so reruns take a
+minute. Prints the paper start's terminal error and gap; how many cases the reference reaches
+and how many of those each path reaches within 1 mm with every state and control in bounds;
+the gap's median, p90, p95, p99,
 max and the shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
 the polish changed; and the time per plan in this process (the table path, the served path
 and, on a workspace table, the polish of the rule's path alone). 1,500 cases by default: on
