@@ -98,7 +98,8 @@ class PolishStage:
     """One stage of the strategy: ``seeds(run)`` polished by ``polisher(run)`` (computed as the
     stage begins) where ``when(run)``; past ``deadline(run)`` no polish of it begins. A stage of
     several ``rounds`` runs again, from seeds of the new best plan, while a round lowers the
-    cost."""
+    cost. The stage that ``reports`` gives the answer its first polish's report and, where no
+    plan passes, the reason."""
 
     name: str
     purpose: str
@@ -107,6 +108,7 @@ class PolishStage:
     polisher: Callable[[Run], PolishOne]
     deadline: Callable[[Run], float | None] = lambda run: run.deadline
     rounds: int = 1
+    reports: bool = False
 
 
 class Attempt(NamedTuple):
@@ -154,6 +156,7 @@ STRATEGY: tuple[PolishStage, ...] = (
         seeds=lambda run: run.rule_seeds,
         polisher=lambda run: partial(polish, stationary=QUICK_STATIONARY),
         deadline=lambda run: None,
+        reports=True,
     ),
     PolishStage(
         "restart",
@@ -245,8 +248,9 @@ def _polish_seeds(
     observe: Callable[[Attempt], None] | None,
 ) -> Path | None:
     """The cheapest polish by ``polisher`` from ``seeds`` (those not begun by ``deadline``
-    skipped) that converges and passes the exact re-check, as a refined path. The rule's stage
-    records the first seed's optimality and, where none passes, why the last one failed."""
+    skipped) that converges and passes the exact re-check, as a refined path. A stage that
+    ``reports`` records the first seed's optimality and, where none passes, why the last one
+    failed."""
     table, first, start = run.table, run.first, run.start
 
     def timed(seed: np.ndarray) -> tuple[Polished, float]:
@@ -265,15 +269,15 @@ def _polish_seeds(
             "kkt_residual": result.kkt_residual,
             "max_violation": result.max_violation,
         }
-        if stage.name == "rule" and i == 0:
+        if stage.reports and i == 0:
             run.optimality = report
         if not result.converged:
-            if stage.name == "rule":
+            if stage.reports:
                 run.note = f"the polish did not converge ({result.status})"
         elif best is None or result.cost < best.cost:  # else it cannot be kept: not re-checked
             checked = simulated(table, first, [(float(a), float(b)) for a, b in result.controls])
             if not checked.good:
-                if stage.name == "rule":
+                if stage.reports:
                     run.note = "the polished plan failed the exact re-check"
                 checked = None
             else:
