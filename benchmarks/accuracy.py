@@ -131,8 +131,8 @@ def _rescued(cfg: Config, start: tuple[float, ...]) -> dict[str, Any]:
     return {"feasible": more.feasible, "cost": more.cost if more.feasible else None}
 
 
-def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
-    """The reference's optimum at each start in its frame, from the cache where it has it."""
+def _cache(cfg: Config, starts: list[tuple[float, ...]], seed: int) -> tuple[FilePath, list[str]]:
+    """The cache file of ``cfg``'s optima for ``seed`` and each start's key in it."""
     problem = json.dumps(tomllib.loads(cfg.source_toml), sort_keys=True)  # not its comments
     digest = hashlib.sha256(problem.encode()).hexdigest()[:12]
     guesses, routed = (
@@ -141,8 +141,20 @@ def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, 
         else (GUESSES, "")
     )
     path = CACHE / f"{cfg.name}-{digest}-seed{seed}-guesses{guesses}{routed}.json"
+    return path, [json.dumps([round(v, 12) for v in s]) for s in starts]
+
+
+def _optima_cached(cfg: Config, starts: list[tuple[float, ...]], seed: int) -> list[Any] | None:
+    """The reference's optimum at each start from the cache, None unless it has them all."""
+    path, keys = _cache(cfg, starts, seed)
     cached = json.loads(path.read_text()) if path.exists() else {}
-    keys = [json.dumps([round(v, 12) for v in s]) for s in starts]
+    return [cached[k] for k in keys] if all(k in cached for k in keys) else None
+
+
+def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, workers: int):  # type: ignore[no-untyped-def]
+    """The reference's optimum at each start in its frame, from the cache where it has it."""
+    path, keys = _cache(cfg, starts, seed)
+    cached = json.loads(path.read_text()) if path.exists() else {}
     missing = [(k, s) for k, s in zip(keys, starts, strict=True) if k not in cached]
     if missing:
         print(f"  reference: {len(missing)} optima to compute ({workers} processes) ...")

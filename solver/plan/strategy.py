@@ -147,54 +147,63 @@ def _shifts(run: Run) -> bool:
     return run.restarted or not run.in_room
 
 
-STRATEGY: tuple[PolishStage, ...] = (
-    PolishStage(
-        "rule",
-        "the table's own closed loops (its answer, then the rule's path) polished: the plan in "
-        "the basin the table found, its elastic SQP quick to give up",
-        when=lambda run: True,
-        seeds=lambda run: run.rule_seeds,
-        polisher=lambda run: partial(polish, stationary=QUICK_STATIONARY),
-        deadline=lambda run: None,
-        reports=True,
-    ),
-    PolishStage(
-        "restart",
-        "where that plan breaks the table's promise (or none passes at a start it deems "
-        "feasible): other basins, from other first controls followed by the rule and from "
-        "perturbations of the table's controls",
-        when=lambda run: run.restarted,
-        seeds=lambda run: run.alternative_seeds + run.perturbed_seeds,
-        polisher=_restart_polisher,
-    ),
-    PolishStage(
-        "feasibility",
-        "without obstacles, where the restarts found no plan either: the elastic SQP alone from "
-        "the perturbed seeds, a search for any feasible plan",
-        when=lambda run: run.restarted and not run.in_room and run.best is None,
-        seeds=lambda run: run.perturbed_seeds,
-        polisher=lambda run: partial(polish, elastic=ELASTIC),
-    ),
-    PolishStage(
-        "grown",
-        "in a room, a restart's rule and alternative seeds polished with the obstacles grown "
-        "from points: ways through gaps that the seeds' own polishes squeeze shut",
-        when=lambda run: run.restarted and run.in_room,
-        seeds=lambda run: run.rule_seeds + run.alternative_seeds,
-        polisher=lambda run: partial(grown_polish, deadline=run.deadline),
-    ),
-    PolishStage(
-        "earlier",
-        "the best plan's manoeuvres (where none passed, the table path's) moved one stage "
-        "earlier, round after round while that lowers the cost: a polish moves a manoeuvre "
-        "within its stage, never across",
-        when=_shifts,
-        seeds=_shift_seeds,
-        polisher=_shift_polisher,
-        deadline=lambda run: None if run.best is None else run.deadline,
-        rounds=SHIFT_ROUNDS,
-    ),
-)
+def declared_stages() -> tuple[PolishStage, ...]:
+    """The strategy's stages, in the order a request meets them, from the constants as they
+    are (``STRATEGY``; ``benchmarks/ablation.py`` declares them again under a variant)."""
+    return (
+        PolishStage(
+            "rule",
+            "the table's own closed loops (its answer, then the rule's path) polished: the plan in "
+            "the basin the table found, its elastic SQP quick to give up",
+            when=lambda run: True,
+            seeds=lambda run: run.rule_seeds,
+            polisher=lambda run: partial(polish, stationary=QUICK_STATIONARY),
+            deadline=lambda run: None,
+            reports=True,
+        ),
+        PolishStage(
+            "restart",
+            "where that plan breaks the table's promise (or none passes at a start it deems "
+            "feasible): other basins, from other first controls followed by the rule and from "
+            "perturbations of the table's controls",
+            when=lambda run: run.restarted,
+            seeds=lambda run: run.alternative_seeds + run.perturbed_seeds,
+            polisher=_restart_polisher,
+        ),
+        PolishStage(
+            "feasibility",
+            "without obstacles, where the restarts found no plan either: the elastic SQP alone "
+            "from the perturbed seeds, a search for any feasible plan",
+            when=lambda run: run.restarted and not run.in_room and run.best is None,
+            seeds=lambda run: run.perturbed_seeds,
+            polisher=lambda run: partial(polish, elastic=ELASTIC),
+        ),
+        PolishStage(
+            "grown",
+            "in a room, a restart's rule and alternative seeds polished with the obstacles grown "
+            "from points: ways through gaps that the seeds' own polishes squeeze shut",
+            when=lambda run: run.restarted and run.in_room,
+            seeds=lambda run: run.rule_seeds + run.alternative_seeds,
+            polisher=lambda run: partial(grown_polish, deadline=run.deadline),
+        ),
+        PolishStage(
+            "earlier",
+            "the best plan's manoeuvres (where none passed, the table path's) moved one stage "
+            "earlier, round after round while that lowers the cost: a polish moves a manoeuvre "
+            "within its stage, never across",
+            when=_shifts,
+            seeds=_shift_seeds,
+            polisher=_shift_polisher,
+            deadline=lambda run: None if run.best is None else run.deadline,
+            rounds=SHIFT_ROUNDS,
+        ),
+    )
+
+
+STRATEGY = declared_stages()
+# The constants above that tune the strategy: each chosen on the tuning seed's starts, its
+# figures reported on another seed's (docs/benchmarks.md, "The polish strategy, stage by stage").
+CONSTANTS = ("SUSPECT", "ALTERNATIVES", "PERTURBED", "SHIFT_ROUNDS", "NEAR_MISS")
 
 
 def polished(
