@@ -2,12 +2,13 @@
 strategy, stage by stage").
 
     python benchmarks/ablation.py [tables/default.h5] [--cases 1500] [--seed 0]
-        [--variant without:restart] [--variant SUSPECT=0.1] ...
+        [--variant without:restart] [--variant SUSPECT=0.1] ... [--planning-time SECONDS]
 
 For the accuracy benchmark's seeded cases (``accuracy._random_case``) the served path
 (``solver.plan.relative.plan``, polished by ``solver.plan.strategy.STRATEGY``) is planned under
 the strategy as it is and under each variant: ``without:STAGE`` drops one stage of
-``STRATEGY``; ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the run. Without
+``STRATEGY``; ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the run (a tuple's
+as ``0.1,0.25``). Without
 ``--variant``: every stage dropped in turn. Prints per variant, paired with the strategy as it
 is on the same cases: the plans reached (within 1 mm, in bounds: ``Path.good``), the cases it
 reaches that the variant does not and the reverse, the plans dearer and cheaper by over 0.01 %
@@ -34,10 +35,11 @@ from accuracy import (  # type: ignore[import-not-found]
 )
 
 from solver.dp.table import open_table
-from solver.plan import strategy
+from solver.plan import relative, strategy
 from solver.plan.relative import plan
 
 CHANGED = 1e-4  # a plan dearer or cheaper by more than this (relative) changed
+WARM_UP = 20  # cases planned before the timings
 
 
 @contextmanager
@@ -55,7 +57,9 @@ def variant(name: str) -> Iterator[None]:
             constant, value = name.split("=", 1)
             if constant not in strategy.CONSTANTS:
                 raise SystemExit(f"{constant!r} is not one of {strategy.CONSTANTS}")
-            setattr(strategy, constant, type(saved[constant])(value))
+            old = saved[constant]
+            new = tuple(float(v) for v in value.split(",")) if isinstance(old, tuple) else value
+            setattr(strategy, constant, type(old)(new))
             strategy.STRATEGY = strategy.declared_stages()
         yield
     finally:
@@ -113,7 +117,15 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--variant", action="append", default=[])
+    parser.add_argument(
+        "--planning-time",
+        type=float,
+        help="seconds after which no restart begins (default: the service's PLANNING_TIME_S; "
+        "a long one compares the plans without the deadline's dependence on the machine's load)",
+    )
     args = parser.parse_args()
+    if args.planning_time is not None:
+        relative.PLANNING_TIME_S = args.planning_time
     table = open_table(args.table)
     cfg = table.cfg
     rng = np.random.default_rng(args.seed)
@@ -121,10 +133,11 @@ def main() -> None:
     refs = _optima_cached(cfg, [_goal_frame(s, g) for s, g in cases], args.seed)
     names = args.variant or [f"without:{s.name}" for s in strategy.STRATEGY]
     print(
-        f"table {args.table}: {args.cases} cases (seed {args.seed}); reference optima "
+        f"table {args.table}: {args.cases} cases (seed {args.seed}), planning time "
+        f"{relative.PLANNING_TIME_S:g} s; reference optima "
         f"{'cached' if refs is not None else 'not cached: paired figures only'}"
     )
-    _served(table, cases)  # compiled, and the table's pages read, outside the timings
+    _served(table, cases[:WARM_UP])  # compiled, and the table's pages read, outside the timings
     base = _served(table, cases)
     _report("as it is", base, base, refs)
     for name in names:

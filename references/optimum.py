@@ -15,9 +15,10 @@ to their size in ``GROWTH`` steps, each from the last one's solution (a continua
 manoeuvre in a tight space found where there is room, then squeezed into it).
 Under ``zoh`` dynamics the stage is eq. 2 integrated by classical Runge-Kutta steps (the
 model's is a closed form and a quadrature); on a workspace table the box and a room's
-separating lines then hold at samples of the trajectory within each stage too (one line per
-stage and obstacle for the whole sampled arc: a stage that would wrap round an obstacle is
-refused, a reference more cautious than the product there), and ``replay`` checks the
+separating lines then hold at samples of the trajectory within each stage too, the stage's
+points split into ``SEPARATING_LINES`` runs of consecutive points with a line each per
+obstacle (the run's chords' convex hull apart from it: one line for a whole stage would refuse
+an arc that curves round an obstacle, which the product accepts), and ``replay`` checks the
 trajectory at every one of its RK4 steps.
 Under ``zoh`` a guess is solved on a coarse program first (``SCREEN_RK4_STEPS``) and, where
 IPOPT solves it, finished on the fine one from its solution (a continuation in the step).
@@ -53,6 +54,9 @@ REPLAY_RK4_STEPS = 128
 # the samples at each: its error ~1e-5 m a stage) and only a coarse solution IPOPT calls
 # solved is finished on the fine program, from it.
 SCREEN_RK4_STEPS = 4
+# Under ``zoh`` in a room: the separating lines per stage and obstacle, each for a run of the
+# stage's points (its ends and samples; 16 chords on the fine program, 4 on the coarse one).
+SEPARATING_LINES = 4
 # How far beyond an obstacle's clearance zone a routed guess passes (m).
 ROUTE_MARGIN_M = 0.1
 # The obstacles' scales (their clearance zones' sizes about their centres) in turn of a grown
@@ -327,21 +331,30 @@ def _solved(
     return np.asarray(found["x"]).ravel(), bool(solver.stats()["success"])
 
 
+def _lines(cfg: Config) -> int:
+    """Separating lines per stage and obstacle: ``SEPARATING_LINES`` where a stage has samples
+    within it (``zoh``), else one for its segment."""
+    return SEPARATING_LINES if cfg.dynamics == "zoh" else 1
+
+
 def _separations(cfg: Config, states: np.ndarray) -> np.ndarray:
-    """The separating lines' initial values for the states (N + 1, 4): per stage and obstacle
-    the angle of the normal from the obstacle's centre to the segment's mid-point, and for a
-    rectangle its support h in that normal."""
+    """The separating lines' initial values for the states (N + 1, 4): per stage, obstacle and
+    line (``_lines``) the angle of the normal from the obstacle's centre to the point of the
+    segment at the middle of the line's share of it, and for a rectangle its support h in that
+    normal."""
     out: list[float] = []
+    lines = _lines(cfg)
     for k in range(cfg.stages) if cfg.room else ():
-        mid = (states[k, :2] + states[k + 1, :2]) / 2
         for o in cfg.room.obstacles:  # type: ignore[union-attr]
             a, b, c, d = o.numbers
             centre = (a, b) if o.shape == "disc" else ((a + c) / 2, (b + d) / 2)
-            angle = float(np.arctan2(mid[1] - centre[1], mid[0] - centre[0]))
-            out.append(angle)
-            if o.shape == "rectangle":
-                normal = np.array([np.cos(angle), np.sin(angle)])
-                out.append(max(normal @ (x, y) for x in (a, c) for y in (b, d)))
+            for i in range(lines):
+                mid = states[k, :2] + (i + 0.5) / lines * (states[k + 1, :2] - states[k, :2])
+                angle = float(np.arctan2(mid[1] - centre[1], mid[0] - centre[0]))
+                out.append(angle)
+                if o.shape == "rectangle":
+                    normal = np.array([np.cos(angle), np.sin(angle)])
+                    out.append(max(normal @ (x, y) for x in (a, c) for y in (b, d)))
     return np.array(out)
 
 
@@ -370,6 +383,7 @@ def _multiple_shooting(
     inside: list[Any] = []
     room = cfg.room
     clearance = (room.clearance_m if room else 0.0) * scale
+    lines = _lines(cfg)
     previous = start.T
     for k in range(n):
         td, pd = u[k, 0], u[k, 1]
@@ -383,27 +397,12 @@ def _multiple_shooting(
             for p in samples:
                 inside.extend([p[0], p[1]])
         cost += dt * (td**2 + w * pd**2)
+        points = (previous, *samples, s[k, :])  # zoh: the trajectory's samples too
         for o in room.obstacles if room else ():
-            angle = ca.SX.sym(f"angle_{k}_{o.name}")
-            separating.append(angle)
-            normal = (ca.cos(angle), ca.sin(angle))
-            a, b, c, d = o.numbers
-            ends = (previous, *samples, s[k, :])  # zoh: the trajectory's samples too
-            if o.shape == "disc":  # n'(p - centre) >= r + clearance at both ends
-                for p in ends:
-                    separations.append(
-                        normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c * scale - clearance
-                    )
-                continue
-            support = ca.SX.sym(f"support_{k}_{o.name}")
-            separating.append(support)
-            for p in ends:  # n'p >= h + clearance
-                separations.append(normal[0] * p[0] + normal[1] * p[1] - support - clearance)
-            centre = ((a + c) / 2, (b + d) / 2)
-            for x in (a, c):  # n'corner <= h, the corner scaled about the centre
-                for y in (b, d):
-                    corner = [m + (v - m) * scale for v, m in zip((x, y), centre, strict=True)]
-                    separations.append(support - normal[0] * corner[0] - normal[1] * corner[1])
+            for i, run in enumerate(_runs(points, lines)):
+                line, rows = _separation(o, run, f"{k}_{o.name}_{i}", scale, clearance)
+                separating.extend(line)
+                separations.extend(rows)
         previous = s[k, :]
     variables = ca.vertcat(ca.reshape(u.T, -1, 1), ca.reshape(s.T, -1, 1), *separating)
     constraints = ca.vertcat(*defects, *separations, *inside)
@@ -429,6 +428,40 @@ def _multiple_shooting(
         [np.zeros(4 * n), np.full(len(separations), np.inf), np.tile(hi[:2], len(inside) // 2)]
     )
     return solver, lbx, ubx, lbg, ubg
+
+
+def _runs(points: Sequence[Any], lines: int) -> list[Sequence[Any]]:
+    """``points`` split into ``lines`` runs of consecutive points, each sharing its last point
+    with the next run's first (every chord in one run)."""
+    chords = len(points) - 1
+    ends = [round(i * chords / lines) for i in range(lines + 1)]
+    return [points[ends[i] : ends[i + 1] + 1] for i in range(lines)]
+
+
+def _separation(
+    obstacle: Any, points: Sequence[Any], name: str, scale: Any, clearance: Any
+) -> tuple[list[Any], list[Any]]:
+    """One separating line between ``points`` and ``obstacle`` (module docstring): its
+    variables (the normal's angle; a rectangle's support h too) and its rows, each >= 0: a
+    disc's n'(p - centre) - r - clearance at each point; a rectangle's n'p - h - clearance at
+    each point and h - n'corner at its four corners (scaled about its centre)."""
+    import casadi as ca
+
+    angle = ca.SX.sym(f"angle_{name}")
+    normal = (ca.cos(angle), ca.sin(angle))
+    a, b, c, d = obstacle.numbers
+    if obstacle.shape == "disc":
+        return [angle], [
+            normal[0] * (p[0] - a) + normal[1] * (p[1] - b) - c * scale - clearance for p in points
+        ]
+    support = ca.SX.sym(f"support_{name}")
+    rows = [normal[0] * p[0] + normal[1] * p[1] - support - clearance for p in points]
+    centre = ((a + c) / 2, (b + d) / 2)
+    for x in (a, c):
+        for y in (b, d):
+            corner = [m + (v - m) * scale for v, m in zip((x, y), centre, strict=True)]
+            rows.append(support - normal[0] * corner[0] - normal[1] * corner[1])
+    return [angle, support], rows
 
 
 def _rk4_stage(

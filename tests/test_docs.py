@@ -112,3 +112,18 @@ def test_the_algorithm_lists_the_polish_strategy_as_declared() -> None:
     section = text[text.index("**The polish strategy**") :]
     listed = re.findall(r"^  \d\. `(\w+)`:", section, re.M)
     assert listed == [stage.name for stage in STRATEGY]
+
+
+def test_every_constant_of_the_strategy_has_its_tuning_figures() -> None:
+    """Each of ``solver.plan.strategy.CONSTANTS`` is a constant of the strategy and has a row of
+    the tuning set's figures in docs/benchmarks.md's ablation section, as do its stages."""
+    import solver.plan.strategy as strategy
+
+    text = (ROOT / "docs" / "benchmarks.md").read_text()
+    section = text[text.index("## The polish strategy, stage by stage") :]
+    section = section[: section.index("\n## ")]
+    for name in strategy.CONSTANTS:
+        assert hasattr(strategy, name)
+        assert f"| `{name}`" in section, name
+    for stage in strategy.STRATEGY[1:]:  # the first, the table's own plan, cannot be dropped
+        assert f"| without `{stage.name}`" in section, stage.name

@@ -21,7 +21,6 @@ from solver.plan.policy import closed_loop, reoptimised
 from solver.plan.relative import plan
 from solver.plan.rollout import State, alternatives, rollout
 from solver.plan.strategy import (
-    NEAR_MISS,
     PERTURBED,
     STRATEGY,
     SUSPECT,
@@ -118,27 +117,6 @@ def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, st
         assert len(of["feasibility"]) == PERTURBED and stages[2] == "feasibility"
 
 
-def test_a_start_unreachable_by_a_hair_is_polished_from_the_tables_shifted_manoeuvres(
-    small_exact_table: Table, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Where the table calls a start unreachable by less than NEAR_MISS and no polish of the
-    rule's path passes, the table's own manoeuvres moved one stage earlier are polished: from
-    this start that reaches the goal in bounds on the reference's own model, within 0.1 % of
-    the reference's cold optimum; without the shifted manoeuvres no plan passes."""
-    start = (0.11, 0.9, -0.75, -0.25)  # 1 of 1,500 seeded starts of this table like it
-    assert 0.0 < reoptimised(small_exact_table, 0, start).v <= NEAR_MISS
-    served = plan(small_exact_table, start)
-    assert served.refined and served.feasible
-    controls = np.column_stack([served.theta_dot, served.phi_dot])
-    error, over = replay(small_exact_table.cfg, start, controls)
-    assert error <= 1e-3 and over == 0.0
-    best = optimum(small_exact_table.cfg, start, guesses=16)
-    assert best.feasible and served.cost <= best.cost * 1.001
-    monkeypatch.setattr(solver.plan.strategy, "NEAR_MISS", 0.0)
-    without = plan(small_exact_table, start)
-    assert not without.refined and not without.feasible
-
-
 @pytest.mark.parametrize("start", [(0.0, 0.0, 0.0, 0.0), (0.81, 0.66, 0.35, -0.32)])
 def test_each_stage_runs_where_its_condition_holds(small_exact_table: Table, start: State) -> None:
     """The stages run in their declared order, and the restart exactly where the rule's best
@@ -156,3 +134,5 @@ def test_each_stage_runs_where_its_condition_holds(small_exact_table: Table, sta
     here = reoptimised(small_exact_table, 0, start)
     assert ("restart" in ran) == broke_promise(here.v, here.cost, min(rule, default=None))
     assert "grown" not in ran  # no obstacles
+    passed = any(a.plan is not None for a in attempts if a.stage != "earlier")
+    assert ("earlier" in ran) == (passed or here.v <= 0.0)  # without obstacles: every plan

@@ -38,10 +38,7 @@ PERTURBED = 16
 PERTURBATION_SCALES = (0.1, 0.25)
 PERTURBATION_SEED = 20261216
 # At most SHIFT_ROUNDS rounds of manoeuvres moved a stage earlier, while a round gains.
-SHIFT_ROUNDS = 4
-# Where no polish passed, the table path's own manoeuvres are shifted if the table deems the
-# start feasible or unreachable by less than NEAR_MISS (its level set's units, m or rad).
-NEAR_MISS = 0.002
+SHIFT_ROUNDS = 2
 
 PolishOne = Callable[[Problem, State, np.ndarray], Polished]
 
@@ -140,10 +137,10 @@ def _shift_polisher(run: Run) -> PolishOne:
 
 
 def _shifts(run: Run) -> bool:
-    """Where no polish passed: if the table deems the start (nearly) reachable; else every
-    plan's shift without obstacles, in a room (a polish ~10x dearer) a restarted one's only."""
+    """Where no polish passed: if the table deems the start reachable; else every plan's shift
+    without obstacles, in a room (a polish ~10x dearer) a restarted one's only."""
     if run.best is None:
-        return run.v <= NEAR_MISS
+        return run.v <= 0.0
     return run.restarted or not run.in_room
 
 
@@ -201,9 +198,12 @@ def declared_stages() -> tuple[PolishStage, ...]:
 
 
 STRATEGY = declared_stages()
-# The constants above that tune the strategy: each chosen on the tuning seed's starts, its
-# figures reported on another seed's (docs/benchmarks.md, "The polish strategy, stage by stage").
-CONSTANTS = ("SUSPECT", "ALTERNATIVES", "PERTURBED", "SHIFT_ROUNDS", "NEAR_MISS")
+# The constants that tune the strategy: each chosen on the tuning seed's starts, its figures
+# reported on another seed's (docs/benchmarks.md, "The polish strategy, stage by stage").
+CONSTANTS = (
+    "SUSPECT", "ALTERNATIVES", "PERTURBED", "PERTURBATION_SCALES", "SHIFT_ROUNDS",
+    "QUICK_STATIONARY",
+)  # fmt: skip
 
 
 def polished(
