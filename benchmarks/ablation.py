@@ -6,17 +6,17 @@ strategy, stage by stage").
 
 For the accuracy benchmark's seeded cases (``accuracy._random_case``) the served path
 (``solver.plan.relative.plan``, polished by ``solver.plan.strategy.STRATEGY``) is planned under
-the strategy as it is and under each variant: ``without:STAGE`` drops one stage of
-``STRATEGY``; ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the run (a tuple's
-as ``0.1,0.25``). Without
-``--variant``: every stage dropped in turn. Prints per variant, paired with the strategy as it
-is on the same cases: the plans reached (within 1 mm, in bounds: ``Path.good``), the cases it
-reaches that the variant does not and the reverse, the plans dearer and cheaper by over 0.01 %
-(the largest change of each), and the time per plan (p50 / p90 / p99, and the ratio of the
-medians). Where the reference's optima for these cases are cached (``benchmarks/optima/``,
-written by ``accuracy.py``) the signed gap over the reference too: median, p90, p99 and the
-share above 1 %. A stage or constant that changes no plan on the tuning seed does not pay:
-docs/benchmarks.md states which seed tunes and which reports.
+the strategy as it is and under each variant: ``without:STAGE`` drops a stage of ``STRATEGY``
+(``without:A,B`` two); ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the
+run (a tuple's as ``0.1,0.25``). Without ``--variant``: every stage dropped in turn. Prints per
+variant, paired with the strategy as it is on the same cases: the plans reached (within 1 mm,
+in bounds: ``Path.good``), the cases it reaches that the variant does not and the reverse, the
+plans dearer and cheaper by over 0.01 % (the largest change of each), and the time per plan
+(p50 / p90 / p99, and the ratio of the medians). Where the reference's optima for these cases
+are cached (``benchmarks/optima/``, written by ``accuracy.py``) the signed gap over the
+reference too: median, p90, p99 and the share above 1 %. A stage or constant that changes no
+plan on the tuning seed does not pay: docs/benchmarks.md states which seed tunes and which
+reports.
 """
 
 from __future__ import annotations
@@ -49,10 +49,11 @@ def variant(name: str) -> Iterator[None]:
     saved = {c: getattr(strategy, c) for c in strategy.CONSTANTS}
     try:
         if name.startswith("without:"):
-            stage = name.split(":", 1)[1]
-            if stage not in {s.name for s in declared}:
-                raise SystemExit(f"no stage {stage!r} in STRATEGY")
-            strategy.STRATEGY = tuple(s for s in declared if s.name != stage)
+            dropped = name.split(":", 1)[1].split(",")
+            for stage in dropped:
+                if stage not in {s.name for s in declared}:
+                    raise SystemExit(f"no stage {stage!r} in STRATEGY")
+            strategy.STRATEGY = tuple(s for s in declared if s.name not in dropped)
         elif name != "as it is":
             constant, value = name.split("=", 1)
             if constant not in strategy.CONSTANTS:

@@ -18,7 +18,8 @@ model's is a closed form and a quadrature); on a workspace table the box and a r
 separating lines then hold at samples of the trajectory within each stage too, the stage's
 points split into ``SEPARATING_LINES`` runs of consecutive points with a line each per
 obstacle (the run's chords' convex hull apart from it: one line for a whole stage would refuse
-an arc that curves round an obstacle, which the product accepts), and ``replay`` checks the
+an arc that curves round an obstacle, which the product accepts), both with ``sample_sag_m``
+more (what the trajectory may stray from a chord between samples), and ``replay`` checks the
 trajectory at every one of its RK4 steps.
 Under ``zoh`` a guess is solved on a coarse program first (``SCREEN_RK4_STEPS``) and, where
 IPOPT solves it, finished on the fine one from its solution (a continuation in the step).
@@ -331,6 +332,24 @@ def _solved(
     return np.asarray(found["x"]).ravel(), bool(solver.stats()["success"])
 
 
+def sample_sag_m(cfg: Config) -> float:
+    """How far the trajectory may stray from the chord between two of the fine program's
+    consecutive samples (a ``zoh`` workspace table; 0 otherwise): the linear interpolation's
+    error, tau^2/8 times the largest acceleration, over tau = dt * PROGRAM_SAMPLE_EVERY /
+    PROGRAM_RK4_STEPS. By eq. 2 the velocity is rho R(psi) (phi_dot, theta_dot cos(phi)) with
+    the controls held, so its rate of change is at most rho (|psi'| |(phi_dot, theta_dot cos
+    phi)| + |theta_dot sin(phi) phi_dot|), psi' = -theta_dot sin(phi), |phi| within its bounds
+    along the stage (it moves linearly between the stage's ends)."""
+    if cfg.dynamics != "zoh" or cfg.relative:
+        return 0.0
+    (td_b, pd_b), phi_b = cfg.control_bounds, cfg.state_bounds[3]
+    td, pd = max(abs(td_b.lo), abs(td_b.hi)), max(abs(pd_b.lo), abs(pd_b.hi))
+    turning = td * np.sin(min(max(abs(phi_b.lo), abs(phi_b.hi)), np.pi / 2))
+    acceleration = cfg.radius_m * turning * (np.hypot(td, pd) + pd)
+    tau = cfg.dt_s * PROGRAM_SAMPLE_EVERY / PROGRAM_RK4_STEPS
+    return float(tau**2 * acceleration / 8)
+
+
 def _lines(cfg: Config) -> int:
     """Separating lines per stage and obstacle: ``SEPARATING_LINES`` where a stage has samples
     within it (``zoh``), else one for its segment."""
@@ -382,7 +401,8 @@ def _multiple_shooting(
     separating: list[Any] = []
     inside: list[Any] = []
     room = cfg.room
-    clearance = (room.clearance_m if room else 0.0) * scale
+    sag = sample_sag_m(cfg)  # between samples: the clearance and the box held by that more
+    clearance = (room.clearance_m if room else 0.0) * scale + sag
     lines = _lines(cfg)
     previous = start.T
     for k in range(n):
@@ -423,10 +443,11 @@ def _multiple_shooting(
     free = np.full(len(separating), np.inf)
     lbx = np.concatenate([np.tile([td_b.lo, pd_b.lo], n), lo_s.ravel(), -free])
     ubx = np.concatenate([np.tile([td_b.hi, pd_b.hi], n), hi_s.ravel(), free])
-    lbg = np.concatenate([np.zeros(4 * n + len(separations)), np.tile(lo[:2], len(inside) // 2)])
-    ubg = np.concatenate(
-        [np.zeros(4 * n), np.full(len(separations), np.inf), np.tile(hi[:2], len(inside) // 2)]
+    lbg = np.concatenate(
+        [np.zeros(4 * n + len(separations)), np.tile(lo[:2] + sag, len(inside) // 2)]
     )
+    far = np.full(len(separations), np.inf)
+    ubg = np.concatenate([np.zeros(4 * n), far, np.tile(hi[:2] - sag, len(inside) // 2)])
     return solver, lbx, ubx, lbg, ubg
 
 

@@ -137,3 +137,51 @@ def test_the_polish_rows_of_an_arc_have_their_derivatives(cfg) -> None:  # type:
     assert jac == pytest.approx(numeric, abs=1e-5 * (1 + np.abs(jac).max()))
     hessian = derivatives(z, start, lam, p)[4]
     assert hessian == pytest.approx(second, abs=1e-3 * (1 + np.abs(hessian).max()))
+
+
+def test_the_references_sag_bound_holds_between_its_samples(cfg) -> None:  # type: ignore[no-untyped-def]
+    """``references.optimum.sample_sag_m``: between two consecutive samples of the reference's
+    fine program the densely sampled trajectory (DOP853) of a stage that keeps the pendulum's
+    bound stays that close to their chord."""
+    from references.optimum import PROGRAM_RK4_STEPS, PROGRAM_SAMPLE_EVERY, sample_sag_m
+
+    bound = sample_sag_m(cfg)
+    pieces = PROGRAM_RK4_STEPS // PROGRAM_SAMPLE_EVERY
+    rng = np.random.default_rng(26)
+    worst = 0.0
+    phi = cfg.state_bounds[3]
+    for _ in range(200):
+        state, td, pd = _random_stage(cfg, rng)
+        trajectory = _dense(cfg, state, td, pd)
+        if not phi.contains(trajectory[-1, 3]):
+            continue  # (phi moves linearly: it keeps its bound along a stage that ends in it)
+        xy = trajectory[:, :2]
+        per = SAMPLES // pieces if SAMPLES % pieces == 0 else None
+        assert per is not None
+        for i in range(pieces):
+            a, b, inner = xy[i * per], xy[(i + 1) * per], xy[i * per : (i + 1) * per + 1]
+            chord = (b - a) / max(float(np.hypot(*(b - a))), 1e-15)
+            off = np.abs((inner[:, 0] - a[0]) * chord[1] - (inner[:, 1] - a[1]) * chord[0])
+            worst = max(worst, float(off.max()))
+    assert 0.0 < worst <= bound
+
+
+def test_the_reference_accepts_an_arc_that_curves_round_an_obstacle(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """In a zoh room each run of a stage's samples has its own separating line: from this start
+    the served path's arcs curve round the cabinet, and the reference finds an optimum at most
+    its cost (one line for the whole stage refused those arcs and found 13.45 against the
+    served 12.55), its plan clear along the trajectory by its own replay."""
+    from references.optimum import optimum, replay
+    from solver.dp.build import build_table
+    from solver.dp.table import open_table
+    from solver.plan.relative import plan
+
+    room = room_config(dynamics="zoh")
+    build_table(room, tmp_path / "room.h5")
+    start = (0.2, 0.2, 0.0, 0.0)
+    served = plan(open_table(tmp_path / "room.h5"), start)
+    assert served.good
+    best = optimum(room, start, guesses=8)
+    assert best.feasible and best.cost <= served.cost * (1 + 1e-3)
+    error, over = replay(room, start, best.controls)
+    assert error <= 1e-7 and over <= 1e-7
