@@ -22,12 +22,10 @@ from solver.model.dynamics import Problem, clearance_violation, problem_of, step
 from solver.model.errors import ConfigError, InputError
 from solver.model.parse import parse_config
 from solver.model.room import (
-    DISC,
     obstacle_depth,
     point_segment_distance,
     segment_rectangle_distance,
 )
-from solver.nlp.polish import _shrunk, grown_polish
 from solver.nlp.shooting import derivatives
 from solver.plan.rollout import Path as Plan
 from solver.plan.rollout import rollout, simulated
@@ -374,27 +372,3 @@ def test_the_references_grown_solve_keeps_every_segment_clear(
     assert np.hypot(*(states[-1, :2] - np.array(cfg.goal))) < 1e-6
     assert not _segments_clear(room_table, SimpleNamespace(x=states[:, 0], y=states[:, 1]))
     assert not shrunk.feasible  # the reference's replay refuses it too
-
-
-def test_grown_polish_shrinks_about_centres_and_ends_clear(room_table: Table) -> None:
-    """The product's continuation (``solver.nlp.polish.grown_polish``): its obstacles at half
-    scale have half their radius, half-sides (about the centre) and clearance; from the
-    table's plan round the cabinet it ends on a converged plan whose segments clear every
-    obstacle by dense sampling."""
-    p = room_table.problem
-    half = _shrunk(p, 0.5)
-    assert half.clearance_m == p.clearance_m / 2
-    for row, shrunk in zip(p.obstacles, half.obstacles, strict=True):
-        if row[0] == DISC:
-            np.testing.assert_array_equal(shrunk[[1, 2]], row[[1, 2]])
-            assert shrunk[3] == row[3] / 2
-        else:  # each side a quarter of the width closer to the centre
-            np.testing.assert_allclose(
-                shrunk[1:] - row[1:], [0.25, 0.25, -0.25, -0.25] * np.tile(row[3:] - row[1:3], 2)
-            )
-    start = (0.6, 0.8, -2.5, 0.0)  # the cabinet in the way
-    rule = rollout(room_table, start, improve=False)
-    result = grown_polish(p, start, np.column_stack([rule.theta_dot, rule.phi_dot]))
-    assert result.converged
-    path = simulated(room_table, rule, [(float(a), float(b)) for a, b in result.controls])
-    assert path.good and _segments_clear(room_table, path)

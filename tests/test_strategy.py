@@ -133,6 +133,5 @@ def test_each_stage_runs_where_its_condition_holds(small_exact_table: Table, sta
     rule = [a.plan.cost for a in attempts if a.stage == "rule" and a.plan is not None]
     here = reoptimised(small_exact_table, 0, start)
     assert ("restart" in ran) == broke_promise(here.v, here.cost, min(rule, default=None))
-    assert "grown" not in ran  # no obstacles
     passed = any(a.plan is not None for a in attempts if a.stage != "earlier")
     assert ("earlier" in ran) == (passed or here.v <= 0.0)  # without obstacles: every plan

@@ -25,21 +25,14 @@ control in bounds).
 
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from solver.model.config import State
 from solver.model.dynamics import Problem
-from solver.model.room import DISC
 from solver.nlp.shooting import bounds
 from solver.nlp.sqp import CONVERGED, LAST_RESORT, STATIONARY, STATUS, optimise
-
-# ``grown_polish``: the obstacles first grown from points at these scales.
-GROWTH = (0.0, 0.25, 0.5, 0.75)
-PAST_DEADLINE = "the request's planning time was spent"
 
 
 @dataclass(frozen=True)
@@ -53,41 +46,6 @@ class Polished:
     kkt_residual: float
     max_violation: float
     status: str
-
-
-def grown_polish(
-    p: Problem, start: State, controls: np.ndarray, deadline: float | None = None
-) -> Polished:
-    """``polish`` with a room's obstacles (and their clearance) first shrunk about their
-    centres to each scale of ``GROWTH`` in turn, each polish from the last one's controls,
-    then as they are: a continuation that finds a manoeuvre where there is room and squeezes
-    it into the room as it is. It stops, not converged, where a step would begin past
-    ``deadline`` (``time.monotonic()``)."""
-    for scale in GROWTH:
-        if _past(deadline):
-            break
-        controls = polish(_shrunk(p, scale), start, controls).controls
-    if _past(deadline):
-        return Polished(controls, math.inf, False, 0, math.inf, math.inf, PAST_DEADLINE)
-    return polish(p, start, controls)
-
-
-def _past(deadline: float | None) -> bool:
-    return deadline is not None and time.monotonic() >= deadline
-
-
-def _shrunk(p: Problem, scale: float) -> Problem:
-    """``p`` with each obstacle's clearance zone scaled about its centre by ``scale``."""
-    rows = p.obstacles.copy()
-    for row in rows:
-        if row[0] == DISC:
-            row[3] *= scale
-            continue
-        for lo, hi in ((1, 3), (2, 4)):
-            centre = (row[lo] + row[hi]) / 2
-            row[lo] = centre + (row[lo] - centre) * scale
-            row[hi] = centre + (row[hi] - centre) * scale
-    return p._replace(obstacles=rows, clearance_m=p.clearance_m * scale)
 
 
 def polish(

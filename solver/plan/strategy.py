@@ -23,7 +23,7 @@ import numpy as np
 
 from solver.dp.table import Table
 from solver.model.dynamics import Problem
-from solver.nlp.polish import Polished, grown_polish, polish
+from solver.nlp.polish import Polished, polish
 from solver.nlp.sqp import ELASTIC, LAST_RESORT, PLAIN, QUICK_STATIONARY
 from solver.plan.cores import each
 from solver.plan.policy import reoptimised
@@ -112,16 +112,16 @@ class Attempt(NamedTuple):
     """One polish of a ``polished`` call, as ``observe`` sees it."""
 
     stage: str
-    polisher: PolishOne  # as called: ``polish`` or ``grown_polish`` with the stage's options
+    polisher: PolishOne  # as called: ``polish`` with the stage's options
     result: Polished
     seconds: float
     plan: Path | None  # re-checked: a converged result cheaper than its stage's best so far
 
 
 def _restart_polisher(run: Run) -> PolishOne:
-    """The restarts' polish: stopping where it joins the best plan so far (``known``), the
-    elastic SQP as its last resort in a room and not at all without obstacles (in a room the
-    clearance rows' linearisations are often inconsistent)."""
+    """A restart's polish (and, once a plan passed, a shift's): stopping where it joins the
+    best plan so far (``known``), the elastic SQP as its last resort in a room and not at all
+    without obstacles (in a room the clearance rows' linearisations are often inconsistent)."""
     elastic = LAST_RESORT if run.in_room else PLAIN
     return partial(polish, elastic=elastic, known=_known(run.best))
 
@@ -160,10 +160,10 @@ def declared_stages() -> tuple[PolishStage, ...]:
         ),
         PolishStage(
             "restart",
-            "where that plan breaks the table's promise (or none passes at a start it deems "
-            "feasible): other basins, from other first controls followed by the rule and from "
-            "perturbations of the table's controls",
-            when=lambda run: run.restarted,
+            "without obstacles, where that plan breaks the table's promise (or none passes at a "
+            "start it deems feasible): other basins, from other first controls followed by the "
+            "rule and from perturbations of the table's controls",
+            when=lambda run: run.restarted and not run.in_room,
             seeds=lambda run: run.alternative_seeds + run.perturbed_seeds,
             polisher=_restart_polisher,
         ),
@@ -174,14 +174,6 @@ def declared_stages() -> tuple[PolishStage, ...]:
             when=lambda run: run.restarted and not run.in_room and run.best is None,
             seeds=lambda run: run.perturbed_seeds,
             polisher=lambda run: partial(polish, elastic=ELASTIC),
-        ),
-        PolishStage(
-            "grown",
-            "in a room, a restart's rule and alternative seeds polished with the obstacles grown "
-            "from points: ways through gaps that the seeds' own polishes squeeze shut",
-            when=lambda run: run.restarted and run.in_room,
-            seeds=lambda run: run.rule_seeds + run.alternative_seeds,
-            polisher=lambda run: partial(grown_polish, deadline=run.deadline),
         ),
         PolishStage(
             "earlier",
