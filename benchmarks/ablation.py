@@ -7,7 +7,9 @@ strategy, stage by stage").
 For the accuracy benchmark's seeded cases (``accuracy._random_case``) the served path
 (``solver.plan.relative.plan``, polished by ``solver.plan.strategy.STRATEGY``) is planned under
 the strategy as it is and under each variant: ``without:STAGE`` drops a stage of ``STRATEGY``
-(``without:A,B`` two); ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the
+(``without:A,B`` two), ``without:restoration`` and ``without:elastic`` a layer of every
+polish (``solver.nlp.sqp.optimise``: the feasibility restoration where a QP fails; the elastic
+SQP as the last resort); ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the
 run (a tuple's as ``0.1,0.25``). Without ``--variant``: every stage dropped in turn. Prints per
 variant, paired with the strategy as it is on the same cases: the plans reached (within 1 mm,
 in bounds: ``Path.good``), the cases it reaches that the variant does not and the reverse, the
@@ -25,6 +27,7 @@ import argparse
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -35,6 +38,7 @@ from accuracy import (  # type: ignore[import-not-found]
 )
 
 from solver.dp.table import open_table
+from solver.nlp.sqp import LAST_RESORT, PLAIN
 from solver.plan import relative, strategy
 from solver.plan.relative import plan
 
@@ -45,10 +49,14 @@ WARM_UP = 20  # cases planned before the timings
 @contextmanager
 def variant(name: str) -> Iterator[None]:
     """The strategy with ``name`` applied (module docstring), restored afterwards."""
-    declared = strategy.STRATEGY
+    declared, polish = strategy.STRATEGY, strategy.polish
     saved = {c: getattr(strategy, c) for c in strategy.CONSTANTS}
     try:
-        if name.startswith("without:"):
+        if name == "without:restoration":  # the solver's layers: every polish without it
+            strategy.polish = partial(polish, restore=False)
+        elif name == "without:elastic":
+            strategy.polish = partial(_without_elastic, polish)
+        elif name.startswith("without:"):
             dropped = name.split(":", 1)[1].split(",")
             for stage in dropped:
                 if stage not in {s.name for s in declared}:
@@ -66,7 +74,15 @@ def variant(name: str) -> Iterator[None]:
     finally:
         for c, v in saved.items():
             setattr(strategy, c, v)
-        strategy.STRATEGY = declared
+        strategy.STRATEGY, strategy.polish = declared, polish
+
+
+def _without_elastic(polish: Any, *args: Any, **options: Any) -> Any:
+    """``polish`` with the elastic SQP never its last resort (the feasibility stage, the
+    elastic SQP alone, is a stage of its own)."""
+    if options.get("elastic", LAST_RESORT) == LAST_RESORT:
+        options["elastic"] = PLAIN
+    return polish(*args, **options)
 
 
 def _served(table: Any, cases: list[Any]) -> list[dict[str, Any]]:

@@ -55,17 +55,19 @@ def polish(
     elastic: int = LAST_RESORT,
     known: np.ndarray | None = None,
     stationary: float = STATIONARY,
+    restore: bool = True,
 ) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
     ``solver.nlp.sqp.optimise`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
     converged, where it comes close to the ``known`` optimum's controls; its elastic SQP at a
-    point of least violation by ``stationary``)."""
+    point of least violation by ``stationary``; ``restore``: whether a failed QP restores
+    feasibility first)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
     joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
     z, cost, status, iterations, kkt, violation = optimise(
-        z0, np.asarray(start, float), p, limits, elastic, joined, stationary
+        z0, np.asarray(start, float), p, limits, elastic, joined, stationary, restore
     )
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),

@@ -368,20 +368,20 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def optimise(z0, start, p, limits, elastic, known, stationary=STATIONARY):
+def optimise(z0, start, p, limits, elastic, known, stationary=STATIONARY, restore=True):
     """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
-    again from a restored feasible point; where it still fails and ``elastic`` is
-    LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that alone). Each stops
-    where it joins the ``known`` optimum's controls (``_sqp``; none where empty); the elastic
-    SQP at a point of least violation by ``stationary``. The controls, cost, status,
-    iterations, KKT residual and violation of the last one run."""
+    again from a restored feasible point (unless ``restore`` is False); where it still fails
+    and ``elastic`` is LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that
+    alone). Each stops where it joins the ``known`` optimum's controls (``_sqp``; none where
+    empty); the elastic SQP at a point of least violation by ``stationary``. The controls,
+    cost, status, iterations, KKT residual and violation of the last one run."""
     # each SQP's ``elastic`` flag a comparison, never a literal True or False: numba compiles a
     # function once per literal it is called with, and the SQP is the largest code here
     only = elastic == ELASTIC
     if only:
         return _sqp(z0, start, p, limits, only, known, stationary)
     result = _sqp(z0, start, p, limits, only, known, stationary)
-    if result[2] == QP_FAILED:
+    if result[2] == QP_FAILED and restore:
         restored, found = _restored(z0, start, p, limits)
         if found:
             result = _sqp(restored, start, p, limits, only, known, stationary)
