@@ -147,6 +147,8 @@ def test_the_references_sag_bound_holds_between_its_samples(cfg) -> None:  # typ
 
     bound = sample_sag_m(cfg)
     pieces = PROGRAM_RK4_STEPS // PROGRAM_SAMPLE_EVERY
+    assert SAMPLES % pieces == 0
+    per = SAMPLES // pieces  # dense samples between two of the program's
     rng = np.random.default_rng(26)
     worst = 0.0
     phi = cfg.state_bounds[3]
@@ -156,8 +158,6 @@ def test_the_references_sag_bound_holds_between_its_samples(cfg) -> None:  # typ
         if not phi.contains(trajectory[-1, 3]):
             continue  # (phi moves linearly: it keeps its bound along a stage that ends in it)
         xy = trajectory[:, :2]
-        per = SAMPLES // pieces if SAMPLES % pieces == 0 else None
-        assert per is not None
         for i in range(pieces):
             a, b, inner = xy[i * per], xy[(i + 1) * per], xy[i * per : (i + 1) * per + 1]
             chord = (b - a) / max(float(np.hypot(*(b - a))), 1e-15)
