@@ -7,18 +7,17 @@ strategy, stage by stage").
 For the accuracy benchmark's seeded cases (``accuracy._random_case``) the served path
 (``solver.plan.relative.plan``, polished by ``solver.plan.strategy.STRATEGY``) is planned under
 the strategy as it is and under each variant: ``without:STAGE`` drops a stage of ``STRATEGY``
-(``without:A,B`` two), ``without:restoration`` and ``without:elastic`` a layer of every
-polish (``solver.nlp.sqp.optimise``: the feasibility restoration where a QP fails; the elastic
-SQP as the last resort); ``NAME=VALUE`` sets one of ``solver.plan.strategy.CONSTANTS`` for the
-run (a tuple's as ``0.1,0.25``). Without ``--variant``: every stage dropped in turn. Prints per
-variant, paired with the strategy as it is on the same cases: the plans reached (within 1 mm,
-in bounds: ``Path.good``), the cases it reaches that the variant does not and the reverse, the
-plans dearer and cheaper by over 0.01 % (the largest change of each), and the time per plan
-(p50 / p90 / p99, and the ratio of the medians). Where the reference's optima for these cases
-are cached (``benchmarks/optima/``, written by ``accuracy.py``) the signed gap over the
-reference too: median, p90, p99 and the share above 1 %. A stage or constant that changes no
-plan on the tuning seed does not pay: docs/benchmarks.md states which seed tunes and which
-reports.
+(``without:A,B`` two), ``without:restoration`` the solver's feasibility restoration where a QP
+fails, in every polish (``solver.nlp.sqp.optimise``); ``NAME=VALUE`` sets one of
+``solver.plan.strategy.CONSTANTS`` for the run (a tuple's as ``0.1,0.25``). Without
+``--variant``: every stage dropped in turn. Prints per variant, paired with the strategy as it
+is on the same cases: the plans reached (within 1 mm, in bounds: ``Path.good``), the cases it
+reaches that the variant does not and the reverse, the plans dearer and cheaper by over 0.01 %
+(the largest change of each), and the time per plan (p50 / p90 / p99, and the ratio of the
+medians). Where the reference's optima for these cases are cached (``benchmarks/optima/``,
+written by ``accuracy.py``) the signed gap over the reference too: median, p90, p99 and the
+share above 1 %. A stage or constant that changes no plan on the tuning seed does not pay:
+docs/benchmarks.md states which seed tunes and which reports.
 """
 
 from __future__ import annotations
@@ -38,7 +37,6 @@ from accuracy import (  # type: ignore[import-not-found]
 )
 
 from solver.dp.table import open_table
-from solver.nlp.sqp import LAST_RESORT, PLAIN
 from solver.plan import relative, strategy
 from solver.plan.relative import plan
 
@@ -54,8 +52,6 @@ def variant(name: str) -> Iterator[None]:
     try:
         if name == "without:restoration":  # the solver's layers: every polish without it
             strategy.polish = partial(polish, restore=False)
-        elif name == "without:elastic":
-            strategy.polish = partial(_without_elastic, polish)
         elif name.startswith("without:"):
             dropped = name.split(":", 1)[1].split(",")
             for stage in dropped:
@@ -75,14 +71,6 @@ def variant(name: str) -> Iterator[None]:
         for c, v in saved.items():
             setattr(strategy, c, v)
         strategy.STRATEGY, strategy.polish = declared, polish
-
-
-def _without_elastic(polish: Any, *args: Any, **options: Any) -> Any:
-    """``polish`` with the elastic SQP never its last resort (the feasibility stage, the
-    elastic SQP alone, is a stage of its own)."""
-    if options.get("elastic", LAST_RESORT) == LAST_RESORT:
-        options["elastic"] = PLAIN
-    return polish(*args, **options)
 
 
 def _served(table: Any, cases: list[Any]) -> list[dict[str, Any]]:

@@ -19,11 +19,8 @@ from solver.nlp.sqp import (
     ELASTIC,
     JOIN_RADIUS,
     JOINED,
-    LAST_RESORT,
     LEAST_VIOLATION,
     PLAIN,
-    QUICK_STATIONARY,
-    STATIONARY,
     STATUS,
 )
 from solver.nlp.sqp import _sqp as compiled_sqp
@@ -46,7 +43,6 @@ def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) 
         limits,
         elastic,
         np.empty(0),
-        STATIONARY,
     )
     return Polished(
         z.reshape(-1, 2), cost, status == CONVERGED, iterations, kkt, violation, STATUS[status]
@@ -163,46 +159,35 @@ def test_a_failed_polish_falls_back_to_the_table_path(small_exact_table: Table) 
 
 
 def test_the_elastic_sqp_runs_as_asked(small_exact_table: Table) -> None:
-    """``polish``'s ``elastic``: from a plan that cannot be made feasible, ``PLAIN`` stops with
-    the plain SQP's failure (never a point of least violation, the elastic SQP's end),
-    ``LAST_RESORT`` and ``ELASTIC`` with the elastic SQP's own result from the plan, which
-    gives up sooner, at a larger violation, with ``QUICK_STATIONARY``."""
+    """``polish``'s ``elastic``: from a plan that cannot be made feasible, ``PLAIN`` (the
+    default) stops with the plain SQP's failure (never a point of least violation, the elastic
+    SQP's end), ``ELASTIC`` with the elastic SQP's own result from the plan."""
     p = small_exact_table.problem
     start = (0.0, 0.95, -1.5, 0.5)  # no plan reaches from here (the test above)
     plan_controls = controls_of(rollout(small_exact_table, start, improve=False))
     elastic = _sqp(p, start, plan_controls, elastic=True)
-    plain = polish(p, start, plan_controls, PLAIN)
+    plain = polish(p, start, plan_controls)
     assert not plain.converged and plain.status != STATUS[LEAST_VIOLATION]
-    for mode in (LAST_RESORT, ELASTIC):
-        result = polish(p, start, plan_controls, mode)
-        assert result.status == elastic.status == STATUS[LEAST_VIOLATION]
-        np.testing.assert_array_equal(result.controls, elastic.controls)
-    quick = polish(p, start, plan_controls, LAST_RESORT, stationary=QUICK_STATIONARY)
-    assert quick.status == STATUS[LEAST_VIOLATION]  # it gives up sooner: 3 iterations, not 16
-    assert quick.iterations < result.iterations and result.max_violation < quick.max_violation
-    reachable = (0.3, 0.2, 0.5, 0.1)  # where the plain SQP converges, the last resort is unused
-    reachable_controls = controls_of(rollout(small_exact_table, reachable, improve=False))
-    plain = polish(p, reachable, reachable_controls, PLAIN)
-    last_resort = polish(p, reachable, reachable_controls, LAST_RESORT)
-    assert plain.converged and last_resort.iterations == plain.iterations
-    np.testing.assert_array_equal(last_resort.controls, plain.controls)
+    again = polish(p, start, plan_controls, PLAIN)
+    assert again.status == plain.status and again.iterations == plain.iterations
+    result = polish(p, start, plan_controls, ELASTIC)
+    assert result.status == elastic.status == STATUS[LEAST_VIOLATION]
+    np.testing.assert_array_equal(result.controls, elastic.controls)
 
 
 def test_a_polish_stops_where_it_joins_a_known_optimum(small_exact_table: Table) -> None:
     """Given the optimum it would reach as ``known``, a polish from the table's plan stops,
-    not converged, within JOIN_RADIUS of it and in fewer iterations; as the last resort's
-    polish too (joining is no failure that calls the elastic SQP); a polish whose optimum is
+    not converged, within JOIN_RADIUS of it and in fewer iterations; a polish whose optimum is
     elsewhere is not stopped by it."""
     p = small_exact_table.problem
     start = (0.0, 0.0, 0.0, 0.0)
     seed = controls_of(rollout(small_exact_table, start, improve=False))
     alone = polish(p, start, seed, PLAIN)
     assert alone.converged and alone.iterations >= 2
-    for mode in (PLAIN, LAST_RESORT):
-        joined = polish(p, start, seed, mode, known=alone.controls)
-        assert joined.status == STATUS[JOINED] and not joined.converged
-        assert 0 < joined.iterations < alone.iterations
-        assert np.max(np.abs(joined.controls - alone.controls)) < JOIN_RADIUS
+    joined = polish(p, start, seed, known=alone.controls)
+    assert joined.status == STATUS[JOINED] and not joined.converged
+    assert 0 < joined.iterations < alone.iterations
+    assert np.max(np.abs(joined.controls - alone.controls)) < JOIN_RADIUS
     other = (0.3, 0.2, 0.5, 0.1)
     elsewhere = polish(p, other, controls_of(rollout(small_exact_table, other, improve=False)))
     not_stopped = polish(p, other, controls_of(rollout(small_exact_table, other, improve=False)),
@@ -258,12 +243,13 @@ def test_ipopt_cannot_improve_the_sqp_locally(small_exact_table: Table) -> None:
         assert ipopt.controls == pytest.approx(sqp.controls, abs=1e-3)
 
 
-def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
+def test_the_elastic_sqp_finds_a_plan_where_the_first_qp_is_infeasible(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
-    """On a coarse table that calls this start unreachable, the plain SQP cannot step from the
-    rule's path (its first QP is infeasible); the elastic SQP can, and the served path reaches
-    the goal with every state and control in bounds on the reference's own model."""
+    """On a coarse table that calls this start unreachable (wrongly), the plain SQP cannot step
+    from the rule's path (its first QP is infeasible); the elastic SQP (``polish`` with
+    ``ELASTIC``, the strategy's ``feasibility`` stage) can, to a plan that reaches the goal with
+    every state and control in bounds on the reference's own model."""
     file = tmp_path_factory.mktemp("coarse") / "coarse.h5"
     build_table(small_config("coarse", horizon_s=8.0), file)
     table = open_table(file)
@@ -271,11 +257,10 @@ def test_the_elastic_sqp_rescues_a_start_the_table_calls_unreachable(
     assert reoptimised(table, 0, start).v > 0.0  # unreachable, says the table
     rule = rollout(table, start, improve=False)
     u = np.column_stack([rule.theta_dot, rule.phi_dot])
-    assert _sqp(table.problem, start, u).status == "the QP failed"
-    assert _sqp(table.problem, start, u, elastic=True).converged
-    served = plan(table, start)
-    assert served.refined and served.feasible and not rule.good
-    error, over = replay(table.cfg, start, np.column_stack([served.theta_dot, served.phi_dot]))
+    assert _sqp(table.problem, start, u).status == "the QP failed" and not rule.good
+    found = polish(table.problem, start, u, ELASTIC)
+    assert found.converged
+    error, over = replay(table.cfg, start, found.controls)
     assert error <= 1e-3 and over == 0.0
 
 

@@ -15,7 +15,6 @@ from solver.nlp.polish import polish
 from solver.nlp.sqp import (
     ELASTIC,
     PLAIN,
-    QUICK_STATIONARY,
 )
 from solver.plan.policy import closed_loop, reoptimised
 from solver.plan.relative import plan
@@ -90,9 +89,8 @@ def test_no_restart_begins_past_the_planning_time(
 @pytest.mark.parametrize("start", [(0.81, 0.66, 0.35, -0.32), (0.87, 0.74, -0.94, -0.43)])
 def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, start: State) -> None:
     """``polished`` on a table without obstacles, as its observer sees it: the table's plan
-    polished with the elastic SQP as its last resort (quick to give up: QUICK_STATIONARY), the
-    restart's seeds and the earlier manoeuvres without it (stopping at the best plan so far),
-    and the elastic SQP alone (persistent: STATIONARY) from the perturbed seeds only where
+    polished by the plain SQP, the restart's seeds and the earlier manoeuvres too (stopping at
+    the best plan so far), and the elastic SQP alone from the perturbed seeds only where
     nothing else gave a plan."""
     attempts: list[Attempt] = []
     first = rollout(small_exact_table, start, improve=False)
@@ -100,12 +98,13 @@ def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, st
     stages = list(dict.fromkeys(a.stage for a in attempts))  # in the order they ran
     assert stages[:2] == ["rule", "restart"]  # these starts restart
     of = {name: [a for a in attempts if a.stage == name] for name in stages}
-    assert of["rule"][0].polisher.keywords == {"stationary": QUICK_STATIONARY}  # LAST_RESORT
+    assert of["rule"][0].polisher is polish  # its options as they are: the plain SQP
     for attempt in attempts[len(of["rule"]) :]:
-        assert attempt.polisher.func is polish  # never grown: no obstacles
+        assert attempt.polisher.func is polish
         options = attempt.polisher.keywords
-        expected = ELASTIC if attempt.stage == "feasibility" else PLAIN
-        assert options["elastic"] == expected and "stationary" not in options  # STATIONARY
+        assert options.get("elastic", PLAIN) == (
+            ELASTIC if attempt.stage == "feasibility" else PLAIN
+        )
     rule_plans = [a.plan for a in of["rule"] if a.plan is not None]
     known = of["restart"][0].polisher.keywords["known"]  # the best plan's so far
     assert (known is None) == (not rule_plans)

@@ -14,9 +14,10 @@ pendulum, when to turn). From its controls, the same discrete problem is solved 
 over the continuous controls (single shooting, ``solver.nlp.shooting``: exact derivatives of
 ``solver.model.dynamics.step`` itself), by ``solver.nlp.sqp``: an SQP with the Lagrangian's exact
 Hessian and each step's QP by ``solver.nlp.qp``, ~3-6 iterations from a table's plan; where its
-linearised constraints are inconsistent (far from feasible), a feasibility restoration and
-the elastic SQP. It is one compiled call that releases the GIL. ``benchmarks/polish.py``
-compares it with IPOPT and SciPy's SLSQP on the same plans.
+linearised constraints are inconsistent (far from feasible), a feasibility restoration; the
+elastic SQP, which ends at a point of least violation, where any feasible plan is sought. It
+is one compiled call that releases the GIL. ``benchmarks/polish.py`` compares it with IPOPT and
+SciPy's SLSQP on the same plans.
 
 ``solver.plan.strategy`` decides which seeds are polished and how, and re-checks each result
 exactly (re-simulated by ``solver.model.dynamics.step``: goal within tolerance, every state and
@@ -32,7 +33,7 @@ import numpy as np
 from solver.model.config import State
 from solver.model.dynamics import Problem
 from solver.nlp.shooting import bounds
-from solver.nlp.sqp import CONVERGED, LAST_RESORT, STATIONARY, STATUS, optimise
+from solver.nlp.sqp import CONVERGED, PLAIN, STATUS, optimise
 
 
 @dataclass(frozen=True)
@@ -52,22 +53,20 @@ def polish(
     p: Problem,
     start: State,
     controls: np.ndarray,
-    elastic: int = LAST_RESORT,
+    elastic: int = PLAIN,
     known: np.ndarray | None = None,
-    stationary: float = STATIONARY,
     restore: bool = True,
 ) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
-    ``solver.nlp.sqp.optimise`` (``elastic``: how it uses the elastic SQP, as there; it stops, not
-    converged, where it comes close to the ``known`` optimum's controls; its elastic SQP at a
-    point of least violation by ``stationary``; ``restore``: whether a failed QP restores
-    feasibility first)."""
+    ``solver.nlp.sqp.optimise`` (``elastic``: PLAIN or the elastic SQP alone, as there; it stops,
+    not converged, where it comes close to the ``known`` optimum's controls; ``restore``:
+    whether a failed QP restores feasibility first)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
     joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
     z, cost, status, iterations, kkt, violation = optimise(
-        z0, np.asarray(start, float), p, limits, elastic, joined, stationary, restore
+        z0, np.asarray(start, float), p, limits, elastic, joined, restore
     )
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),

@@ -2,8 +2,9 @@
 (docs/algorithm.md, "Polish"), one numba call per polish that releases the GIL.
 
 ``optimise`` runs the SQP (``_sqp``) from a plan's controls; where a step's QP is inconsistent
-(far from feasible) it restores feasibility (``_restored``) and runs it again from there, and
-where that fails too the elastic SQP (each QP's violated rows relaxed by priced slacks).
+(far from feasible) it restores feasibility (``_restored``) and runs it again from there. The
+elastic SQP (each QP's violated rows relaxed by priced slacks) is a mode of its own: a search
+for any feasible plan.
 
 Each iterate's QP has the Lagrangian's exact Hessian, made positive definite where it is not
 (``_step``), the linearised constraints and the control bounds (``solver.nlp.qp``); the step is cut
@@ -32,13 +33,9 @@ MIN_STEP = 1e-6
 MERIT_MEMORY = 4
 ARMIJO = 1e-4
 # The elastic SQP: the slacks' first price, and the relative decrease of the violation below
-# which a step is taken as none (a point of least violation): STATIONARY where it searches for
-# a plan (a restart's seeds), QUICK_STATIONARY in the first polish of the table's own paths,
-# where it gives up sooner (persisting there found no plan at the starts the table calls
-# unreachable, and a restart follows where it gives up too early).
+# which a step is taken as none (a point of least violation).
 ELASTIC_PENALTY = 100.0
 STATIONARY = 1e-2
-QUICK_STATIONARY = 0.05
 # The feasibility restoration (``_restored``): its iteration limit, its proximity weight and
 # the least relative decrease of the violation per step before it gives up.
 RESTORATION_ITERATIONS = 30
@@ -54,8 +51,8 @@ NEAR = 1e-8
 # end there (docs/algorithm.md, "The polish strategy": how rarely it would not).
 JOIN_RADIUS = 1e-2
 
-# How ``optimise`` uses the elastic SQP: never, where the SQP fails (its last resort), or alone.
-PLAIN, LAST_RESORT, ELASTIC = range(3)
+# How ``optimise`` solves: the SQP (restored where a QP fails), or the elastic SQP alone.
+PLAIN, ELASTIC = range(2)
 CONVERGED, QP_FAILED, LINE_SEARCH_FAILED, ITERATION_LIMIT, LEAST_VIOLATION, JOINED = range(6)
 STATUS = (
     "converged",
@@ -250,11 +247,11 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sqp(z0, start, p, limits, elastic, known, stationary):
+def _sqp(z0, start, p, limits, elastic, known):
     """The SQP (module docstring) from controls ``z0``: the controls it ended at, their cost,
     the status, the iterations, the KKT residual and the largest constraint violation.
     ``elastic``: the QPs' violated rows relaxed (``_qp``), priced from ELASTIC_PENALTY; it
-    stops at a point of least violation (no step reduces it by ``stationary`` of it). It
+    stops at a point of least violation (no step reduces it by STATIONARY of it). It
     stops too within JOIN_RADIUS of the ``known`` controls (none where empty): JOINED."""
     lbg, ubg, lbx, ubx = limits
     z = _clip(z0, lbx, ubx)
@@ -285,7 +282,7 @@ def _sqp(z0, start, p, limits, elastic, known, stationary):
         if not solved:
             return z, f, QP_FAILED, iteration, kkt, violation
         guess_rows, guess_bound = qp_lam_g != 0.0, qp_lam_x != 0.0
-        if elastic and slack >= (1.0 - stationary) * total > 0.0:
+        if elastic and slack >= (1.0 - STATIONARY) * total > 0.0:
             return z, f, LEAST_VIOLATION, iteration, kkt, violation
         # the penalty follows the multipliers down as well as up (halfway, Powell's rule; the
         # elastic SQP's only up): one that early, far from feasible, multipliers raised would
@@ -368,24 +365,17 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def optimise(z0, start, p, limits, elastic, known, stationary=STATIONARY, restore=True):
-    """The polish from controls ``z0`` (module docstring): the SQP; where a QP fails, the SQP
-    again from a restored feasible point (unless ``restore`` is False); where it still fails
-    and ``elastic`` is LAST_RESORT, the elastic SQP from ``z0`` (``elastic`` ELASTIC: that
-    alone). Each stops where it joins the ``known`` optimum's controls (``_sqp``; none where
-    empty); the elastic SQP at a point of least violation by ``stationary``. The controls,
-    cost, status, iterations, KKT residual and violation of the last one run."""
-    # each SQP's ``elastic`` flag a comparison, never a literal True or False: numba compiles a
+def optimise(z0, start, p, limits, elastic, known, restore=True):
+    """The polish from controls ``z0`` (module docstring): the SQP and, where a QP fails, the
+    SQP again from a restored feasible point (unless ``restore`` is False); ``elastic``
+    ELASTIC: the elastic SQP alone, to a point of least violation. Each stops where it joins
+    the ``known`` optimum's controls (``_sqp``; none where empty). The controls, cost, status,
+    iterations, KKT residual and violation of the last one run."""
+    # the SQP's ``elastic`` flag a comparison, never a literal True or False: numba compiles a
     # function once per literal it is called with, and the SQP is the largest code here
     only = elastic == ELASTIC
-    if only:
-        return _sqp(z0, start, p, limits, only, known, stationary)
-    result = _sqp(z0, start, p, limits, only, known, stationary)
-    if result[2] == QP_FAILED and restore:
-        restored, found = _restored(z0, start, p, limits)
-        if found:
-            result = _sqp(restored, start, p, limits, only, known, stationary)
-    last = elastic == LAST_RESORT
-    if last and result[2] not in (CONVERGED, JOINED):
-        result = _sqp(z0, start, p, limits, last, known, stationary)
-    return result
+    result = _sqp(z0, start, p, limits, only, known)
+    if only or result[2] != QP_FAILED or not restore:
+        return result
+    restored, found = _restored(z0, start, p, limits)
+    return _sqp(restored, start, p, limits, only, known) if found else result

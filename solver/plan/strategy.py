@@ -24,7 +24,7 @@ import numpy as np
 from solver.dp.table import Table
 from solver.model.dynamics import Problem
 from solver.nlp.polish import Polished, polish
-from solver.nlp.sqp import ELASTIC, LAST_RESORT, PLAIN, QUICK_STATIONARY
+from solver.nlp.sqp import ELASTIC
 from solver.plan.cores import each
 from solver.plan.policy import reoptimised
 from solver.plan.rollout import Path, State, alternatives, simulated
@@ -119,21 +119,13 @@ class Attempt(NamedTuple):
 
 
 def _restart_polisher(run: Run) -> PolishOne:
-    """A restart's polish (and, once a plan passed, a shift's): stopping where it joins the
-    best plan so far (``known``), the elastic SQP as its last resort in a room and not at all
-    without obstacles (in a room the clearance rows' linearisations are often inconsistent)."""
-    elastic = LAST_RESORT if run.in_room else PLAIN
-    return partial(polish, elastic=elastic, known=_known(run.best))
+    """A restart's polish (and a shift's): stopping where it joins the best plan so far
+    (``known``; none where no plan passed yet)."""
+    return partial(polish, known=_known(run.best))
 
 
 def _shift_seeds(run: Run) -> list[np.ndarray]:
     return _distinct(earlier(controls_of(run.first if run.best is None else run.best)))
-
-
-def _shift_polisher(run: Run) -> PolishOne:
-    """A shift's polish: the plain SQP (quick to give up) where no plan passed yet, else a
-    restart's."""
-    return partial(polish, elastic=PLAIN) if run.best is None else _restart_polisher(run)
 
 
 def _shifts(run: Run) -> bool:
@@ -151,10 +143,10 @@ def declared_stages() -> tuple[PolishStage, ...]:
         PolishStage(
             "rule",
             "the table's own closed loops (its answer, then the rule's path) polished: the plan in "
-            "the basin the table found, its elastic SQP quick to give up",
+            "the basin the table found",
             when=lambda run: True,
             seeds=lambda run: run.rule_seeds,
-            polisher=lambda run: partial(polish, stationary=QUICK_STATIONARY),
+            polisher=lambda run: polish,
             deadline=lambda run: None,
             reports=True,
         ),
@@ -182,7 +174,7 @@ def declared_stages() -> tuple[PolishStage, ...]:
             "within its stage, never across",
             when=_shifts,
             seeds=_shift_seeds,
-            polisher=_shift_polisher,
+            polisher=_restart_polisher,
             deadline=lambda run: None if run.best is None else run.deadline,
             rounds=SHIFT_ROUNDS,
         ),
@@ -192,10 +184,7 @@ def declared_stages() -> tuple[PolishStage, ...]:
 STRATEGY = declared_stages()
 # The constants that tune the strategy: each chosen on the tuning seed's starts, its figures
 # reported on another seed's (docs/benchmarks.md, "The polish strategy, stage by stage").
-CONSTANTS = (
-    "SUSPECT", "ALTERNATIVES", "PERTURBED", "PERTURBATION_SCALES", "SHIFT_ROUNDS",
-    "QUICK_STATIONARY",
-)  # fmt: skip
+CONSTANTS = ("SUSPECT", "ALTERNATIVES", "PERTURBED", "PERTURBATION_SCALES", "SHIFT_ROUNDS")
 
 
 def polished(
