@@ -18,7 +18,7 @@ from solver.model.grid import excluded_by_floor, level_floor, locate_psi, lookup
 from solver.plan.candidates import bound_controls, landing_controls, ranked
 from solver.plan.cores import CORES, each
 from solver.plan.policy import control_at, reoptimise
-from solver.plan.rollout import RESCUE_CANDIDATES, rollout
+from solver.plan.rollout import RESCUE_CANDIDATES, improved, rollout
 from solver.plan.scoring import scores, searched
 from tests.conftest import RESCUED_START, relative_config, small_config
 
@@ -95,6 +95,17 @@ def test_a_closed_loop_the_feedback_rule_cannot_finish_is_rescued(
         expected = reference_step(cfg, *states[i], path.theta_dot[i], path.phi_dot[i])
         assert states[i + 1] == pytest.approx(expected, abs=1e-12)
     assert optimum(cfg, RESCUED_START, guesses=4).cost <= path.cost + 1e-9
+
+
+def test_the_rescue_stops_at_its_deadline(small_exact_table: Table) -> None:
+    """``improved`` with its deadline passed tries no rollout: the rule's path as it was; with
+    one in the future, the same rescue as without (its candidates spread over the cores)."""
+    table = small_exact_table
+    rule = rollout(table, RESCUED_START, improve=False)
+    late = improved(table, rule, deadline=time.monotonic() - 1.0)
+    assert late.theta_dot == rule.theta_dot and not late.good
+    rescued = improved(table, rule, deadline=time.monotonic() + 600.0)
+    assert rescued.good and rescued == rollout(table, RESCUED_START)
 
 
 def test_a_closed_loop_that_reaches_follows_the_feedback_rule(small_exact_table: Table) -> None:

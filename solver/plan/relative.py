@@ -30,8 +30,8 @@ from solver.model.errors import InputError
 from solver.plan.rollout import Path, State, improved, rollout
 from solver.plan.strategy import polished
 
-# A path request's planning time (``refined``): past it no restart or shift begins (on arcs a
-# room's polish iteration costs ~13x an Euler one's; its hardest starts took a minute of restarts).
+# A path request's planning time (``refined``): past it no polish but the table's own plans'
+# begins, nor the rescue (on arcs a room's polish iteration costs ~13x an Euler one's).
 PLANNING_TIME_S = 2.0
 
 Goal = tuple[float, float]
@@ -60,7 +60,12 @@ def rotation(table: Table, start: State, goal: Goal, stage: int = 0) -> tuple[fl
 
 
 def rotation_candidates(
-    table: Table, start: State, goal: Goal, stage: int = 0, improve: bool = True
+    table: Table,
+    start: State,
+    goal: Goal,
+    stage: int = 0,
+    improve: bool = True,
+    deadline: float | None = None,
 ) -> tuple[float, list[Path]]:
     """The rotation ``a`` of the world into the table's frame for a request, and table-frame
     closed-loop paths from ``start`` at ``stage`` under it: the answer first, then (if
@@ -72,7 +77,8 @@ def rotation_candidates(
     feedback rule alone, and is then improved by rollouts (``solver.plan.rollout``) if ``improve``;
     if none reaches, the first candidate whose start the table deems feasible is kept (rescued
     by rollouts if ``improve``: the polish rescues it otherwise), and failing that the one that
-    ends nearest to the goal. Ties go to the earlier candidate.
+    ends nearest to the goal. Ties go to the earlier candidate. No rollout is tried past
+    ``deadline`` (``solver.plan.rollout.improved``).
     """
     candidates: list[tuple[float, Path]] = []
     refused: InputError | None = None
@@ -92,12 +98,12 @@ def rotation_candidates(
         candidates, key=lambda c: (not c[1].good, c[1].cost if c[1].good else c[1].terminal_error)
     )
     if path.good:
-        return a, [improved(table, path), path] if improve else [path]
+        return a, [improved(table, path, deadline), path] if improve else [path]
     for a_rescued, rule in candidates:
         if rule.feasible:  # the first frame whose start the table deems feasible
             if not improve:
                 return a_rescued, [rule]
-            rescued = improved(table, rule)
+            rescued = improved(table, rule, deadline)
             if rescued.good:
                 return a_rescued, [rescued, rule]
             break
@@ -111,26 +117,33 @@ def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tu
     not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
     polished instead, or returned as it is where it reaches and no polish of it passes: a
     polish never answers worse than the table's path. Past ``PLANNING_TIME_S`` from the
-    call no restart or shift of a polish begins (``solver.plan.strategy.polished``); the search
-    for a first plan where none is in hand (the rollouts' rescue) is not cut short."""
+    call no polish but the table's own plans' begins (``solver.plan.strategy.polished``) and
+    no rollout of the rescue: the answer is the best plan by then."""
     deadline = time.monotonic() + PLANNING_TIME_S
     a, paths = _table_paths(table, start, goal, stage, improve=False)
     path = polished(table, paths, deadline)
-    if path.refined or path.good:
+    if path.refined or path.good or time.monotonic() >= deadline:
         return a, path
-    a_answer, answers = _table_paths(table, start, goal, stage, improve=True)
+    a_answer, answers = _table_paths(table, start, goal, stage, improve=True, deadline=deadline)
     return (a_answer, polished(table, answers, deadline)) if answers[0].good else (a, path)
 
 
 def _table_paths(
-    table: Table, start: State, goal: Goal | None, stage: int, improve: bool
+    table: Table,
+    start: State,
+    goal: Goal | None,
+    stage: int,
+    improve: bool,
+    deadline: float | None = None,
 ) -> tuple[float, list[Path]]:
     """The table's closed loops from ``start`` at ``stage``, the answer first, and the rotation
     of their frame: ``rotation_candidates`` on a relative table, the rule's path (improved by
-    rollouts if ``improve``) on a workspace table, in its own frame."""
+    rollouts if ``improve``, none tried past ``deadline``) on a workspace table, in its own
+    frame."""
     if goal is None:
-        return 0.0, [rollout(table, start, "closed_loop", stage, improve=improve)]
-    return rotation_candidates(table, start, goal, stage, improve=improve)
+        path = rollout(table, start, "closed_loop", stage, improve=False)
+        return 0.0, [improved(table, path, deadline) if improve else path]
+    return rotation_candidates(table, start, goal, stage, improve, deadline)
 
 
 def to_table_frame(state: State, goal: Goal, a: float) -> State:

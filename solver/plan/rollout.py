@@ -28,6 +28,7 @@ stage's segment clear of the obstacles).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
@@ -130,17 +131,20 @@ def improvable(table: Table, path: Path) -> bool:
     return path.mode == "closed_loop" and _candidates(table, path, *_scored(table, path)) > 0
 
 
-def improved(table: Table, path: Path) -> Path:
-    """``path``, a closed loop run without ``improve``, as ``rollout`` with it answers."""
-    return _improved(table, path, *_scored(table, path))
+def improved(table: Table, path: Path, deadline: float | None = None) -> Path:
+    """``path``, a closed loop run without ``improve``, as ``rollout`` with it answers (no
+    candidate tried past ``deadline``, ``time.monotonic()``; None: none)."""
+    return _improved(table, path, *_scored(table, path), deadline)
 
 
-def _improved(table: Table, path: Path, feasible: bool, estimate: float) -> Path:
-    """The feedback rule's ``path`` rescued or improved where ``_candidates`` says; ``feasible``
-    once it reaches."""
+def _improved(
+    table: Table, path: Path, feasible: bool, estimate: float, deadline: float | None = None
+) -> Path:
+    """The feedback rule's ``path`` rescued or improved where ``_candidates`` says (as
+    ``_improve``); ``feasible`` once it reaches."""
     m = _candidates(table, path, feasible, estimate)
     if m:
-        path = _improve(table, path, m, rescue=not path.good)
+        path = _improve(table, path, m, rescue=not path.good, deadline=deadline)
     return replace(path, feasible=True) if path.good else path
 
 
@@ -158,7 +162,9 @@ def _closed_loop(
     )
 
 
-def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
+def _improve(
+    table: Table, path: Path, candidates: int, rescue: bool, deadline: float | None = None
+) -> Path:
     """The closed loop's ``path`` improved by rollouts.
 
     For k = first, first + 1, ..., N - 2: at the current path's state of stage k (while it is
@@ -167,7 +173,9 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
     (``solver.plan.candidates.bound_controls``: detours that ride a bound the table's grid misses),
     followed by the feedback rule from the next state, replaces the path if it reaches the goal
     admissibly and the path does not, or does so more cheaply. A path that does not reach thus
-    leaves the rule at the earliest stage where that reaches.
+    leaves the rule at the earliest stage where that reaches. A stage's candidates run on every
+    core (``solver.plan.cores``); none is begun past ``deadline`` (``time.monotonic()``; None:
+    none): the best path by then.
     """
     cfg = table.cfg
     first = cfg.stages - len(path.theta_dot)
@@ -178,16 +186,25 @@ def _improve(table: Table, path: Path, candidates: int, rescue: bool) -> Path:
         i = k - first
         if not _admissible(table, states[i : i + 1], []):
             break
+        if deadline is not None and time.monotonic() >= deadline:
+            break
         tried = ranked(table, k, states[i])[:candidates]
         if rescue:
             tried += bound_controls(table, states[i])
-        for u in tried:
-            if u == controls[i]:
+        tried = [u for u in tried if u != controls[i]]
+
+        def tail(u: tuple[float, float], here: State = states[i], k: int = k) -> Any:
+            """``u`` at stage k's state, then the rule; None where it lands outside the
+            admissible region."""
+            after = tuple(float(v) for v in step(*here, *u, table.problem))
+            if not _admissible(table, [here, after], []):  # type: ignore[list-item]
+                return None
+            return u, _closed_loop(table, after, k + 1)  # type: ignore[arg-type]
+
+        for outcome in each(tail, tried, deadline):
+            if outcome is None:  # inadmissible, or past the deadline
                 continue
-            after = tuple(float(v) for v in step(*states[i], *u, table.problem))
-            if not _admissible(table, [states[i], after], []):  # type: ignore[list-item]
-                continue
-            tail_states, tail_controls, _, _ = _closed_loop(table, after, k + 1)  # type: ignore[arg-type]
+            u, (tail_states, tail_controls, _, _) = outcome
             candidate = _path(
                 table,
                 path.mode,

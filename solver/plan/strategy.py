@@ -175,7 +175,6 @@ def declared_stages() -> tuple[PolishStage, ...]:
             when=_shifts,
             seeds=_shift_seeds,
             polisher=_restart_polisher,
-            deadline=lambda run: None if run.best is None else run.deadline,
             rounds=SHIFT_ROUNDS,
         ),
     )
