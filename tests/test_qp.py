@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from solver.nlp.linalg import cholesky, symmetric_eigen
-from solver.nlp.qp import SOLVED, solve_qp
+from solver.nlp.qp import FAR, SOLVED, solve_qp
 
 
 def _random_qp(rng: np.random.Generator, n: int, equalities: int, rows: int):
@@ -36,6 +36,27 @@ def _random_qp(rng: np.random.Generator, n: int, equalities: int, rows: int):
     return h, q, a, lower, upper, lo, hi
 
 
+def _assert_kkt(h, q, a, lower, upper, lo, hi, equalities: int) -> np.ndarray:
+    """``solve_qp``'s answer meets the QP's KKT conditions; its row multipliers."""
+    d, lam, mu, status = solve_qp(h, q, a, lower, upper, lo, hi)
+    assert status == SOLVED
+    value = a @ d
+    scale = 1.0 + np.abs(q).max() + np.abs(lam).max(initial=0.0) + np.abs(mu).max()
+    assert np.abs(h @ d + q + a.T @ lam + mu).max() < 1e-8 * scale  # stationarity
+    assert np.abs(value - lower)[:equalities].max(initial=0.0) < 1e-9
+    assert (value - lower).min(initial=0.0) > -1e-9  # primal feasibility
+    assert (upper - value).min(initial=0.0) > -1e-9
+    assert (d - lo).min() > -1e-9 and (hi - d).min() > -1e-9
+    # dual feasibility and complementarity: a negative multiplier on a lower side that
+    # holds, a positive one on an upper side that holds, none elsewhere
+    for multiplier, at, low, high in ((lam[equalities:], value[equalities:],
+                                       lower[equalities:], upper[equalities:]),
+                                      (mu, d, lo, hi)):  # fmt: skip
+        gap = np.where(multiplier < 0.0, at - low, np.where(multiplier > 0.0, high - at, 0.0))
+        assert np.abs(multiplier * gap).max(initial=0.0) < 1e-8 * scale
+    return lam
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_random_qps_meet_their_kkt_conditions(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -43,22 +64,25 @@ def test_random_qps_meet_their_kkt_conditions(seed: int) -> None:
         n = int(rng.integers(2, 45))
         equalities, rows = int(rng.integers(0, 3)), int(rng.integers(0, 2 * n + 20))
         h, q, a, lower, upper, lo, hi = _random_qp(rng, n, equalities, rows)
-        d, lam, mu, status = solve_qp(h, q, a, lower, upper, lo, hi)
-        assert status == SOLVED
-        value = a @ d
-        scale = 1.0 + np.abs(q).max() + np.abs(lam).max(initial=0.0) + np.abs(mu).max()
-        assert np.abs(h @ d + q + a.T @ lam + mu).max() < 1e-8 * scale  # stationarity
-        assert np.abs(value - lower)[:equalities].max(initial=0.0) < 1e-9
-        assert (value - lower).min(initial=0.0) > -1e-9  # primal feasibility
-        assert (upper - value).min(initial=0.0) > -1e-9
-        assert (d - lo).min() > -1e-9 and (hi - d).min() > -1e-9
-        # dual feasibility and complementarity: a negative multiplier on a lower side that
-        # holds, a positive one on an upper side that holds, none elsewhere
-        for multiplier, at, low, high in ((lam[equalities:], value[equalities:],
-                                           lower[equalities:], upper[equalities:]),
-                                          (mu, d, lo, hi)):  # fmt: skip
-            gap = np.where(multiplier < 0.0, at - low, np.where(multiplier > 0.0, high - at, 0.0))
-            assert np.abs(multiplier * gap).max(initial=0.0) < 1e-8 * scale
+        _assert_kkt(h, q, a, lower, upper, lo, hi, equalities)
+
+
+def test_rows_far_from_their_sides_are_held_where_the_step_reaches_them() -> None:
+    """Rows farther than FAR from either side at d = 0 are scanned only where every nearer
+    constraint holds: from a start that no row is near, a step pulled far away (a large q)
+    meets some of them, and the answer still holds every row, at the same KKT point."""
+    rng = np.random.default_rng(11)
+    reached = 0
+    for _ in range(100):
+        n = int(rng.integers(2, 45))
+        h, q, a, lower, upper, lo, hi = _random_qp(rng, n, 0, int(rng.integers(1, 4 * n)))
+        length = np.linalg.norm(a, axis=1)
+        # every side at least 2 FAR from d = 0 along its row's normal
+        lower = np.minimum(lower, -2.0 * FAR * length)
+        upper = np.maximum(upper, 2.0 * FAR * length)
+        lam = _assert_kkt(h, 1e3 * q, a, lower, upper, lo, hi, 0)
+        reached += np.any(lam != 0.0)
+    assert reached > 50  # most steps were stopped by a row that started far
 
 
 def test_an_inconsistent_qp_is_reported_infeasible() -> None:

@@ -14,7 +14,11 @@ Gram-Schmidt column where a constraint joins, Givens rotations where one leaves 
 QP's solution is a vertex of some 40 active constraints, reached after ~30 of them left on the
 way). A row's two sides share one product a_i'd per pass, over its leading nonzeros only (the
 shooting Jacobian's row of stage k has none past stage k's controls), a bound costs one
-comparison, and a normal is taken to H's metric only when it first joins.
+comparison, and a normal is taken to H's metric only when it first joins. The rows are
+scanned in two tiers: those within FAR of a side at d = 0 (in units of d along their normal)
+each pass, the rest only where no near row or bound is violated, each one found violated then
+joining the near tier; the solution is the same, as the QP ends only where no row at all is
+violated (of a room's ~2,900 clearance and box rows a step meets a few).
 """
 
 from __future__ import annotations
@@ -29,6 +33,10 @@ SOLVED, INFEASIBLE, NOT_CONVEX, STEP_LIMIT = 0, 1, 2, 3
 # this short (relative) is none: the new normal depends on the active ones
 FEASIBILITY = 1e-12
 DEPENDENT = 1e-12
+# a row whose sides are both farther than this from d = 0 (along its normal, in d's units) is
+# scanned only where every nearer constraint holds (its value: docs/benchmarks.md, "Polish
+# solver")
+FAR = 1e-3
 
 
 @numba.njit(cache=True, nogil=True)
@@ -90,11 +98,12 @@ def _row_dot(a, i, extent, d):
 
 
 @numba.njit(cache=True, nogil=True)
-def solve_qp(h, q, a, lower, upper, lo, hi):
+def solve_qp(h, q, a, lower, upper, lo, hi, far=FAR):
     """The QP of the module docstring (``a`` m x n, its rows the a_i): the minimiser, the rows'
     and the bounds' multipliers ``lam`` and ``mu`` (at the solution H d + q + a'lam + mu = 0:
     positive where an upper side holds, negative where a lower side does) and the status
-    (``SOLVED``, ``INFEASIBLE``, ``NOT_CONVEX``: H not positive definite, ``STEP_LIMIT``)."""
+    (``SOLVED``, ``INFEASIBLE``, ``NOT_CONVEX``: H not positive definite, ``STEP_LIMIT``).
+    ``far``: the near tier's reach (module docstring; inf: every row scanned each pass)."""
     n, m = q.size, lower.size
     lam, mu = np.zeros(m), np.zeros(n)
     factor, convex = cholesky(h)
@@ -105,7 +114,9 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
     extent = np.zeros(m, np.int64)
     length = np.empty(m)
     equalities = np.empty(m, np.int64)
-    e = 0
+    near = np.empty(m, np.int64)  # the inequality rows scanned each pass ...
+    distant = np.empty(m, np.int64)  # ... and those scanned only where all of those hold
+    e = near_count = distant_count = 0
     for i in range(m):
         total = 0.0
         for j in range(n):
@@ -117,6 +128,12 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
         if lower[i] == upper[i]:
             equalities[e] = i
             e += 1
+        elif lower[i] > -far * length[i] or upper[i] < far * length[i]:
+            near[near_count] = i
+            near_count += 1
+        else:
+            distant[distant_count] = i
+            distant_count += 1
     # constraint c < m is row c, c >= m the bound on d_(c-m); its normal +-a_c (+-e_j), the sign
     # +1 on a lower side; factor^-1 of its unsigned normal, made when it first joins
     scaled = np.empty((m + n, n))
@@ -139,8 +156,9 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
                 sign = -1.0
         else:
             worst = -FEASIBILITY
-            for i in range(m):
-                if is_active[i] or lower[i] == upper[i]:
+            for r in range(near_count):
+                i = near[r]
+                if is_active[i]:
                     continue
                 value = _row_dot(a, i, extent, d)
                 s = (value - lower[i]) / length[i]
@@ -156,6 +174,24 @@ def solve_qp(h, q, a, lower, upper, lo, hi):
                     worst, p, sign = d[j] - lo[j], m + j, 1.0
                 if hi[j] - d[j] < worst:
                     worst, p, sign = hi[j] - d[j], m + j, -1.0
+            if p < 0:  # every near constraint holds: the far rows, each violated one made near
+                kept = 0
+                for r in range(distant_count):
+                    i = distant[r]
+                    value = _row_dot(a, i, extent, d)
+                    below = (value - lower[i]) / length[i]
+                    above = (upper[i] - value) / length[i]
+                    if min(below, above) < -FEASIBILITY:
+                        near[near_count] = i
+                        near_count += 1
+                        if below < worst:
+                            worst, p, sign = below, i, 1.0
+                        if above < worst:
+                            worst, p, sign = above, i, -1.0
+                    else:
+                        distant[kept] = i
+                        kept += 1
+                distant_count = kept
         if p < 0:
             for j in range(count):
                 if active[j] < m:
