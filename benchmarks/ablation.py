@@ -10,14 +10,15 @@ the strategy as it is and under each variant: ``without:STAGE`` drops a stage of
 (``without:A,B`` two), ``without:restoration`` the solver's feasibility restoration where a QP
 fails, in every polish (``solver.nlp.sqp.optimise``); ``NAME=VALUE`` sets one of
 ``solver.plan.strategy.CONSTANTS`` for the run (a tuple's as ``0.1,0.25``). Without
-``--variant``: every stage dropped in turn. Prints per variant, paired with the strategy as it
-is on the same cases: the plans reached (within 1 mm, in bounds: ``Path.good``), the cases it
-reaches that the variant does not and the reverse, the plans dearer and cheaper by over 0.01 %
-(the largest change of each), and the time per plan (p50 / p90 / p99, and the ratio of the
-medians). Where the reference's optima for these cases are cached (``benchmarks/optima/``,
-written by ``accuracy.py``) the signed gap over the reference too: median, p90, p99 and the
-share above 1 %. A stage or constant that changes no plan on the tuning seed does not pay:
-docs/benchmarks.md states which seed tunes and which reports.
+``--variant``: every stage dropped in turn; ``--variant none``: the strategy as it is alone.
+Prints per variant, paired with the strategy as it is on the same cases: the plans reached
+(within 1 mm, in bounds: ``Path.good``), the cases it reaches that the variant does not and the
+reverse, the plans dearer and cheaper by over 0.01 % (the largest change of each), and the time
+per plan (p50 / p90 / p99, and the ratio of the medians). Where the reference's optima for these
+cases are cached (``benchmarks/optima/``, written by ``accuracy.py``) the signed gap over the
+reference too: median, p90, p99 and the share above 1 %. A stage or constant that changes no
+plan on the tuning seed does not pay: docs/benchmarks.md states which seed tunes and which
+reports.
 """
 
 from __future__ import annotations
@@ -121,7 +122,9 @@ def main() -> None:
     parser.add_argument("table", nargs="?", default="tables/default.h5")
     parser.add_argument("--cases", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--variant", action="append", default=[])
+    parser.add_argument(
+        "--variant", action="append", default=[], help="none: the strategy as it is alone"
+    )
     parser.add_argument(
         "--planning-time",
         type=float,
@@ -137,6 +140,7 @@ def main() -> None:
     cases = [_random_case(cfg, rng) for _ in range(args.cases)]
     refs = _optima_cached(cfg, [_goal_frame(s, g) for s, g in cases], args.seed)
     names = args.variant or [f"without:{s.name}" for s in strategy.STRATEGY]
+    names = [n for n in names if n != "none"]
     print(
         f"table {args.table}: {args.cases} cases (seed {args.seed}), planning time "
         f"{relative.PLANNING_TIME_S:g} s; reference optima "
