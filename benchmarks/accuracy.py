@@ -19,12 +19,12 @@ from the same cold and routed guesses each solved by growing the obstacles from 
 multi-start alone fails on or solves worse than the served path). Gaps are signed: a
 negative gap means the reference missed the optimum.
 
-The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per table config's
-contents, its comments aside, seed and guess count; deleted to rebuild), so reruns take a
-minute. Prints the paper start's terminal error and gap; how many cases the reference reaches
-and how many of those each path reaches within 1 mm with every state and control in bounds;
-the gap's median, p90, p95, p99,
-max and the shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
+The reference's optima are cached in ``benchmarks/optima/`` (one JSON file per problem, a
+table config's contents less its comments, grids and planner options, per seed and guess
+count; deleted to rebuild), so reruns take a minute. Prints the paper start's terminal error
+and gap; how many cases the reference reaches and how many of those each path reaches within
+1 mm with every state and control in bounds; the gap's median, p90, p95, p99, max and the
+shares above 1 % and 5 %; verdict agreement over all cases and how many verdicts
 the polish changed; and the time per plan in this process (the table path, the served path
 and, on a workspace table, the polish of the rule's path alone). 1,500 cases by default: on
 500 the p99 and the time's p90, which sit on a tail of ~1 start in 10, move with the seed.
@@ -62,6 +62,8 @@ RESCUE_GUESSES = 160
 CACHE = FilePath(__file__).parent / "optima"
 REACHED_M = 1e-3
 SAVE_EVERY = 4  # optima computed between the cache's writes
+# A config's sections that the reference never reads: the table's grids and its planner's options.
+NOT_THE_PROBLEM = ("grid", "solver")
 
 
 def _random_case(cfg: Config, rng: np.random.Generator) -> tuple[tuple[float, ...], Any]:
@@ -132,8 +134,13 @@ def _rescued(cfg: Config, start: tuple[float, ...]) -> dict[str, Any]:
 
 
 def _cache(cfg: Config, starts: list[tuple[float, ...]], seed: int) -> tuple[FilePath, list[str]]:
-    """The cache file of ``cfg``'s optima for ``seed`` and each start's key in it."""
-    problem = json.dumps(tomllib.loads(cfg.source_toml), sort_keys=True)  # not its comments
+    """The cache file of ``cfg``'s optima for ``seed`` and each start's key in it: named by the
+    problem the reference solves (the config less its comments and the ``NOT_THE_PROBLEM``
+    sections), so that tables of one problem on other grids share it."""
+    described = tomllib.loads(cfg.source_toml)
+    problem = json.dumps(
+        {k: v for k, v in described.items() if k not in NOT_THE_PROBLEM}, sort_keys=True
+    )
     digest = hashlib.sha256(problem.encode()).hexdigest()[:12]
     guesses, routed = (
         (ROOM_GUESSES, f"-routed-rescue{RESCUE_GUESSES}-grown")
