@@ -178,14 +178,28 @@ def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, 
     return [cached[k] for k in keys]
 
 
-def _gaps(rows: list[dict[str, Any]], label: str) -> None:
-    """The reached share and the signed gap's distribution of one kind of path."""
+def gap_figures(rows: list[dict[str, Any]], label: str) -> dict[str, Any]:
+    """One kind of path's figures over ``rows`` (``measured``): the starts the reference
+    reaches (``of``), how many of them the path reaches (``reached``), the signed gaps of those
+    (``gaps``) and the verdict's agreement with the reference over all rows (``verdict``)."""
     feasible = [r for r in rows if r["ref"]["feasible"]]
     good = [r for r in feasible if r[label]["good"]]
-    gaps = np.array([r[label]["cost"] / r["ref"]["cost"] - 1 for r in good])
+    agree = sum(r[label]["verdict"] == r["ref"]["feasible"] for r in rows)
+    return {
+        "of": len(feasible),
+        "reached": len(good),
+        "gaps": np.array([r[label]["cost"] / r["ref"]["cost"] - 1 for r in good]),
+        "verdict": agree / max(len(rows), 1),
+    }
+
+
+def _gaps(rows: list[dict[str, Any]], label: str) -> None:
+    """The reached share and the signed gap's distribution of one kind of path."""
+    figures = gap_figures(rows, label)
+    reached, of, gaps = figures["reached"], figures["of"], figures["gaps"]
     print(
-        f"  {label:6s}: reached within 1 mm and in bounds {len(good)}/{len(feasible)} "
-        f"({len(good) / max(len(feasible), 1):.1%})"
+        f"  {label:6s}: reached within 1 mm and in bounds {reached}/{of} "
+        f"({reached / max(of, 1):.1%})"
     )
     if gaps.size:
         p = np.percentile(gaps, [50, 90, 95, 99])
@@ -236,6 +250,42 @@ def _judged(table: Any, start: tuple[float, ...], goal: Any, path: Any) -> dict[
     return {"good": good, "cost": path.cost, "verdict": path.feasible, "error_m": error}
 
 
+def measured(
+    table: Any, cases: list[Any], refs: list[Any]
+) -> tuple[list[dict[str, Any]], list[float], list[float], list[float]]:
+    """Each case's served path (``plan``: polished) and table path (``refine=False``) judged by
+    the reference's model against its optimum ``refs``, as rows; and the milliseconds per plan
+    of the table path, the served path and, on a workspace table, the polish of the rule's path
+    alone (the first case planned once before, outside the timings)."""
+    cfg = table.cfg
+    plan(table, *cases[0])  # compile and build the polish's program outside the timings
+    rows, table_ms, served_ms, polish_ms = [], [], [], []
+    for (start, goal), ref in zip(cases, refs, strict=True):
+        t0 = time.perf_counter()
+        rule = plan(table, start, goal, refine=False)
+        t1 = time.perf_counter()
+        served = plan(table, start, goal)  # what the service answers
+        t2 = time.perf_counter()
+        table_ms.append((t1 - t0) * 1e3)
+        served_ms.append((t2 - t1) * 1e3)
+        if not cfg.relative:  # the polish of the rule's path alone, timed on its own
+            candidates = [rollout(table, start, improve=False)]
+            t3 = time.perf_counter()
+            polished(table, candidates)
+            polish_ms.append((time.perf_counter() - t3) * 1e3)
+        rows.append(
+            {
+                "start": start,
+                "goal": goal,
+                "ref": ref,
+                "served": _judged(table, start, goal, served),
+                "table": _judged(table, start, goal, rule),
+                "note": served.refine_note,
+            }
+        )
+    return rows, table_ms, served_ms, polish_ms
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("table", nargs="?", default="tables/default.h5")
@@ -273,33 +323,7 @@ def main() -> None:
     refs = _optima(args.table, cfg, [_goal_frame(s, g) for s, g in cases], args.seed, args.workers)
     if args.references_only:
         return
-    plan(table, *cases[0])  # compile and build the polish's program outside the timings
-
-    rows, table_ms, served_ms, polish_ms = [], [], [], []
-    for (start, goal), ref in zip(cases, refs, strict=True):
-        t0 = time.perf_counter()
-        rule = plan(table, start, goal, refine=False)
-        t1 = time.perf_counter()
-        served = plan(table, start, goal)  # what the service answers
-        t2 = time.perf_counter()
-        table_ms.append((t1 - t0) * 1e3)
-        served_ms.append((t2 - t1) * 1e3)
-        if not cfg.relative:  # the polish of the rule's path alone, timed on its own
-            candidates = [rollout(table, start, improve=False)]
-            t3 = time.perf_counter()
-            polished(table, candidates)
-            polish_ms.append((time.perf_counter() - t3) * 1e3)
-        rows.append(
-            {
-                "start": start,
-                "goal": goal,
-                "ref": ref,
-                "served": _judged(table, start, goal, served),
-                "table": _judged(table, start, goal, rule),
-                "note": served.refine_note,
-            }
-        )
-
+    rows, table_ms, served_ms, polish_ms = measured(table, cases, refs)
     first, rows = rows[0], rows[1:]
     if cfg.room is None:
         gap = first["served"]["cost"] / first["ref"]["cost"] - 1
