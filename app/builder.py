@@ -2,7 +2,7 @@
 directory's configs whose files are missing or stale, built beside the service, which serves
 each one as it appears.
 
-The service's compiled code is compiled first, in a process of its own (``solver.warmup``),
+The service's compiled code is compiled first, in a process per part (``solver.warmup``),
 while the builds run in another (``python -m solver build``, the cheapest first:
 ``build_work``); the service starts once that code is in numba's cache, so that no worker
 compiles it (a worker that compiles holds its memory), and its hot reload then serves each
@@ -14,7 +14,6 @@ directory.
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import signal
 import subprocess
 import sys
@@ -28,7 +27,7 @@ from solver.dp.table import evaluations
 from solver.model.config import Config
 from solver.model.dynamics import problem_of
 from solver.model.parse import load_config
-from solver.warmup import warm_up_all
+from solver.warmup import warming_up
 
 log = logging.getLogger("app.builder")
 
@@ -66,12 +65,10 @@ def building(directory: Path) -> Iterator[None]:
     names = ", ".join(cfg.name for _, cfg in stale)
     command = [sys.executable, "-m", "solver", "build", "--no-warm-up"]  # the stale ones only
     build = subprocess.Popen([*command, "--out", str(directory), *(str(p) for p, _ in stale)])
-    warming = multiprocessing.get_context("spawn").Process(
-        target=warm_up_all, args=([cfg for _, cfg in stale],), daemon=True
-    )
     # uvicorn, stopped by SIGTERM, raises it again once it has shut down: as an exit, so that
     # the build is stopped below rather than left running
     previous = signal.signal(signal.SIGTERM, _exit)
+    warming = []
     try:
         started = time.perf_counter()
         print(
@@ -79,9 +76,10 @@ def building(directory: Path) -> Iterator[None]:
             "(minutes on a fresh install, seconds after) ...",
             flush=True,
         )
-        warming.start()
-        warming.join()
-        if warming.exitcode != 0:
+        warming = warming_up([cfg for _, cfg in stale])
+        for process in warming:
+            process.join()
+        if any(process.exitcode != 0 for process in warming):
             log.error("compiling the service's code failed; each worker compiles it itself")
         print(
             f"the service starts ({time.perf_counter() - started:.0f} s); it serves each table "
@@ -91,8 +89,9 @@ def building(directory: Path) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-        if warming.is_alive():
-            warming.terminate()
+        for process in warming:
+            if process.is_alive():
+                process.terminate()
         _stop(build)
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
 import signal
 import sys
@@ -33,7 +32,7 @@ from solver.model.errors import ConfigError, InputError
 from solver.model.parse import load_config
 from solver.plan.relative import plan
 from solver.plan.rollout import MODES as PATH_MODES
-from solver.warmup import warm_up_all
+from solver.warmup import warming_up
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -149,7 +148,7 @@ def _build(args: argparse.Namespace) -> int:
             print(f"{cfg.name}: {out} is current, not rebuilt")
             continue
         jobs.append((cfg, out))
-    warming = None if args.no_warm_up else _warm_up_beside([cfg for cfg, _ in jobs])
+    warming = [] if args.no_warm_up or not jobs else warming_up([cfg for cfg, _ in jobs])
     try:
         if args.scheduler:
             status = _build_on_cluster(jobs, args.scheduler)
@@ -160,13 +159,13 @@ def _build(args: argparse.Namespace) -> int:
                 _report(table, out, time.perf_counter() - started)
             status = EXIT_OK
     except BaseException:
-        if warming is not None:
-            warming.terminate()
+        for process in warming:
+            process.terminate()
         raise
-    if warming is not None:
-        if warming.is_alive():
-            print("waiting for the service's compiled code ...", flush=True)
-        warming.join()
+    if any(process.is_alive() for process in warming):
+        print("waiting for the service's compiled code ...", flush=True)
+    for process in warming:
+        process.join()
     return status
 
 
@@ -174,19 +173,6 @@ def _terminated(signum: int, _frame: object) -> None:
     """SIGTERM raised as ``SystemExit`` (status 128 + 15): ``build_table`` then removes its
     temporary file, and the warm-up beside is stopped."""
     raise SystemExit(128 + signum)
-
-
-def _warm_up_beside(configs: list[Config]) -> multiprocessing.process.BaseProcess | None:
-    """A process that compiles the service's code for the tables being built
-    (``solver.warmup``) while they build, into numba's on-disk cache, so that the service's
-    first start loads it instead of compiling for minutes; None when nothing is built."""
-    if not configs:
-        return None
-    process = multiprocessing.get_context("spawn").Process(
-        target=warm_up_all, args=(configs,), daemon=True
-    )
-    process.start()
-    return process
 
 
 def _build_on_cluster(jobs: list[tuple[Config, Path]], address: str) -> int:

@@ -1,12 +1,18 @@
 """The service's compiled code for a config, compiled (or loaded from numba's on-disk cache)
 ahead of the first request: by the build command beside its backups, so that a fresh install's
-first start does not compile for minutes, and by the service as it opens each table."""
+first start does not compile for minutes, and by the service as it opens each table.
+
+numba compiles on one core per process; the code is in ``PARTS`` that share little, so a fresh
+cache is filled by a process per part (``warming_up``) on as many cores.
+"""
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Sequence
 from dataclasses import replace
+from multiprocessing.process import BaseProcess
 
 import numpy as np
 
@@ -18,12 +24,16 @@ from solver.plan.policy import TABLE_METHODS, control_at
 from solver.plan.relative import plan
 from solver.plan.rollout import MODES, rollout
 
+# The feedback rule's, the rollouts' and the strategy's code (a path request's plan, its
+# polish loaded from the cache where the other part compiled it by then); the polish's own.
+PARTS = ("plans", "polish")
 
-def warm_up(cfg: Config) -> float:
+
+def warm_up(cfg: Config, part: str | None = None) -> float:
     """A control by each method, a path in each mode, a path request's polished plan (its
     restarts included) and the polish on a 2x2x2x2, two-stage stand-in with ``cfg`` and the
     table's array types (read-only float32), so numba's code for them is compiled or loaded;
-    the seconds it took."""
+    ``part`` one of ``PARTS`` alone (None: all); the seconds it took."""
     started = time.perf_counter()
     x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in cfg.state_grid)
     # two stages of the config's own length: the same compiled code, and the stand-in's plans
@@ -39,20 +49,39 @@ def warm_up(cfg: Config) -> float:
     stand_in = Table(cfg, arrays)
     # at the goal (clear of a room's obstacles), the angles mid-range
     state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
-    for method in TABLE_METHODS:
-        control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
-    for mode in MODES:
-        rollout(stand_in, state, mode)  # type: ignore[arg-type]
-    _plan_away(stand_in, cfg)
-    polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
+    if part in (None, "polish"):
+        polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
+    if part in (None, "plans"):
+        for method in TABLE_METHODS:
+            control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
+        for mode in MODES:
+            rollout(stand_in, state, mode)  # type: ignore[arg-type]
+        _plan_away(stand_in, cfg)
     return time.perf_counter() - started
 
 
-def warm_up_all(configs: Sequence[Config]) -> None:
-    """``warm_up`` for each config, one line each on stdout (the build command runs it in a
-    process of its own beside the backups)."""
+def warm_up_all(configs: Sequence[Config], part: str | None = None) -> None:
+    """``warm_up`` of ``part`` for each config, one line each on stdout."""
     for cfg in configs:
-        print(f"{cfg.name}: the service's compiled code ready in {warm_up(cfg):.1f} s", flush=True)
+        seconds = warm_up(cfg, part)
+        print(
+            f"{cfg.name}: the service's compiled code ({part or 'all'}) ready in {seconds:.1f} s",
+            flush=True,
+        )
+
+
+def warming_up(configs: Sequence[Config]) -> list[BaseProcess]:
+    """``warm_up_all`` of ``configs`` started in a process per part of ``PARTS`` (spawned:
+    numba's state is not forked), the processes returned (daemons: they end with their
+    parent)."""
+    context = multiprocessing.get_context("spawn")
+    processes = [
+        context.Process(target=warm_up_all, args=(list(configs), part), daemon=True)
+        for part in PARTS
+    ]
+    for process in processes:
+        process.start()
+    return processes
 
 
 def _plan_away(stand_in: Table, cfg: Config) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import pytest
 
+from solver.warmup import PARTS
 from tests.conftest import ROOT, config_text
 
 
@@ -38,7 +39,8 @@ def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert "a: 840 states x 20 controls x 4 stages" in result.stdout
     assert "evaluations/s" in result.stdout and "MB -> tables/b.h5" in result.stdout
     for name in "ab":  # the service's code compiled beside the backups (solver/warmup.py)
-        assert f"{name}: the service's compiled code ready in" in result.stdout
+        for part in PARTS:
+            assert f"{name}: the service's compiled code ({part}) ready in" in result.stdout
     return work
 
 
