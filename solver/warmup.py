@@ -75,7 +75,7 @@ def warming_up(configs: Sequence[Config]) -> list[BaseProcess]:
     numba's state is not forked), the processes returned (daemons: they end with their
     parent)."""
     context = multiprocessing.get_context("spawn")
-    processes = [
+    processes: list[BaseProcess] = [
         context.Process(target=warm_up_all, args=(list(configs), part), daemon=True)
         for part in PARTS
     ]
