@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -20,6 +21,19 @@ from solver.dp.build import build_table
 from solver.dp.table import Table
 from solver.model.config import Config
 from solver.model.parse import parse_config
+from solver.warmup import warming_up
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """numba's cache filled before the first test, on every core: the service's code in a
+    process per part (``solver.warmup.warming_up``) while this one compiles the build's (a
+    small table built); seconds where the cache is warm, and on a fresh one no test waits
+    for a compile that a later one would have done anyway."""
+    warming = warming_up([small_config()])
+    with tempfile.TemporaryDirectory() as folder:
+        build_table(small_config(stages=3, horizon_s=3.0), Path(folder) / "warm.h5")
+    for process in warming:
+        process.join()
 
 
 @pytest.fixture(autouse=True)
