@@ -267,15 +267,14 @@ def _forward(z, start, p):
         if p.arc_pieces > 1:
             _arc_sensitivities(p, s, td, pd, k, sens[k], arcs[k], arc_sens[k])
             _arc_rows(p, arcs[k], g, i)
-            _arc_jacobian(p, arcs[k], arc_sens[k], jac, i)
+            _arc_jacobian(p, arcs[k], arc_sens[k], jac, i, 2 * k + 2)
             continue
         for o in range(p.obstacles.shape[0]):
             for r in range(gap_rows(p.obstacles[o])):
                 g[i], da_x, da_y, db_x, db_y = segment_gap(
                     p.obstacles[o], r, s[0], s[1], states[k + 1, 0], states[k + 1, 1]
                 )
-                jac[i] = da_x * sens[k, 0] + da_y * sens[k, 1] + db_x * sens[k + 1, 0]
-                jac[i] += db_y * sens[k + 1, 1]
+                _gap_jacobian_row(jac[i], da_x, da_y, db_x, db_y, sens[k], sens[k + 1], 2 * k + 2)
                 i += 1
     g[n * per] = states[n, 0] - p.goal_x_m
     g[n * per + 1] = states[n, 1] - p.goal_y_m
@@ -336,22 +335,32 @@ def _arc_sensitivities(p, s, td, pd, k, sens_k, points, out):
 
 
 @numba.njit(cache=True)
-def _arc_jacobian(p, points, sens, jac, i):
+def _arc_jacobian(p, points, sens, jac, i, columns):
     """g's Jacobian rows of a stage's arc from row ``i`` (``_arc_rows``), by the points'
-    sensitivities ``sens``."""
+    sensitivities ``sens``; nonzero in the first ``columns`` only (the stage's controls and
+    those before)."""
     m = p.arc_pieces
     for c in range(1, m):
-        jac[i] = sens[c, 0]
-        jac[i + 1] = sens[c, 1]
+        jac[i, :columns] = sens[c, 0, :columns]
+        jac[i + 1, :columns] = sens[c, 1, :columns]
         i += 2
     for c in range(m):
         a, b = points[c], points[c + 1]
         for o in range(p.obstacles.shape[0]):
             for r in range(gap_rows(p.obstacles[o])):
                 _, da_x, da_y, db_x, db_y = segment_gap(p.obstacles[o], r, a[0], a[1], b[0], b[1])
-                jac[i] = da_x * sens[c, 0] + da_y * sens[c, 1] + db_x * sens[c + 1, 0]
-                jac[i] += db_y * sens[c + 1, 1]
+                _gap_jacobian_row(jac[i], da_x, da_y, db_x, db_y, sens[c], sens[c + 1], columns)
                 i += 1
+
+
+@numba.njit(cache=True, inline="always")
+def _gap_jacobian_row(row, da_x, da_y, db_x, db_y, sens_a, sens_b, columns):
+    """A gap row's Jacobian ``row`` from its gradient in the segment's ends a and b and their
+    sensitivities ``sens_a``, ``sens_b`` (x, y first): a loop over the first ``columns``, the
+    rest zero, with no temporary arrays (a room has ~2,900 rows)."""
+    for j in range(columns):
+        row[j] = da_x * sens_a[0, j] + da_y * sens_a[1, j]
+        row[j] += db_x * sens_b[0, j] + db_y * sens_b[1, j]
 
 
 @numba.njit(cache=True, nogil=True)
