@@ -10,7 +10,11 @@ import pytest
 
 from solver.model.dynamics import (
     Problem,
+    arc_points,
+    arc_tangents,
     exact_last_control,
+    held,
+    held_tangent,
     last_stage,
     problem_of,
     stage_cost,
@@ -80,6 +84,33 @@ def test_the_zoh_step_is_the_continuous_flow(p: Problem) -> None:
         control = rng.uniform([0, -0.8], [1.6, 0.8]) if i else np.array([1.6, 0.0])
         expected = continuous_flow(p, state, control)
         assert step(*state, *control, p) == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize("p", [ZOH, LONG_ZOH], ids=["1 s", "2.5 s"])
+def test_the_hold_s_forward_derivatives_are_its_complex_steps(p: Problem) -> None:
+    """``held_tangent`` (forward mode by hand) and ``arc_tangents`` against complex steps of
+    ``held`` and ``arc_points`` themselves, Im f(w + i*h*e_j)/h, exact to rounding: within
+    1e-12 along each of w = (psi, phi, theta_dot, phi_dot), phi_dot = 0 included."""
+    rng = np.random.default_rng(12)
+    arc_p = p._replace(arc_pieces=5)
+    for i in range(20):
+        x, y, psi, phi = rng.uniform([-1, -1, -3, -0.6], [2, 2, 3, 0.6])
+        td, pd = rng.uniform([0, -0.8], [1.6, 0.8]) if i else (1.2, 0.0)
+        w = np.array([psi, phi, td, pd])
+        d = np.zeros((4, 4))
+        d[2, 0] = d[3, 1] = 1.0
+        end = held_tangent(x, y, psi, phi, td, pd, p.dt_s, p.zoh_pieces, p.radius_m, d)
+        assert end == held(x, y, psi, phi, td, pd, p.dt_s, p.zoh_pieces, p.radius_m)
+        points = np.empty((arc_p.arc_pieces + 1, 3))
+        d_points = np.empty((arc_p.arc_pieces + 1, 2, 4))
+        arc_tangents(x, y, psi, phi, td, pd, arc_p, points, d_points)
+        for j in range(4):
+            moved = w + 1j * 1e-30 * np.eye(4)[j]
+            stepped = held(x + 0j, y + 0j, *moved, p.dt_s, p.zoh_pieces, p.radius_m)
+            assert d[:, j] == pytest.approx([c.imag / 1e-30 for c in stepped], abs=1e-12)
+            arc = np.empty(points.shape, np.complex128)
+            arc_points(x + 0j, y + 0j, *moved, arc_p, arc)
+            assert d_points[:, :, j] == pytest.approx(arc[:, :2].imag / 1e-30, abs=1e-12)
 
 
 @pytest.mark.parametrize("p", [P, ZOH], ids=["euler", "zoh"])

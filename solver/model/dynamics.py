@@ -29,8 +29,9 @@ Every function here is compiled by numba and shared by the backup kernel, the co
 all rollouts and the polish: this is the one implementation of the dynamics. An Euler stage
 is the sum of one share per control (``shaft_share``, ``pendulum_share``), from which the
 search scores a whole control grid and the backup's closed form evaluates its landings.
-``step`` is analytic in its arguments and has no branch on their values, so the polish
-differentiates it exactly by complex steps (``solver.nlp.shooting``).
+``step`` is analytic in its arguments and has no branch on their values: a complex step
+differentiates it exactly (the tests' check of ``held_tangent``, the derivative the polish
+uses, ``solver.nlp.shooting``).
 """
 
 from __future__ import annotations
@@ -182,8 +183,8 @@ def zoh_pieces(dt_s: float, fastest_rad_s: float) -> int:
 @numba.njit(cache=True, inline="always")
 def step(x, y, psi, phi, theta_dot, phi_dot, p):
     """One stage of the table's dynamics (module docstring): the next state. The same source
-    runs compiled on floats and on complex numbers (the polish's derivatives by complex steps,
-    ``solver.nlp.shooting``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
+    runs compiled on floats and on complex numbers (the tests' complex steps, against
+    ``held_tangent``) and, from Python, on CasADi expressions (``benchmarks/polish.py``):
     numpy's sin and cos, no branch on the values, calls only to this module's functions of
     that kind."""
     if not p.zoh:  # eq. 10-11: the sum of the two controls' shares
@@ -225,6 +226,79 @@ def held(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, radius_m):
         x1 = x1 + radius_m * h * dx
         y1 = y1 + radius_m * h * dy
         psi1, phi1 = psi_t, phi_t
+    return x1, y1, psi1, phi1
+
+
+@numba.njit(cache=True)
+def held_tangent(x, y, psi, phi, theta_dot, phi_dot, duration, pieces, radius_m, d):
+    """``held`` and its derivatives by forward mode, by hand: ``d`` (4 x 4), on entry the
+    derivatives of the start (x, y, psi, phi) along w = (psi_0, phi_0, theta_dot, phi_dot),
+    is carried to the end in place. The same quadrature, term by term; the polish's Jacobians
+    and arcs (``solver.nlp.shooting``), ~10x cheaper than a complex step per direction
+    (tests/test_model.py holds the two to 1e-12)."""
+    h = duration / pieces
+    x1, y1, psi1, phi1 = x, y, psi, phi
+    d_psi = np.empty(4)
+    d_phi = np.empty(4)
+    d_dx = np.empty(4)
+    d_dy = np.empty(4)
+    n = SINC_COEFFICIENTS.size
+    for _ in range(pieces):
+        dx = 0.0
+        dy = 0.0
+        d_dx[:] = 0.0
+        d_dy[:] = 0.0
+        psi_t, phi_t = psi1, phi1
+        for i in range(ZOH_FRACTIONS.size):
+            t = ZOH_FRACTIONS[i] * h
+            u = 0.5 * phi_dot * t
+            v = u * u
+            sinc = SINC_COEFFICIENTS[n - 1]  # and its derivative in v = u^2, both by Horner
+            d_sinc = 0.0
+            for k in range(n - 2, -1, -1):
+                d_sinc = d_sinc * v + sinc
+                sinc = sinc * v + SINC_COEFFICIENTS[k]
+            d_sinc_du = 2.0 * u * d_sinc
+            s_a, c_a = np.sin(phi1 + u), np.cos(phi1 + u)
+            psi_t = psi1 - theta_dot * t * s_a * sinc
+            phi_t = phi1 + phi_dot * t
+            for j in range(4):  # w_2 = theta_dot, w_3 = phi_dot; u moves with phi_dot alone
+                du = 0.5 * t if j == 3 else 0.0
+                d_a = d[3, j] + du
+                d_psi[j] = d[2, j] - t * (
+                    (s_a * sinc if j == 2 else 0.0)
+                    + theta_dot * (c_a * d_a * sinc + s_a * d_sinc_du * du)
+                )
+                d_phi[j] = d[3, j] + (t if j == 3 else 0.0)
+            if i < ZOH_NODES:
+                s_phi, c_phi = np.sin(phi_t), np.cos(phi_t)
+                speed = theta_dot * c_phi
+                c_psi = np.cos(psi_t)
+                s_psi = np.sin(psi_t)
+                weight = ZOH_WEIGHTS[i]
+                dx = dx + weight * (-speed * s_psi + phi_dot * c_psi)
+                dy = dy + weight * (speed * c_psi + phi_dot * s_psi)
+                for j in range(4):
+                    d_speed = (c_phi if j == 2 else 0.0) - theta_dot * s_phi * d_phi[j]
+                    d_pd = 1.0 if j == 3 else 0.0
+                    d_dx[j] += weight * (
+                        -d_speed * s_psi
+                        + d_pd * c_psi
+                        - (speed * c_psi + phi_dot * s_psi) * d_psi[j]
+                    )
+                    d_dy[j] += weight * (
+                        d_speed * c_psi
+                        + d_pd * s_psi
+                        + (phi_dot * c_psi - speed * s_psi) * d_psi[j]
+                    )
+        x1 = x1 + radius_m * h * dx
+        y1 = y1 + radius_m * h * dy
+        psi1, phi1 = psi_t, phi_t
+        for j in range(4):
+            d[0, j] += radius_m * h * d_dx[j]
+            d[1, j] += radius_m * h * d_dy[j]
+            d[2, j] = d_psi[j]
+            d[3, j] = d_phi[j]
     return x1, y1, psi1, phi1
 
 
@@ -342,6 +416,23 @@ def arc_points(x, y, psi, phi, theta_dot, phi_dot, p, out):
     for i in range(1, m + 1):
         x, y, psi, phi = held(x, y, psi, phi, theta_dot, phi_dot, h, sub, p.radius_m)
         out[i, 0], out[i, 1], out[i, 2] = x, y, psi
+
+
+@numba.njit(cache=True)
+def arc_tangents(x, y, psi, phi, theta_dot, phi_dot, p, out, d_out):
+    """``arc_points`` into ``out`` and, into ``d_out`` (arc_pieces + 1, 2, 4), each point's
+    d(x, y)/dw, w = (psi, phi, theta_dot, phi_dot) of the stage (``held_tangent``)."""
+    m = p.arc_pieces
+    h = p.dt_s / m
+    sub = max(1, -(-p.zoh_pieces // m))
+    d = np.zeros((4, 4))
+    d[2, 0] = d[3, 1] = 1.0
+    out[0, 0], out[0, 1], out[0, 2] = x, y, psi
+    d_out[0] = 0.0
+    for i in range(1, m + 1):
+        x, y, psi, phi = held_tangent(x, y, psi, phi, theta_dot, phi_dot, h, sub, p.radius_m, d)
+        out[i, 0], out[i, 1], out[i, 2] = x, y, psi
+        d_out[i] = d[:2]
 
 
 @numba.njit(cache=True, inline="always")

@@ -22,15 +22,16 @@ points or chords has a kink wherever the extreme moves, and the SQP then crawls)
 g's Jacobian and the Hessian of the Lagrangian J + lam'g (``constraints``: g and its
 Jacobian alone):
 
-- first derivatives of a stage by hand under Euler (eq. 10-11, ``_euler_jacobian``) and by
-  complex steps under the zero-order hold, ``Im step(w + i*h*e_j) / h``: exact to rounding,
-  because ``step`` is analytic and has no branch on its values; the Jacobian by forward
+- first derivatives of a stage by hand: under Euler (eq. 10-11, ``_euler_jacobian``) and under
+  the zero-order hold by forward mode through its quadrature
+  (``solver.model.dynamics.held_tangent``, the arcs' points by ``arc_tangents``; equal to
+  complex steps of ``step`` to 1e-12, tests/test_model.py); the Jacobian by forward
   sensitivities ``S_{k+1} = A_k S_k + B_k``;
 - the Hessian by the second-order adjoint: ``sum_k W_k' (d^2/dw^2 mu_{k+1}'step)(w_k) W_k``
   with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
   ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
   each stage's 4 x 4 block by hand under Euler (``_euler_hessian``) and by forward
-  differences of complex steps under the zero-order hold (~1e-8 relative); a room's gap rows
+  differences of those first derivatives under the zero-order hold (~1e-8 relative); a room's gap rows
   add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P the sensitivity
   of the segment's end points, d^2 gap by forward differences of its gradient.
 """
@@ -40,11 +41,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from solver.model.dynamics import arc_points, step
+from solver.model.dynamics import arc_points, arc_tangents, held_tangent, step
 from solver.model.room import gap_bound, gap_rows, segment_gap
 from solver.nlp.linalg import matmul
 
-COMPLEX_STEP = 1e-30
 # the forward difference's step, relative to max(1, |w_j|): eps^(1/2), where its truncation
 # and rounding errors meet (~1e-8 relative)
 SECOND_STEP = 1.5e-8
@@ -125,57 +125,37 @@ def evaluate(z, start, p):
     return cost, g
 
 
-@numba.njit(cache=True)
-def _imaginary(x, y, w0, w1, w2, w3, j, p):
-    """The stage's derivative along w_j (w = psi, phi, theta_dot, phi_dot) at (x, y, w) by a
-    complex step: its four components."""
-    h = COMPLEX_STEP
-    s1 = step(
-        complex(x, 0.0), complex(y, 0.0), complex(w0, h if j == 0 else 0.0),
-        complex(w1, h if j == 1 else 0.0), complex(w2, h if j == 2 else 0.0),
-        complex(w3, h if j == 3 else 0.0), p,
-    )  # fmt: skip
-    return s1[0].imag / h, s1[1].imag / h, s1[2].imag / h, s1[3].imag / h
-
-
 @numba.njit(cache=True, nogil=True)
 def _stage_jacobian(x, y, w, p):
     """d step / d(psi, phi, theta_dot, phi_dot) at (x, y, w): 4 x 4 (``_euler_jacobian`` under
-    Euler, complex steps under the zero-order hold)."""
+    Euler, the hold's forward derivatives ``held_tangent`` under the zero-order hold)."""
     if not p.zoh:
         return _euler_jacobian(w, p)
-    jac = np.empty((4, 4))
-    for j in range(4):
-        jac[:, j] = _imaginary(x, y, w[0], w[1], w[2], w[3], j, p)
+    jac = np.zeros((4, 4))
+    jac[2, 0] = jac[3, 1] = 1.0
+    held_tangent(x, y, w[0], w[1], w[2], w[3], p.dt_s, p.zoh_pieces, p.radius_m, jac)
     return jac
 
 
 @numba.njit(cache=True, nogil=True)
 def _stage_hessian(x, y, w, mu, jac, p):
     """d^2 (mu'step) / d(psi, phi, theta_dot, phi_dot)^2 at (x, y, w), 4 x 4: column j by a
-    forward difference along w_j of the complex-step gradient (rows i <= j; ``jac`` is the
-    stage's Jacobian at w; ``_euler_hessian`` under Euler)."""
+    forward difference along w_j of the stage's Jacobian (``jac`` at w) weighted by ``mu``;
+    ``_euler_hessian`` under Euler."""
     if not p.zoh:
         return _euler_hessian(w, mu, p)
     hess = np.empty((4, 4))
     for j in range(4):
         delta = SECOND_STEP * max(1.0, abs(w[j]))
-        w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
-        if j == 0:
-            w0 += delta
-        elif j == 1:
-            w1 += delta
-        elif j == 2:
-            w2 += delta
-        else:
-            w3 += delta
-        for i in range(j + 1):
-            moved = _imaginary(x, y, w0, w1, w2, w3, i, p)
+        moved = w.copy()
+        moved[j] += delta
+        moved_jac = _stage_jacobian(x, y, moved, p)
+        for i in range(4):
             value = 0.0
             for c in range(4):
-                value += mu[c] * (moved[c] - jac[c, i])
-            hess[i, j] = hess[j, i] = value / delta
-    return hess
+                value += mu[c] * (moved_jac[c, i] - jac[c, i])
+            hess[i, j] = value / delta
+    return 0.5 * (hess + hess.T)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -312,26 +292,16 @@ def _arc_rows(p, points, g, i):
 def _arc_sensitivities(p, s, td, pd, k, sens_k, points, out):
     """A stage's arc from state ``s`` (``solver.model.dynamics.arc_points``) into ``points``, and
     each point's d(x, y)/dz into ``out`` (m + 1, 2, 2n): the start's sensitivity ``sens_k`` moved
-    along by the points' derivatives in (psi, phi, theta_dot, phi_dot), by complex steps."""
-    arc_points(s[0], s[1], s[2], s[3], td, pd, p, points)
-    moved = np.empty(points.shape, np.complex128)
-    h = COMPLEX_STEP
-    for j in range(4):
-        arc_points(
-            complex(s[0], 0.0), complex(s[1], 0.0), complex(s[2], h if j == 0 else 0.0),
-            complex(s[3], h if j == 1 else 0.0), complex(td, h if j == 2 else 0.0),
-            complex(pd, h if j == 3 else 0.0), p, moved,
-        )  # fmt: skip
-        for i in range(points.shape[0]):
-            for c in range(2):
-                d = moved[i, c].imag / h
-                if j < 2:
-                    out[i, c] += d * sens_k[2 + j]
-                else:
-                    out[i, c, 2 * k + j - 2] += d
+    along by the points' derivatives in (psi, phi, theta_dot, phi_dot) (``arc_tangents``)."""
+    d_points = np.empty((points.shape[0], 2, 4))
+    arc_tangents(s[0], s[1], s[2], s[3], td, pd, p, points, d_points)
     for i in range(points.shape[0]):
-        out[i, 0] += sens_k[0]
-        out[i, 1] += sens_k[1]
+        for c in range(2):
+            out[i, c] += sens_k[c]
+            for j in range(2 * k):
+                out[i, c, j] += d_points[i, c, 0] * sens_k[2, j] + d_points[i, c, 1] * sens_k[3, j]
+            out[i, c, 2 * k] += d_points[i, c, 2]
+            out[i, c, 2 * k + 1] += d_points[i, c, 3]
 
 
 @numba.njit(cache=True)
@@ -424,7 +394,7 @@ def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
     Lagrangian's derivatives through the arc's points P_c(s, w), w = (psi, phi, theta_dot,
     phi_dot) of the stage: their weight on the stage's start s (``mu``'s four components)
     and the Hessian in w of sum_c omega_c'P_c with omega_c the rows' weighted gradients at the
-    points (forward differences of complex steps, as ``_stage_hessian``); the gaps' own
+    points (forward differences of ``arc_tangents``, as ``_stage_hessian``); the gaps' own
     curvature is added to ``hessian`` (``_add_gap_curvature``, the points' sensitivities
     ``sens``)."""
     m = p.arc_pieces
@@ -462,20 +432,14 @@ def _arc_adjoint(p, s, td, pd, lam_g, i, sens, hessian):
 
 @numba.njit(cache=True)
 def _weighted_point_gradient(p, s, w, omega):
-    """d/dw of sum_c omega_c'P_c (``_arc_adjoint``) at w, by complex steps of the arc."""
-    h = COMPLEX_STEP
-    out = np.empty(4)
-    moved = np.empty((p.arc_pieces + 1, 3), np.complex128)
-    for j in range(4):
-        arc_points(
-            complex(s[0], 0.0), complex(s[1], 0.0), complex(w[0], h if j == 0 else 0.0),
-            complex(w[1], h if j == 1 else 0.0), complex(w[2], h if j == 2 else 0.0),
-            complex(w[3], h if j == 3 else 0.0), p, moved,
-        )  # fmt: skip
-        total = 0.0
-        for c in range(moved.shape[0]):
-            total += omega[c, 0] * moved[c, 0].imag + omega[c, 1] * moved[c, 1].imag
-        out[j] = total / h
+    """d/dw of sum_c omega_c'P_c (``_arc_adjoint``) at w (``arc_tangents``)."""
+    points = np.empty((p.arc_pieces + 1, 3))
+    d_points = np.empty((p.arc_pieces + 1, 2, 4))
+    arc_tangents(s[0], s[1], w[0], w[1], w[2], w[3], p, points, d_points)
+    out = np.zeros(4)
+    for c in range(points.shape[0]):
+        for j in range(4):
+            out[j] += omega[c, 0] * d_points[c, 0, j] + omega[c, 1] * d_points[c, 1, j]
     return out
 
 
