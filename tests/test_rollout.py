@@ -20,7 +20,7 @@ from solver.plan.cores import CORES, each
 from solver.plan.policy import control_at, reoptimise
 from solver.plan.rollout import RESCUE_CANDIDATES, improved, rollout
 from solver.plan.scoring import scores, searched
-from tests.conftest import RESCUED_START, relative_config, small_config
+from tests.conftest import RESCUED_START, relative_config, room_config, small_config
 
 START = (0.0, 0.0, 0.0, 0.0)
 
@@ -286,20 +286,27 @@ def test_reoptimised_search_finds_the_grid_minimum_at_most_states(mode: str, sol
     assert found >= 80 and minimal >= 0.95 * found, (found, minimal)
 
 
-@pytest.mark.parametrize("mode", ["exact", "paper"])
+@pytest.mark.parametrize("mode", ["exact", "paper", "room-zoh"])
 def test_the_pruned_grid_search_picks_what_the_whole_grids_scores_pick(mode: str) -> None:
     """``scoring.searched`` (the search where no local one finds a feasible control) gives the
     controls ``np.argmin`` picks from ``scores``, at feasible and infeasible states, at every
-    stage: its pruning skips no control that could be either."""
-    cfg = small_config(mode=mode, stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5)
+    stage: its pruning (per axis; in a zoh room, the arcs computed lazily) skips no control
+    that could be either."""
+    if mode == "room-zoh":
+        cfg = room_config(dynamics="zoh", stages=4, horizon_s=6.0, ntd=7, npd=7)
+        low, high = (0.0, 0.0), (1.4, 1.0)
+    else:
+        cfg = small_config(mode=mode, stages=5, horizon_s=8.0, nx=9, ny=9, npsi=7, nphi=5)
+        low, high = (-0.1, -0.1), (1.1, 1.1)
     arrays = StageArrays.allocate(cfg)
     solve(cfg, arrays)
     view = Table(cfg, arrays).view
+    assert (view.problem.arc_pieces > 1) == (mode == "room-zoh")
     rng = np.random.default_rng(5)
     infeasible = 0
     for _ in range(300):
         k = int(rng.integers(0, cfg.stages))
-        state = (rng.uniform(-0.1, 1.1), rng.uniform(-0.1, 1.1), rng.uniform(-1.6, 1.6), 0.0)
+        state = (*rng.uniform(low, high), rng.uniform(-1.6, 1.6), 0.0)
         v_of, total_of = scores(view, k, *state)
         n_pd = v_of.shape[1]
         best, least = int(np.argmin(total_of)), int(np.argmin(v_of))

@@ -22,14 +22,15 @@ import numba
 import numpy as np
 
 from solver.model.dynamics import (
+    along,
     angle_violation,
     euler_last_stage,
     last_stage,
     moved_violation,
     pendulum_share,
+    position_violation,
     shaft_share,
     stage_cost,
-    stage_violation,
     step,
     terminal_penalty,
     violation,
@@ -40,12 +41,27 @@ from solver.model.grid import excluded_by_floor, interpolate, locate, locate_psi
 @numba.njit(cache=True, inline="always")
 def score(t, k, x, y, psi, phi, td, pd):
     """(V, total cost) of control (td, pd) at the true state at stage k (eq. 3;
-    docs/algorithm.md, "exact mode"). Inlined: a call would copy the view per control."""
+    docs/algorithm.md, "exact mode"): ``partial_score`` and, on a zoh stage's arc, the
+    violation along it (``solver.model.dynamics.along``). Inlined: a call would copy the view
+    per control."""
+    v, total = partial_score(t, k, x, y, psi, phi, td, pd)
+    if t.problem.arc_pieces > 1:
+        v = max(v, along(x, y, psi, phi, td, pd, t.problem))
+    return v, total
+
+
+@numba.njit(cache=True, inline="always")
+def partial_score(t, k, x, y, psi, phi, td, pd):
+    """``score`` less the violation along a zoh stage's arc where it has arc pieces (the next
+    state's box, its angles and the next stage's level set; the segment's obstacles without
+    arc pieces): (V' <= V, total cost). The arc, ~10x dearer than the rest, can only raise V:
+    the searches compute it only for a control that V' leaves in the running."""
     p = t.problem
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
-    v_bound = max(
-        stage_violation(x, y, psi, phi, td, pd, x1, y1, p), angle_violation(psi1, phi1, p)
-    )
+    if p.arc_pieces > 1:
+        v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
+    else:
+        v_bound = max(moved_violation(x, y, x1, y1, p), angle_violation(psi1, phi1, p))
     if k == t.stages - 1:  # paper mode: terminal penalty, no terminal constraint
         v_tail = -1.0
         cost_next = terminal_penalty(x1, y1, p)
@@ -56,6 +72,19 @@ def score(t, k, x, y, psi, phi, td, pd):
             t.feasibility[k + 1], t.cost_to_go[k + 1], t.grid, x1, y1, psi1, phi1, t.nearest
         )
     return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
+
+
+@numba.njit(cache=True, inline="always")
+def lazily_scored(t, k, x, y, psi, phi, td, pd, best, least):
+    """``score`` of control (td, pd) where it can be cheaper and feasible than ``best`` or
+    less violating than ``least`` (strictly: the first among equals stays); else (inf, inf),
+    which changes neither. The arc is computed only for such a control (``partial_score``)."""
+    v, total = partial_score(t, k, x, y, psi, phi, td, pd)
+    if not (v < least or (v <= 0.0 and total < best)):
+        return math.inf, math.inf
+    if t.problem.arc_pieces > 1:
+        v = max(v, along(x, y, psi, phi, td, pd, t.problem))
+    return v, total
 
 
 @numba.njit(cache=True, inline="always")
@@ -200,7 +229,7 @@ def improved_pick(t, k, x, y, psi, phi, td_of, pd_of, pick):
     best_cost, best_td, best_pd, least_v, least_td, least_pd = pick
     if not per_axis(t, k):
         for i in range(td_of.size):
-            v, total = score(t, k, x, y, psi, phi, td_of[i], pd_of[i])
+            v, total = lazily_scored(t, k, x, y, psi, phi, td_of[i], pd_of[i], best_cost, least_v)
             if v < least_v:
                 least_v, least_td, least_pd = v, td_of[i], pd_of[i]
             if v <= 0.0 and total < best_cost:
@@ -272,15 +301,23 @@ def searched(t, k, x, y, psi, phi):
     scores are per axis, a control whose V is surely positive and no less than the least V
     so far can be neither, and its successor is not scored: where the violation without the
     next stage's (``_moved``) says so, or, the next stage interpolated, its floor there
-    (``solver.model.grid.level_floor``; together about 3/4 of the grid where none is feasible)."""
+    (``solver.model.grid.level_floor``; together about 3/4 of the grid where none is feasible).
+    Otherwise a zoh stage's arc is computed only where the rest of the score leaves the control
+    in the running (``lazily_scored``)."""
     n_td, n_pd = t.td_values.size, t.pd_values.size
     if not per_axis(t, k):
-        v_of, total_of = scores(t, k, x, y, psi, phi)
-        cheapest, least_violating = np.argmin(total_of), np.argmin(v_of)
-        return (
-            cheapest // n_pd, cheapest % n_pd, total_of.flat[cheapest],
-            least_violating // n_pd, least_violating % n_pd, v_of.flat[least_violating],
-        )  # fmt: skip
+        best, best_a, best_b = math.inf, 0, 0
+        least, least_a, least_b = math.inf, 0, 0
+        for a in range(n_td):
+            for b in range(n_pd):
+                v, total = lazily_scored(
+                    t, k, x, y, psi, phi, t.td_values[a], t.pd_values[b], best, least
+                )
+                if v < least:
+                    least, least_a, least_b = v, a, b
+                if v <= 0.0 and total < best:
+                    best, best_a, best_b = total, a, b
+        return best_a, best_b, best, least_a, least_b, least
     g, p, nearest = t.grid, t.problem, t.nearest
     v_next, cost_next, floor = t.feasibility[k + 1], t.cost_to_go[k + 1], t.floor[k + 1]
     td_terms, pd_terms = axis_terms(t, x, y, psi, phi, t.td_values, t.pd_values)
