@@ -31,9 +31,10 @@ Jacobian alone):
   with ``w_k = (psi_k, phi_k, theta_dot_k, phi_dot_k)`` (the step is affine in x and y),
   ``W_k`` its sensitivity and ``mu`` the adjoint (the Lagrangian's weight on each state);
   each stage's 4 x 4 block by hand under Euler (``_euler_hessian``) and by forward
-  differences of those first derivatives under the zero-order hold (~1e-8 relative); a room's gap rows
-  add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P the sensitivity
-  of the segment's end points, d^2 gap by forward differences of its gradient.
+  differences of those first derivatives under the zero-order hold (~1e-8 relative); a
+  room's gap rows add their weighted gradients to ``mu`` and ``P' (lam d^2 gap) P`` with P
+  the sensitivity of the segment's end points, d^2 gap by forward differences of its
+  gradient.
 """
 
 from __future__ import annotations
