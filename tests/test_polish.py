@@ -17,6 +17,7 @@ from solver.nlp.shooting import bounds, derivatives, evaluate
 from solver.nlp.sqp import (
     CONVERGED,
     ELASTIC,
+    ITERATIONS_PER_STAGE,
     JOIN_RADIUS,
     JOINED,
     LEAST_VIOLATION,
@@ -43,6 +44,7 @@ def _sqp(p: Problem, start: State, controls: np.ndarray, elastic: bool = False) 
         limits,
         elastic,
         np.empty(0),
+        ITERATIONS_PER_STAGE,
     )
     return Polished(
         z.reshape(-1, 2), cost, status == CONVERGED, iterations, kkt, violation, STATUS[status]

@@ -21,6 +21,7 @@ from solver.plan.relative import plan
 from solver.plan.rollout import State, alternatives, rollout
 from solver.plan.strategy import (
     PERTURBED,
+    RULE_ITERATIONS_PER_STAGE,
     STRATEGY,
     SUSPECT,
     Attempt,
@@ -98,7 +99,9 @@ def test_a_restart_polishes_without_the_elastic_sqp(small_exact_table: Table, st
     stages = list(dict.fromkeys(a.stage for a in attempts))  # in the order they ran
     assert stages[:2] == ["rule", "restart"]  # these starts restart
     of = {name: [a for a in attempts if a.stage == name] for name in stages}
-    assert of["rule"][0].polisher is polish  # its options as they are: the plain SQP
+    rule_polisher = of["rule"][0].polisher  # the plain SQP, to the rule's iteration limit
+    assert rule_polisher.func is polish
+    assert rule_polisher.keywords == {"iterations_per_stage": RULE_ITERATIONS_PER_STAGE}
     for attempt in attempts[len(of["rule"]) :]:
         assert attempt.polisher.func is polish
         options = attempt.polisher.keywords

@@ -33,7 +33,7 @@ import numpy as np
 from solver.model.config import State
 from solver.model.dynamics import Problem
 from solver.nlp.shooting import bounds
-from solver.nlp.sqp import CONVERGED, PLAIN, STATUS, optimise
+from solver.nlp.sqp import CONVERGED, ITERATIONS_PER_STAGE, PLAIN, STATUS, optimise
 
 
 @dataclass(frozen=True)
@@ -56,17 +56,19 @@ def polish(
     elastic: int = PLAIN,
     known: np.ndarray | None = None,
     restore: bool = True,
+    iterations_per_stage: int = ITERATIONS_PER_STAGE,
 ) -> Polished:
     """The discrete problem from ``start`` over ``len(controls)`` stages solved locally from
     ``controls`` (module docstring), in the table's frame (its goal, its bounds), by
     ``solver.nlp.sqp.optimise`` (``elastic``: PLAIN or the elastic SQP alone, as there; it stops,
     not converged, where it comes close to the ``known`` optimum's controls; ``restore``:
-    whether a failed QP restores feasibility first)."""
+    whether a failed QP restores feasibility first; ``iterations_per_stage``: the SQP's
+    iteration limit per stage)."""
     z0 = np.asarray(controls, dtype=np.float64).reshape(-1)
     limits = bounds(p, len(controls))
     joined = np.empty(0) if known is None else np.asarray(known, dtype=np.float64).reshape(-1)
     z, cost, status, iterations, kkt, violation = optimise(
-        z0, np.asarray(start, float), p, limits, elastic, joined, restore
+        z0, np.asarray(start, float), p, limits, elastic, joined, restore, iterations_per_stage
     )
     return Polished(
         z.reshape(-1, 2), float(cost), status == CONVERGED, int(iterations), float(kkt),

@@ -24,8 +24,9 @@ from solver.nlp.qp import SOLVED, solve_qp
 from solver.nlp.shooting import constraints, derivatives, evaluate
 
 # The tolerance on the KKT conditions (stationarity relative to the gradient) and on the
-# constraints (m, rad); the iteration limit per stage of the plan (from a table's plan it
-# converges in ~3-6 iterations over 10 stages, ~11 over a room's 20, between obstacles); the
+# constraints (m, rad); the iteration limit per stage of the plan, unless the caller sets
+# another (from a table's plan it converges in ~3-6 iterations over 10 stages, ~11 over a
+# room's 20, between obstacles; the strategy gives its first polish more); the
 # shortest step of the line search; the merit values its non-monotone test recalls.
 TOLERANCE = 1e-9
 ITERATIONS_PER_STAGE = 3
@@ -247,12 +248,13 @@ def _step(h, q, a, z, g, guess_rows, guess_bound, limits, penalty, elastic):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sqp(z0, start, p, limits, elastic, known):
+def _sqp(z0, start, p, limits, elastic, known, iterations_per_stage):
     """The SQP (module docstring) from controls ``z0``: the controls it ended at, their cost,
     the status, the iterations, the KKT residual and the largest constraint violation.
     ``elastic``: the QPs' violated rows relaxed (``_qp``), priced from ELASTIC_PENALTY; it
     stops at a point of least violation (no step reduces it by STATIONARY of it). It
-    stops too within JOIN_RADIUS of the ``known`` controls (none where empty): JOINED."""
+    stops too within JOIN_RADIUS of the ``known`` controls (none where empty): JOINED; and
+    after ``iterations_per_stage`` iterations per stage of the plan: ITERATION_LIMIT."""
     lbg, ubg, lbx, ubx = limits
     z = _clip(z0, lbx, ubx)
     m = lbg.size
@@ -263,7 +265,7 @@ def _sqp(z0, start, p, limits, elastic, known):
     recalled_violation = np.zeros(MERIT_MEMORY)
     f, gradient, g, jacobian, hessian = derivatives(z, start, lam_g, p)
     kkt, violation = np.inf, np.inf
-    limit = ITERATIONS_PER_STAGE * (z0.size // 2)
+    limit = iterations_per_stage * (z0.size // 2)
     for iteration in range(limit + 1):
         excess = _excess(g, lbg, ubg)
         violation = np.max(excess)
@@ -365,17 +367,18 @@ def _restored(z0, start, p, limits):
 
 
 @numba.njit(cache=True, nogil=True)
-def optimise(z0, start, p, limits, elastic, known, restore=True):
+def optimise(z0, start, p, limits, elastic, known, restore, iterations_per_stage):
     """The polish from controls ``z0`` (module docstring): the SQP and, where a QP fails, the
     SQP again from a restored feasible point (unless ``restore`` is False); ``elastic``
     ELASTIC: the elastic SQP alone, to a point of least violation. Each stops where it joins
-    the ``known`` optimum's controls (``_sqp``; none where empty). The controls, cost, status,
+    the ``known`` optimum's controls (``_sqp``; none where empty) or after
+    ``iterations_per_stage`` iterations per stage. The controls, cost, status,
     iterations, KKT residual and violation of the last one run."""
     # the SQP's ``elastic`` flag a comparison, never a literal True or False: numba compiles a
     # function once per literal it is called with, and the SQP is the largest code here
     only = elastic == ELASTIC
-    result = _sqp(z0, start, p, limits, only, known)
+    result = _sqp(z0, start, p, limits, only, known, iterations_per_stage)
     if only or result[2] != QP_FAILED or not restore:
         return result
     restored, found = _restored(z0, start, p, limits)
-    return _sqp(restored, start, p, limits, only, known) if found else result
+    return _sqp(restored, start, p, limits, only, known, iterations_per_stage) if found else result

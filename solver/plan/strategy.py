@@ -39,6 +39,11 @@ PERTURBATION_SCALES = (0.1, 0.25)
 PERTURBATION_SEED = 20261216
 # At most SHIFT_ROUNDS rounds of manoeuvres moved a stage earlier, while a round gains.
 SHIFT_ROUNDS = 2
+# The first stage's polishes (the table's own plans) run to RULE_ITERATIONS_PER_STAGE SQP
+# iterations per stage of the plan (the others to solver.nlp.sqp.ITERATIONS_PER_STAGE): in a
+# room a polish near feasible crawls along the obstacles for 90-190 iterations where the
+# default's 60 would stop it and hand the start to the shifts and the rescue.
+RULE_ITERATIONS_PER_STAGE = 10
 
 PolishOne = Callable[[Problem, State, np.ndarray], Polished]
 
@@ -146,7 +151,7 @@ def declared_stages() -> tuple[PolishStage, ...]:
             "the basin the table found",
             when=lambda run: True,
             seeds=lambda run: run.rule_seeds,
-            polisher=lambda run: polish,
+            polisher=lambda run: partial(polish, iterations_per_stage=RULE_ITERATIONS_PER_STAGE),
             deadline=lambda run: None,
             reports=True,
         ),
@@ -183,7 +188,14 @@ def declared_stages() -> tuple[PolishStage, ...]:
 STRATEGY = declared_stages()
 # The constants that tune the strategy: each chosen on the tuning seed's starts, its figures
 # reported on another seed's (docs/benchmarks.md, "The polish strategy, stage by stage").
-CONSTANTS = ("SUSPECT", "ALTERNATIVES", "PERTURBED", "PERTURBATION_SCALES", "SHIFT_ROUNDS")
+CONSTANTS = (
+    "SUSPECT",
+    "ALTERNATIVES",
+    "PERTURBED",
+    "PERTURBATION_SCALES",
+    "SHIFT_ROUNDS",
+    "RULE_ITERATIONS_PER_STAGE",
+)
 
 
 def polished(
