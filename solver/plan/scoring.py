@@ -74,11 +74,14 @@ def partial_score(t, k, x, y, psi, phi, td, pd):
     return max(v_bound, v_tail), stage_cost(td, pd, p) + cost_next
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def lazily_scored(t, k, x, y, psi, phi, td, pd, best, least):
     """``score`` of control (td, pd) where it can be cheaper and feasible than ``best`` or
     less violating than ``least`` (strictly: the first among equals stays); else (inf, inf),
-    which changes neither. The arc is computed only for such a control (``partial_score``)."""
+    which changes neither. The arc is computed only for such a control (``partial_score``).
+    Called, not inlined: one compiled copy for both searches (a fresh cache fills ~20 s
+    sooner), at the price of the view's copy per control (the whole-grid search ~10 % slower,
+    the room's closed loop the same 7.3 ms)."""
     v, total = partial_score(t, k, x, y, psi, phi, td, pd)
     if not (v < least or (v <= 0.0 and total < best)):
         return math.inf, math.inf
