@@ -372,10 +372,21 @@ def moved_violation(x, y, x1, y1, p):
 def stage_violation(x, y, psi, phi, theta_dot, phi_dot, x1, y1, p):
     """The violation of the stage from (x, y, psi, phi) under (theta_dot, phi_dot) that ends
     at (x1, y1): the box at the end and the obstacles along the way, on the segment
-    (``moved_violation``) or, with arc pieces, along the whole arc (``arc_violation``)."""
+    (``moved_violation``) or, with arc pieces, along the whole arc (``arc_violation``):
+    ``chord_violation`` and, with arc pieces, ``along``."""
+    v = chord_violation(x, y, x1, y1, p)
+    if p.arc_pieces == 1:
+        return v
+    return max(v, along(x, y, psi, phi, theta_dot, phi_dot, p))
+
+
+@numba.njit(cache=True, inline="always")
+def chord_violation(x, y, x1, y1, p):
+    """``stage_violation`` less the arc (the cheap part, no flow): the segment's
+    (``moved_violation``) without arc pieces, else the box at the end alone; never above it."""
     if p.arc_pieces == 1:
         return moved_violation(x, y, x1, y1, p)
-    return max(position_violation(x1, y1, p), along(x, y, psi, phi, theta_dot, phi_dot, p))
+    return position_violation(x1, y1, p)
 
 
 @numba.njit(cache=True)

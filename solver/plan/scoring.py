@@ -24,11 +24,11 @@ import numpy as np
 from solver.model.dynamics import (
     along,
     angle_violation,
+    chord_violation,
     euler_last_stage,
     last_stage,
     moved_violation,
     pendulum_share,
-    position_violation,
     shaft_share,
     stage_cost,
     step,
@@ -58,10 +58,7 @@ def partial_score(t, k, x, y, psi, phi, td, pd):
     the searches compute it only for a control that V' leaves in the running."""
     p = t.problem
     x1, y1, psi1, phi1 = step(x, y, psi, phi, td, pd, p)
-    if p.arc_pieces > 1:
-        v_bound = max(position_violation(x1, y1, p), angle_violation(psi1, phi1, p))
-    else:
-        v_bound = max(moved_violation(x, y, x1, y1, p), angle_violation(psi1, phi1, p))
+    v_bound = max(chord_violation(x, y, x1, y1, p), angle_violation(psi1, phi1, p))
     if k == t.stages - 1:  # paper mode: terminal penalty, no terminal constraint
         v_tail = -1.0
         cost_next = terminal_penalty(x1, y1, p)
