@@ -11,7 +11,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.auth import Unauthorized
 from app.heavy import Overloaded
+from app.jobs import JobError
 from app.responses import json_response, problem
 
 log = logging.getLogger("app")
@@ -55,7 +57,21 @@ async def validation_error(request: Request, exc: RequestValidationError) -> Res
 
 async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
     loc = ["body"] if exc.status_code == 400 else ["path"]  # 400: a body that is not JSON
-    return problem(exc.status_code, loc, str(exc.detail), "http_error", exc.headers)
+    headers = exc.headers
+    if exc.status_code == 405:
+        headers = {"Allow": ", ".join(_allowed(request))}
+    return problem(exc.status_code, loc, str(exc.detail), "http_error", headers)
+
+
+def _allowed(request: Request) -> list[str]:
+    """The methods of every route of the request's path (a resource served by a route per
+    method: the router's own 405 names only the first one's)."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        regex, route_methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and route_methods and regex.match(request.url.path):
+            methods |= route_methods
+    return sorted(methods)
 
 
 async def overloaded(request: Request, exc: Overloaded) -> Response:
@@ -66,6 +82,21 @@ async def overloaded(request: Request, exc: Overloaded) -> Response:
         "batches, polishes) or could not start this one in time; retry in a second",
         "overloaded",
         {"Retry-After": "1"},
+    )
+
+
+async def unauthorized(request: Request, exc: Unauthorized) -> Response:
+    client = request.client.host if request.client else "unknown"
+    # the path without its query, which may hold a token
+    log.warning("refused %s %s from %s: %s", request.method, request.url.path, client, exc.message)
+    kind = "forbidden" if exc.status == 403 else "unauthorized"
+    return problem(exc.status, ["header", "authorization"], exc.message, kind, exc.headers)
+
+
+async def job_error(request: Request, exc: JobError) -> Response:
+    kinds = {404: "not_found", 409: "conflict", 429: "too_many_builds", 503: "unavailable"}
+    return problem(
+        exc.status, exc.loc, exc.message, kinds.get(exc.status, "value_error"), exc.headers
     )
 
 
@@ -80,5 +111,7 @@ HANDLERS: dict[int | type[Exception], Callable[[Request, Any], Coroutine[Any, An
     StarletteHTTPException: http_error,
     Overloaded: overloaded,
     TableNotFound: table_not_found,
+    Unauthorized: unauthorized,
+    JobError: job_error,
     Exception: unexpected,
 }

@@ -14,11 +14,13 @@ from importlib import metadata
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from app.auth import Tokens
 from app.errors import HANDLERS
 from app.heavy import HeavyWork
+from app.jobs import Jobs
 from app.middleware import Guard, Metrics, configure_logging
 from app.registry import Registry
-from app.routes import controls, operations, paths, tables
+from app.routes import builds, controls, operations, paths, tables
 from app.service import Service, lifespan
 from app.settings import Settings
 
@@ -40,17 +42,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     metrics = Metrics()
+    tokens = Tokens.from_settings(settings)
     app.state.service = Service(
         settings=settings,
         registry=Registry(settings.tables_dir),
         heavy_work=HeavyWork(settings.max_heavy, settings.heavy_threads, settings.heavy_wait_s),
         metrics=metrics,
+        tokens=tokens,
+        jobs=Jobs(settings.tables_dir, settings),
     )
     app.add_middleware(
         Guard,
         max_body_bytes=settings.max_body_bytes,
         body_timeout_s=settings.body_timeout_s,
         metrics=metrics,
+        read_tokens=tokens if settings.protect_reads else None,
     )
     # Routes match in this order: the hot ones first. They are added to the app's own router,
     # not included from routers of their own: FastAPI (0.168) keeps an included router nested,
@@ -64,6 +70,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     tables.add_routes(router)
     controls.add_batch(router, settings)
     paths.add_routes(router)
+    builds.add_routes(router)
     return app
 
 

@@ -1,5 +1,6 @@
 """What every request passes through: ``Guard`` (the request body's size and time limits, the
-security headers, the request metrics), the worker's ``Metrics``, and its JSON-lines logging."""
+security headers, the request metrics, and a token for the API's reads where the settings ask
+for one), the worker's ``Metrics``, and its JSON-lines logging."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Any
 from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from app.auth import Tokens, Unauthorized
 from app.responses import problem
 
 Scope = MutableMapping[str, Any]
@@ -53,12 +55,18 @@ class Guard:
     too slow to arrive (408), adds the security headers (``_headers``) and records metrics."""
 
     def __init__(
-        self, app: Any, max_body_bytes: int, body_timeout_s: float, metrics: Metrics
+        self,
+        app: Any,
+        max_body_bytes: int,
+        body_timeout_s: float,
+        metrics: Metrics,
+        read_tokens: Tokens | None = None,
     ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.body_timeout_s = body_timeout_s
         self.metrics = metrics
+        self.read_tokens = read_tokens  # where reads need a token too (protect_reads)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -75,6 +83,19 @@ class Guard:
                 message["headers"] = [*message.get("headers", []), *_headers(scope["path"])]
             await send(message)
 
+        if self.read_tokens is not None and scope["path"].startswith("/v1/"):
+            headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+            query = scope.get("query_string", b"").decode("latin-1")
+            try:
+                self.read_tokens.authorize(headers, query, "reading this service")
+            except Unauthorized as exc:
+                refused = problem(
+                    exc.status, ["header", "authorization"], exc.message, "unauthorized",
+                    exc.headers,
+                )  # fmt: skip
+                await refused(scope, receive, send_recording)
+                self._record(scope, exc.status, started)
+                return
         for key, value in scope["headers"]:
             if key == b"content-length" and (not value.isdigit() or int(value) > limit):
                 await _too_large(limit)(scope, receive, send_recording)

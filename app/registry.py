@@ -19,8 +19,9 @@ Hot reload: ``refresh`` rescans the directory and opens every file whose inode, 
 changed (a table replaced by atomic rename, as ``solver build`` writes them, or rewritten in
 place), checksums included. A sound replacement is swapped in by replacing the dict of tables,
 so a request that already holds the old ``Table`` finishes on the old mapping; a broken one is
-refused with a log line and the old build stays served. A missing directory is logged and
-serves nothing until it appears. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
+refused with a log line and the old build stays served; a file removed from the directory
+withdraws its table. A missing directory is logged, keeps what was served and serves nothing
+new until it appears. The service calls it every ``SPHERE_DP_RELOAD_INTERVAL_S``.
 """
 
 from __future__ import annotations
@@ -81,7 +82,12 @@ class Registry:
             log.info("tables directory %s is back", self.directory)
         self._missing = False
         changed = False
-        for path in sorted(self.directory.glob("*.h5")):
+        present = sorted(self.directory.glob("*.h5"))
+        for gone in set(self._stamps) - {path.name for path in present}:
+            del self._stamps[gone]
+            self.skipped.pop(gone, None)
+            changed |= self.withdraw(Path(gone).stem, f"its file {gone} was removed")
+        for path in present:
             try:
                 info = path.stat()
             except OSError as exc:  # a dangling link, say: nothing to open
@@ -105,6 +111,20 @@ class Registry:
             self._open(path, verify)
         return changed
 
+    def withdraw(self, name: str, why: str, level: int = logging.INFO) -> bool:
+        """Stop serving the table ``name`` (requests that hold it finish on its mapping), with a
+        log line at ``level`` saying ``why``; True if it was served."""
+        table = self.tables.get(name)
+        if table is None:
+            return False
+        self.tables = {n: t for n, t in self.tables.items() if n != name}
+        self.metadata = {n: m for n, m in self.metadata.items() if n != name}
+        self.sources = {n: f for n, f in self.sources.items() if n != name}
+        if table.path is not None:
+            table.path.unlink(missing_ok=True)  # the snapshot; its mapping lives on
+        log.log(level, "withdrawing table %r: %s", name, why)
+        return True
+
     def verify_pending(self) -> bool:
         """Check the checksums of the tables served since start unchecked; withdraw any whose
         bytes do not match. True if one was withdrawn."""
@@ -119,10 +139,7 @@ class Registry:
             except TableError as exc:
                 source = self.sources[name]
                 self.skipped[source] = exc.brief.replace(str(table.path), source)
-                self.tables = {n: t for n, t in self.tables.items() if n != name}
-                self.metadata = {n: m for n, m in self.metadata.items() if n != name}
-                log.error("withdrawing table %r: %s", name, exc)
-                withdrawn = True
+                withdrawn |= self.withdraw(name, str(exc), logging.ERROR)
         return withdrawn
 
     def _open(self, path: Path, verify: bool) -> None:

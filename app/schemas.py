@@ -167,3 +167,47 @@ class Problem(BaseModel):
     """Error body: what is wrong, naming the field."""
 
     detail: Any
+
+
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+
+
+class BuildEstimate(BaseModel):
+    """What a build asks for: states, controls, stages, states x controls x stages, bytes."""
+
+    states: int
+    controls: int
+    stages: int
+    evaluations: int
+    bytes: int
+
+
+class BuildProgress(BaseModel):
+    """A running build's progress: stages done of all, the rate and ETA from the stages done
+    (null until the second), seconds since it began."""
+
+    stage: int
+    stages: int
+    evaluations_per_s: float | None
+    eta_s: float | None
+    elapsed_s: float
+
+
+class Job(BaseModel):
+    """A table built on request (``app.jobs``): ``queued``, ``running``, then ``done``,
+    ``failed`` (``reason`` says why) or ``cancelled``; times in UTC, ISO 8601."""
+
+    id: str
+    table: str
+    state: JobState
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    reason: str | None
+    cancel_requested: bool
+    estimate: BuildEstimate
+    progress: BuildProgress | None
+
+
+class JobList(BaseModel):
+    jobs: list[Job]

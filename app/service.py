@@ -11,8 +11,10 @@ from dataclasses import dataclass
 
 from fastapi import FastAPI, Request
 
+from app.auth import Tokens
 from app.errors import TableNotFound
 from app.heavy import HeavyWork
+from app.jobs import Jobs, Runner
 from app.middleware import Metrics
 from app.registry import Registry
 from app.settings import Settings
@@ -29,6 +31,13 @@ class Service:
     registry: Registry  # replaced by the one the lifespan loads (empty until then)
     heavy_work: HeavyWork
     metrics: Metrics
+    tokens: Tokens
+    jobs: Jobs
+
+    def authorize(self, request: Request, what: str) -> None:
+        """Nothing if ``request`` carries a configured token (``app.auth``); else
+        ``Unauthorized`` (a 401, or a 403 where writes are off) naming ``what`` it asked."""
+        self.tokens.authorize(request.headers, request.url.query, what)
 
     def table(self, name: str) -> Table:
         """The table ``name``, or ``TableNotFound`` (a 404). Called by the handlers, not a
@@ -54,8 +63,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     service.registry = registry
     service.metrics.tables.set(len(registry.tables))
     watcher = asyncio.create_task(watch(service))
+    runner = Runner(service.jobs)  # builds on request, run by one worker of the service
+    runner.start()
     yield
     watcher.cancel()
+    runner.stop()  # on the loop: shutting down, it has nothing else to do
     registry.close()
 
 

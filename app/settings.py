@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -57,6 +57,30 @@ class Settings(BaseSettings):
         description="where each worker copies the tables it serves, so that a cp or truncate "
         "over a served file cannot reach what it maps (default: a new temporary directory; "
         "needs the tables' size in free disk space per worker)",
+    )
+    admin_token: SecretStr | None = Field(
+        None,
+        description="the bearer token that the write endpoints (tables built and withdrawn "
+        "on request) require; with neither this nor admin_tokens_file they are off (403)",
+    )
+    admin_tokens_file: Path | None = Field(
+        None, description="a file of such tokens, one a line ('#' starts a comment)"
+    )
+    protect_reads: bool = Field(
+        False, description="require a token for every /v1 request, reads too"
+    )
+    max_builds: int = Field(1, ge=1, description="tables built on request at once")
+    max_queued_builds: int = Field(
+        4, ge=1, description="builds queued or running at once; past it a 429 with Retry-After"
+    )
+    max_build_evaluations: float = Field(
+        2e10,
+        gt=0,
+        description="the most states x controls x stages a table built on request may have "
+        "(tables/room.toml: 4.05e9, ~70 s on 2 cores); past it a 422 with the estimate",
+    )
+    max_table_bytes: int = Field(
+        1_000_000_000, ge=1, description="the largest table file a request may ask for"
     )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     host: str = "127.0.0.1"

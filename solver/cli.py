@@ -86,6 +86,13 @@ def _parser() -> argparse.ArgumentParser:
         f"${TIMEOUT_ENV} seconds (default {DEFAULT_TIMEOUT_S:g}) for any task",
     )
     build.add_argument(
+        "--progress-json",
+        type=Path,
+        metavar="FILE",
+        help="also write each build's progress to FILE as JSON (stage, stages, "
+        "evaluations_per_s, eta_s, elapsed_s), replaced whole at every stage",
+    )
+    build.add_argument(
         "--no-warm-up",
         action="store_true",
         help="do not compile the service's code beside the builds (the caller does: "
@@ -151,11 +158,14 @@ def _build(args: argparse.Namespace) -> int:
     warming = [] if args.no_warm_up or not jobs else warming_up([cfg for cfg, _ in jobs])
     try:
         if args.scheduler:
-            status = _build_on_cluster(jobs, args.scheduler)
+            status = _build_on_cluster(jobs, args.scheduler, args.progress_json)
         else:
             for cfg, out in jobs:
                 started = time.perf_counter()
-                table = build_table(cfg, out, StageProgress(cfg.name, stage_evaluations(cfg)))
+                progress = StageProgress(
+                    cfg.name, stage_evaluations(cfg), json_file=args.progress_json
+                )
+                table = build_table(cfg, out, progress)
                 _report(table, out, time.perf_counter() - started)
             status = EXIT_OK
     except BaseException:
@@ -175,13 +185,17 @@ def _terminated(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def _build_on_cluster(jobs: list[tuple[Config, Path]], address: str) -> int:
+def _build_on_cluster(
+    jobs: list[tuple[Config, Path]], address: str, progress_json: Path | None
+) -> int:
     started = time.perf_counter()
     tables = build_on_cluster(
         jobs,
         address,
         timeout_from_env(),
-        lambda cfg: StageProgress(cfg.name, stage_evaluations(cfg), redraw=False),
+        lambda cfg: StageProgress(
+            cfg.name, stage_evaluations(cfg), redraw=False, json_file=progress_json
+        ),
     )
     wall = time.perf_counter() - started
     for table, (_, out) in zip(tables, jobs, strict=True):

@@ -274,6 +274,18 @@ def small_exact_table(tmp_path_factory: pytest.TempPathFactory) -> Table:
 
 
 @contextmanager
+def local_cluster() -> Iterator[Any]:
+    """A real dask.distributed ``LocalCluster`` on 127.0.0.1, 2 single-threaded worker
+    processes."""
+    import distributed
+
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        yield cluster
+
+
+@contextmanager
 def uvicorn_serving(
     directory: Path,
     output: list[str] | None = None,

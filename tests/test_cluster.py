@@ -24,7 +24,14 @@ from solver.dp.cluster import ClusterError, ClusterStages, build_on_cluster, con
 from solver.dp.table import DATASETS
 from solver.model.config import Config
 from solver.model.parse import load_config
-from tests.conftest import ROOT, coarse_relative_config, config_text, room_config, small_config
+from tests.conftest import (
+    ROOT,
+    coarse_relative_config,
+    config_text,
+    local_cluster,
+    room_config,
+    small_config,
+)
 
 distributed = pytest.importorskip("distributed")  # the '.[cluster]' extra, in '.[dev]' too
 
@@ -34,13 +41,7 @@ DASK = Path(sys.executable).with_name("dask")
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[str]:
     """A LocalCluster on 127.0.0.1: a real scheduler, 2 single-threaded worker processes."""
-    with distributed.LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-    ) as local:
+    with local_cluster() as local:
         yield local.scheduler_address
 
 

@@ -1,6 +1,6 @@
 """Every ``curl`` example in the README and docs/ works: each is sent, as written, to a real
 uvicorn process serving small tables under the examples' names (``default``, ``relative``),
-and answers 200 with JSON."""
+and answers 200 with JSON (a table put to be built: 202)."""
 
 from __future__ import annotations
 
@@ -32,23 +32,30 @@ def _examples() -> list[tuple[str, str]]:
     return found
 
 
-def _request(command: str) -> tuple[str, str, bytes | None]:
-    """A curl command's method, URL and body (the options the examples use: -s, -X, -H, -d)."""
-    words = shlex.split(command, comments=True)[1:]
-    method, url, body = "GET", "", None
+TOKEN = "a-token-for-the-docs-examples"
+
+
+def _request(command: str) -> tuple[str, str, bytes | None, dict[str, str]]:
+    """A curl command's method, URL, body (``-d @FILE``: that file of this repository) and
+    headers (the options the examples use: -s, -X, -H, -d), ``$SPHERE_DP_ADMIN_TOKEN`` as the
+    server's token."""
+    words = shlex.split(command.replace("$SPHERE_DP_ADMIN_TOKEN", TOKEN), comments=True)[1:]
+    method, url, body, headers = "GET", "", None, {}
     while words:
         word = words.pop(0)
         if word == "-X":
             method = words.pop(0)
         elif word == "-d":
-            body = words.pop(0).encode()
+            data = words.pop(0)
+            body = (ROOT / data[1:]).read_bytes() if data.startswith("@") else data.encode()
         elif word == "-H":
-            words.pop(0)  # every example's header is the JSON content type, sent below
+            key, _, value = words.pop(0).partition(":")
+            headers[key.strip().lower()] = value.strip()
         elif word.startswith("-"):
             assert word == "-s", f"an option this test does not know: {word}"
         else:
             url = word
-    return method, url, body
+    return method, url, body, headers
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +64,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     build_table(small_config("default", horizon_s=8.0), directory / "default.h5")
     relative = relative_config("relative", range_m=1.5, half=1.6, stages=5, horizon_s=8.0)
     build_table(relative, directory / "relative.h5")
-    with uvicorn_serving(directory) as url:
+    with uvicorn_serving(directory, admin_token=TOKEN) as url:
         yield url
 
 
@@ -68,13 +75,15 @@ def test_the_docs_have_examples() -> None:
 
 @pytest.mark.parametrize(("file", "command"), _examples())
 def test_each_example_answers(server: str, file: str, command: str) -> None:
-    method, url, body = _request(command)
+    method, url, body, headers = _request(command)
     assert url.startswith(EXAMPLE_HOST), url
-    headers = {"content-type": "application/json"} if body is not None else {}
+    if body is not None:
+        assert headers.get("content-type") == "application/json", command
     response = httpx.request(
         method, server + url[len(EXAMPLE_HOST) :], content=body, headers=headers, timeout=30
     )
-    assert response.status_code == 200, (file, command, response.text)
+    expected = 202 if method == "PUT" else 200  # a table built on request: the job, accepted
+    assert response.status_code == expected, (file, command, response.text)
     assert json.loads(response.text)
     assert not re.search(r"Traceback|\.py\b", response.text)
 

@@ -86,7 +86,8 @@ def test_a_directory_missing_at_start_or_for_a_while_is_served_once_back(
 ) -> None:
     """A tables directory absent at start leaves the service unready but watching: once the
     directory appears with a table, it is served; removed for a while, what was served stays
-    served and the rescans go on; back with a new table, that one is served too."""
+    served and the rescans go on; back with a new table, that one is served instead (the file
+    of the first is gone: it is withdrawn)."""
     assert small_exact_table.path is not None
     directory = tmp_path / "mounted"
     settings = Settings(tables_dir=directory, reload_interval_s=0.05)
@@ -116,6 +117,8 @@ def test_a_directory_missing_at_start_or_for_a_while_is_served_once_back(
             lambda: "second" in client.get("/readyz").json()["tables"],
             "the directory's return was not noticed",
         )
+        assert list(client.get("/readyz").json()["tables"]) == ["second"]
+        assert client.get("/v1/tables/first").status_code == 404
     messages = [r.getMessage() for r in caplog.records]
     assert sum("does not exist" in m for m in messages) == 2  # once per absence, not per scan
 

@@ -15,6 +15,7 @@ from solver.dp.table import Table
 from tests.conftest import coarse_relative_config, room_config, small_config, uvicorn_serving
 
 CHROMIUM = "/usr/bin/chromium"
+TOKEN = "a-token-for-the-viewer-tests"
 FLAGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -41,7 +42,7 @@ def url(tmp_path_factory: pytest.TempPathFactory, small_exact_table: Table) -> I
         "room", stages=6, horizon_s=9.0, nx=25, ny=17, npsi=16, nphi=5, ntd=9, npd=9, dynamics="zoh"
     )
     build_table(room, directory / "room.h5")
-    with uvicorn_serving(directory) as served:
+    with uvicorn_serving(directory, admin_token=TOKEN) as served:
         yield served
 
 
@@ -204,3 +205,39 @@ def test_viewer_draws_a_room(url: str, tmp_path: Path) -> None:
         "Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
     )
     assert errors == [refused] * 2
+
+
+def test_viewer_draws_a_room_and_has_the_service_build_it(url: str, tmp_path: Path) -> None:
+    """The room editor: a 1.4 m x 1 m room with a disc and the dock drawn on the plane, sent
+    with a wrong token (refused, saying so) and then the right one; the job's progress shown
+    until the new table is served and selected, and a path planned in it round the disc."""
+    errors: list[str] = []
+    view = (1.4, 0.0)
+    with _viewer(url, errors) as page:
+        page.click("#room-editor summary")
+        for field, value in (("#room-width", "1.4"), ("#room-depth", "1.0")):
+            page.fill(field, value)
+            page.dispatch_event(field, "change")
+        page.fill("#room-radius", "0.05")
+        _press_and_drag(page, 0.7, 0.3, 0, 0, view)
+        page.wait_for_selector("body[data-draft-obstacles='1']")
+        page.select_option("#room-tool", "dock")
+        _press_and_drag(page, 1.15, 0.5, 0, 0, view)
+        page.screenshot(path=str(tmp_path / "editor.png"))
+        page.fill("#room-token", "not-the-token")
+        page.click("#room-build")
+        page.wait_for_selector("#room-job:has-text('refused (401)')")
+        page.fill("#room-token", TOKEN)
+        page.click("#room-build")
+        page.wait_for_selector("body[data-built='my-room']", timeout=120_000)
+        assert "built and served" in (page.locator("#room-job").text_content() or "")
+        assert page.locator("#table").input_value() == "my-room"
+        page.wait_for_selector("body[data-obstacles='1']")
+        _press_and_drag(page, 0.3, 0.7, 60, 0, view)  # dragged right: psi = -pi/2
+        page.wait_for_selector('body[data-path-points]:not([data-path-points="0"])')
+        page.screenshot(path=str(tmp_path / "built-room.png"))
+        assert page.locator("#status").inner_text().startswith("reached")
+    unauthorized = (
+        "Failed to load resource: the server responded with a status of 401 (Unauthorized)"
+    )
+    assert errors == [unauthorized]

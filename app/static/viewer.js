@@ -8,6 +8,7 @@
 // On a zoh table each stage is drawn as the robot moves under the held control: the arc of
 // eq. 2, integrated here by RK4 (on Euler's eq. 10-11 a stage is its chord). "drive" runs a
 // robot from the start by GET /v1/tables/{name}/control at every stage, on this integrator.
+// editor.js draws a new room and has the service build it.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -549,7 +550,7 @@ async function selectTable() {
 }
 
 plane.addEventListener("mousedown", (event) => {
-  if (!meta) return;
+  if (!meta || draft) return; // draft: a room being drawn (editor.js)
   const [x, y] = eventWorld(event);
   if ($("role").value === "goal") {
     goal = { x, y };
@@ -597,10 +598,15 @@ async function main() {
     setStatus("no tables served", "bad");
     return;
   }
-  for (const t of tables) $("table").add(new Option(`${t.name} (${t.kind}, ${t.mode})`, t.name));
-  $("table").value = tables.some((t) => t.name === "default") ? "default" : tables[0].name;
+  listTables(tables.some((t) => t.name === "default") ? "default" : tables[0].name);
   await selectTable();
   document.body.dataset.ready = "true";
+}
+
+// the table picker filled from `tables`, `selected` picked
+function listTables(selected) {
+  $("table").replaceChildren(...tables.map((t) => new Option(`${t.name} (${t.kind}, ${t.mode})`, t.name)));
+  $("table").value = selected;
 }
 
 main();

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from solver.model.config import (
     CONTROL_AXES,
@@ -60,7 +63,30 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{path}: {exc}") from exc
 
 
-def parse_config(text: str, name: str) -> Config:
+def parse_description(description: Mapping[str, Any], name: str, max_work: float) -> Config:
+    """A config sent as data (a TOML file read by ``tomllib`` and sent as JSON, say), validated
+    as ``parse_config`` validates its TOML text, which it becomes (``source_toml``); past
+    ``max_work`` states x controls x stages a ``ConfigError`` before anything costly."""
+    _check_values(description, "")
+    return parse_config(tomli_w.dumps(dict(description)), name, max_work)
+
+
+def _check_values(value: Any, label: str) -> None:
+    """``ConfigError`` naming a key whose value has no TOML form (a JSON null)."""
+    if value is None:
+        raise ConfigError(f"{label or 'the config'}: null is not a value (omit the key)")
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            _check_values(item, f"{label}.{key}" if label else str(key))
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _check_values(item, f"{label}[{i}]")
+
+
+def parse_config(text: str, name: str, max_work: float | None = None) -> Config:
+    """A config's TOML ``text`` validated into a ``Config`` named ``name``: ``ConfigError``
+    naming the key at fault, and past ``max_work`` states x controls x stages (None: no
+    limit) one naming the grid, before the checks that walk it."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -89,11 +115,13 @@ def parse_config(text: str, name: str) -> Config:
         if "room" in raw:
             raise ConfigError("room: only a workspace table has a room; a relative one has no box")
         goal, range_m, state_bounds, state_grid = _relative_states(task, bounds, grid)
+        _check_work(state_grid, control_grid, stages, max_work)
     else:
         if "room" in raw:
             room = _room(raw["room"], radius_m, bounds)
             bounds = _room_box(room, bounds)
         goal, range_m, state_bounds, state_grid = _workspace_states(task, bounds, grid)
+        _check_work(state_grid, control_grid, stages, max_work)
         if room is not None:
             _check_room(room, goal, state_grid)
     recovery_margin_m = _positive(bounds, "bounds.recovery_margin_m", RECOVERY_MARGIN_M)
@@ -281,6 +309,19 @@ def _room_box(room: Room, bounds: dict[str, Any]) -> dict[str, Any]:
     c = room.clearance_m
     x, y = room.walls
     return {**bounds, "x_m": [x.lo + c, x.hi - c], "y_m": [y.lo + c, y.hi - c]}
+
+
+def _check_work(
+    state_grid: tuple[Axis, ...], control_grid: tuple[Axis, ...], stages: int, most: float | None
+) -> None:
+    """``ConfigError`` for a table of more than ``most`` states x controls x stages."""
+    states = math.prod(a.n for a in state_grid)
+    controls = math.prod(a.n for a in control_grid)
+    if most is not None and states * controls * stages > most:
+        raise ConfigError(
+            f"grid: this table has {states:,} states x {controls:,} controls x {stages} stages "
+            f"= {states * controls * stages:.3g}; the most allowed here is {most:.3g}"
+        )
 
 
 def _check_room(room: Room, goal: tuple[float, float], state_grid: tuple[Axis, ...]) -> None:
