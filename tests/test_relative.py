@@ -397,14 +397,16 @@ def test_a_polish_never_answers_worse_than_the_tables_path(table: Table) -> None
     """Where no polish of the rule's paths passes and none of them reaches, but the table's own
     answer (rescued by rollouts) does, the served path is that answer polished: refined,
     reaching the goal on the reference's own model with every bound held, no dearer than the
-    table's path, whose cost it reports as ``table_cost``."""
+    rescued path it polished (the rescue's first path that reaches, ``reach_only``), whose cost
+    it reports as ``table_cost``."""
     start, goal = (0.261, -0.26, 1.652, -0.035), (0.0, 0.0)
     rule = polished(table, rotation_candidates(table, start, goal, improve=False)[1])
     assert not rule.refined and not rule.good  # the case at hand
-    table_path = plan(table, start, goal, refine=False)
+    rescued = rotation_candidates(table, start, goal, reach_only=True)[1][0]
     served = plan(table, start, goal)
-    assert table_path.good and served.refined and served.good and served.feasible
-    assert served.cost <= table_path.cost and served.table_cost == table_path.cost
+    assert rescued.good and served.refined and served.good and served.feasible
+    assert served.cost <= rescued.cost and served.table_cost == rescued.cost
+    assert rescued.cost > plan(table, start, goal, refine=False).cost  # the rescue went on there
     goal_frame = (start[0] - goal[0], start[1] - goal[1], start[2], start[3])
     error, over = replay(table.cfg, goal_frame, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-3 and over == 0.0

@@ -108,6 +108,25 @@ def test_the_rescue_stops_at_its_deadline(small_exact_table: Table) -> None:
     assert rescued.good and rescued == rollout(table, RESCUED_START)
 
 
+def test_a_rescue_for_the_polish_ends_at_its_first_path_that_reaches(
+    small_exact_table: Table,
+) -> None:
+    """``improved`` with ``reach_only``: the rescue's first reaching path, one control off the
+    feedback rule at the stage where the full rescue first deviates too, the rule's path from
+    the next state on; the full rescue goes on improving it, never to a dearer path."""
+    table = small_exact_table
+    rule = rollout(table, RESCUED_START, improve=False)
+    full = improved(table, rule)
+    first = improved(table, rule, reach_only=True)
+    assert first.good and full.good and full.cost <= first.cost
+    k = first.deviates_at
+    assert k is not None and k == full.deviates_at
+    assert first.theta_dot[:k] == rule.theta_dot[:k]
+    after = (first.x[k + 1], first.y[k + 1], first.psi[k + 1], first.phi[k + 1])
+    tail = rollout(table, after, stage=k + 1, improve=False)
+    assert first.theta_dot[k + 1 :] == tail.theta_dot and first.phi_dot[k + 1 :] == tail.phi_dot
+
+
 def test_a_closed_loop_that_reaches_follows_the_feedback_rule(small_exact_table: Table) -> None:
     path = rollout(small_exact_table, START)
     assert path.deviates_at is None

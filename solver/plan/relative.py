@@ -66,6 +66,7 @@ def rotation_candidates(
     stage: int = 0,
     improve: bool = True,
     deadline: float | None = None,
+    reach_only: bool = False,
 ) -> tuple[float, list[Path]]:
     """The rotation ``a`` of the world into the table's frame for a request, and table-frame
     closed-loop paths from ``start`` at ``stage`` under it: the answer first, then (if
@@ -78,7 +79,8 @@ def rotation_candidates(
     if none reaches, the first candidate whose start the table deems feasible is kept (rescued
     by rollouts if ``improve``: the polish rescues it otherwise), and failing that the one that
     ends nearest to the goal. Ties go to the earlier candidate. No rollout is tried past
-    ``deadline`` (``solver.plan.rollout.improved``).
+    ``deadline``, and with ``reach_only`` a rescue ends at its first path that reaches
+    (``solver.plan.rollout.improved``).
     """
     candidates: list[tuple[float, Path]] = []
     refused: InputError | None = None
@@ -103,7 +105,7 @@ def rotation_candidates(
         if rule.feasible:  # the first frame whose start the table deems feasible
             if not improve:
                 return a_rescued, [rule]
-            rescued = improved(table, rule, deadline)
+            rescued = improved(table, rule, deadline, reach_only)
             if rescued.good:
                 return a_rescued, [rescued, rule]
             break
@@ -116,15 +118,18 @@ def refined(table: Table, start: State, goal: Goal | None, stage: int = 0) -> tu
     frames') polished (``solver.plan.strategy.polished``). Where no polish passes and that path does
     not reach, the table's own answer (``rollout`` with ``improve``: rescued by rollouts) is
     polished instead, or returned as it is where it reaches and no polish of it passes: a
-    polish never answers worse than the table's path. Past ``PLANNING_TIME_S`` from the
-    call no polish but the table's own plans' begins (``solver.plan.strategy.polished``) and
-    no rollout of the rescue: the answer is the best plan by then."""
+    polish never answers worse than the table's path it polished, whose cost is the answer's
+    ``table_cost``. That rescue ends at its first path that reaches (the polish improves it):
+    dearer, unpolished, than ``plan``'s with ``refine`` off, which goes on rolling out. Past
+    ``PLANNING_TIME_S`` from the call no polish but the table's own plans' begins
+    (``solver.plan.strategy.polished``) and no rollout of the rescue: the answer is the best
+    plan by then."""
     deadline = time.monotonic() + PLANNING_TIME_S
     a, paths = _table_paths(table, start, goal, stage, improve=False)
     path = polished(table, paths, deadline)
     if path.refined or path.good or time.monotonic() >= deadline:
         return a, path
-    a_answer, answers = _table_paths(table, start, goal, stage, improve=True, deadline=deadline)
+    a_answer, answers = _table_paths(table, start, goal, stage, True, deadline, reach_only=True)
     return (a_answer, polished(table, answers, deadline)) if answers[0].good else (a, path)
 
 
@@ -135,15 +140,16 @@ def _table_paths(
     stage: int,
     improve: bool,
     deadline: float | None = None,
+    reach_only: bool = False,
 ) -> tuple[float, list[Path]]:
     """The table's closed loops from ``start`` at ``stage``, the answer first, and the rotation
     of their frame: ``rotation_candidates`` on a relative table, the rule's path (improved by
-    rollouts if ``improve``, none tried past ``deadline``) on a workspace table, in its own
-    frame."""
+    rollouts if ``improve``, none tried past ``deadline``, a rescue ``reach_only`` as
+    ``solver.plan.rollout.improved``) on a workspace table, in its own frame."""
     if goal is None:
         path = rollout(table, start, "closed_loop", stage, improve=False)
-        return 0.0, [improved(table, path, deadline) if improve else path]
-    return rotation_candidates(table, start, goal, stage, improve, deadline)
+        return 0.0, [improved(table, path, deadline, reach_only) if improve else path]
+    return rotation_candidates(table, start, goal, stage, improve, deadline, reach_only)
 
 
 def to_table_frame(state: State, goal: Goal, a: float) -> State:

@@ -131,20 +131,28 @@ def improvable(table: Table, path: Path) -> bool:
     return path.mode == "closed_loop" and _candidates(table, path, *_scored(table, path)) > 0
 
 
-def improved(table: Table, path: Path, deadline: float | None = None) -> Path:
+def improved(
+    table: Table, path: Path, deadline: float | None = None, reach_only: bool = False
+) -> Path:
     """``path``, a closed loop run without ``improve``, as ``rollout`` with it answers (no
-    candidate tried past ``deadline``, ``time.monotonic()``; None: none)."""
-    return _improved(table, path, *_scored(table, path), deadline)
+    candidate tried past ``deadline``, ``time.monotonic()``; None: none); with ``reach_only``
+    a rescue ends at the first path that reaches (a polish takes it on from there)."""
+    return _improved(table, path, *_scored(table, path), deadline, reach_only)
 
 
 def _improved(
-    table: Table, path: Path, feasible: bool, estimate: float, deadline: float | None = None
+    table: Table,
+    path: Path,
+    feasible: bool,
+    estimate: float,
+    deadline: float | None = None,
+    reach_only: bool = False,
 ) -> Path:
     """The feedback rule's ``path`` rescued or improved where ``_candidates`` says (as
     ``_improve``); ``feasible`` once it reaches."""
     m = _candidates(table, path, feasible, estimate)
     if m:
-        path = _improve(table, path, m, rescue=not path.good, deadline=deadline)
+        path = _improve(table, path, m, not path.good, deadline, reach_only)
     return replace(path, feasible=True) if path.good else path
 
 
@@ -163,7 +171,12 @@ def _closed_loop(
 
 
 def _improve(
-    table: Table, path: Path, candidates: int, rescue: bool, deadline: float | None = None
+    table: Table,
+    path: Path,
+    candidates: int,
+    rescue: bool,
+    deadline: float | None = None,
+    reach_only: bool = False,
 ) -> Path:
     """The closed loop's ``path`` improved by rollouts.
 
@@ -175,7 +188,8 @@ def _improve(
     admissibly and the path does not, or does so more cheaply. A path that does not reach thus
     leaves the rule at the earliest stage where that reaches. A stage's candidates run on every
     core (``solver.plan.cores``); none is begun past ``deadline`` (``time.monotonic()``; None:
-    none): the best path by then.
+    none): the best path by then. A ``rescue`` that is ``reach_only`` ends at the first stage
+    where a path reaches.
     """
     cfg = table.cfg
     first = cfg.stages - len(path.theta_dot)
@@ -217,6 +231,8 @@ def _improve(
             )
             if candidate.good and (not best.good or candidate.cost < best.cost):
                 best = candidate
+        if best.good and rescue and reach_only:
+            break
         if best.good:
             states = list(zip(best.x, best.y, best.psi, best.phi, strict=True))
             controls = list(zip(best.theta_dot, best.phi_dot, strict=True))
