@@ -627,7 +627,7 @@ def _landing_error(x, y, psi, phi, theta_dot, phi_dot, p):
     return p.goal_x_m - x1, p.goal_y_m - y1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def last_stage(x, y, psi, phi, p):
     """Exact last stage: (theta_dot, phi_dot, cost, V) with V the level-set value
     (docs/algorithm.md, "exact mode").
@@ -652,11 +652,12 @@ def last_stage(x, y, psi, phi, p):
     return theta_dot, phi_dot, stage_cost(theta_dot, phi_dot, p), v
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def euler_last_stage(x, y, psi, phi, s_psi, c_psi, s_phi, c_phi, p):
     """``last_stage`` under Euler, the angles' sines and cosines given (a search scores many
     states that share them: ``solver.plan.scoring``): the closed-form landing
-    (``euler_landing``), its next angles by the shares of eq. 10-11."""
+    (``euler_landing``), its next angles by the shares of eq. 10-11. Called, not inlined, like
+    ``last_stage``: the searches compile ~30 s sooner on a fresh cache (benchmarks/compile.py)."""
     rdt = p.radius_m * p.dt_s
     dx, dy = (p.goal_x_m - x) / rdt, (p.goal_y_m - y) / rdt
     theta_dot, phi_dot = euler_landing(dx, dy, s_psi, c_psi, c_phi)
