@@ -38,7 +38,7 @@ import json
 import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path as FilePath
 from typing import Any
@@ -61,7 +61,6 @@ ROOM_GUESSES = 48  # a room's paths are long and turn: more cold guesses (and th
 RESCUE_GUESSES = 160
 CACHE = FilePath(__file__).parent / "optima"
 REACHED_M = 1e-3
-SAVE_EVERY = 4  # optima computed between the cache's writes
 # A config's sections that the reference never reads: the table's grids and its planner's options.
 NOT_THE_PROBLEM = ("grid", "solver")
 
@@ -167,14 +166,14 @@ def _optima(file: str, cfg: Config, starts: list[tuple[float, ...]], seed: int, 
         print(f"  reference: {len(missing)} optima to compute ({workers} processes) ...")
         CACHE.mkdir(exist_ok=True)
         with ProcessPoolExecutor(workers) as pool:
-            found = pool.map(_reference, [(file, s, GUESSES) for _, s in missing])
-            for done, ((k, _), value) in enumerate(zip(missing, found, strict=True), 1):
-                cached[k] = value
-                if done % SAVE_EVERY == 0 or done == len(missing):  # an interrupted run resumes
-                    temporary = path.with_suffix(".part")
-                    temporary.write_text(json.dumps(cached, indent=0, sort_keys=True))
-                    temporary.replace(path)
-                    print(f"  reference: {done} of {len(missing)} computed", flush=True)
+            futures = {pool.submit(_reference, (file, s, GUESSES)): k for k, s in missing}
+            for done, future in enumerate(as_completed(futures), 1):
+                cached[futures[future]] = future.result()
+                # Written as each optimum comes, in any order: an interrupted run resumes.
+                temporary = path.with_suffix(".part")
+                temporary.write_text(json.dumps(cached, indent=0, sort_keys=True))
+                temporary.replace(path)
+                print(f"  reference: {done} of {len(missing)} computed", flush=True)
     return [cached[k] for k in keys]
 
 
