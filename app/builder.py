@@ -3,20 +3,23 @@ directory's configs whose files are missing or stale, built beside the service, 
 each one as it appears.
 
 The service's compiled code is compiled first, in a process per part (``solver.warmup``),
-while the builds run in another (``python -m solver build``, the cheapest first:
-``build_work``); the service starts once that code is in numba's cache, so that no worker
-compiles it (a worker that compiles holds its memory), and its hot reload then serves each
-table that the build renames into place. Stopping the service stops the build with SIGTERM,
-on which a build removes its temporary file: nothing half-written is ever left in the
-directory.
+while the cheapest table builds in another (``python -m solver build``: ``build_work``); the
+service starts once that code is in numba's cache, so that no worker compiles it (a worker
+that compiles holds its memory). The other tables build after that one, cheapest first, at
+a lower priority: they take the cores the compile that the first answer waits on leaves
+idle. The hot reload serves each table that a build renames into place. Stopping the service
+stops the build with SIGTERM, on which a build removes its temporary file: nothing
+half-written is ever left in the directory.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -31,6 +34,7 @@ from solver.warmup import warming_up
 
 log = logging.getLogger("app.builder")
 
+REST_NICENESS = 10  # of the builds after the first (``_Builds``)
 STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary file
 
 
@@ -63,8 +67,7 @@ def building(directory: Path) -> Iterator[None]:
         yield
         return
     names = ", ".join(cfg.name for _, cfg in stale)
-    command = [sys.executable, "-m", "solver", "build", "--no-warm-up"]  # the stale ones only
-    build = subprocess.Popen([*command, "--out", str(directory), *(str(p) for p, _ in stale)])
+    builds = _Builds(directory, stale)
     # uvicorn, stopped by SIGTERM, raises it again once it has shut down: as an exit, so that
     # the build is stopped below rather than left running
     previous = signal.signal(signal.SIGTERM, _exit)
@@ -92,7 +95,38 @@ def building(directory: Path) -> Iterator[None]:
         for process in warming:
             if process.is_alive():
                 process.terminate()
-        _stop(build)
+        builds.stop()
+
+
+class _Builds:
+    """``python -m solver build`` of the stale configs into ``directory``: the cheapest alone
+    first (the first answer's table), then the rest at ``REST_NICENESS``, which yields the
+    cores to the service's compile and, once it serves, to its requests."""
+
+    def __init__(self, directory: Path, stale: list[tuple[Path, Config]]) -> None:
+        self._lock = threading.Lock()
+        self._stopped = False
+        self._process = _build(directory, stale[:1])
+        threading.Thread(target=self._then, args=(directory, stale[1:]), daemon=True).start()
+
+    def _then(self, directory: Path, rest: list[tuple[Path, Config]]) -> None:
+        self._process.wait()
+        with self._lock:
+            if rest and not self._stopped:
+                self._process = _build(directory, rest)
+                os.setpriority(os.PRIO_PROCESS, self._process.pid, REST_NICENESS)
+
+    def stop(self) -> None:
+        """Stop the build running, and start no other."""
+        with self._lock:
+            self._stopped = True
+            process = self._process
+        _stop(process)
+
+
+def _build(directory: Path, stale: list[tuple[Path, Config]]) -> subprocess.Popen[bytes]:
+    command = [sys.executable, "-m", "solver", "build", "--no-warm-up", "--out", str(directory)]
+    return subprocess.Popen([*command, *(str(path) for path, _ in stale)])
 
 
 def _exit(signum: int, _frame: object) -> None:

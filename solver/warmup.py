@@ -9,6 +9,7 @@ cache is filled by a process per part (``warming_up``) on as many cores.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -24,9 +25,13 @@ from solver.plan.policy import TABLE_METHODS, control_at
 from solver.plan.relative import plan
 from solver.plan.rollout import MODES, rollout
 
-# The feedback rule's, the rollouts' and the strategy's code (a path request's plan, its
-# polish loaded from the cache where the other part compiled it by then); the polish's own.
+# The control methods' and the rollouts' code; the polish's, then a path request's plan (the
+# strategy's, after the polish it calls: were that part to plan, it would compile the polish
+# again beside this one, whose cache is not yet written).
 PARTS = ("plans", "polish")
+# Each part's process's niceness: the polish is the longest to compile, the first answer's
+# critical path, so the other part yields it its core (and the builds beside, ``app.builder``).
+NICENESS = {"plans": 5, "polish": 0}
 
 
 def warm_up(cfg: Config, part: str | None = None) -> float:
@@ -49,19 +54,21 @@ def warm_up(cfg: Config, part: str | None = None) -> float:
     stand_in = Table(cfg, arrays)
     # at the goal (clear of a room's obstacles), the angles mid-range
     state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
-    if part in (None, "polish"):
-        polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
     if part in (None, "plans"):
         for method in TABLE_METHODS:
             control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
         for mode in MODES:
             rollout(stand_in, state, mode)  # type: ignore[arg-type]
+    if part in (None, "polish"):
+        polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
         _plan_away(stand_in, cfg)
     return time.perf_counter() - started
 
 
-def warm_up_all(configs: Sequence[Config], part: str | None = None) -> None:
-    """``warm_up`` of ``part`` for each config, one line each on stdout."""
+def warm_up_all(configs: Sequence[Config], part: str | None = None, niceness: int = 0) -> None:
+    """``warm_up`` of ``part`` for each config, one line each on stdout, the process's
+    niceness raised by ``niceness``."""
+    os.nice(niceness)
     for cfg in configs:
         seconds = warm_up(cfg, part)
         print(
@@ -76,7 +83,7 @@ def warming_up(configs: Sequence[Config]) -> list[BaseProcess]:
     parent)."""
     context = multiprocessing.get_context("spawn")
     processes: list[BaseProcess] = [
-        context.Process(target=warm_up_all, args=(list(configs), part), daemon=True)
+        context.Process(target=warm_up_all, args=(list(configs), part, NICENESS[part]), daemon=True)
         for part in PARTS
     ]
     for process in processes:
