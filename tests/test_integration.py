@@ -13,6 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from app.builder import REST_NICENESS
 from solver.dp.build import build_table
 from solver.dp.table import open_table
 from solver.plan.relative import plan
@@ -133,10 +134,30 @@ def test_slow_clients_are_cut_off_and_the_worker_answers_meanwhile(tmp_path: Pat
     assert 0.4 < waited < 5
 
 
+def _processes_with(*words: str) -> list[list[str]]:
+    """The running processes whose command lines hold ``words`` in order: [pid, *arguments]."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            arguments = (entry / "cmdline").read_bytes().decode().split("\0")[:-1]
+        except OSError:  # ended meanwhile
+            continue
+        if " ".join(words) in " ".join(arguments):
+            found.append([entry.name, *arguments])
+    return found
+
+
+def _niceness(pid: int) -> int:
+    return os.getpriority(os.PRIO_PROCESS, pid) - os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def test_the_main_command_serves_each_table_as_its_build_ends(tmp_path: Path) -> None:
     """``python -m app --build-missing``: the service starts once its compiled code is ready,
-    serves the smaller table while the larger one still builds, and, stopped then, stops that
-    build and leaves no temporary file behind."""
+    serves the smaller table while the larger one still builds (after it, in a process of its
+    own at ``REST_NICENESS``), and, stopped then, stops that build and leaves no temporary file
+    behind."""
     large = {"nx": 21, "ny": 13, "npsi": 18, "nphi": 11, "ntd": 25, "npd": 21}  # ~35 s to build
     (tmp_path / "large.toml").write_text(
         room_text(dynamics="zoh", stages=40, horizon_s=60.0, **large)
@@ -146,6 +167,9 @@ def test_the_main_command_serves_each_table_as_its_build_ends(tmp_path: Path) ->
     with uvicorn_serving(tmp_path, output, ["--build-missing"], reload_interval_s="0.2") as url:
         served = httpx.get(f"{url}/readyz", timeout=10).json()["tables"]
         assert list(served) == ["small"]  # the smaller build first; the larger still running
+        builds = [b for b in _processes_with("solver", "build") if str(tmp_path) in " ".join(b)]
+        assert len(builds) == 1 and builds[0][-1] == str(tmp_path / "large.toml"), builds
+        assert _niceness(int(builds[0][0])) == REST_NICENESS
         start = {"x": 0.2, "y": 0.3, "psi": -0.2, "phi": 0.1}
         answer = httpx.post(f"{url}/v1/tables/small/path", json={"start": start}, timeout=30)
         assert answer.status_code == 200
