@@ -2,6 +2,7 @@
 
     python benchmarks/closed_loop.py tables/relative.h5 [--cases 200] [--seed 0]
     python benchmarks/closed_loop.py tables/room.h5 --method refined --starts served
+    python benchmarks/closed_loop.py tables/relative.h5 --method refined --noise parts
 
 Starts the real server (``python -m app``, one worker) on a loopback port, serving the table,
 and simulates robots on it: each robot measures its state, asks ``GET .../control`` at its
@@ -35,7 +36,7 @@ import math
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import httpx
 import numpy as np
@@ -126,6 +127,29 @@ def excesses(cfg: Config, samples: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+class Noise(NamedTuple):
+    """A run's noise: the sensor's, the actuation's, and that at the last stage too. Every
+    run draws the same numbers (seeded), applied or not."""
+
+    label: str
+    sensor: bool = True
+    actuation: bool = True
+    last_stage: bool = True
+
+
+NOISE_FREE = Noise("noise-free", False, False, False)
+NOISY = Noise(
+    f"sensor noise {SENSOR_M * 1e3:g} mm / {SENSOR_RAD * 1e3:g} mrad, "
+    f"actuation {ACTUATION * 100:g} %"
+)
+# the noise taken apart (``--noise parts``): where the terminal error comes from
+PARTS = (
+    Noise("sensor noise alone", actuation=False),
+    Noise("actuation error alone", sensor=False),
+    Noise("both, the last stage's actuation exact", last_stage=False),
+)
+
+
 class Fleet:
     """Robots from ``starts`` driven by ``client``'s control endpoint at ``method``, with or
     without noise (module docstring)."""
@@ -145,7 +169,7 @@ class Fleet:
         body = answer.json()
         return answer.status_code, body
 
-    def drive(self, starts: list[tuple[float, ...]], goals: list[Any], noisy: bool) -> dict:
+    def drive(self, starts: list[tuple[float, ...]], goals: list[Any], noise: Noise) -> dict:
         cfg = self.cfg
         n, w = len(starts), cfg.phi_dot_weight
         rng = np.random.default_rng(NOISE_SEED)
@@ -160,8 +184,9 @@ class Fleet:
                 if i in stranded:
                     continue
                 measured = states[i].copy()
-                if noisy:
-                    measured += rng.normal(0.0, [SENSOR_M, SENSOR_M, SENSOR_RAD, SENSOR_RAD])
+                error = rng.normal(0.0, [SENSOR_M, SENSOR_M, SENSOR_RAD, SENSOR_RAD])
+                if noise.sensor:
+                    measured += error
                 status, body = self.ask(measured, k, goals[i])
                 if status != 200:
                     stranded[i] = f"stage {k}: {status} {_message(body)}"
@@ -169,9 +194,9 @@ class Fleet:
                 recoveries += not body["feasible"]
                 td[i], pd[i] = body["theta_dot"], body["phi_dot"]
                 cost[i] += cfg.dt_s * (td[i] ** 2 + w * pd[i] ** 2)
-            if noisy:
-                td = td * (1.0 + rng.normal(0.0, ACTUATION, n))
-                pd = pd * (1.0 + rng.normal(0.0, ACTUATION, n))
+            scale_td, scale_pd = 1.0 + rng.normal(0.0, ACTUATION, (2, n))
+            if noise.actuation and (noise.last_stage or k < cfg.stages - 1):
+                td, pd = td * scale_td, pd * scale_pd
             moving = np.array([i not in stranded for i in range(n)])
             samples = stage(states[moving], td[moving], pd[moving], cfg.radius_m, cfg.dt_s)
             for key, value in excesses(cfg, samples).items():
@@ -261,7 +286,10 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=200, help="reachable starts driven")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--method", default=None, help="the control method (default: the API's)")
-    parser.add_argument("--noise", choices=("none", "noisy", "both"), default="both")
+    parser.add_argument(
+        "--noise", choices=("none", "noisy", "both", "parts"), default="both",
+        help="parts: the noise taken apart (sensor alone, actuation alone, no last-stage error)",
+    )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="processes for missing optima")
     parser.add_argument(
         "--starts", choices=("reference", "served"), default="reference",
@@ -301,20 +329,16 @@ def main() -> None:
             client = httpx.Client(base_url=server.url, timeout=60)
             fleet = Fleet(cfg, client, cfg.name, args.method or "")
             fleet.method = args.method or _default_method(client)
-            conditions = {"none": [False], "noisy": [True], "both": [False, True]}[args.noise]
-            runs = {noisy: fleet.drive(starts, goals, noisy) for noisy in conditions}
+            conditions = {
+                "none": [NOISE_FREE], "noisy": [NOISY], "both": [NOISE_FREE, NOISY], "parts": PARTS
+            }[args.noise]  # fmt: skip
+            runs = {noise: fleet.drive(starts, goals, noise) for noise in conditions}
             latency = list(fleet.latency_ms)
             plan_cost, path_ms = _plans(client, cfg.name, starts, goals)
         finally:
             server.stop()
-    for noisy, run in runs.items():
-        label = (
-            f"sensor noise {SENSOR_M * 1e3:g} mm / {SENSOR_RAD * 1e3:g} mrad, actuation "
-            f"{ACTUATION * 100:g} %"
-            if noisy
-            else "noise-free"
-        )
-        report(label, run, len(starts), plan_cost, ref_cost)
+    for noise, run in runs.items():
+        report(noise.label, run, len(starts), plan_cost, ref_cost)
     q = np.percentile(latency, [50, 90, 99])
     print(f"  control requests ({len(latency)}, method {fleet.method}): p50 {q[0]:.1f} / "
           f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
