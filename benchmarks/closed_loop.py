@@ -154,8 +154,11 @@ class Fleet:
     """Robots from ``starts`` driven by ``client``'s control endpoint at ``method``, with or
     without noise (module docstring)."""
 
-    def __init__(self, cfg: Config, client: httpx.Client, name: str, method: str) -> None:
+    def __init__(
+        self, cfg: Config, client: httpx.Client, name: str, method: str, trace: int | None = None
+    ) -> None:
         self.cfg, self.client, self.name, self.method = cfg, client, name, method
+        self.trace = trace  # the robot whose stages are printed (``--trace``)
         self.latency_ms: list[float] = []
 
     def ask(self, state: np.ndarray, k: int, goal: Any) -> tuple[int, Any]:
@@ -188,6 +191,8 @@ class Fleet:
                 if noise.sensor:
                     measured += error
                 status, body = self.ask(measured, k, goals[i])
+                if i == self.trace:
+                    _trace(noise, k, states[i], measured, status, body)
                 if status != 200:
                     stranded[i] = f"stage {k}: {status} {_message(body)}"
                     continue
@@ -213,6 +218,20 @@ class Fleet:
             "cost": cost,
             "recoveries": recoveries,
         }
+
+
+def _trace(
+    noise: Noise, k: int, state: np.ndarray, measured: np.ndarray, status: int, body: Any
+) -> None:
+    """One stage of the traced robot: its state, what it measured, the answer."""
+    numbers = " ".join(f"{v:+.4f}" for v in state)
+    seen = " ".join(f"{v:+.4f}" for v in measured)
+    if status != 200:
+        answer = f"{status} {_message(body)}"
+    else:
+        answer = (f"theta_dot {body['theta_dot']:+.4f} phi_dot {body['phi_dot']:+.4f} "
+                  f"feasible {body['feasible']} {body['violations'] or ''}")  # fmt: skip
+    print(f"    [{noise.label}] stage {k}: at {numbers}, measured {seen}: {answer}", flush=True)
 
 
 def _message(body: Any) -> str:
@@ -287,7 +306,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--method", default=None, help="the control method (default: the API's)")
     parser.add_argument(
-        "--noise", choices=("none", "noisy", "both", "parts"), default="both",
+        "--noise", choices=("none", "noisy", "both", "parts", "sensor"), default="both",
         help="parts: the noise taken apart (sensor alone, actuation alone, no last-stage error)",
     )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="processes for missing optima")
@@ -296,6 +315,7 @@ def main() -> None:
         help="the cases driven: those the reference optimum reaches, or (where it has no cache "
         "yet) those whose served path reaches, without the reference's cost",
     )  # fmt: skip
+    parser.add_argument("--trace", type=int, help="print this start's stages (its index)")
     args = parser.parse_args()
     file = Path(args.table).resolve()
     table = open_table(file)
@@ -327,10 +347,11 @@ def main() -> None:
         server = Server(Path(directory), ready_timeout_s=900.0)  # a cold numba cache: minutes
         try:
             client = httpx.Client(base_url=server.url, timeout=60)
-            fleet = Fleet(cfg, client, cfg.name, args.method or "")
+            fleet = Fleet(cfg, client, cfg.name, args.method or "", args.trace)
             fleet.method = args.method or _default_method(client)
             conditions = {
-                "none": [NOISE_FREE], "noisy": [NOISY], "both": [NOISE_FREE, NOISY], "parts": PARTS
+                "none": [NOISE_FREE], "noisy": [NOISY], "both": [NOISE_FREE, NOISY], "parts": PARTS,
+                "sensor": PARTS[:1]
             }[args.noise]  # fmt: skip
             runs = {noise: fleet.drive(starts, goals, noise) for noise in conditions}
             latency = list(fleet.latency_ms)

@@ -17,6 +17,7 @@ from solver.model.errors import InputError
 from solver.plan.controller import control_toward
 from solver.plan.memory import plans_of
 from solver.plan.policy import control_at
+from solver.plan.recovery import recovery, scored
 from solver.plan.relative import plan
 from tests.conftest import coarse_relative_config, dop853_stage, room_config
 
@@ -153,3 +154,37 @@ def test_every_answer_keeps_the_pendulum_bound(small_exact_table: Table) -> None
         else:
             assert c.phi_dot == pytest.approx(stored.phi_dot, abs=1e-7)  # (float32 stored)
     assert found >= 3
+
+
+def test_an_unreachable_states_answer_keeps_the_region_where_a_control_can(
+    small_room: Table,
+) -> None:
+    """At admissible states from which the goal cannot be reached in time (seeded, late
+    stages), the answer says so, and its next state keeps the box, the pendulum's bound and the
+    clearance wherever the recovery search finds a control that does: a least-violating plan
+    may trade a bound for the goal's distance, the robot's next answer would then be refused."""
+    cfg = small_room.cfg
+    rng = np.random.default_rng(3)
+    (bx, by, _, bphi) = cfg.state_bounds
+    unreachable = 0
+    for _ in range(400):
+        stage = int(rng.integers(cfg.stages - 3, cfg.stages - 1))
+        state = (rng.uniform(bx.lo, bx.hi), rng.uniform(by.lo, by.hi),
+                 rng.uniform(-math.pi, math.pi), rng.uniform(bphi.lo, bphi.hi))  # fmt: skip
+        try:
+            if cfg.check_state(state, stage, recover=True):
+                continue
+        except InputError:
+            continue
+        if control_at(small_room, state, stage, "nearest").feasible:
+            continue
+        c = control_toward(small_room, state, stage, "refined")
+        if c.feasible:
+            continue
+        unreachable += 1
+        kept = recovery(small_room.view, stage, *state)[2] <= 0.0
+        v, _, _ = scored(small_room.view, stage, *state, c.theta_dot, c.phi_dot)
+        assert not kept or v <= 0.0, (stage, state, c)
+        if unreachable == 40:
+            break
+    assert unreachable >= 20

@@ -112,10 +112,28 @@ def _followed(table: Table, state: State, stage: int, goal: Goal | None) -> Cont
         return _remembered(table, tracked)
     a, path = refined(table, state, goal, stage)
     if not path.good:
-        return Control(stage, path.theta_dot[0], path.phi_dot[0], math.inf, False, "refined")
+        return _least_violating(
+            table, _frame(state, goal, a), stage, path.theta_dot[0], path.phi_dot[0]
+        )
     states = np.column_stack([path.x, path.y, path.psi, path.phi])
     controls = np.column_stack([path.theta_dot, path.phi_dot])
     return _remembered(table, Plan(stage, states, controls, goal, a))
+
+
+def _least_violating(table: Table, here: State, stage: int, td: float, pd: float) -> Control:
+    """The answer at an admissible state ``here`` (its frame) from which the goal cannot be
+    reached in time: (``td``, ``pd``), the first control of its least-violating plan, unless
+    that leaves the next state outside the region and the recovery search's control
+    (``solver.plan.recovery``: least violation first, then the goal) keeps it nearer: a
+    polish that trades a bound for the goal's distance would take the robot past the
+    recovery margin."""
+    if stage < table.cfg.stages - 1:
+        view = table.view
+        v, v_tail, total = scored(view, stage, *here, td, pd)
+        searched = recovery(view, stage, *here)
+        if v > 0.0 and better(searched[2], searched[3], searched[4], v, v_tail, total):
+            td, pd = searched[0], searched[1]
+    return Control(stage, float(td), float(pd), math.inf, False, "refined")
 
 
 def _tracked(table: Table, plan: Plan, here: State, stage: int) -> Plan | None:
