@@ -11,8 +11,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
+from functools import partial
 from multiprocessing.process import BaseProcess
 
 import numpy as np
@@ -32,13 +33,17 @@ PARTS = ("plans", "polish")
 # Each part's process's niceness: the polish is the longest to compile, the first answer's
 # critical path, so the other part yields it its core (and the builds beside, ``app.builder``).
 NICENESS = {"plans": 5, "polish": 0}
+REPORT_S = 1.0  # a piece of the warm-up this long was compiled: said on the console
 
 
-def warm_up(cfg: Config, part: str | None = None) -> float:
-    """A control by each method, a path in each mode, a path request's polished plan (its
-    restarts included) and the polish on a 2x2x2x2, two-stage stand-in with ``cfg`` and the
-    table's array types (read-only float32), so numba's code for them is compiled or loaded;
-    ``part`` one of ``PARTS`` alone (None: all); the seconds it took."""
+def warm_up(
+    cfg: Config, part: str | None = None, report: Callable[[str], None] | None = None
+) -> float:
+    """A control by each method, a path in each mode, the polish and a path request's polished
+    plan (its restarts included) on a 2x2x2x2, two-stage stand-in with ``cfg`` and the table's
+    array types (read-only float32), so numba's code for them is compiled or loaded; ``part``
+    one of ``PARTS`` alone (None: all); each piece that took ``REPORT_S`` or more (compiled)
+    told to ``report``; the seconds it took."""
     started = time.perf_counter()
     x, y, psi, phi = (Axis(a.lo, a.hi, 2) for a in cfg.state_grid)
     # two stages of the config's own length: the same compiled code, and the stand-in's plans
@@ -53,28 +58,42 @@ def warm_up(cfg: Config, part: str | None = None) -> float:
         array.flags.writeable = False
     stand_in = Table(cfg, arrays)
     # at the goal (clear of a room's obstacles), the angles mid-range
-    state = (*cfg.goal, *((b.lo + b.hi) / 2 for b in cfg.state_bounds[2:]))
+    psi_bounds, phi_bounds = cfg.state_bounds[2:]
+    state = (*cfg.goal, (psi_bounds.lo + psi_bounds.hi) / 2, (phi_bounds.lo + phi_bounds.hi) / 2)
+    pieces: list[tuple[str, Callable[[], object]]] = []
     if part in (None, "plans"):
-        for method in TABLE_METHODS:
-            control_at(stand_in, state, 0, method)  # type: ignore[arg-type]
-        for mode in MODES:
-            rollout(stand_in, state, mode)  # type: ignore[arg-type]
+        pieces += [
+            (f"the {method} control", partial(control_at, stand_in, state, 0, method))
+            for method in TABLE_METHODS
+        ]
+        pieces += [
+            (f"the {mode} rollout", partial(rollout, stand_in, state, mode)) for mode in MODES
+        ]
     if part in (None, "polish"):
-        polish(stand_in.problem, state, np.zeros((cfg.stages, 2)))  # type: ignore[arg-type]
-        _plan_away(stand_in, cfg)
+        pieces += [
+            ("the polish", partial(polish, stand_in.problem, state, np.zeros((cfg.stages, 2)))),
+            ("a path request's plan", partial(_plan_away, stand_in, cfg)),
+        ]
+    for i, (name, piece) in enumerate(pieces, 1):
+        began = time.perf_counter()
+        piece()
+        if report is not None and time.perf_counter() - began >= REPORT_S:  # compiled, not loaded
+            report(f"{name} compiled ({i} of {len(pieces)}, {time.perf_counter() - started:.0f} s)")
     return time.perf_counter() - started
 
 
 def warm_up_all(configs: Sequence[Config], part: str | None = None, niceness: int = 0) -> None:
-    """``warm_up`` of ``part`` for each config, one line each on stdout, the process's
-    niceness raised by ``niceness``."""
+    """``warm_up`` of ``part`` for each config, on stdout a line for each piece compiled and
+    one when each config is ready, the process's niceness raised by ``niceness``."""
     os.nice(niceness)
     for cfg in configs:
-        seconds = warm_up(cfg, part)
-        print(
-            f"{cfg.name}: the service's compiled code ({part or 'all'}) ready in {seconds:.1f} s",
-            flush=True,
-        )
+        label = f"{cfg.name}: the service's compiled code ({part or 'all'})"
+
+        def said(line: str, label: str = label) -> None:
+            print(f"{label}: {line}", flush=True)
+
+        seconds = warm_up(cfg, part, said)
+        print(f"{label} ready in {seconds:.1f} s", flush=True)
 
 
 def warming_up(configs: Sequence[Config]) -> list[BaseProcess]:
