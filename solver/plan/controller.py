@@ -130,9 +130,10 @@ def _least_violating(table: Table, here: State, stage: int, td: float, pd: float
     if stage < table.cfg.stages - 1:
         view = table.view
         v, v_tail, total = scored(view, stage, *here, td, pd)
-        searched = recovery(view, stage, *here)
-        if v > 0.0 and better(searched[2], searched[3], searched[4], v, v_tail, total):
-            td, pd = searched[0], searched[1]
+        if v > 0.0:
+            searched = recovery(view, stage, *here)
+            if better(searched[2], searched[3], searched[4], v, v_tail, total):
+                td, pd = searched[0], searched[1]
     return Control(stage, float(td), float(pd), math.inf, False, "refined")
 
 
