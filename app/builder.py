@@ -25,6 +25,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from app.jobs import stop_build
 from solver.dp.build import is_current
 from solver.dp.table import evaluations
 from solver.model.config import Config
@@ -35,7 +36,6 @@ from solver.warmup import warming_up
 log = logging.getLogger("app.builder")
 
 REST_NICENESS = 10  # of the builds after the first (``_Builds``)
-STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary file
 
 
 def stale_configs(directory: Path) -> list[tuple[Path, Config]]:
@@ -121,7 +121,7 @@ class _Builds:
         with self._lock:
             self._stopped = True
             process = self._process
-        _stop(process)
+        stop_build(process)
 
 
 def _build(directory: Path, stale: list[tuple[Path, Config]]) -> subprocess.Popen[bytes]:
@@ -131,15 +131,3 @@ def _build(directory: Path, stale: list[tuple[Path, Config]]) -> subprocess.Pope
 
 def _exit(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
-
-
-def _stop(build: subprocess.Popen[bytes]) -> None:
-    """Stop ``build`` if it still runs: SIGTERM (its temporary file removed), then SIGKILL."""
-    if build.poll() is not None:
-        return
-    build.terminate()
-    try:
-        build.wait(timeout=STOP_WAIT_S)
-    except subprocess.TimeoutExpired:
-        build.kill()
-        build.wait()

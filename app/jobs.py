@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from app.settings import Settings
-from solver.dp.table import DATASETS, TABLE_DTYPE, evaluations, table_shape
+from solver.dp.table import DATASETS, dataset_bytes, evaluations
 from solver.model.config import Config
 
 log = logging.getLogger("app.jobs")
@@ -47,6 +47,7 @@ FINISHED = ("done", "failed", "cancelled")
 POLL_S = 0.25  # how often the runner looks at its builds and for queued jobs
 FREE_SPACE_MARGIN = 1.1  # a build needs its table's size and a tenth more free to start
 REASON_CHARS = 300  # the most of a failed build's last log line that its reason quotes
+STOP_WAIT_S = 30.0  # how long a stopped build may take to remove its temporary file
 PARENT_ENV = "SPHERE_DP_BUILD_PARENT"  # the worker's pid, for its build (app.build_process)
 
 
@@ -64,7 +65,7 @@ def estimate(cfg: Config) -> dict[str, int]:
     """What a build of ``cfg`` asks for: its states, controls, stages, their product (the
     evaluations, ``solver.dp.table.evaluations``) and its file's size in bytes."""
     states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
-    size = len(DATASETS) * math.prod(table_shape(cfg)) * TABLE_DTYPE().itemsize
+    size = len(DATASETS) * dataset_bytes(cfg)
     return {
         "states": states,
         "controls": controls,
@@ -287,7 +288,7 @@ class Runner:
                 log.exception("the build runner failed a round")
             self._stopping.wait(POLL_S)
         for job_id, process in list(self._builds.items()):
-            self._stop_build(process)
+            stop_build(process)
             self._finish(job_id, "failed", "interrupted: the service stopped during the build")
         if self._lock_file is not None:
             self._lock_file.close()
@@ -320,7 +321,7 @@ class Runner:
                 del self._builds[job_id]
                 self._finished_build(job_id, process.returncode)
             elif job is None or job["cancel_requested"]:
-                self._stop_build(process)
+                stop_build(process)
                 del self._builds[job_id]
                 self._finish(job_id, "cancelled", "cancelled")
         queued = [j for j in self.jobs.all() if j["state"] == "queued"]
@@ -396,15 +397,18 @@ class Runner:
         self.jobs.update(job_id, state=state, reason=reason, finished_at=_now(), progress=progress)
         log.info("job %s: %s%s", job_id, state, "" if reason is None else f" ({reason})")
 
-    @staticmethod
-    def _stop_build(process: subprocess.Popen[bytes]) -> None:
-        """SIGTERM (the build removes its temporary file), then SIGKILL."""
-        process.terminate()
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+
+def stop_build(process: subprocess.Popen[bytes]) -> None:
+    """Stop a build's ``process`` if it still runs: SIGTERM (on which a build removes its
+    temporary file), then SIGKILL after ``STOP_WAIT_S``."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=STOP_WAIT_S)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def _last_line(output: str) -> str:

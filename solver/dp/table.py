@@ -70,6 +70,11 @@ def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
     return cfg.stages, npsi, nphi, nx, ny
 
 
+def dataset_bytes(cfg: Config) -> int:
+    """The size of each of a table's datasets, in bytes (its file holds ``DATASETS`` of them)."""
+    return math.prod(table_shape(cfg)) * np.dtype(TABLE_DTYPE).itemsize
+
+
 def stage_evaluations(cfg: Config) -> list[int]:
     """The state-control evaluations a build performs per stage, in the order it solves them
     (N-1 first): one per state and control, except exact mode's last stage, solved in closed
@@ -350,7 +355,7 @@ def verify_checksums(table: Table) -> None:
 
     The bytes are read with plain reads, not through the mapping, so that checking a table does
     not make its pages resident in the process (they stay in the page cache only)."""
-    nbytes = math.prod(table_shape(table.cfg)) * np.dtype(TABLE_DTYPE).itemsize
+    nbytes = dataset_bytes(table.cfg)
     buffer = memoryview(bytearray(_READ_BLOCK))
     assert table.path is not None
     with open(table.path, "rb", buffering=0) as f:
