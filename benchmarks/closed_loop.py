@@ -3,6 +3,8 @@
     python benchmarks/closed_loop.py tables/relative.h5 [--cases 200] [--seed 0]
     python benchmarks/closed_loop.py tables/room.h5 --method refined --starts served
     python benchmarks/closed_loop.py tables/relative.h5 --method refined --noise parts
+    python benchmarks/closed_loop.py MARGINED.h5 --method refined --starts served \
+        --limits tables/relative.h5
 
 Starts the real server (``python -m app``, one worker) on a loopback port, serving the table,
 and simulates robots on it: each robot measures its state, asks ``GET .../control`` at its
@@ -18,7 +20,9 @@ Starts: the seeded cases of ``benchmarks/accuracy.py`` that its reference optimu
 cached: no cost over the reference then). With
 noise, the robot measures its state with Gaussian errors (``SENSOR_M`` on x and y,
 ``SENSOR_RAD`` on the angles) and each rate it applies is the answer's scaled by
-``1 + N(0, ACTUATION)``; the noise is seeded per start.
+``1 + N(0, ACTUATION)``; the noise is seeded (``NOISE_SEED``), and with ``--noise-seeds K``
+each noisy condition is run with K seeds, its arrivals summed over them (one seed's 200 runs
+move the share within 1 cm by a few runs either way).
 
 Prints, per condition: arrivals within 1 mm and 1 cm with every bound and clearance held
 along the sampled trajectory (beyond ``TOLERANCE`` of a bound's width), stranded runs (any
@@ -27,6 +31,12 @@ the heading's and the pendulum's bounds and into a clearance zone, the cost of t
 applied over the start's polished plan (``POST .../path`` from the start, asked after all the
 runs) and over the reference optimum, signed, and the latency at the client of the control
 requests and of those path requests.
+
+With ``--limits REAL.h5``, the served table is one built with margins inside the robot's real
+limits (a pendulum bound, a clearance or a box narrower than REAL's, the same model otherwise):
+the trajectory is checked against REAL's bounds and clearance, and the margin is priced, each
+start's plan here (``POST .../path``) over its plan on REAL (``solver.plan.relative.plan``, in
+process), signed.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ import numpy as np
 from accuracy import _goal_frame, _optima, _random_case  # type: ignore[import-not-found]
 from service import Server  # type: ignore[import-not-found]
 
-from solver.dp.table import open_table
+from solver.dp.table import Table, open_table
 from solver.model.config import Config
 from solver.plan.relative import plan
 
@@ -135,6 +145,7 @@ class Noise(NamedTuple):
     sensor: bool = True
     actuation: bool = True
     last_stage: bool = True
+    seed: int = NOISE_SEED
 
 
 NOISE_FREE = Noise("noise-free", False, False, False)
@@ -158,6 +169,7 @@ class Fleet:
         self, cfg: Config, client: httpx.Client, name: str, method: str, trace: int | None = None
     ) -> None:
         self.cfg, self.client, self.name, self.method = cfg, client, name, method
+        self.limits = cfg  # whose bounds and clearance the trajectory is checked against
         self.trace = trace  # the robot whose stages are printed (``--trace``)
         self.latency_ms: list[float] = []
 
@@ -175,7 +187,7 @@ class Fleet:
     def drive(self, starts: list[tuple[float, ...]], goals: list[Any], noise: Noise) -> dict:
         cfg = self.cfg
         n, w = len(starts), cfg.phi_dot_weight
-        rng = np.random.default_rng(NOISE_SEED)
+        rng = np.random.default_rng(noise.seed)
         states = np.array(starts, dtype=float)
         stranded: dict[int, str] = {}
         cost = np.zeros(n)
@@ -204,7 +216,7 @@ class Fleet:
                 td, pd = td * scale_td, pd * scale_pd
             moving = np.array([i not in stranded for i in range(n)])
             samples = stage(states[moving], td[moving], pd[moving], cfg.radius_m, cfg.dt_s)
-            for key, value in excesses(cfg, samples).items():
+            for key, value in excesses(self.limits, samples).items():
                 worst[key][moving] = np.maximum(worst[key][moving], value)
             states[moving] = samples[-1]
         targets = np.array([g if g is not None else cfg.goal for g in goals], dtype=float)
@@ -269,12 +281,41 @@ def _plans(
     return costs, latency
 
 
-def report(label: str, run: dict, n: int, plan_cost: list[float], ref_cost: list[float]) -> None:
+def _arrivals(run: dict, n: int) -> tuple[int, int, int]:
+    """A run's arrivals: within 1 mm with every bound held, within 1 cm, and within 1 cm with
+    every bound held (a stranded robot arrives nowhere)."""
     stranded, error, clear = run["stranded"], run["error"], run["clear"]
     ok = np.array([i not in stranded for i in range(n)])
-    within_mm = int(np.sum(ok & clear & (error <= 1e-3)))
-    within_cm = int(np.sum(ok & (error <= 1e-2)))
-    clear_cm = int(np.sum(ok & clear & (error <= 1e-2)))
+    return (
+        int(np.sum(ok & clear & (error <= 1e-3))),
+        int(np.sum(ok & (error <= 1e-2))),
+        int(np.sum(ok & clear & (error <= 1e-2))),
+    )
+
+
+def _pooled(runs: dict, n: int) -> None:
+    """Each noisy condition's arrivals summed over its noise seeds (``--noise-seeds``)."""
+    kinds: dict[tuple[bool, bool, bool], list[dict]] = {}
+    for noise, run in runs.items():
+        if noise != NOISE_FREE:
+            kinds.setdefault((noise.sensor, noise.actuation, noise.last_stage), []).append(run)
+    for noise in runs:
+        group = kinds.pop((noise.sensor, noise.actuation, noise.last_stage), None)
+        if group is None:
+            continue
+        counts = np.array([_arrivals(run, n) for run in group])
+        total = len(group) * n
+        label = noise.label.split(", noise seed")[0]
+        print(f"  {label}, over {len(group)} noise seeds ({total} runs): within 1 cm "
+              f"{counts[:, 1].sum()} ({100 * counts[:, 1].sum() / total:.1f} %; per seed "
+              f"{', '.join(map(str, counts[:, 1]))}), of which {counts[:, 2].sum()} held every "
+              f"bound ({100 * counts[:, 2].sum() / total:.1f} %)")  # fmt: skip
+
+
+def report(label: str, run: dict, n: int, plan_cost: list[float], ref_cost: list[float]) -> None:
+    stranded, error = run["stranded"], run["error"]
+    ok = np.array([i not in stranded for i in range(n)])
+    within_mm, within_cm, clear_cm = _arrivals(run, n)
     print(f"  {label}:")
     print(f"    arrived within 1 mm with every bound and clearance held: {within_mm} of {n} "
           f"({100 * within_mm / n:.1f} %); within 1 cm: {within_cm} ({100 * within_cm / n:.1f} "
@@ -309,6 +350,10 @@ def main() -> None:
         "--noise", choices=("none", "noisy", "both", "parts", "sensor"), default="both",
         help="parts: the noise taken apart (sensor alone, actuation alone, no last-stage error)",
     )  # fmt: skip
+    parser.add_argument(
+        "--noise-seeds", type=int, default=1, metavar="K",
+        help="run each noisy condition with K seeds of the noise, its arrivals summed",
+    )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="processes for missing optima")
     parser.add_argument(
         "--starts", choices=("reference", "served"), default="reference",
@@ -316,10 +361,15 @@ def main() -> None:
         "yet) those whose served path reaches, without the reference's cost",
     )  # fmt: skip
     parser.add_argument("--trace", type=int, help="print this start's stages (its index)")
+    parser.add_argument(
+        "--limits", metavar="REAL", help="the robot's real limits, a table without the margins "
+        "the served one keeps: the trajectory checked against them, the margin priced",
+    )  # fmt: skip
     args = parser.parse_args()
     file = Path(args.table).resolve()
     table = open_table(file)
     cfg = table.cfg
+    real = open_table(args.limits) if args.limits else table
     rng = np.random.default_rng(args.seed)
     pool: list[tuple[Any, Any]] = []
     reached: list[float | None] = []  # the reference's cost (served: 0) where it reaches
@@ -342,6 +392,9 @@ def main() -> None:
           f"(of the first {chosen[-1] + 1} cases, seed {args.seed}), method "
           f"{args.method or 'the default'}; eq. 2 by RK4, {SUBSTEPS} steps a stage, "
           f"{SAMPLES} samples a stage")  # fmt: skip
+    if args.limits:
+        print(f"  checked against the limits of {args.limits} (the robot's real ones), not the "
+              "table's own")  # fmt: skip
     with tempfile.TemporaryDirectory() as directory:
         (Path(directory) / file.name).symlink_to(file)
         server = Server(Path(directory), ready_timeout_s=900.0)  # a cold numba cache: minutes
@@ -349,10 +402,16 @@ def main() -> None:
             client = httpx.Client(base_url=server.url, timeout=60)
             fleet = Fleet(cfg, client, cfg.name, args.method or "", args.trace)
             fleet.method = args.method or _default_method(client)
+            fleet.limits = real.cfg
             conditions = {
                 "none": [NOISE_FREE], "noisy": [NOISY], "both": [NOISE_FREE, NOISY], "parts": PARTS,
                 "sensor": PARTS[:1]
             }[args.noise]  # fmt: skip
+            conditions = [
+                c if c == NOISE_FREE or args.noise_seeds == 1 else
+                c._replace(label=f"{c.label}, noise seed {c.seed + j}", seed=c.seed + j)
+                for c in conditions for j in range(1 if c == NOISE_FREE else args.noise_seeds)
+            ]  # fmt: skip
             runs = {noise: fleet.drive(starts, goals, noise) for noise in conditions}
             latency = list(fleet.latency_ms)
             plan_cost, path_ms = _plans(client, cfg.name, starts, goals)
@@ -360,12 +419,33 @@ def main() -> None:
             server.stop()
     for noise, run in runs.items():
         report(noise.label, run, len(starts), plan_cost, ref_cost)
+    if args.noise_seeds > 1:
+        _pooled(runs, len(starts))
     q = np.percentile(latency, [50, 90, 99])
     print(f"  control requests ({len(latency)}, method {fleet.method}): p50 {q[0]:.1f} / "
           f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
     q = np.percentile(path_ms, [50, 90, 99])
     print(f"  POST .../path from each start, after the runs ({len(path_ms)}): p50 {q[0]:.1f} / "
           f"p90 {q[1]:.1f} / p99 {q[2]:.1f} ms")  # fmt: skip
+    if args.limits:
+        _margin_price(real, args.limits, starts, goals, plan_cost)
+
+
+def _margin_price(
+    real: Table, name: str, starts: list, goals: list, plan_cost: list[float]
+) -> None:
+    """Each start's plan on the served table over its plan on ``real``, signed (``--limits``)."""
+    price, lost = [], 0
+    for start, goal, cost in zip(starts, goals, plan_cost, strict=True):
+        free = plan(real, start, goal)
+        if not free.feasible:
+            continue
+        if math.isfinite(cost):
+            price.append(100 * (cost / free.cost - 1))
+        else:
+            lost += 1
+    print(f"  the margin's price, the plan here over the start's plan on {name} ({len(price)} "
+          f"reached by both; {lost} reached there only): {_percentiles(price, '%')}")  # fmt: skip
 
 
 def _default_method(client: httpx.Client) -> str:
