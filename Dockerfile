@@ -18,31 +18,30 @@ COPY solver ./solver
 COPY app ./app
 RUN pip install "./[cluster]"
 COPY tables/*.toml /srv/tables/
+# Run from the installed package, not from /src: numba files its cache under the source's path,
+# and the runtime stage has only the installed one.
+WORKDIR /srv
 ARG BUILD_TABLES=1
-# Build the tables and compile every kernel once, so the runtime starts from numba's cache.
+# Build the tables and, on the core a backup leaves idle, compile the service's code (and the
+# backup kernels, which a dask worker runs) into numba's cache, for the runtime stage.
 RUN mkdir -p /var/cache/numba \
     && if [ "$BUILD_TABLES" = "1" ]; then python -m solver build /srv/tables/*.toml; fi \
-    && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()"
+    && python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
+    && python -c "from solver.dp.backup import compile_kernels; from solver.model.parse import load_config; compile_kernels(load_config('/srv/tables/default.toml'))"
 
 FROM python:3.11-slim AS runtime
 # OpenMP, for numba's thread-safe threading layer: a dask worker's threads run kernels at once
 # (solver/dp/cluster.py; without it numba falls back to a layer on which they must take turns).
 # hadolint ignore=DL3008
 RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
-    && rm -rf /var/lib/apt/lists/*
+    && apt-get clean && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin
 ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/var/cache/numba SPHERE_DP_TABLES_DIR=/srv/tables SPHERE_DP_HOST=0.0.0.0
 RUN groupadd --system --gid 10001 sphere \
     && useradd --system --uid 10001 --gid 10001 --no-create-home sphere
 COPY --from=build /opt/venv /opt/venv
-COPY --from=build /var/cache/numba /var/cache/numba
+COPY --from=build --chown=10001:10001 /var/cache/numba /var/cache/numba
 COPY --from=build /srv/tables /srv/tables
-# Load (or compile) the serving code and the backup kernels once more against this stage's own
-# files: with the build stage's cache alone the container took 164 s to be ready (numba checks
-# each source file's modification time before using its cache); a worker starts warm too.
-RUN python -c "from pathlib import Path; from app.registry import Registry; Registry.load(Path('/srv/tables')).close()" \
-    && python -c "from solver.dp.backup import compile_kernels; from solver.model.parse import load_config; compile_kernels(load_config('/srv/tables/default.toml'))" \
-    && chown -R 10001:10001 /var/cache/numba
 USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s \
