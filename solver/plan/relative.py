@@ -203,9 +203,10 @@ def plan(
     """The path from ``start`` in ``mode``: on a relative table to ``goal``, both in world
     coordinates, with the answer's states, start and goal in world coordinates; on a workspace
     table to its fixed goal (``goal`` omitted or equal to it). A closed loop is the feedback
-    rule's path polished (``solver.nlp.polish``, whose restarts make rollouts redundant) if
-    ``refine``, else the rule's path improved by rollouts if ``improve``. ``InputError`` on bad
-    input, a start beyond a relative table's range included."""
+    rule's path polished (``solver.plan.strategy``: its restarts stand in for rollouts; in a
+    room, where they are off, rollouts run only as a rescue, ``refined``) if ``refine``, else
+    the rule's path improved by rollouts if ``improve``. ``InputError`` on bad input, a start
+    beyond a relative table's range included."""
     start, world_goal = checked(table, start, goal, 0)
     refine = refine and mode == "closed_loop"
     if world_goal is None:
