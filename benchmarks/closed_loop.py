@@ -166,10 +166,16 @@ class Fleet:
     without noise (module docstring)."""
 
     def __init__(
-        self, cfg: Config, client: httpx.Client, name: str, method: str, trace: int | None = None
+        self,
+        cfg: Config,
+        client: httpx.Client,
+        name: str,
+        method: str,
+        trace: int | None = None,
+        limits: Config | None = None,
     ) -> None:
         self.cfg, self.client, self.name, self.method = cfg, client, name, method
-        self.limits = cfg  # whose bounds and clearance the trajectory is checked against
+        self.limits = limits or cfg  # whose bounds and clearance the trajectory is checked against
         self.trace = trace  # the robot whose stages are printed (``--trace``)
         self.latency_ms: list[float] = []
 
@@ -295,17 +301,13 @@ def _arrivals(run: dict, n: int) -> tuple[int, int, int]:
 
 def _pooled(runs: dict, n: int) -> None:
     """Each noisy condition's arrivals summed over its noise seeds (``--noise-seeds``)."""
-    kinds: dict[tuple[bool, bool, bool], list[dict]] = {}
+    kinds: dict[str, list[dict]] = {}  # by the condition's label less its seed, in run order
     for noise, run in runs.items():
         if noise != NOISE_FREE:
-            kinds.setdefault((noise.sensor, noise.actuation, noise.last_stage), []).append(run)
-    for noise in runs:
-        group = kinds.pop((noise.sensor, noise.actuation, noise.last_stage), None)
-        if group is None:
-            continue
+            kinds.setdefault(noise.label.split(", noise seed")[0], []).append(run)
+    for label, group in kinds.items():
         counts = np.array([_arrivals(run, n) for run in group])
         total = len(group) * n
-        label = noise.label.split(", noise seed")[0]
         print(f"  {label}, over {len(group)} noise seeds ({total} runs): within 1 cm "
               f"{counts[:, 1].sum()} ({100 * counts[:, 1].sum() / total:.1f} %; per seed "
               f"{', '.join(map(str, counts[:, 1]))}), of which {counts[:, 2].sum()} held every "
@@ -400,9 +402,8 @@ def main() -> None:
         server = Server(Path(directory), ready_timeout_s=900.0)  # a cold numba cache: minutes
         try:
             client = httpx.Client(base_url=server.url, timeout=60)
-            fleet = Fleet(cfg, client, cfg.name, args.method or "", args.trace)
+            fleet = Fleet(cfg, client, cfg.name, args.method or "", args.trace, real.cfg)
             fleet.method = args.method or _default_method(client)
-            fleet.limits = real.cfg
             conditions = {
                 "none": [NOISE_FREE], "noisy": [NOISY], "both": [NOISE_FREE, NOISY], "parts": PARTS,
                 "sensor": PARTS[:1]
