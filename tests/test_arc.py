@@ -55,14 +55,17 @@ def _random_stage(cfg, rng):  # type: ignore[no-untyped-def]
     return state, rng.uniform(btd.lo, btd.hi), rng.uniform(bpd.lo, bpd.hi)
 
 
-def test_every_point_of_the_arc_is_within_the_sag_of_its_chords(cfg) -> None:  # type: ignore[no-untyped-def]
-    """Each piece's densely sampled trajectory lies within ``arc_sag_m`` of its chord, and
-    the arc's points are the trajectory's (1e-9 m)."""
+def test_every_point_of_the_arc_is_within_the_margins_of_its_chords(cfg) -> None:  # type: ignore[no-untyped-def]
+    """Each piece's densely sampled trajectory lies within ``arc_sag_m`` of its chord, the
+    point at time t of a piece of h within ``t (h - t) / h^2 * arc_box_m`` of the chord's
+    point at t (what lets a piece's ends share the box's margin), and the arc's points are
+    the trajectory's (1e-9 m)."""
     p = problem_of(cfg)
     assert p.arc_pieces > 1 and 0 < p.arc_sag_m <= p.arc_box_m <= 0.005
     rng = np.random.default_rng(1)
     m = p.arc_pieces
-    worst = 0.0
+    h = cfg.dt_s / m
+    worst = worst_at_time = 0.0
     for _ in range(40):
         state, td, pd = _random_stage(cfg, rng)
         points = np.empty((m + 1, 3))
@@ -77,7 +80,14 @@ def test_every_point_of_the_arc_is_within_the_sag_of_its_chords(cfg) -> None:  #
         lam = np.clip(np.sum((dense[:, :2] - a) * ab, 1) / length2, 0, 1)
         distance = np.hypot(*(dense[:, :2] - a - lam[:, None] * ab).T)
         worst = max(worst, float(distance.max() / p.arc_sag_m))
-    assert worst <= 1.0
+        into = t - piece * h  # the time into the piece
+        at_time = np.hypot(*(dense[:, :2] - a - (into / h)[:, None] * ab).T)
+        bound = into * (h - into) / h**2 * p.arc_box_m
+        assert np.all(at_time <= bound + 1e-9)
+        inner = bound > 1e-3 * p.arc_box_m  # away from the piece's ends, where both are ~0
+        worst_at_time = max(worst_at_time, float((at_time[inner] / bound[inner]).max()))
+    assert worst <= 1.0 and worst_at_time <= 1.0
+    assert worst > 0.05 and worst_at_time > 0.05  # the bounds are not vacuous: tight to 20x
 
 
 def test_a_stage_clear_on_its_chord_but_not_on_its_arc_is_refused(cfg) -> None:  # type: ignore[no-untyped-def]
@@ -168,9 +178,10 @@ def test_the_references_sag_bound_holds_between_its_samples(cfg) -> None:  # typ
 
 def test_the_reference_accepts_an_arc_that_curves_round_an_obstacle(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """In a zoh room each run of a stage's samples has its own separating line: from this start
-    the served path's arcs curve round the cabinet, and the reference finds an optimum at most
-    its cost (one line for the whole stage refused those arcs and found 13.45 against the
-    served 12.55), its plan clear along the trajectory by its own replay."""
+    the served path's arcs curve round the cabinet, and the reference finds an optimum within
+    0.2 % of its cost (one line for the whole stage refused those arcs and found 13.45 against
+    the served 12.55; a run's line keeps the hull of its chords, a little inside the arc, clear),
+    both plans clear along the trajectory by the reference's own replay."""
     from references.optimum import optimum, replay
     from solver.dp.build import build_table
     from solver.dp.table import open_table
@@ -182,6 +193,8 @@ def test_the_reference_accepts_an_arc_that_curves_round_an_obstacle(tmp_path) ->
     served = plan(open_table(tmp_path / "room.h5"), start)
     assert served.good
     best = optimum(room, start, guesses=8)
-    assert best.feasible and best.cost <= served.cost * (1 + 1e-3)
+    assert best.feasible and best.cost <= served.cost * (1 + 2e-3)
     error, over = replay(room, start, best.controls)
+    assert error <= 1e-7 and over <= 1e-7
+    error, over = replay(room, start, np.column_stack([served.theta_dot, served.phi_dot]))
     assert error <= 1e-7 and over <= 1e-7

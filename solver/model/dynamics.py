@@ -128,29 +128,25 @@ def arc_margins(cfg: Config) -> ArcMargins:
     the obstacles (``arc_violation``): on ``arc_pieces`` chords between points of the exact
     flow, each piece of ``h = dt/arc_pieces``, with rigorous margins for what lies between.
 
-    Over a piece the velocity's direction ``psi + atan2(theta_dot*cos(phi), phi_dot)`` turns by
-    at most ``D = 2*h*theta_dot_max*sin(phi_max)`` (both terms change at most at
-    ``theta_dot*|sin(phi)|``) and the path is at most ``L = rho*h*hypot(theta_dot_max,
-    phi_dot_max)`` long. With ``D < pi/2`` every point of the piece lies within ``(L/2)*sin(D)``
-    of its chord (``arc_sag_m``: the clearance is held from the chords by that much more), and
-    within ``min(s, L - s)*tan(D)`` of the chord's point at its projection, s its arc length:
-    a convex box holds the piece where its ends' margins inside it add up to ``L*tan(D)``, so
-    the stage's ends keep the box as they are and the points between keep ``arc_box_m =
-    L*tan(D)``. (A bounded heading is held exactly: ``turn_violation``.) Euler stages
-    (straight) and relative tables (no box, no obstacles) take one piece and no margins."""
+    Under the hold the contact point's velocity is ``rho R(psi) (phi_dot, theta_dot cos(phi))``
+    (eq. 2) with ``psi' = -theta_dot sin(phi)`` and ``phi' = phi_dot``, so its acceleration is
+    at most ``a = rho theta_dot_max sin(phi_max) (hypot(theta_dot_max, phi_dot_max) +
+    phi_dot_max)``. The point at time ``t`` of a piece then lies within ``t (h - t) a / 2`` of
+    its chord's point at ``t`` (linear interpolation's error), at most ``h^2 a / 8`` from the
+    chord (``arc_sag_m``: the clearance is held from the chords by that much more); a convex box
+    holds the piece where its ends' margins inside it add up to ``h^2 a / 2``, so the stage's
+    ends keep the box as they are and the points between keep ``arc_box_m = h^2 a / 2``. (A
+    bounded heading is held exactly: ``turn_violation``.) Euler stages (straight) and relative
+    tables (no box, no obstacles) take one piece and no margins."""
     if cfg.dynamics != "zoh" or cfg.relative:
         return ArcMargins(1, 0.0, 0.0)
     (td, pd), phi = cfg.control_bounds, cfg.state_bounds[3]
     td_max, pd_max = max(abs(td.lo), abs(td.hi)), max(abs(pd.lo), abs(pd.hi))
     sin_phi = math.sin(min(max(abs(phi.lo), abs(phi.hi)), math.pi / 2))
-    pieces = 1
-    while True:
-        h = cfg.dt_s / pieces
-        turn, length = 2.0 * h * td_max * sin_phi, cfg.radius_m * h * math.hypot(td_max, pd_max)
-        if turn < 1.0 and length * math.tan(turn) <= ARC_MARGIN_M:
-            break
-        pieces += 1
-    return ArcMargins(pieces, 0.5 * length * math.sin(turn), length * math.tan(turn))
+    a = cfg.radius_m * td_max * sin_phi * (math.hypot(td_max, pd_max) + pd_max)
+    pieces = max(1, math.ceil(cfg.dt_s * math.sqrt(a / (2.0 * ARC_MARGIN_M))))
+    h = cfg.dt_s / pieces
+    return ArcMargins(pieces, h * h * a / 8.0, h * h * a / 2.0)
 
 
 def obstacle_rows(cfg: Config) -> np.ndarray:
