@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from app.settings import Settings
-from solver.dp.table import DATASETS, dataset_bytes, evaluations
+from solver.dp.table import evaluations, table_bytes
 from solver.model.config import Config
 
 log = logging.getLogger("app.jobs")
@@ -65,7 +65,7 @@ def estimate(cfg: Config) -> dict[str, int]:
     """What a build of ``cfg`` asks for: its states, controls, stages, their product (the
     evaluations, ``solver.dp.table.evaluations``) and its file's size in bytes."""
     states, controls = math.prod(cfg.state_shape), math.prod(cfg.control_shape)
-    size = len(DATASETS) * dataset_bytes(cfg)
+    size = table_bytes(cfg)
     return {
         "states": states,
         "controls": controls,

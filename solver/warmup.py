@@ -18,7 +18,7 @@ from multiprocessing.process import BaseProcess
 
 import numpy as np
 
-from solver.dp.table import StageArrays, Table
+from solver.dp.table import NO_CONTROL, StageArrays, Table, arrays_of
 from solver.model.config import Axis, Config
 from solver.model.errors import InputError
 from solver.nlp.polish import polish
@@ -52,9 +52,10 @@ def warm_up(
     cfg = replace(cfg, state_grid=(x, y, psi, phi), stages=stages, horizon_s=stages * cfg.dt_s)
     arrays = StageArrays.allocate(cfg)
     arrays.feasibility.fill(-1.0)
-    for array in (arrays.cost_to_go, arrays.theta_dot, arrays.phi_dot):
-        array.fill(0.0)
-    for array in (arrays.cost_to_go, arrays.feasibility, arrays.theta_dot, arrays.phi_dot):
+    arrays.cost_to_go.fill(0.0)
+    arrays.control.fill(NO_CONTROL)
+    arrays.last_control.fill(0.0)
+    for array in arrays_of(arrays).values():  # read-only, as a mapped table's
         array.flags.writeable = False
     stand_in = Table(cfg, arrays)
     # at the goal (clear of a room's obstacles), the angles mid-range

@@ -8,7 +8,7 @@ import pytest
 
 from references.backup import reference_solve
 from solver.dp.backup import NextStage, Stage, backup_stage, solve
-from solver.dp.table import StageArrays
+from solver.dp.table import StageArrays, stored_controls
 from solver.model.config import Config
 from solver.model.dynamics import problem_of
 from solver.model.grid import grid_of
@@ -68,8 +68,9 @@ def test_kernel_equals_reference(case: str) -> None:
     assert np.all(np.isinf(fast.cost_to_go[(v_ref > 0) & clear]))
     # the kernel's control costs what the reference's best control costs (ties may differ)
     td, pd = (np.array(a.values()) for a in cfg.control_grid)
-    i_td = np.abs(fast.theta_dot[..., None] - td).argmin(-1)
-    i_pd = np.abs(fast.phi_dot[..., None] - pd).argmin(-1)
+    stored = [stored_controls(fast, cfg, k) for k in range(cfg.stages)]
+    i_td = np.abs(np.stack([u[0] for u in stored])[..., None] - td).argmin(-1)
+    i_pd = np.abs(np.stack([u[1] for u in stored])[..., None] - pd).argmin(-1)
     q_chosen = np.take_along_axis(ref["q"], (i_td * pd.size + i_pd)[..., None], -1)[..., 0]
     grid_stages = slice(0, cfg.stages - 1) if cfg.mode == "exact" else slice(None)
     mask = feasible[grid_stages]
@@ -84,7 +85,7 @@ def test_exact_mode_last_stage_control_reaches_goal_from_every_feasible_node() -
     n = cfg.stages
     x, y, psi, phi = (np.array(a.values()) for a in cfg.state_grid)
     psi, phi, x, y = np.meshgrid(psi, phi, x, y, indexing="ij")
-    td, pd = out.theta_dot[n - 1].astype(float), out.phi_dot[n - 1].astype(float)
+    td, pd = out.last_control[0].astype(float), out.last_control[1].astype(float)
     rdt = cfg.radius_m * cfg.dt_s
     x1 = x + rdt * (-td * np.cos(phi) * np.sin(psi) + pd * np.cos(psi))
     y1 = y + rdt * (td * np.cos(phi) * np.cos(psi) + pd * np.sin(psi))

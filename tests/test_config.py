@@ -91,6 +91,13 @@ def test_shipped_configs_load() -> None:
             "grid.x: lo=0.5 must be < hi=0.5",
         ),
         (lambda t: t + "[[", "invalid TOML"),
+        (
+            lambda t: t.replace(
+                "theta_dot = [0.0, 1.5707963267948966, 5]",
+                "theta_dot = [0.0, 1.5707963267948966, 20000]",
+            ),
+            "controls; a table holds at most 65,535",
+        ),
     ],
 )
 def test_config_errors_name_the_key(edit, message) -> None:  # type: ignore[no-untyped-def]

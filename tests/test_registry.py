@@ -37,7 +37,7 @@ def test_broken_files_are_skipped_and_named(
         del f["cost_to_go"]
         f.create_dataset("cost_to_go", data=data, chunks=True, compression="gzip")
     with h5py.File(tmp_path / "missing.h5", "r+") as f:
-        del f["theta_dot"]
+        del f["control"]
     (tmp_path / "notes.txt").write_text("not a table, not even looked at")
     (tmp_path / "dangling.h5").symlink_to(tmp_path / "nowhere.h5")
     (tmp_path / "folder.h5").mkdir()
@@ -51,7 +51,7 @@ def test_broken_files_are_skipped_and_named(
         "truncated.h5": "not a readable HDF5 file",
         "schema.h5": f"schema version {SCHEMA_VERSION + 7} is not supported",
         "chunked.h5": "dataset 'cost_to_go' is chunked or compressed",
-        "missing.h5": "dataset 'theta_dot' is missing",
+        "missing.h5": "dataset 'control' is missing",
         "dangling.h5": "cannot be read (No such file or directory)",
         "folder.h5": "not a regular file",
         "a?b#c.h5": "may hold only letters, digits, '_' and '-'",
@@ -181,7 +181,7 @@ def test_a_flipped_byte_is_withdrawn_after_start(
     for name in ("good", "flipped"):
         shutil.copy(small_exact_table.path, tmp_path / f"{name}.h5")
     with h5py.File(tmp_path / "flipped.h5") as f:
-        offset = f["phi_dot"].id.get_offset()
+        offset = f["last_control"].id.get_offset()
     with open(tmp_path / "flipped.h5", "r+b") as fh:
         fh.seek(offset + 1000)
         byte = fh.read(1)
@@ -201,7 +201,9 @@ def test_a_flipped_byte_is_withdrawn_after_start(
     lines = [
         r.getMessage() for r in caplog.records if "withdrawing table 'flipped'" in r.getMessage()
     ]
-    assert len(lines) == 1 and "dataset 'phi_dot' does not match its sha256 checksum" in lines[0]
+    assert (
+        len(lines) == 1 and "dataset 'last_control' does not match its sha256 checksum" in lines[0]
+    )
 
 
 def test_a_byte_flipped_in_place_in_a_served_file_never_reaches_a_request(
@@ -214,7 +216,7 @@ def test_a_byte_flipped_in_place_in_a_served_file_never_reaches_a_request(
     served = tmp_path / "live.h5"
     shutil.copy(small_exact_table.path, served)
     with h5py.File(served) as f:
-        offset = f["theta_dot"].id.get_offset()
+        offset = f["control"].id.get_offset()
     query = {"x": 0.3, "y": 0.2, "psi": 0.1, "phi": 0.0, "method": "nearest"}
     settings = Settings(tables_dir=tmp_path, reload_interval_s=0.05)
     with (
@@ -223,10 +225,11 @@ def test_a_byte_flipped_in_place_in_a_served_file_never_reaches_a_request(
     ):
         before = client.get("/v1/tables/live/control", params=query).json()
         build = client.get("/readyz").json()["tables"]["live"]["build"]
-        with open(served, "r+b") as fh:  # every byte of theta_dot flipped, in place
+        with open(served, "r+b") as fh:  # every byte of control flipped, in place
             fh.seek(offset)
-            size = small_exact_table.arrays.theta_dot.nbytes
-            fh.write(bytes(b ^ 0xFF for b in fh.read(size)))
+            flipped = bytes(b ^ 0xFF for b in fh.read(small_exact_table.arrays.control.nbytes))
+            fh.seek(offset)
+            fh.write(flipped)
         deadline = time.monotonic() + 10
         while "live.h5" not in client.get("/readyz").json()["skipped"]:
             assert client.get("/v1/tables/live/control", params=query).json() == before

@@ -13,7 +13,7 @@ import pytest
 from references.backup import reference_step
 from references.optimum import optimum
 from solver.dp.backup import solve
-from solver.dp.table import StageArrays, Table
+from solver.dp.table import StageArrays, Table, stored_controls
 from solver.model.grid import excluded_by_floor, level_floor, locate_psi, lookup
 from solver.plan.candidates import bound_controls, landing_controls, ranked
 from solver.plan.cores import CORES, each
@@ -188,9 +188,10 @@ def test_reoptimised_control_at_a_node_matches_the_backup(mode: str) -> None:
         if control.feasible:
             assert control.cost_to_go == pytest.approx(float(arrays.cost_to_go[index]), rel=1e-5)
         stored = control_at(table, node, k, "nearest")
+        theta_dot, phi_dot = stored_controls(arrays, cfg, k)
         assert (stored.theta_dot, stored.phi_dot) == (
-            float(arrays.theta_dot[index]),
-            float(arrays.phi_dot[index]),
+            float(theta_dot[ip, iq, ix, iy]),
+            float(phi_dot[ip, iq, ix, iy]),
         )
 
 

@@ -67,8 +67,8 @@ def test_wrong_schema_version_is_refused(built: Path) -> None:
 
 def test_missing_dataset_is_refused(built: Path) -> None:
     with h5py.File(built, "r+") as f:
-        del f["phi_dot"]
-    _expect_refusal(built, "dataset 'phi_dot' is missing")
+        del f["last_control"]
+    _expect_refusal(built, "dataset 'last_control' is missing")
 
 
 def test_flipped_byte_fails_the_checksum(built: Path) -> None:
@@ -102,14 +102,14 @@ def test_wrong_shape_and_dtype_are_refused(built: Path, tmp_path: Path) -> None:
     other = tmp_path / "other.h5"
     shutil.copy(built, other)
     with h5py.File(built, "r+") as f:
-        del f["theta_dot"]
-        f.create_dataset("theta_dot", shape=(1, 2, 3), dtype=np.float32)
-    _expect_refusal(built, "dataset 'theta_dot' has shape (1, 2, 3)")
+        del f["control"]
+        f.create_dataset("control", shape=(1, 2, 3), dtype=np.float32)
+    _expect_refusal(built, "dataset 'control' has shape (1, 2, 3)")
     with h5py.File(other, "r+") as f:
-        shape = f["theta_dot"].shape
-        del f["theta_dot"]
-        f.create_dataset("theta_dot", shape=shape, dtype=np.float64)
-    _expect_refusal(other, "dataset 'theta_dot' has dtype float64")
+        shape = f["control"].shape
+        del f["control"]
+        f.create_dataset("control", shape=shape, dtype=np.float64)
+    _expect_refusal(other, "dataset 'control' has dtype float64")
 
 
 def test_not_a_table(tmp_path: Path) -> None:
@@ -192,7 +192,7 @@ def test_verifying_checksums_does_not_make_the_table_resident(
     shutil.copy(small_exact_table.path, copy)
     table = open_table(copy, verify=True)
     size = copy.stat().st_size
-    assert size > 8e6 and _resident_bytes_of(copy) < 0.05 * size
+    assert size > 5e6 and _resident_bytes_of(copy) < 0.05 * size
     table.arrays.cost_to_go[0].sum()  # reading a stage through the mapping makes it resident
     assert _resident_bytes_of(copy) > 0.05 * size / 4
 

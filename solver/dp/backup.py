@@ -39,7 +39,7 @@ import numpy as np
 
 from solver.dp.analytic import backup_analytic, last_stage_nodes
 from solver.dp.interpolated import backup_interpolated
-from solver.dp.table import TABLE_DTYPE, StageArrays
+from solver.dp.table import TABLE_DTYPE, StageArrays, store_controls
 from solver.model.config import Config
 from solver.model.dynamics import (
     Problem,
@@ -51,7 +51,8 @@ ProgressCallback = Callable[[int, int], None]
 
 
 class Stage(NamedTuple):
-    """One stage's results, each (npsi, nphi, nx, ny) float32: what a backup writes."""
+    """One stage's results, each (npsi, nphi, nx, ny) float32: what a backup writes (the
+    controls as values, stored by ``solver.dp.table.store_controls``)."""
 
     v: np.ndarray
     cost: np.ndarray
@@ -111,18 +112,16 @@ def solve(
     """
     compile_kernels(cfg)
     solve_one = solve_one or solve_stage
-    arrays = [np.asarray(a) for a in (out.feasibility, out.cost_to_go, out.theta_dot, out.phi_dot)]
-
-    def stage(k: int) -> Stage:
-        return Stage(*(a[k] for a in arrays))
-
+    v, cost = np.asarray(out.feasibility), np.asarray(out.cost_to_go)
+    # a stage's controls as the kernels write them (float32), stored by ``store_controls``
+    theta_dot, phi_dot = (np.empty(v.shape[1:], TABLE_DTYPE) for _ in range(2))
     start = time.perf_counter()
     for done, work in enumerate(stage_order(cfg), 1):
         next_stage = None
         if work.kind == "interpolated":
-            after = stage(work.k + 1)
-            next_stage = next_stage_of(after.v, after.cost)
-        solve_one(cfg, work, next_stage, stage(work.k))
+            next_stage = next_stage_of(v[work.k + 1], cost[work.k + 1])
+        solve_one(cfg, work, next_stage, Stage(v[work.k], cost[work.k], theta_dot, phi_dot))
+        store_controls(out, cfg, work.k, theta_dot, phi_dot)
         if progress:
             progress(done, cfg.stages)
     return time.perf_counter() - start

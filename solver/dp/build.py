@@ -28,7 +28,6 @@ from solver.dp.table import (
     map_datasets,
     open_table,
     sha256_of,
-    table_shape,
 )
 from solver.model.config import Config
 
@@ -55,7 +54,7 @@ def build_table(
     tmp = Path(tmp_name)
     try:
         offsets = create_datasets(tmp, cfg)
-        arrays = map_datasets(tmp, "r+", table_shape(cfg), offsets)
+        arrays = map_datasets(tmp, "r+", cfg, offsets)
         build_seconds = (solver or solve)(cfg, arrays, progress)
         for array in arrays_of(arrays).values():
             assert isinstance(array, np.memmap)

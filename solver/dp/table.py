@@ -1,11 +1,17 @@
 """Table files (docs/tables.md): one HDF5 file per table, memory-mapped by its readers.
 
-Datasets, each float32, native-endian, contiguous, uncompressed, allocated early, of shape
-``(N, npsi, nphi, nx, ny)`` (stage, then the x-y plane innermost):
+Datasets, native-endian, contiguous, uncompressed, allocated early, of shape ``(N, npsi, nphi,
+nx, ny)`` (stage, then the x-y plane innermost) unless said:
 
-- ``cost_to_go``  J_k at each node (inf where the goal cannot be reached in time);
-- ``feasibility`` V_k, the level-set value (<= 0: the goal is reachable from the node);
-- ``theta_dot``, ``phi_dot``: the optimal control (the least-violating one where V_k > 0).
+- ``cost_to_go`` (float32) J_k at each node (inf where the goal cannot be reached in time);
+- ``feasibility`` (float32) V_k, the level-set value (<= 0: the goal is reachable from the node);
+- ``control`` (uint16) the optimal control (the least-violating one where V_k > 0) at stages
+  0..N-2 as its index ``i*n_phi_dot + j`` in the control grid (``NO_CONTROL``: none, served as
+  (0, 0)); at stage N-1 ``NO_CONTROL``;
+- ``last_control`` (float32, ``(2, npsi, nphi, nx, ny)``) stage N-1's control (theta_dot,
+  phi_dot): exact mode's is off the grid.
+
+A stored control is read as float32 (``stored_controls``): the grid's values rounded to it.
 
 Root attributes hold the provenance: ``schema_version``, ``solver_version``, ``build_digest``
 (``build_digest()``: of the code that computes a table's contents), ``config_toml`` (the full
@@ -41,28 +47,32 @@ from solver.model.config import (
 from solver.model.dynamics import Problem, problem_of
 from solver.model.errors import ConfigError
 from solver.model.grid import Grid, control_values, grid_of, level_floor
-from solver.model.parse import parse_config
+from solver.model.parse import MAX_CONTROLS, parse_config
 
-SCHEMA_VERSION = 1
-DATASETS = ("cost_to_go", "feasibility", "theta_dot", "phi_dot")
+SCHEMA_VERSION = 2
+DATASETS = ("cost_to_go", "feasibility", "control", "last_control")
 _HASH_BLOCK = 1 << 24
 _READ_BLOCK = 1 << 20  # verification reads the file in blocks of this size
-TABLE_DTYPE = np.float32
+TABLE_DTYPE = np.float32  # the values, and the controls as read
+CONTROL_DTYPE = np.uint16
+NO_CONTROL = np.iinfo(CONTROL_DTYPE).max
+assert MAX_CONTROLS <= NO_CONTROL  # every index (below MAX_CONTROLS) is below NO_CONTROL
 
 
 @dataclass(frozen=True)
 class StageArrays:
-    """Per-stage results, each of shape (N, npsi, nphi, nx, ny) (module docstring)."""
+    """A table's datasets (module docstring: ``dataset_layout``)."""
 
     cost_to_go: np.ndarray
     feasibility: np.ndarray
-    theta_dot: np.ndarray
-    phi_dot: np.ndarray
+    control: np.ndarray
+    last_control: np.ndarray
 
     @staticmethod
     def allocate(cfg: Config) -> StageArrays:
-        shape = table_shape(cfg)
-        return StageArrays(*(np.empty(shape, TABLE_DTYPE) for _ in range(4)))
+        return StageArrays(
+            *(np.empty(shape, dtype) for dtype, shape in dataset_layout(cfg).values())
+        )
 
 
 def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
@@ -70,9 +80,70 @@ def table_shape(cfg: Config) -> tuple[int, int, int, int, int]:
     return cfg.stages, npsi, nphi, nx, ny
 
 
-def dataset_bytes(cfg: Config) -> int:
-    """The size of each of a table's datasets, in bytes (its file holds ``DATASETS`` of them)."""
-    return math.prod(table_shape(cfg)) * np.dtype(TABLE_DTYPE).itemsize
+def dataset_layout(cfg: Config) -> dict[str, tuple[np.dtype[Any], tuple[int, ...]]]:
+    """Each dataset's dtype and shape (module docstring), in ``DATASETS``' order."""
+    shape = table_shape(cfg)
+    values, controls = np.dtype(TABLE_DTYPE), np.dtype(CONTROL_DTYPE)
+    return {
+        "cost_to_go": (values, shape),
+        "feasibility": (values, shape),
+        "control": (controls, shape),
+        "last_control": (values, (2, *shape[1:])),
+    }
+
+
+def table_bytes(cfg: Config) -> int:
+    """The size of a table's datasets together, in bytes (its file's, less ~10 kB)."""
+    return sum(dtype.itemsize * math.prod(shape) for dtype, shape in dataset_layout(cfg).values())
+
+
+def stored_values(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The control grid's values as a table stores them (float32), theta_dot and phi_dot."""
+    td, pd = control_values(cfg)
+    return td.astype(TABLE_DTYPE), pd.astype(TABLE_DTYPE)
+
+
+def store_controls(
+    arrays: StageArrays, cfg: Config, k: int, theta_dot: np.ndarray, phi_dot: np.ndarray
+) -> None:
+    """Write stage ``k``'s controls (float32, as a backup computes them: grid values, or (0, 0)
+    where a node has none; exact mode's last stage off the grid) into ``arrays``."""
+    if k == cfg.stages - 1:
+        arrays.control[k] = NO_CONTROL
+        arrays.last_control[0], arrays.last_control[1] = theta_dot, phi_dot
+        return
+    td, pd = stored_values(cfg)
+    i, j = _nearest_index(theta_dot, td), _nearest_index(phi_dot, pd)
+    index = (i * pd.size + j).astype(CONTROL_DTYPE)
+    on_grid = (td[i] == theta_dot) & (pd[j] == phi_dot)
+    none = ~on_grid & (theta_dot == 0.0) & (phi_dot == 0.0)
+    if not np.all(on_grid | none):
+        raise ValueError(f"stage {k}: a control off the grid cannot be stored as an index")
+    index[none] = NO_CONTROL
+    arrays.control[k] = index
+
+
+def _nearest_index(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """The index of the evenly spaced ``grid``'s value nearest to each of ``values``."""
+    if grid.size == 1:
+        return np.zeros(values.shape, np.int64)
+    step = (float(grid[-1]) - float(grid[0])) / (grid.size - 1)
+    index = np.rint((values.astype(np.float64) - float(grid[0])) / step)
+    return index.clip(0, grid.size - 1).astype(np.int64)
+
+
+def stored_controls(arrays: StageArrays, cfg: Config, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stage ``k``'s controls (theta_dot, phi_dot), float32 arrays (npsi, nphi, nx, ny): the
+    whole-stage reader (``solver.plan.policy.stored_control`` reads one node's)."""
+    if k == cfg.stages - 1:
+        return arrays.last_control[0], arrays.last_control[1]
+    td, pd = stored_values(cfg)
+    u = arrays.control[k].astype(np.int64)
+    none = u == NO_CONTROL
+    u[none] = 0
+    theta_dot, phi_dot = td[u // pd.size], pd[u % pd.size]
+    theta_dot[none] = phi_dot[none] = 0.0
+    return theta_dot, phi_dot
 
 
 def stage_evaluations(cfg: Config) -> list[int]:
@@ -110,8 +181,10 @@ class TableView(NamedTuple):
     feasibility: np.ndarray  # V, (N, npsi, nphi, nx, ny)
     floor: np.ndarray  # V's lower bound per x-y cell (``solver.model.grid.level_floor``)
     cost_to_go: np.ndarray
-    theta_dot: np.ndarray  # the stored controls
-    phi_dot: np.ndarray
+    control: np.ndarray  # the stored controls (module docstring)
+    last_control: np.ndarray
+    td_stored: np.ndarray  # the control grid as stored (float32)
+    pd_stored: np.ndarray
     td_values: np.ndarray  # the control grid
     pd_values: np.ndarray
     refine: int  # the config's ``rollout_refine``
@@ -152,8 +225,10 @@ class Table:
             feasibility=arrays.feasibility,
             floor=_floor_of(self),
             cost_to_go=arrays.cost_to_go,
-            theta_dot=arrays.theta_dot,
-            phi_dot=arrays.phi_dot,
+            control=arrays.control,
+            last_control=arrays.last_control,
+            td_stored=stored_values(cfg)[0],
+            pd_stored=stored_values(cfg)[1],
             td_values=self.controls[0],
             pd_values=self.controls[1],
             refine=cfg.rollout_refine,
@@ -259,7 +334,6 @@ def build_digest() -> str:
 
 def create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
     """Create the file with its datasets allocated (uninitialised); return their offsets."""
-    shape = table_shape(cfg)
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
     dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
     dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
@@ -271,8 +345,8 @@ def create_datasets(tmp: Path, cfg: Config) -> dict[str, int]:
         f.attrs["name"] = cfg.name
         f.attrs["evaluations"] = evaluations(cfg)
         datasets = {
-            name: f.create_dataset(name, shape=shape, dtype=TABLE_DTYPE, dcpl=dcpl)
-            for name in DATASETS
+            name: f.create_dataset(name, shape=shape, dtype=dtype, dcpl=dcpl)
+            for name, (dtype, shape) in dataset_layout(cfg).items()
         }
         return {name: int(ds.id.get_offset()) for name, ds in datasets.items()}
 
@@ -311,7 +385,7 @@ def open_table(path: str | Path, verify: bool = False, name: str | None = None) 
     path = Path(path)
     try:
         cfg, attrs, offsets = _inspect(path, name or path.stem)
-        arrays = map_datasets(path, "r", table_shape(cfg), offsets)
+        arrays = map_datasets(path, "r", cfg, offsets)
         info = path.stat()
         attrs = {**attrs, "offsets": offsets, "file_id": (info.st_dev, info.st_ino)}
     except TableError:
@@ -355,7 +429,7 @@ def verify_checksums(table: Table) -> None:
 
     The bytes are read with plain reads, not through the mapping, so that checking a table does
     not make its pages resident in the process (they stay in the page cache only)."""
-    nbytes = dataset_bytes(table.cfg)
+    layout = dataset_layout(table.cfg)
     buffer = memoryview(bytearray(_READ_BLOCK))
     assert table.path is not None
     with open(table.path, "rb", buffering=0) as f:
@@ -365,7 +439,8 @@ def verify_checksums(table: Table) -> None:
         for name in DATASETS:
             f.seek(table.attrs["offsets"][name])
             digest = hashlib.sha256()
-            left = nbytes
+            dtype, shape = layout[name]
+            left = dtype.itemsize * math.prod(shape)
             while left:
                 got = f.readinto(buffer[: min(left, _READ_BLOCK)])
                 if not got:
@@ -402,7 +477,7 @@ def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, i
             cfg = parse_config(_text(f.attrs.get("config_toml", "")), name=name)
         except ConfigError as exc:
             raise fail(f"embedded config is invalid: {exc}") from exc
-        shape = table_shape(cfg)
+        layout = dataset_layout(cfg)
         size = path.stat().st_size
         offsets: dict[str, int] = {}
         checksums: dict[str, str] = {}
@@ -410,10 +485,11 @@ def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, i
             if name not in f:
                 raise fail(f"dataset {name!r} is missing")
             ds = f[name]
+            dtype, shape = layout[name]
             if ds.shape != shape:
                 raise fail(f"dataset {name!r} has shape {ds.shape}, expected {shape}")
-            if ds.dtype != np.dtype(TABLE_DTYPE):
-                raise fail(f"dataset {name!r} has dtype {ds.dtype}, expected native float32")
+            if ds.dtype != dtype:
+                raise fail(f"dataset {name!r} has dtype {ds.dtype}, expected native {dtype}")
             if ds.chunks is not None or ds.compression is not None:
                 raise fail(f"dataset {name!r} is chunked or compressed: it cannot be memory-mapped")
             offset = ds.id.get_offset()
@@ -436,11 +512,11 @@ def _inspect(path: Path, name: str) -> tuple[Config, dict[str, Any], dict[str, i
 
 
 def map_datasets(
-    path: Path, mode: Literal["r", "r+"], shape: tuple[int, ...], offsets: dict[str, int]
+    path: Path, mode: Literal["r", "r+"], cfg: Config, offsets: dict[str, int]
 ) -> StageArrays:
     maps = {
-        name: np.memmap(path, dtype=TABLE_DTYPE, mode=mode, offset=offsets[name], shape=shape)
-        for name in DATASETS
+        name: np.memmap(path, dtype=dtype, mode=mode, offset=offsets[name], shape=shape)
+        for name, (dtype, shape) in dataset_layout(cfg).items()
     }
     if mode == "r":  # plain ndarray views of the mapping: memmap's own indexing is slow
         return StageArrays(**{name: m.view(np.ndarray) for name, m in maps.items()})

@@ -110,6 +110,11 @@ def parse_config(text: str, name: str, max_work: float | None = None) -> Config:
         _axis(grid, f"grid.{a}", b, min_points=1)
         for a, b in zip(CONTROL_AXES, control_bounds, strict=True)
     )
+    if math.prod(a.n for a in control_grid) > MAX_CONTROLS:
+        raise ConfigError(
+            f"grid.theta_dot, grid.phi_dot: {control_grid[0].n} x {control_grid[1].n} controls; "
+            f"a table holds at most {MAX_CONTROLS:,}"
+        )
     room = None
     if kind == "relative":
         if "room" in raw:
@@ -309,6 +314,10 @@ def _room_box(room: Room, bounds: dict[str, Any]) -> dict[str, Any]:
     c = room.clearance_m
     x, y = room.walls
     return {**bounds, "x_m": [x.lo + c, x.hi - c], "y_m": [y.lo + c, y.hi - c]}
+
+
+# A table stores a control as its index in the control grid, a uint16 (solver.dp.table).
+MAX_CONTROLS = 65_535
 
 
 def _check_work(

@@ -32,7 +32,7 @@ from solver.dp.table import Table
 from solver.model.config import Excursion, State
 from solver.model.dynamics import last_stage, step
 from solver.model.errors import InputError
-from solver.model.grid import locate, locate_psi, lookup, nearest_node
+from solver.model.grid import interpolate, locate, locate_psi, lookup, nearest_node
 from solver.plan.candidates import landing_controls, patch
 from solver.plan.scoring import (
     axis_control,
@@ -102,8 +102,9 @@ def descend(t, k, x, y, psi, phi):
         iy = jy + (corner & 1)
         if t.feasibility[k, node[0], node[1], node[2], iy] > 0.0:
             continue
-        a = round((t.theta_dot[k, node[0], node[1], node[2], iy] - td_values[0]) / h_td)
-        b = round((t.phi_dot[k, node[0], node[1], node[2], iy] - pd_values[0]) / h_pd)
+        td_stored, pd_stored = stored_control(t, k, node[0], node[1], node[2], iy)
+        a = round((td_stored - td_values[0]) / h_td)
+        b = round((pd_stored - pd_values[0]) / h_pd)
         a, b = min(max(a, 0), n_td - 1), min(max(b, 0), n_pd - 1)
         if passed[a, b]:  # a descent went on from here already
             continue
@@ -137,6 +138,44 @@ def descend(t, k, x, y, psi, phi):
                 break
             a, b = next_a, next_b
     return (best_a if best < math.inf else -1), best_b, best, least_v
+
+
+@numba.njit(cache=True, nogil=True)
+def stored_control(t, k, ip, iq, ix, iy):
+    """The control the table stores at a node of stage k (``solver.dp.table``: a grid index,
+    stage N-1's as values), float32: ``solver.dp.table.stored_controls``' for one node."""
+    if k == t.stages - 1:
+        return t.last_control[0, ip, iq, ix, iy], t.last_control[1, ip, iq, ix, iy]
+    u = int(t.control[k, ip, iq, ix, iy])
+    n_pd = t.pd_stored.size
+    if u >= t.td_stored.size * n_pd:  # NO_CONTROL (or a damaged file, before its checksum)
+        return np.float32(0.0), np.float32(0.0)
+    return t.td_stored[u // n_pd], t.pd_stored[u % n_pd]
+
+
+@numba.njit(cache=True, nogil=True)
+def interpolated_control(t, k, x, y, psi, phi):
+    """The stored controls at stage k interpolated multilinearly from the feasible nodes of
+    the state's cell (as ``solver.model.grid.lookup`` interpolates the cost-to-go)."""
+    g = t.grid
+    ip0, ip1, wp = locate_psi(psi, g, False)
+    iq, wq = locate(phi, g.phi0, g.hphi, g.nphi, False)
+    ix, wx = locate(x, g.x0, g.hx, g.nx, False)
+    iy, wy = locate(y, g.y0, g.hy, g.ny, False)
+    v = np.empty((2, 2, 2, 2))
+    td = np.empty((2, 2, 2, 2))
+    pd = np.empty((2, 2, 2, 2))
+    for a in range(2):
+        for b in range(2):
+            for c in range(2):
+                for d in range(2):
+                    node = (ip1 if a else ip0, iq + b, ix + c, iy + d)
+                    v[a, b, c, d] = t.feasibility[k, node[0], node[1], node[2], node[3]]
+                    td[a, b, c, d], pd[a, b, c, d] = stored_control(t, k, *node)
+    return (
+        interpolate(v, td, 0, 1, wp, 0, wq, 0, wx, 0, wy)[1],
+        interpolate(v, pd, 0, 1, wp, 0, wq, 0, wx, 0, wy)[1],
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -247,18 +286,17 @@ def control_at(
     if method == "reoptimised":
         td, pd, cost, v = reoptimised(table, stage, state)
     elif method == "nearest":
-        node = (stage, *nearest_node(g, x, y, psi, phi))
-        td, pd = arrays.theta_dot[node], arrays.phi_dot[node]
-        v, cost = arrays.feasibility[node], arrays.cost_to_go[node]
+        node = nearest_node(g, x, y, psi, phi)
+        td, pd = stored_control(table.view, stage, *node)
+        v, cost = arrays.feasibility[(stage, *node)], arrays.cost_to_go[(stage, *node)]
     else:
-        v_k = arrays.feasibility[stage]
-        v, cost = lookup(v_k, arrays.cost_to_go[stage], g, x, y, psi, phi, False)
+        v, cost = lookup(
+            arrays.feasibility[stage], arrays.cost_to_go[stage], g, x, y, psi, phi, False
+        )
         if v <= 0.0:
-            _, td = lookup(v_k, arrays.theta_dot[stage], g, x, y, psi, phi, False)
-            _, pd = lookup(v_k, arrays.phi_dot[stage], g, x, y, psi, phi, False)
+            td, pd = interpolated_control(table.view, stage, x, y, psi, phi)
         else:  # no feasible neighbour to interpolate from: the nearest node's control
-            node = (stage, *nearest_node(g, x, y, psi, phi))
-            td, pd = arrays.theta_dot[node], arrays.phi_dot[node]
+            td, pd = stored_control(table.view, stage, *nearest_node(g, x, y, psi, phi))
     feasible = bool(v <= 0.0)
     return Control(
         stage, float(td), float(pd), float(cost) if feasible else math.inf, feasible, method

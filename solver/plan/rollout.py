@@ -41,7 +41,7 @@ from solver.model.errors import InputError
 from solver.model.grid import nearest_node, node_values
 from solver.plan.candidates import bound_controls, ranked
 from solver.plan.cores import each
-from solver.plan.policy import closed_loop, closed_loop_after, reoptimised
+from solver.plan.policy import closed_loop, closed_loop_after, reoptimised, stored_control
 
 MODES = ("closed_loop", "open_loop", "grid")
 # How many of the table's best-ranked controls a rescue tries at each stage.
@@ -283,7 +283,8 @@ def _grid(
     for k in range(first, table.cfg.stages):
         ip, iq, ix, iy = nearest_node(table.grid, *states[-1])
         node = (float(x[ix]), float(y[iy]), float(psi[ip]), float(phi[iq]))
-        u = (float(arrays.theta_dot[k, ip, iq, ix, iy]), float(arrays.phi_dot[k, ip, iq, ix, iy]))
+        td, pd = stored_control(table.view, k, ip, iq, ix, iy)
+        u = (float(td), float(pd))
         controls.append(u)
         states.append(tuple(float(s) for s in step(*node, *u, table.problem)))  # type: ignore[arg-type]
     return states, controls, feasible
