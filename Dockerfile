@@ -16,7 +16,8 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY solver ./solver
 COPY app ./app
-RUN pip install "./[cluster]"
+# pip and setuptools only install: not in the runtime stage's copy of the environment.
+RUN pip install "./[cluster]" && pip uninstall --yes pip setuptools
 COPY tables/*.toml /srv/tables/
 # Run from the installed package, not from /src: numba files its cache under the source's path,
 # and the runtime stage has only the installed one.

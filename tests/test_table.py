@@ -17,7 +17,17 @@ import pytest
 from solver.dp import backup, build
 from solver.dp.backup import solve
 from solver.dp.build import build_table
-from solver.dp.table import DATASETS, SCHEMA_VERSION, StageArrays, Table, TableError, open_table
+from solver.dp.table import (
+    DATASETS,
+    NO_CONTROL,
+    SCHEMA_VERSION,
+    StageArrays,
+    Table,
+    TableError,
+    open_table,
+    store_controls,
+    stored_controls,
+)
 from solver.model.grid import level_floor
 from tests.conftest import ROOT, small_config
 
@@ -51,6 +61,31 @@ def test_round_trip_equals_an_in_memory_solve(built: Path) -> None:
         for name in DATASETS:
             assert f[name].chunks is None and f[name].compression is None
             assert f[name].id.get_offset() is not None
+
+
+def test_a_stage_s_controls_are_stored_as_grid_indices() -> None:
+    """``store_controls``: grid controls round-trip as their float32 values, (0, 0) where a
+    node has none becomes ``NO_CONTROL`` (and reads back as (0, 0)), a control off the grid is
+    refused before stage N-1, and stage N-1 keeps its values as they are."""
+    arrays = StageArrays.allocate(CFG)
+    td, pd = (np.array(a.values()).astype(np.float32) for a in CFG.control_grid)
+    shape = arrays.control.shape[1:]
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, td.size, shape), rng.integers(0, pd.size, shape)
+    theta_dot, phi_dot = td[i], pd[j]
+    theta_dot[0, 0, 0, 0] = phi_dot[0, 0, 0, 0] = 0.0
+    store_controls(arrays, CFG, 0, theta_dot, phi_dot)
+    assert arrays.control[0, 0, 0, 0, 0] == NO_CONTROL
+    back = stored_controls(arrays, CFG, 0)
+    assert np.array_equal(back[0], theta_dot) and np.array_equal(back[1], phi_dot)
+    off = theta_dot.copy()
+    off[1, 0, 0, 0] = np.float32(td[1] + 0.01)
+    with pytest.raises(ValueError, match="off the grid"):
+        store_controls(arrays, CFG, 1, off, phi_dot)
+    last = CFG.stages - 1
+    store_controls(arrays, CFG, last, off, phi_dot)
+    assert np.all(arrays.control[last] == NO_CONTROL)
+    assert np.array_equal(stored_controls(arrays, CFG, last)[0], off)
 
 
 def _expect_refusal(path: Path, message: str, verify: bool = False) -> None:
