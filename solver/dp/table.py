@@ -218,6 +218,7 @@ class Table:
     def view(self) -> TableView:
         """The table as the compiled search reads it."""
         cfg, arrays = self.cfg, self.arrays
+        td_stored, pd_stored = stored_values(cfg)
         return TableView(
             stages=cfg.stages,
             exact=cfg.mode == "exact",
@@ -227,8 +228,8 @@ class Table:
             cost_to_go=arrays.cost_to_go,
             control=arrays.control,
             last_control=arrays.last_control,
-            td_stored=stored_values(cfg)[0],
-            pd_stored=stored_values(cfg)[1],
+            td_stored=td_stored,
+            pd_stored=pd_stored,
             td_values=self.controls[0],
             pd_values=self.controls[1],
             refine=cfg.rollout_refine,
